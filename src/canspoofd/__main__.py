@@ -1,0 +1,3 @@
+from canspoofd.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,51 @@
+"""The paper's detector: a fixed distance threshold over consecutive fixes.
+
+Edge Computing based GPS Spoofing Detection Methods: alarm when the distance
+between the GPS fix and the reconstruction exceeds 15 m for 10 consecutive
+fixes (Method I) or for one fix (Method II). Once alarmed, GPS stays
+distrusted until ``clear_consecutive`` fixes in a row are back under the
+threshold.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+
+class Verdict(Enum):
+    TRUSTED = "trusted"  # passed: may re-anchor the reconstruction
+    SUSPECT = "suspect"  # over the threshold, not yet enough in a row
+    DETECTED = "detected"  # this fix raised the alarm
+    SPOOFED = "spoofed"  # alarm latched
+    CLEARED = "cleared"  # this fix ended the alarm
+
+    @property
+    def trusted(self) -> bool:
+        return self in (Verdict.TRUSTED, Verdict.CLEARED)
+
+
+@dataclass(slots=True)
+class PaperDetector:
+    threshold_m: float = 15.0
+    consecutive: int = 10
+    clear_consecutive: int = 10
+    name: str = "paper"
+    test: str = "distance"
+    _over: int = 0
+    _under: int = 0
+    latched: bool = False
+
+    def update(self, distance_m: float) -> Verdict:
+        over = distance_m > self.threshold_m
+        if not self.latched:
+            self._over = self._over + 1 if over else 0
+            if self._over >= self.consecutive:
+                self.latched, self._under = True, 0
+                return Verdict.DETECTED
+            return Verdict.SUSPECT if over else Verdict.TRUSTED
+        self._under = 0 if over else self._under + 1
+        if self._under >= self.clear_consecutive:
+            self.latched, self._over = False, 0
+            return Verdict.CLEARED
+        return Verdict.SPOOFED

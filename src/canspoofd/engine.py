@@ -1,0 +1,233 @@
+"""The pure core, glued: frames and sentences in, events out.
+
+The same Engine serves the live daemon and replay; only the sources differ.
+It reads no clock, socket or file: every decision is driven by the
+timestamps passed in with the inputs.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from canspoofd import __version__
+from canspoofd.decode import FrameDecoder
+from canspoofd.detector import PaperDetector, Verdict
+from canspoofd.errors import FrameRejected, NmeaRejected
+from canspoofd.events import (Event, GpsLost, GpsRestored, LatLon, Position, SpoofingCleared,
+                              SpoofingDetected, Started, Summary)
+from canspoofd.geo import LocalFrame
+from canspoofd.integrator import StepOutcome, StreamingIntegrator
+from canspoofd.kinematics import KinematicModel, Pose
+from canspoofd.nmea import NmeaParser
+from canspoofd.profile import VehicleProfile
+from canspoofd.reconstruction import Epoch, Reconstructor
+from canspoofd.regression import RegressionModel, default_coeffs
+from canspoofd.samples import GpsFix, SpeedSample
+
+METHODS = ("kinematic", "regression")
+DETECTORS = ("paper",)
+POSITION_PERIOD_S = 1.0
+# Inputs that are wrong, as opposed to merely ignored (other IDs, no-fix epochs, bus error frames).
+BAD_INPUTS = ("can_wrong_dlc", "can_undecodable", "can_time_backwards", "can_malformed_line",
+              "nmea_bad_checksum", "nmea_parse_error", "gps_time_backwards")
+
+# (source, reason, detail, count so far): the shell decides how to log it.
+RejectHook = Callable[[str, str, str, int], None]
+
+
+def build_model(profile: VehicleProfile, method: str) -> KinematicModel | RegressionModel:
+    if method == "kinematic":
+        return KinematicModel(profile.wheelbase_m, profile.steering_ratio, profile.steering_offset_rad)
+    if method == "regression":
+        coeffs = profile.regression_coeffs or default_coeffs(profile.wheelbase_m, profile.steering_ratio)
+        return RegressionModel(coeffs, profile.steering_offset_rad)
+    raise ValueError(f"unknown method {method!r}: choose one of {', '.join(METHODS)}")
+
+
+def build_detector(profile: VehicleProfile, method: str, *, threshold_m: float | None = None,
+                   consecutive: int | None = None) -> PaperDetector:
+    cfg = profile.paper
+    default_run = cfg.consecutive_kinematic if method == "kinematic" else cfg.consecutive_regression
+    return PaperDetector(threshold_m=cfg.threshold_m if threshold_m is None else threshold_m,
+                         consecutive=default_run if consecutive is None else consecutive,
+                         clear_consecutive=cfg.clear_consecutive)
+
+
+@dataclass(slots=True)
+class _ErrorStats:
+    n: int = 0
+    total_m: float = 0.0
+    max_m: float = 0.0
+
+    def add(self, distance_m: float) -> None:
+        self.n += 1
+        self.total_m += distance_m
+        self.max_m = max(self.max_m, distance_m)
+
+    def as_dict(self) -> dict[str, float | None]:
+        return {"mean": self.total_m / self.n if self.n else None,
+                "max": self.max_m if self.n else None, "fixes": self.n}
+
+
+@dataclass
+class Engine:
+    profile: VehicleProfile
+    decoder: FrameDecoder
+    method: str = "kinematic"
+    detector_name: str = "paper"
+    positions: bool = False
+    mode: str = "replay"
+    threshold_m: float | None = None
+    consecutive: int | None = None
+    on_reject: RejectHook | None = None
+    counts: Counter[str] = field(default_factory=Counter)
+
+    def __post_init__(self) -> None:
+        if self.detector_name not in DETECTORS:
+            raise ValueError(f"unknown detector {self.detector_name!r}: choose one of {', '.join(DETECTORS)}")
+        self.integrator = StreamingIntegrator(build_model(self.profile, self.method),
+                                              speed_scale=self.profile.speed_scale,
+                                              max_gap_s=self.profile.reconstruction.max_can_gap_s)
+        self.detector = build_detector(self.profile, self.method, threshold_m=self.threshold_m,
+                                       consecutive=self.consecutive)
+        self.reconstructor = Reconstructor(self.profile.reconstruction)
+        self.parser = NmeaParser()
+        self.frame: LocalFrame | None = None
+        self.errors = _ErrorStats()
+        self.last_fix: GpsFix | None = None
+        self.gps_lost = False
+        self._last_position_time = -math.inf
+        self._last_can_time: float | None = None
+
+    # -- inputs ---------------------------------------------------------------------------
+
+    def start(self, time: float) -> list[Event]:
+        return [Started(time=time, vehicle=self.profile.name, method=self.method,
+                        detector=self.detector_name, mode=self.mode, version=__version__)]
+
+    def feed_frame(self, frame_id: int, data: bytes, time: float, *, is_error_frame: bool = False) -> list[Event]:
+        self.counts["frames"] += 1
+        if is_error_frame:
+            self.reject("can", "error_frame", f"at {time:.3f}")
+            return []
+        try:
+            sample = self.decoder.decode(frame_id, data, time)
+        except FrameRejected as exc:
+            self.reject("can", exc.reason, str(exc))
+            return []
+        self.counts["speed_samples" if isinstance(sample, SpeedSample) else "steering_samples"] += 1
+        outcome = self.integrator.feed(sample)
+        if outcome is StepOutcome.BACKWARDS:
+            self.reject("can", "time_backwards", f"{time:.6f} < {self.integrator.time:.6f}")
+            return []
+        if outcome is StepOutcome.GAP:
+            self.counts["can_gaps"] += 1
+        self._last_can_time = time
+        return self._on_clock(time)
+
+    def feed_sentence(self, line: str, time: float | None = None) -> list[Event]:
+        """One NMEA line; ``time`` is its receive time live (None: use the receiver's UTC)."""
+        self.counts["nmea_sentences"] += 1
+        try:
+            fix = self.parser.feed(line, received=time)
+        except NmeaRejected as exc:
+            self.reject("nmea", exc.reason, f"{exc} in {line.strip()[:80]!r}")
+            return []
+        return [] if fix is None else self.feed_fix(fix)
+
+    def feed_fix(self, fix: GpsFix) -> list[Event]:
+        if self.last_fix is not None and fix.time <= self.last_fix.time:
+            self.reject("gps", "time_backwards", f"{fix.time:.3f} <= {self.last_fix.time:.3f}")
+            return []
+        self.counts["fixes"] += 1
+        events: list[Event] = []
+        if self.gps_lost:
+            self.gps_lost = False
+            events.append(GpsRestored(time=fix.time, outage_s=fix.time - self.last_fix.time))  # type: ignore[union-attr]
+        self.last_fix = fix
+        if self.frame is None:
+            self.frame = LocalFrame(fix.lat_deg, fix.lon_deg)
+        gps_x, gps_y = self.frame.to_xy(fix.lat_deg, fix.lon_deg)
+        dr = self.integrator.pose_at(fix.time)
+        if not self.integrator.ready:
+            self.counts["fixes_before_can"] += 1
+            if self.positions:
+                events.append(Position(time=fix.time, lat=fix.lat_deg, lon=fix.lon_deg, source="gps"))
+            return events
+        self.reconstructor.align(fix.time)
+        predicted = self.reconstructor.predict(dr)
+        if predicted is None:
+            verdict = Verdict.TRUSTED  # warming up: nothing to test against yet
+            self.counts["fixes_untested"] += 1
+        else:
+            distance = math.hypot(predicted.x_m - gps_x, predicted.y_m - gps_y)
+            was_latched = self.detector.latched
+            verdict = self.detector.update(distance)
+            if not was_latched:
+                self.errors.add(distance)
+            self.counts["fixes_tested"] += 1
+            events.extend(self._alert(verdict, fix, predicted, distance))
+        if verdict.trusted:
+            self.reconstructor.add_trusted(Epoch(fix.time, dr.x_m, dr.y_m, self.integrator.odometer_m,
+                                                 gps_x, gps_y))
+            if self.positions:
+                events.append(Position(time=fix.time, lat=fix.lat_deg, lon=fix.lon_deg, source="gps"))
+        return events
+
+    def finish(self, time: float | None = None) -> Summary:
+        end = time if time is not None else max(self._last_can_time or 0.0,
+                                                self.last_fix.time if self.last_fix else 0.0)
+        counts = dict(sorted(self.counts.items()))
+        counts["bad_inputs"] = sum(self.counts[k] for k in BAD_INPUTS)
+        return Summary(time=end, counts=counts, reconstruction_error_m=self.errors.as_dict())
+
+    # -- state ----------------------------------------------------------------------------
+
+    @property
+    def gps_trusted(self) -> bool:
+        return not self.gps_lost and not self.detector.latched
+
+    def reconstructed_latlon(self, time: float) -> LatLon | None:
+        predicted = self.reconstructor.predict(self.integrator.pose_at(time))
+        if predicted is None or self.frame is None:
+            return None
+        return LatLon(*self.frame.to_latlon(predicted.x_m, predicted.y_m))
+
+    # -- internals ------------------------------------------------------------------------
+
+    def _on_clock(self, time: float) -> list[Event]:
+        events: list[Event] = []
+        timeout = self.profile.reconstruction.gps_timeout_s
+        if self.last_fix is not None and not self.gps_lost and time - self.last_fix.time > timeout:
+            self.gps_lost = True
+            self.counts["gps_lost"] += 1
+            events.append(GpsLost(time=time, last_fix_time=self.last_fix.time))
+        if self.positions and not self.gps_trusted and time - self._last_position_time >= POSITION_PERIOD_S:
+            where = self.reconstructed_latlon(time)
+            if where is not None:
+                self._last_position_time = time
+                events.append(Position(time=time, lat=where.lat, lon=where.lon, source="reconstructed"))
+        return events
+
+    def _alert(self, verdict: Verdict, fix: GpsFix, predicted: Pose, distance: float) -> list[Event]:
+        if verdict not in (Verdict.DETECTED, Verdict.CLEARED):
+            return []
+        assert self.frame is not None
+        common = dict(time=fix.time, gps=LatLon(fix.lat_deg, fix.lon_deg),
+                      reconstructed=LatLon(*self.frame.to_latlon(predicted.x_m, predicted.y_m)),
+                      distance_m=distance, method=self.method, detector=self.detector_name)
+        self.counts["alerts"] += 1
+        if verdict is Verdict.DETECTED:
+            self.counts["spoofing_detected"] += 1
+            return [SpoofingDetected(**common, test=self.detector.test, statistic=distance)]
+        self.counts["spoofing_cleared"] += 1
+        return [SpoofingCleared(**common)]
+
+    def reject(self, source: str, reason: str, detail: str) -> None:
+        key = f"{source}_{reason}"
+        self.counts[key] += 1
+        if self.on_reject is not None:
+            self.on_reject(source, reason, detail, self.counts[key])

@@ -1,0 +1,37 @@
+"""Specific failures, each with a message that says what to do."""
+
+
+class CanspoofdError(Exception):
+    """Base of every error canspoofd reports to the user as one line."""
+
+
+class ProfileError(CanspoofdError):
+    """The vehicle profile is missing, unreadable or invalid."""
+
+
+class DbcError(ProfileError):
+    """The DBC, or a message or signal the profile names, does not exist."""
+
+
+class CalibrationError(CanspoofdError):
+    """A drive cannot support a fit (too short, too straight, no GPS)."""
+
+
+class SourceError(CanspoofdError):
+    """An input (CAN interface, serial port, log file) cannot be opened."""
+
+
+class NmeaRejected(Exception):
+    """One NMEA sentence was rejected; ``reason`` is the counter it goes to."""
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+
+
+class FrameRejected(Exception):
+    """One CAN frame was rejected; ``reason`` is the counter it goes to."""
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason

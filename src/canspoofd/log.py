@@ -1,0 +1,48 @@
+"""structlog set-up: JSON lines for journald live, key=value on stderr offline."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from typing import TextIO
+
+import structlog
+
+
+def configure(*, json: bool, stream: TextIO | None = None, level: int = logging.INFO) -> None:
+    renderer: structlog.types.Processor = (structlog.processors.JSONRenderer() if json
+                                           else structlog.dev.ConsoleRenderer(colors=False))
+    structlog.configure(
+        processors=[
+            structlog.processors.add_log_level,
+            structlog.processors.TimeStamper(fmt="iso", utc=True),
+            renderer,
+        ],
+        wrapper_class=structlog.make_filtering_bound_logger(level),
+        logger_factory=structlog.PrintLoggerFactory(file=stream or sys.stderr),
+        cache_logger_on_first_use=False,
+    )
+
+
+def get_logger(name: str) -> structlog.typing.FilteringBoundLogger:
+    return structlog.get_logger(name)
+
+
+class RejectLogger:
+    """Logs the first rejections of each kind, then every power of ten, so floods stay readable."""
+
+    def __init__(self, logger: structlog.typing.FilteringBoundLogger, *, quiet: tuple[str, ...] = ()) -> None:
+        self._log = logger
+        self._quiet = set(quiet)
+
+    def __call__(self, source: str, reason: str, detail: str, count: int) -> None:
+        if f"{source}_{reason}" in self._quiet:
+            return
+        if count <= 3 or _power_of_ten(count):
+            self._log.warning("input_rejected", source=source, reason=reason, detail=detail, count=count)
+
+
+def _power_of_ten(n: int) -> bool:
+    while n >= 10 and n % 10 == 0:
+        n //= 10
+    return n == 1

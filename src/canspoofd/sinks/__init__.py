@@ -1,0 +1,1 @@
+"""Output edges: where events go (stdout, the alert socket, files, NMEA out)."""
