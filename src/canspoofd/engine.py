@@ -25,7 +25,7 @@ from canspoofd.nmea import NmeaParser
 from canspoofd.profile import VehicleProfile
 from canspoofd.reconstruction import Epoch, Reconstructor
 from canspoofd.regression import RegressionModel, default_coeffs
-from canspoofd.samples import GpsFix, SpeedSample
+from canspoofd.samples import CanSample, GpsFix, SpeedSample
 
 METHODS = ("kinematic", "regression")
 DETECTORS = ("paper",)
@@ -56,6 +56,19 @@ def build_detector(profile: VehicleProfile, method: str, *, threshold_m: float |
                          clear_consecutive=cfg.clear_consecutive)
 
 
+@dataclass(frozen=True, slots=True)
+class TracePoint:
+    """One tested fix, in the local frame: what the plots and the evaluation look at."""
+
+    time: float
+    gps_x_m: float
+    gps_y_m: float
+    rec_x_m: float
+    rec_y_m: float
+    distance_m: float
+    verdict: str
+
+
 @dataclass(slots=True)
 class _ErrorStats:
     n: int = 0
@@ -75,7 +88,7 @@ class _ErrorStats:
 @dataclass
 class Engine:
     profile: VehicleProfile
-    decoder: FrameDecoder
+    decoder: FrameDecoder | None = None  # None: samples are fed already decoded (calibration)
     method: str = "kinematic"
     detector_name: str = "paper"
     positions: bool = False
@@ -83,7 +96,9 @@ class Engine:
     threshold_m: float | None = None
     consecutive: int | None = None
     on_reject: RejectHook | None = None
+    record_trace: bool = False
     counts: Counter[str] = field(default_factory=Counter)
+    trace: list[TracePoint] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if self.detector_name not in DETECTORS:
@@ -113,20 +128,25 @@ class Engine:
         if is_error_frame:
             self.reject("can", "error_frame", f"at {time:.3f}")
             return []
+        if self.decoder is None:
+            raise RuntimeError("this Engine was built without a FrameDecoder")
         try:
             sample = self.decoder.decode(frame_id, data, time)
         except FrameRejected as exc:
             self.reject("can", exc.reason, str(exc))
             return []
+        return self.feed_sample(sample)
+
+    def feed_sample(self, sample: CanSample) -> list[Event]:
         self.counts["speed_samples" if isinstance(sample, SpeedSample) else "steering_samples"] += 1
         outcome = self.integrator.feed(sample)
         if outcome is StepOutcome.BACKWARDS:
-            self.reject("can", "time_backwards", f"{time:.6f} < {self.integrator.time:.6f}")
+            self.reject("can", "time_backwards", f"{sample.time:.6f} < {self.integrator.time:.6f}")
             return []
         if outcome is StepOutcome.GAP:
             self.counts["can_gaps"] += 1
-        self._last_can_time = time
-        return self._on_clock(time)
+        self._last_can_time = sample.time
+        return self._on_clock(sample.time)
 
     def feed_sentence(self, line: str, time: float | None = None) -> list[Event]:
         """One NMEA line; ``time`` is its receive time live (None: use the receiver's UTC)."""
@@ -169,6 +189,9 @@ class Engine:
             if not was_latched:
                 self.errors.add(distance)
             self.counts["fixes_tested"] += 1
+            if self.record_trace:
+                self.trace.append(TracePoint(fix.time, gps_x, gps_y, predicted.x_m, predicted.y_m, distance,
+                                             verdict.value))
             events.extend(self._alert(verdict, fix, predicted, distance))
         if verdict.trusted:
             self.reconstructor.add_trusted(Epoch(fix.time, dr.x_m, dr.y_m, self.integrator.odometer_m,

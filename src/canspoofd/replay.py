@@ -10,8 +10,16 @@ import heapq
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+from collections import Counter
+from dataclasses import dataclass
+
+from canspoofd.decode import FrameDecoder
 from canspoofd.engine import Engine
+from canspoofd.errors import FrameRejected, NmeaRejected
 from canspoofd.events import Event
+from canspoofd.nmea import NmeaParser
+from canspoofd.profile import VehicleProfile
+from canspoofd.samples import CanSample, GpsFix
 from canspoofd.sources.logs import BadLine, FrameRecord, SentenceRecord, read_can_log, read_nmea_file
 
 Progress = Callable[[float], None]
@@ -41,6 +49,55 @@ def replay(engine: Engine, can_log: str | Path, nmea_file: str | Path, *,
         if progress is not None and n % progress_every == 0:
             progress(time)
     yield engine.finish()
+
+
+@dataclass(frozen=True, slots=True)
+class Drive:
+    """A recorded drive decoded once: for calibration and evaluation sweeps."""
+
+    samples: list[CanSample]
+    fixes: list[GpsFix]
+    frames: int
+    rejected: dict[str, int]
+
+
+def load_drive(profile: VehicleProfile, can_log: str | Path, nmea_file: str | Path) -> Drive:
+    """Decode a drive's CAN log and NMEA file into time-ordered samples and fixes."""
+    decoder = FrameDecoder(profile)
+    parser = NmeaParser()
+    rejected: Counter[str] = Counter()
+    samples: list[CanSample] = []
+    frames = 0
+    for record in read_can_log(can_log):
+        frames += 1
+        if isinstance(record, BadLine):
+            rejected["can_malformed_line"] += 1
+            continue
+        try:
+            samples.append(decoder.decode(record.frame_id, record.data, record.time))
+        except FrameRejected as exc:
+            rejected[f"can_{exc.reason}"] += 1
+    fixes: list[GpsFix] = []
+    for sentence in read_nmea_file(nmea_file):
+        try:
+            fix = parser.feed(sentence.line)
+        except NmeaRejected as exc:
+            rejected[f"nmea_{exc.reason}"] += 1
+            continue
+        if fix is not None:
+            fixes.append(fix)
+    samples.sort(key=lambda s: s.time)
+    return Drive(samples, fixes, frames, dict(rejected))
+
+
+def replay_drive(engine: Engine, drive: Drive) -> list[Event]:
+    """Replay already decoded samples and fixes (same ordering rule as ``replay``)."""
+    merged = heapq.merge(((s.time, 0, s) for s in drive.samples), ((f.time, 1, f) for f in drive.fixes),
+                         key=lambda item: (item[0], item[1]))
+    events: list[Event] = []
+    for _, kind, item in merged:
+        events.extend(engine.feed_sample(item) if kind == 0 else engine.feed_fix(item))  # type: ignore[arg-type]
+    return events
 
 
 def _time(record: FrameRecord | BadLine) -> float:

@@ -1,7 +1,7 @@
 """One module per subcommand; each adds its own parser."""
 
-from canspoofd.commands import live, replay
+from canspoofd.commands import calibrate, demo, live, replay
 
-COMMANDS = (replay,)
+COMMANDS = (replay, calibrate, demo)
 
 __all__ = ["COMMANDS", "live"]

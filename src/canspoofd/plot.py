@@ -1,0 +1,65 @@
+"""PNG plots: the GPS track against the reconstruction, and their distance over time."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from canspoofd.engine import TracePoint
+from canspoofd.errors import CanspoofdError
+from canspoofd.events import Event, SpoofingCleared, SpoofingDetected
+
+
+def plot_track(trace: Sequence[TracePoint], events: Sequence[Event], out: Path, *, title: str,
+               threshold_m: float | None = None, attack_start: float | None = None) -> Path:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise CanspoofdError("plots need matplotlib: pip install 'canspoofd[plot]'") from None
+    if not trace:
+        raise CanspoofdError("nothing to plot: no fix was tested against the reconstruction")
+    t0 = trace[0].time
+    fig, (ax_map, ax_dist) = plt.subplots(1, 2, figsize=(13, 5.5), gridspec_kw={"width_ratios": [1.1, 1]})
+    ax_map.plot([p.gps_x_m for p in trace], [p.gps_y_m for p in trace], ".", ms=2.5, color="tab:red",
+                label="GPS fixes")
+    ax_map.plot([p.rec_x_m for p in trace], [p.rec_y_m for p in trace], "-", lw=1.5, color="tab:blue",
+                label="reconstruction (CAN dead reckoning)")
+    by_time = {p.time: p for p in trace}
+    for event in events:
+        point = by_time.get(event.time)
+        if isinstance(event, SpoofingDetected) and point:
+            ax_map.plot(point.gps_x_m, point.gps_y_m, "x", color="black", ms=10, mew=2, label="alarm: GPS")
+            ax_map.plot(point.rec_x_m, point.rec_y_m, "o", mfc="none", color="black", ms=10, label="alarm: car")
+    ax_map.set_aspect("equal", adjustable="datalim")
+    ax_map.set_xlabel("east [m]")
+    ax_map.set_ylabel("north [m]")
+    ax_map.legend(loc="best", fontsize=8)
+    ax_map.grid(alpha=0.3)
+
+    ax_dist.plot([p.time - t0 for p in trace], [p.distance_m for p in trace], lw=1, color="tab:purple",
+                 label="GPS - reconstruction distance")
+    if threshold_m is not None and threshold_m != float("inf"):
+        ax_dist.axhline(threshold_m, color="tab:orange", ls="--", label=f"threshold {threshold_m:g} m")
+    if attack_start is not None:
+        ax_dist.axvline(attack_start - t0, color="tab:red", ls=":", label="attack starts")
+    for event in events:
+        if isinstance(event, SpoofingDetected):
+            ax_dist.axvline(event.time - t0, color="black", ls="-", lw=1, label="spoofing detected")
+        elif isinstance(event, SpoofingCleared):
+            ax_dist.axvline(event.time - t0, color="tab:green", ls="-", lw=1, label="cleared")
+    ax_dist.set_xlabel("time since first tested fix [s]")
+    ax_dist.set_ylabel("distance [m]")
+    ax_dist.set_yscale("symlog", linthresh=20)
+    ax_dist.grid(alpha=0.3)
+    handles, labels = ax_dist.get_legend_handles_labels()
+    unique = dict(zip(labels, handles))
+    ax_dist.legend(unique.values(), unique.keys(), loc="upper left", fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
