@@ -36,7 +36,9 @@ def plot_track(trace: Sequence[TracePoint], events: Sequence[Event], out: Path, 
     ax_map.set_aspect("equal", adjustable="datalim")
     ax_map.set_xlabel("east [m]")
     ax_map.set_ylabel("north [m]")
-    ax_map.legend(loc="best", fontsize=8)
+    handles, labels = ax_map.get_legend_handles_labels()
+    unique = dict(zip(labels, handles))
+    ax_map.legend(unique.values(), unique.keys(), loc="best", fontsize=8)
     ax_map.grid(alpha=0.3)
 
     ax_dist.plot([p.time - t0 for p in trace], [p.distance_m for p in trace], lw=1, color="tab:purple",
@@ -52,7 +54,8 @@ def plot_track(trace: Sequence[TracePoint], events: Sequence[Event], out: Path, 
             ax_dist.axvline(event.time - t0, color="tab:green", ls="-", lw=1, label="cleared")
     ax_dist.set_xlabel("time since first tested fix [s]")
     ax_dist.set_ylabel("distance [m]")
-    ax_dist.set_yscale("symlog", linthresh=20)
+    top = max(p.distance_m for p in trace)
+    ax_dist.set_ylim(0, max(top * 1.05, (threshold_m or 0) * 1.5, 1.0))
     ax_dist.grid(alpha=0.3)
     handles, labels = ax_dist.get_legend_handles_labels()
     unique = dict(zip(labels, handles))

@@ -1,7 +1,7 @@
 """One module per subcommand; each adds its own parser."""
 
-from canspoofd.commands import calibrate, demo, live, replay
+from canspoofd.commands import calibrate, demo, evaluate, live, replay
 
-COMMANDS = (replay, calibrate, demo)
+COMMANDS = (replay, calibrate, demo, evaluate)
 
 __all__ = ["COMMANDS", "live"]

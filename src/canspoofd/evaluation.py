@@ -1,0 +1,95 @@
+"""Side-by-side evaluation: reconstruction error, detection delay and false alarms per drive.
+
+Reconstruction error is measured on fixes before the attack starts (the
+whole drive when there is none): how far trusted GPS is from the
+re-anchored dead reckoning. A false alarm is a spoofing_detected raised
+before the attack starts, or anywhere on a drive without one (a GPS dropout
+is not an attack).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from statistics import mean
+
+from canspoofd.engine import Engine
+from canspoofd.events import Event, SpoofingDetected
+from canspoofd.profile import VehicleProfile
+from canspoofd.replay import Drive, replay_drive
+
+# The paper's Table of results on its OpenXC drives (Method I, Method II).
+PAPER = {
+    "kinematic": {"mean_m": 10.13, "max_m": 18.57, "delay_s": 18.0},
+    "regression": {"mean_m": 6.25, "max_m": 12.92, "delay_s": 15.0},
+}
+SPOOFING_ATTACKS = frozenset({"turn", "jump", "drift", "freeze", "delay"})
+
+
+@dataclass(frozen=True, slots=True)
+class Case:
+    name: str
+    profile: VehicleProfile
+    drive: Drive
+    attack: str = "none"
+    attack_start: float | None = None
+    source: str = "fixture"  # fixture | real
+
+
+@dataclass(frozen=True, slots=True)
+class Result:
+    case: str
+    source: str
+    attack: str
+    method: str
+    detector: str
+    mean_error_m: float | None
+    max_error_m: float | None
+    fixes: int
+    detection_delay_s: float | None  # None: no attack, or missed
+    detected: bool | None  # None: nothing to detect
+    false_alarms: int
+    hours: float
+
+
+def evaluate_case(case: Case, method: str, detector: str = "paper") -> tuple[Result, Engine, list[Event]]:
+    engine = Engine(profile=case.profile, method=method, detector_name=detector, record_trace=True)
+    events = replay_drive(engine, case.drive)
+    start = case.attack_start if case.attack in SPOOFING_ATTACKS else None
+    clean = [p.distance_m for p in engine.trace if start is None or p.time < start]
+    alarms = [e for e in events if isinstance(e, SpoofingDetected)]
+    false_alarms = [e for e in alarms if start is None or e.time < start]
+    hits = [e for e in alarms if start is not None and e.time >= start]
+    fixes = case.drive.fixes
+    hours = (fixes[-1].time - fixes[0].time) / 3600.0 if len(fixes) > 1 else 0.0
+    result = Result(
+        case=case.name, source=case.source, attack=case.attack, method=method, detector=detector,
+        mean_error_m=mean(clean) if clean else None, max_error_m=max(clean) if clean else None, fixes=len(clean),
+        detection_delay_s=(hits[0].time - start) if hits and start is not None else None,
+        detected=None if start is None else bool(hits), false_alarms=len(false_alarms), hours=hours)
+    return result, engine, events
+
+
+def markdown_table(results: list[Result]) -> str:
+    def num(v: float | None, unit: str = "") -> str:
+        return "—" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.2f}{unit}"
+
+    lines = ["| drive | source | attack | method | mean error | max error | detection delay | false alarms |",
+             "|---|---|---|---|---|---|---|---|"]
+    for method, fig in PAPER.items():
+        lines.append(f"| the paper's OpenXC drives | paper | turn | {_method(method)} | {fig['mean_m']:.2f} m | "
+                     f"{fig['max_m']:.2f} m | {fig['delay_s']:.0f} s | — |")
+    for r in results:
+        if r.detected is None:
+            delay = "—"
+        elif r.detected:
+            delay = f"{r.detection_delay_s:.1f} s"
+        else:
+            delay = "**missed**"
+        lines.append(f"| {r.case} | {r.source} | {r.attack} | {_method(r.method)} | {num(r.mean_error_m, ' m')} | "
+                     f"{num(r.max_error_m, ' m')} | {delay} | {r.false_alarms} |")
+    return "\n".join(lines)
+
+
+def _method(method: str) -> str:
+    return "I (kinematic)" if method == "kinematic" else "II (regression)"
