@@ -1,0 +1,132 @@
+"""The core end to end on a programmatic drive: frames and sentences in, events out."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from canspoofd.decode import FrameDecoder, encode_speed_and_steering, load_dbc
+from canspoofd.engine import Engine
+from canspoofd.events import GpsLost, GpsRestored, Position, SpoofingDetected, Started, Summary
+from canspoofd.geo import LocalFrame
+from canspoofd.nmea import format_fix
+
+T0 = 1767225600.0
+LAT0, LON0 = 42.30, -83.23
+SPEED_MPS = 10.0
+
+
+def straight_drive(profile, *, seconds=60.0, jump_at=None, jump_m=50.0, gps_gap=None, gps_rate=5.0):
+    """East at 10 m/s: CAN speed 50 Hz, steering 100 Hz, RMC+GGA at gps_rate; optional jump or gap."""
+    db = load_dbc(profile.dbc_path)
+    frame = LocalFrame(LAT0, LON0)
+    items = []
+    for k in range(int(seconds * 100)):
+        t = T0 + k / 100
+        if k % 2 == 0:
+            items.append((t, 0, encode_speed_and_steering(db, profile, speed_mps=SPEED_MPS)))
+        items.append((t, 0, encode_speed_and_steering(db, profile, steering_wheel_rad=0.0)))
+    for k in range(int(seconds * gps_rate)):
+        t = T0 + k / gps_rate
+        if gps_gap and gps_gap[0] <= t - T0 < gps_gap[1]:
+            continue
+        x = SPEED_MPS * (t - T0) + 0.4 * math.sin(k * 1.7)  # a little deterministic receiver noise
+        y = 0.4 * math.cos(k * 2.3) + (jump_m if jump_at is not None and t - T0 >= jump_at else 0.0)
+        lat, lon = frame.to_latlon(x, y)
+        for line in format_fix(t, lat, lon, speed_mps=SPEED_MPS, course_deg=90.0):
+            items.append((t, 1, line))
+    items.sort(key=lambda item: (item[0], item[1]))
+    return items
+
+
+def run(engine, items):
+    events = list(engine.start(items[0][0]))
+    for t, kind, payload in items:
+        if kind == 0:
+            events += engine.feed_frame(payload[0], payload[1], t)
+        else:
+            events += engine.feed_sentence(payload)
+    events.append(engine.finish())
+    return events
+
+
+def make_engine(profile, **kw):
+    return Engine(profile=profile, decoder=FrameDecoder(profile), **kw)
+
+
+def test_clean_drive_gives_no_alert_and_small_error(demo_profile):
+    events = run(make_engine(demo_profile), straight_drive(demo_profile))
+    assert isinstance(events[0], Started)
+    assert not [e for e in events if isinstance(e, SpoofingDetected)]
+    summary = events[-1]
+    assert isinstance(summary, Summary)
+    assert summary.counts["fixes"] == 300 and summary.counts["bad_inputs"] == 0
+    assert summary.reconstruction_error_m["max"] < 2.0
+
+
+@pytest.mark.parametrize("method,fixes_needed", [("kinematic", 10), ("regression", 1)])
+def test_jump_is_detected_by_the_paper_rule(demo_profile, method, fixes_needed):
+    events = run(make_engine(demo_profile, method=method), straight_drive(demo_profile, jump_at=40.0))
+    alarms = [e for e in events if isinstance(e, SpoofingDetected)]
+    assert len(alarms) == 1
+    alarm = alarms[0]
+    # The n-th fix over the threshold, at 5 Hz.
+    assert alarm.time - T0 == pytest.approx(40.0 + (fixes_needed - 1) / 5.0, abs=1e-6)
+    assert alarm.distance_m == pytest.approx(50.0, abs=2.0)
+    assert alarm.method == method and alarm.detector == "paper" and alarm.test == "distance"
+    # The reconstruction stayed on the road (y = 0) while GPS jumped north.
+    frame = LocalFrame(LAT0, LON0)
+    x, y = frame.to_xy(alarm.reconstructed.lat, alarm.reconstructed.lon)
+    assert abs(y) < 2.0 and x == pytest.approx(SPEED_MPS * (alarm.time - T0), abs=2.0)
+    assert events[-1].counts["alerts"] == 1
+
+
+def test_outage_gives_lost_restored_and_reconstructed_positions(demo_profile):
+    engine = make_engine(demo_profile, positions=True)
+    events = run(engine, straight_drive(demo_profile, gps_gap=(30.0, 45.0)))
+    lost = [e for e in events if isinstance(e, GpsLost)]
+    restored = [e for e in events if isinstance(e, GpsRestored)]
+    assert len(lost) == 1 and len(restored) == 1
+    assert lost[0].time - lost[0].last_fix_time == pytest.approx(3.0, abs=0.02)
+    assert restored[0].outage_s == pytest.approx(15.2, abs=1e-6)
+    rec = [e for e in events if isinstance(e, Position) and e.source == "reconstructed"]
+    # 1 Hz from the loss to the restore.
+    assert 11 <= len(rec) <= 13
+    assert all(b.time - a.time == pytest.approx(1.0, abs=0.011) for a, b in zip(rec, rec[1:]))
+    frame = LocalFrame(LAT0, LON0)
+    for p in rec:  # dead reckoning keeps the car on its road
+        x, y = frame.to_xy(p.lat, p.lon)
+        assert x == pytest.approx(SPEED_MPS * (p.time - T0), abs=2.0) and abs(y) < 2.0
+    assert not [e for e in events if isinstance(e, SpoofingDetected)]
+
+
+def test_bad_input_is_counted_never_fatal(demo_profile):
+    items = straight_drive(demo_profile, seconds=20.0)
+    speed_id = items[0][2][0]
+    junk = [
+        (T0 + 5.0, 0, (speed_id, b"\x01\x02")),  # wrong DLC
+        (T0 + 5.0, 0, (0x123, b"\x00" * 8)),  # unknown id
+        (T0 + 6.0, 1, "$GPRMC,garbage*00"),
+        (T0 + 6.0, 1, "not nmea at all"),
+        (T0 + 6.0, 1, "$GPRMC,,V,,,,,,,,,,N*53"),
+    ]
+    items = sorted(items + junk, key=lambda i: (i[0], i[1]))
+    items.insert(len(items) // 2, (T0 + 1.0, 0, items[0][2]))  # a frame from the past
+    reasons = []
+    engine = make_engine(demo_profile, on_reject=lambda src, reason, detail, n: reasons.append((src, reason)))
+    events = run(engine, items)
+    counts = events[-1].counts
+    assert counts["can_wrong_dlc"] == 1 and counts["can_unknown_id"] == 1
+    assert counts["nmea_bad_checksum"] + counts["nmea_parse_error"] == 2 and counts["nmea_no_fix"] == 1
+    assert counts["can_time_backwards"] == 1
+    assert counts["bad_inputs"] == 4  # unknown ids and no-fix epochs are not "bad"
+    assert ("can", "time_backwards") in reasons and ("nmea", "no_fix") in reasons
+    assert counts["fixes"] == 100
+
+
+def test_same_input_same_output(demo_profile):
+    items = straight_drive(demo_profile, seconds=30.0, jump_at=20.0)
+    a = [e.to_json() for e in run(make_engine(demo_profile, positions=True), items)]
+    b = [e.to_json() for e in run(make_engine(demo_profile, positions=True), items)]
+    assert a == b and len(a) > 100
