@@ -1,0 +1,304 @@
+"""Live CAN input: a python-can bus, supervised so that a link going away never stops the daemon.
+
+The supervisor owns one bus at a time. Frames are read without blocking the
+event loop: when the bus has a file descriptor (socketcan) the loop watches it
+with ``add_reader`` and drains it with ``recv(0)``; otherwise (``virtual`` and
+other thread-only interfaces) a small reader thread hands each frame to the
+loop with ``call_soon_threadsafe``. We do this ourselves rather than through
+``can.Notifier`` because the Notifier's ``add_reader`` path calls ``recv`` in a
+bare loop callback: an ENETDOWN there goes to the loop's exception handler,
+never to a listener, and nothing would reconnect.
+
+Any exception from ``recv`` (OSError, can.CanOperationError: ENETDOWN when the
+link is set down, ENODEV when it is deleted) marks the bus failed. The
+supervisor then closes it and re-creates it through the bus factory with
+exponential backoff (``Backoff``: 0.5 s doubling to 10 s). On socketcan a
+re-created socket is accepted only once the interface exists *and* is up,
+because the kernel lets a raw socket bind to a down interface and then fails
+it at once with ENETDOWN, which would otherwise flap up/down every 0.5 s. The
+backoff resets only when a frame arrives, so a bus that opens but fails
+straight away still backs off.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import errno
+import threading
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import can
+
+from canspoofd.errors import SourceError
+from canspoofd.log import get_logger
+
+FrameHandler = Callable[[can.Message], None]
+BusFactory = Callable[[], can.BusABC]
+Sleep = Callable[[float], Awaitable[None]]
+
+SYS_NET = Path("/sys/class/net")
+IFF_UP = 0x1
+# Frames handed over per readiness callback before yielding to the loop, so a
+# flooded bus cannot starve the GPS reader, the socket clients or the watchdog.
+DRAIN_BATCH = 256
+
+
+@dataclass(frozen=True, slots=True)
+class Backoff:
+    initial_s: float = 0.5
+    max_s: float = 10.0
+    factor: float = 2.0
+
+    def delay_s(self, attempt: int) -> float:
+        """The wait before re-open attempt ``attempt`` (0-based)."""
+        return min(self.initial_s * self.factor ** attempt, self.max_s)
+
+
+def make_bus_factory(iface: str, interface: str, filters: list[dict[str, Any]] | None) -> BusFactory:
+    """A factory for the configured bus; on socketcan it refuses a missing or down link."""
+
+    def factory() -> can.BusABC:
+        if interface == "socketcan":
+            _require_link_up(iface)
+        return can.Bus(channel=iface, interface=interface, can_filters=filters)
+
+    return factory
+
+
+def _require_link_up(iface: str) -> None:
+    if not SYS_NET.is_dir():
+        return  # no sysfs (unusual container): let the bind itself decide
+    flags_path = SYS_NET / iface / "flags"
+    try:
+        flags = int(flags_path.read_text().strip(), 16)
+    except FileNotFoundError:
+        raise OSError(errno.ENODEV, f"no such device {iface}") from None
+    except (OSError, ValueError):
+        return
+    if not flags & IFF_UP:
+        raise OSError(errno.ENETDOWN, f"{iface} is down")
+
+
+def link_exists(iface: str) -> bool | None:
+    """Whether a network interface exists (None: cannot tell)."""
+    if not SYS_NET.is_dir():
+        return None
+    return (SYS_NET / iface).exists()
+
+
+def open_error(iface: str, interface: str, exc: BaseException) -> SourceError:
+    """A start-up failure to open the bus, as one line that says what to do."""
+    code = getattr(exc, "errno", None) or getattr(exc, "error_code", None)
+    if isinstance(exc, can.CanInterfaceNotImplementedError):
+        return SourceError(f"CAN interface type {interface!r} is not available ({exc}): "
+                           "pass --can-interface socketcan (or another python-can interface)")
+    if interface == "socketcan":
+        if code == errno.ENODEV:
+            return SourceError(f"CAN interface {iface} does not exist: ip link add dev {iface} type vcan && "
+                               f"ip link set {iface} up (or bring up the adapter: ip link set {iface} up "
+                               "type can bitrate 500000), or pass --iface")
+        if code in (errno.EAFNOSUPPORT, errno.EPROTONOSUPPORT):
+            return SourceError("this kernel has no SocketCAN: modprobe can can_raw (and vcan for a "
+                               "virtual bus), or pass --can-interface")
+        if code in (errno.EPERM, errno.EACCES):
+            return SourceError(f"permission denied opening CAN interface {iface}: allow AF_CAN "
+                               "(RestrictAddressFamilies=AF_CAN AF_UNIX in the unit)")
+    return SourceError(f"cannot open CAN interface {iface} ({interface}): {exc}")
+
+
+class CanSource:
+    """One supervised bus: ``open()`` once (may raise), then ``run()`` until cancelled, then ``close()``."""
+
+    def __init__(self, factory: BusFactory, on_frame: FrameHandler, *, name: str,
+                 backoff: Backoff = Backoff(), sleep: Sleep = asyncio.sleep,
+                 thread_poll_s: float = 0.1) -> None:
+        self._factory = factory
+        self._on_frame = on_frame
+        self.name = name
+        self.backoff = backoff
+        self._sleep = sleep
+        self._poll_s = thread_poll_s
+        self._log = get_logger("can").bind(logger="can", iface=name)
+        self.bus: can.BusABC | None = None
+        self.state = "closed"  # closed | up | down
+        self.frames = 0
+        self.error_frames = 0
+        self.failures = 0
+        self.reconnects = 0
+        self.last_frame_monotonic: float | None = None
+        self._attempt = 0
+        self._fd: int | None = None
+        self._thread: threading.Thread | None = None
+        self._stop_thread: threading.Event | None = None
+
+    # -- lifecycle ------------------------------------------------------------------------
+
+    def open(self) -> None:
+        """The first open; its exception is the caller's to report (the daemon must not start)."""
+        self.bus = self._factory()
+        self.state = "up"
+
+    async def run(self) -> None:
+        """Serve the bus; on failure close it and re-create it with backoff. Runs until cancelled."""
+        if self.bus is None:
+            raise RuntimeError("CanSource.run() before open()")
+        while True:
+            exc = await self._serve(self.bus)
+            self.failures += 1
+            self.state = "down"
+            down_since = time.monotonic()
+            self._log.warning("can_down", error=str(exc) or type(exc).__name__, errno=_errno(exc))
+            await self._teardown()
+            await self._reopen(down_since)
+
+    async def close(self) -> None:
+        await self._teardown()
+        self.state = "closed"
+
+    # -- the supervisor's steps -----------------------------------------------------------
+
+    async def _serve(self, bus: can.BusABC) -> BaseException:
+        """Hand frames to on_frame until the bus fails; return what it failed with."""
+        loop = asyncio.get_running_loop()
+        failed: asyncio.Future[BaseException] = loop.create_future()
+
+        def fail(exc: BaseException) -> None:
+            if not failed.done():
+                failed.set_result(exc)
+
+        fd = _fileno(bus)
+        if fd is not None:
+            self._fd = fd
+            loop.add_reader(fd, self._drain, bus, fd, fail)
+        else:
+            self._stop_thread = stop = threading.Event()
+            self._thread = threading.Thread(target=self._pump, args=(bus, loop, stop, fail), daemon=True,
+                                            name=f"canspoofd CAN reader {self.name}")
+            self._thread.start()
+        return await failed
+
+    def _drain(self, bus: can.BusABC, fd: int, fail: Callable[[BaseException], None]) -> None:
+        for _ in range(DRAIN_BATCH):
+            try:
+                msg = bus.recv(0)
+            except Exception as exc:  # any recv failure means this bus is done: re-create it
+                asyncio.get_running_loop().remove_reader(fd)  # the fd stays readable: stop the callbacks
+                self._fd = None
+                fail(exc)
+                return
+            if msg is None:
+                return
+            self._deliver(msg)
+
+    def _pump(self, bus: can.BusABC, loop: asyncio.AbstractEventLoop, stop: threading.Event,
+              fail: Callable[[BaseException], None]) -> None:
+        """Reader thread for buses without a file descriptor; never touches loop state directly."""
+        try:
+            while not stop.is_set():
+                try:
+                    msg = bus.recv(self._poll_s)
+                except Exception as exc:
+                    if not stop.is_set():
+                        loop.call_soon_threadsafe(fail, exc)
+                    return
+                if msg is not None and not stop.is_set():
+                    loop.call_soon_threadsafe(self._deliver, msg)
+        except RuntimeError:
+            return  # the loop closed under us during shutdown
+
+    def _deliver(self, msg: can.Message) -> None:
+        self.frames += 1
+        self.last_frame_monotonic = time.monotonic()
+        if self._attempt:
+            self._attempt = 0  # frames flow again: the next outage starts from the short delay
+        if msg.is_error_frame:
+            self.error_frames += 1
+        try:
+            self._on_frame(msg)
+        except Exception:  # a handler bug is not a bus failure; keep reading
+            self._log.exception("can_frame_handler_failed")
+
+    async def _teardown(self) -> None:
+        bus, self.bus = self.bus, None
+        if self._fd is not None:
+            try:
+                asyncio.get_running_loop().remove_reader(self._fd)
+            except (ValueError, OSError):
+                pass
+            self._fd = None
+        if self._thread is not None and self._stop_thread is not None:
+            self._stop_thread.set()
+            # The thread wakes within thread_poll_s; join it off the loop so frames elsewhere keep flowing.
+            await asyncio.to_thread(self._thread.join, 2.0 * self._poll_s + 1.0)
+            self._thread = self._stop_thread = None
+        if bus is not None:
+            try:
+                bus.shutdown()
+            except Exception as exc:  # a dead interface may fail to close; it is gone either way
+                self._log.debug("can_shutdown_failed", error=str(exc))
+
+    async def _reopen(self, down_since: float) -> None:
+        while True:
+            delay = self.backoff.delay_s(self._attempt)
+            self._attempt += 1
+            await self._sleep(delay)
+            try:
+                bus = self._factory()
+            except (OSError, can.CanError) as exc:
+                self._log.info("can_reopen_failed", attempt=self._attempt, error=str(exc),
+                               errno=_errno(exc), next_retry_s=self.backoff.delay_s(self._attempt))
+                continue
+            self.bus = bus
+            self.state = "up"
+            self.reconnects += 1
+            self._log.warning("can_up", attempts=self._attempt,
+                              down_s=round(time.monotonic() - down_since, 3))
+            return
+
+
+def _fileno(bus: can.BusABC) -> int | None:
+    try:
+        fd = bus.fileno()
+    except (NotImplementedError, AttributeError, OSError):
+        return None
+    return fd if isinstance(fd, int) and fd >= 0 else None
+
+
+def _errno(exc: BaseException) -> int | None:
+    code = getattr(exc, "errno", None) or getattr(exc, "error_code", None)
+    if code is None and exc.__cause__ is not None:
+        code = getattr(exc.__cause__, "errno", None)
+    return code if isinstance(code, int) else None
+
+
+def open_can_source(iface: str, interface: str, on_frame: FrameHandler, *,
+                    filters: list[dict[str, Any]] | None, backoff: Backoff = Backoff(),
+                    factory: BusFactory | None = None) -> CanSource:
+    """Check and open the bus at start-up; a failure is a one-line SourceError."""
+    log = get_logger("can").bind(logger="can", iface=iface)
+    if factory is None and interface == "socketcan" and link_exists(iface) is False:
+        raise open_error(iface, interface, OSError(errno.ENODEV, "no such device"))
+    source = CanSource(factory or _startup_factory(iface, interface, filters), on_frame,
+                       name=iface, backoff=backoff)
+    try:
+        source.open()
+    except (OSError, can.CanError, ValueError) as exc:
+        raise open_error(iface, interface, exc) from None
+    # From now on a missing or down link is an outage to wait out, not a start-up error.
+    source._factory = factory or make_bus_factory(iface, interface, filters)
+    if interface == "socketcan":
+        try:
+            _require_link_up(iface)
+        except OSError as exc:
+            log.warning("can_link_down_at_start", error=str(exc))
+    log.info("can_open", interface=interface, filters=len(filters or ()))
+    return source
+
+
+def _startup_factory(iface: str, interface: str, filters: list[dict[str, Any]] | None) -> BusFactory:
+    # At start-up a down link is fine (it may come up with the ignition): only its absence is fatal.
+    return lambda: can.Bus(channel=iface, interface=interface, can_filters=filters)

@@ -1,0 +1,284 @@
+"""Live GPS input: NMEA lines from a serial port (with reconnect) or paced from a file.
+
+Serial: pyserial opens and configures the port (baud rate, 8N1, raw mode) and
+leaves its descriptor non-blocking; the event loop watches it with
+``add_reader`` and each readiness gives one ``os.read``. We read the fd
+ourselves instead of ``Serial.read`` because that is written for blocking reads
+with a timeout, and a readiness callback wants exactly one non-blocking read
+that says plainly whether it got bytes, nothing yet (EAGAIN), end of file or an
+error. No thread is needed: a tty fd works with select/epoll, and the loop
+thread is the one that owns the engine.
+
+Each line is stamped with its receive time (``time.time()``, when the bytes
+were read) because that is the clock the CAN frames share; the receiver's UTC
+in the sentence is not used as the engine's time live.
+
+An unplug shows up as a read error (EIO; a pty whose master closed), an end of
+file, or the device file vanishing or being replaced (checked every second,
+since some drivers go silent instead of failing). Then the port is closed and
+re-opened at the same path with exponential backoff.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import errno
+import os
+import stat
+import time
+from collections.abc import Awaitable, Callable
+from pathlib import Path
+
+import serial
+
+from canspoofd.errors import SourceError
+from canspoofd.log import get_logger
+from canspoofd.sources.can_bus import Backoff
+from canspoofd.sources.logs import SentenceRecord, read_nmea_file
+
+LineHandler = Callable[[str, float], None]  # (line, receive time in UNIX seconds)
+Sleep = Callable[[float], Awaitable[None]]
+
+# An NMEA sentence is at most 82 characters; this much without a newline is
+# noise (a wrong baud rate) and is handed on as one line, to be rejected and counted.
+MAX_LINE_BYTES = 1024
+READ_CHUNK = 4096
+# A file's recorded pause longer than this is replayed as this long: a gap in a
+# recording should look like a GPS outage, not stall the daemon for hours.
+MAX_FILE_GAP_S = 10.0
+
+
+class _LineSplitter:
+    def __init__(self) -> None:
+        self._buffer = bytearray()
+
+    def feed(self, data: bytes) -> list[str]:
+        self._buffer += data
+        lines: list[str] = []
+        while True:
+            end = self._buffer.find(b"\n")
+            if end < 0:
+                break
+            raw = bytes(self._buffer[:end])
+            del self._buffer[:end + 1]
+            lines.append(raw.decode("ascii", errors="replace").strip("\r\0 "))
+        if len(self._buffer) > MAX_LINE_BYTES:
+            lines.append(bytes(self._buffer).decode("ascii", errors="replace"))
+            self._buffer.clear()
+        return [line for line in lines if line]
+
+    def reset(self) -> None:
+        self._buffer.clear()  # a half line from before an unplug would corrupt the next sentence
+
+
+def open_error(path: str, exc: BaseException) -> SourceError:
+    code = getattr(exc, "errno", None)
+    if code == errno.ENOENT:
+        return SourceError(f"GPS port {path} does not exist: plug in the receiver "
+                           "(ls /dev/ttyUSB* /dev/ttyACM*) or pass --gps PORT|NMEA-FILE")
+    if code in (errno.EACCES, errno.EPERM):
+        return SourceError(f"permission denied opening GPS port {path}: add the user to the dialout "
+                           "group (usermod -aG dialout USER, then log in again)")
+    if code == errno.EBUSY:
+        return SourceError(f"GPS port {path} is busy: stop the other reader (gpsd, ModemManager)")
+    return SourceError(f"cannot open GPS port {path} as a serial port ({exc}): pass a tty such as "
+                       "/dev/ttyUSB0 or an NMEA file with --gps")
+
+
+class SerialNmeaSource:
+    kind = "serial"
+
+    def __init__(self, path: str, baud: int, on_line: LineHandler, *, backoff: Backoff = Backoff(),
+                 sleep: Sleep = asyncio.sleep, check_period_s: float = 1.0) -> None:
+        self.path = path
+        self.baud = baud
+        self._on_line = on_line
+        self.backoff = backoff
+        self._sleep = sleep
+        self._check_period_s = check_period_s
+        self._log = get_logger("gps").bind(logger="gps", port=path)
+        self._port: serial.Serial | None = None
+        self._device: tuple[int, int] | None = None  # (st_dev, st_ino) of what we opened
+        self._fd: int | None = None
+        self._splitter = _LineSplitter()
+        self.state = "closed"  # closed | up | down
+        self.lines = 0
+        self.failures = 0
+        self.reconnects = 0
+        self.last_line_monotonic: float | None = None
+
+    def open(self) -> None:
+        """The first open: a failure is a one-line SourceError and the daemon does not start."""
+        try:
+            self._open_port()
+        except (OSError, serial.SerialException, ValueError) as exc:
+            raise open_error(self.path, exc) from None
+        self._log.info("gps_open", baud=self.baud, device=os.path.realpath(self.path))
+
+    def _open_port(self) -> None:
+        port = serial.Serial(port=self.path, baudrate=self.baud, timeout=0)
+        fd = port.fileno()
+        os.set_blocking(fd, False)
+        st = os.fstat(fd)
+        self._port, self._fd, self._device = port, fd, (st.st_dev, st.st_ino)
+        self._splitter.reset()
+        self.state = "up"
+
+    async def run(self) -> None:
+        if self._port is None:
+            raise RuntimeError("SerialNmeaSource.run() before open()")
+        attempt = 0
+        while True:
+            exc = await self._serve()
+            self.failures += 1
+            self.state = "down"
+            down_since = time.monotonic()
+            self._log.warning("gps_down", error=str(exc) or type(exc).__name__)
+            self._close_port()
+            while True:
+                delay = self.backoff.delay_s(attempt)
+                attempt += 1
+                await self._sleep(delay)
+                try:
+                    self._open_port()
+                except (OSError, serial.SerialException, ValueError) as err:
+                    self._log.info("gps_reopen_failed", attempt=attempt, error=str(err),
+                                   next_retry_s=self.backoff.delay_s(attempt))
+                    continue
+                break
+            self.reconnects += 1
+            self._log.warning("gps_up", attempts=attempt, down_s=round(time.monotonic() - down_since, 3),
+                              device=os.path.realpath(self.path))
+            attempt = 0
+
+    async def _serve(self) -> BaseException:
+        loop = asyncio.get_running_loop()
+        failed: asyncio.Future[BaseException] = loop.create_future()
+        assert self._fd is not None
+        fd = self._fd
+
+        def fail(exc: BaseException) -> None:
+            loop.remove_reader(fd)  # a hung-up tty stays readable: stop the callbacks now
+            if not failed.done():
+                failed.set_result(exc)
+
+        loop.add_reader(fd, self._on_readable, fd, fail)
+        while not failed.done():
+            await asyncio.wait([failed], timeout=self._check_period_s)
+            if not failed.done() and (gone := self._device_gone()) is not None:
+                fail(gone)
+        return failed.result()
+
+    def _on_readable(self, fd: int, fail: Callable[[BaseException], None]) -> None:
+        try:
+            data = os.read(fd, READ_CHUNK)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError as exc:  # EIO: the device or the pty's other side went away
+            fail(exc)
+            return
+        if not data:
+            fail(EOFError("end of file on the serial port"))
+            return
+        received = time.time()
+        for line in self._splitter.feed(data):
+            self.lines += 1
+            self.last_line_monotonic = time.monotonic()
+            try:
+                self._on_line(line, received)
+            except Exception:  # a handler bug must not look like an unplug
+                self._log.exception("gps_line_handler_failed")
+
+    def _device_gone(self) -> BaseException | None:
+        try:
+            st = os.stat(self.path)
+        except FileNotFoundError:
+            return FileNotFoundError(errno.ENOENT, f"{self.path} disappeared")
+        except OSError as exc:
+            return exc
+        if (st.st_dev, st.st_ino) != self._device:
+            return OSError(errno.ENODEV, f"{self.path} now points to another device")
+        return None
+
+    def _close_port(self) -> None:
+        port, self._port, self._fd = self._port, None, None
+        if port is not None:
+            try:
+                port.close()
+            except (OSError, serial.SerialException):
+                pass  # closing a vanished device can fail; the fd is released either way
+
+    async def close(self) -> None:
+        if self._fd is not None:
+            try:
+                asyncio.get_running_loop().remove_reader(self._fd)
+            except (ValueError, OSError):
+                pass
+        self._close_port()
+        self.state = "closed"
+
+
+class NmeaFileSource:
+    """An NMEA recording fed at its recorded rate, each line stamped with its (live) receive time."""
+
+    kind = "file"
+
+    def __init__(self, path: str, on_line: LineHandler, *, sleep: Sleep = asyncio.sleep) -> None:
+        self.path = path
+        self._on_line = on_line
+        self._sleep = sleep
+        self._log = get_logger("gps").bind(logger="gps", file=path)
+        self._records: list[SentenceRecord] | None = None
+        self.state = "closed"  # closed | up | finished
+        self.lines = 0
+        self.failures = 0
+        self.reconnects = 0
+        self.last_line_monotonic: float | None = None
+
+    def open(self) -> None:
+        self._records = read_nmea_file(self.path)  # SourceError if unreadable
+        self.state = "up"
+        self._log.info("gps_file_open", lines=len(self._records))
+
+    async def run(self) -> None:
+        assert self._records is not None, "open() first"
+        previous: float | None = None
+        due = time.monotonic()
+        for record in self._records:
+            if previous is not None and record.time > previous:
+                due += min(record.time - previous, MAX_FILE_GAP_S)
+            if record.time > 0:
+                previous = record.time
+            wait = due - time.monotonic()
+            if wait > 0:
+                await self._sleep(wait)
+            self.lines += 1
+            self.last_line_monotonic = time.monotonic()
+            try:
+                self._on_line(record.line, time.time())
+            except Exception:
+                self._log.exception("gps_line_handler_failed")
+        self.state = "finished"
+        self._log.warning("gps_file_finished", lines=self.lines)
+
+    async def close(self) -> None:
+        if self.state != "finished":
+            self.state = "closed"
+
+
+GpsSource = SerialNmeaSource | NmeaFileSource
+
+
+def open_gps_source(path: str, baud: int, on_line: LineHandler, *, backoff: Backoff = Backoff()) -> GpsSource:
+    """A regular file is a recording to pace; anything else (a tty, a symlink to one) is a serial port."""
+    try:
+        is_file = stat.S_ISREG(os.stat(path).st_mode)
+    except OSError:
+        is_file = False
+    if is_file or (not Path(path).exists() and not path.startswith("/dev/")
+                   and Path(path).suffix.lower() in (".nmea", ".txt", ".log")):
+        source: GpsSource = NmeaFileSource(path, on_line)
+    else:
+        source = SerialNmeaSource(path, baud, on_line, backoff=backoff)
+    source.open()
+    return source

@@ -1,0 +1,213 @@
+"""The CAN supervisor: backoff, re-creating the bus after a failure, both reader paths.
+
+SocketCAN is not available on every test machine, so the socketcan path (a
+bus with a file descriptor, watched with add_reader) is exercised with a fake
+bus over a socketpair that fails the way socketcan does (CanOperationError
+with ENETDOWN / ENODEV), and the thread path with python-can's virtual bus.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import errno
+import itertools
+import socket
+
+import can
+import pytest
+from structlog.testing import capture_logs
+
+from canspoofd.errors import SourceError
+from canspoofd.sources import can_bus
+from canspoofd.sources.can_bus import Backoff, CanSource, make_bus_factory, open_can_source
+
+_channels = itertools.count()
+
+
+async def wait_for(predicate, timeout_s: float = 5.0) -> None:
+    deadline = asyncio.get_running_loop().time() + timeout_s
+    while not predicate():
+        if asyncio.get_running_loop().time() > deadline:
+            raise AssertionError("condition not reached in time")
+        await asyncio.sleep(0.01)
+
+
+class FdBus(can.BusABC):
+    """A socketcan look-alike: readable fd, recv(0) raises CanOperationError(errno) on command."""
+
+    def __init__(self, **kwargs) -> None:
+        self._ours, self.peer = socket.socketpair()
+        self._ours.setblocking(False)
+        super().__init__(channel="fake0", **kwargs)
+
+    def fileno(self) -> int:
+        return self._ours.fileno()
+
+    def _recv_internal(self, timeout):
+        try:
+            byte = self._ours.recv(1)
+        except BlockingIOError:
+            return None, True
+        if byte == b"D":
+            raise can.CanOperationError("Failed to receive: Network is down", errno.ENETDOWN)
+        return can.Message(arbitration_id=byte[0], data=b"\x01", timestamp=123.0), True
+
+    def send(self, msg, timeout=None) -> None:
+        raise NotImplementedError
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self._ours.close()
+        self.peer.close()
+
+
+def test_backoff_doubles_to_the_cap():
+    assert [Backoff().delay_s(n) for n in range(7)] == [0.5, 1.0, 2.0, 4.0, 8.0, 10.0, 10.0]
+
+
+def test_virtual_bus_is_recreated_after_failures_with_backoff():
+    channel = f"test-can-{next(_channels)}"
+    plan: list[BaseException | None] = [None]  # first open succeeds
+    made: list[can.BusABC] = []
+
+    def factory() -> can.BusABC:
+        outcome = plan.pop(0) if plan else None
+        if outcome is not None:
+            raise outcome
+        bus = can.Bus(channel=channel, interface="virtual")
+        made.append(bus)
+        return bus
+
+    delays: list[float] = []
+
+    async def fake_sleep(seconds: float) -> None:
+        delays.append(seconds)
+        await asyncio.sleep(0)
+
+    async def main() -> None:
+        got: list[can.Message] = []
+        with capture_logs() as logs:
+            source = CanSource(factory, got.append, name=channel, sleep=fake_sleep, thread_poll_s=0.02)
+            source.open()
+            task = asyncio.create_task(source.run())
+            sender = can.Bus(channel=channel, interface="virtual")
+            try:
+                sender.send(can.Message(arbitration_id=0x10, data=b"\x01"))
+                await wait_for(lambda: len(got) == 1)
+                # The interface "disappears": the bus fails, and re-creating it fails twice.
+                plan.extend([OSError(errno.ENODEV, "No such device"), OSError(errno.ENODEV, "No such device")])
+                made[0].shutdown()
+                await wait_for(lambda: source.reconnects == 1)
+                assert delays == [0.5, 1.0, 2.0]
+                assert len(made) == 2 and source.state == "up"
+                # No frame on the new bus yet: failing again continues the backoff.
+                made[1].shutdown()
+                await wait_for(lambda: source.reconnects == 2)
+                assert delays[3:] == [4.0]
+                # Frames flow on the re-created bus; the first one resets the backoff.
+                sender.send(can.Message(arbitration_id=0x11, data=b"\x02"))
+                await wait_for(lambda: len(got) == 2)
+                assert got[1].arbitration_id == 0x11
+                made[2].shutdown()
+                await wait_for(lambda: source.reconnects == 3)
+                assert delays[4:] == [0.5]
+            finally:
+                task.cancel()
+                await asyncio.gather(task, return_exceptions=True)
+                await source.close()
+                sender.shutdown()
+        kinds = [entry["event"] for entry in logs]
+        assert kinds[:4] == ["can_down", "can_reopen_failed", "can_reopen_failed", "can_up"]
+        failed = [e for e in logs if e["event"] == "can_reopen_failed"]
+        assert failed[0]["errno"] == errno.ENODEV and failed[0]["next_retry_s"] == 1.0
+        assert source.failures == 3 and source.state == "closed"
+
+    asyncio.run(asyncio.wait_for(main(), 20))
+
+
+def test_fd_bus_reader_survives_enetdown():
+    made: list[FdBus] = []
+
+    def factory() -> FdBus:
+        made.append(FdBus())
+        return made[-1]
+
+    async def no_sleep(seconds: float) -> None:
+        await asyncio.sleep(0)
+
+    async def main() -> None:
+        got: list[can.Message] = []
+        with capture_logs() as logs:
+            source = CanSource(factory, got.append, name="fake0", sleep=no_sleep)
+            source.open()
+            task = asyncio.create_task(source.run())
+            try:
+                made[0].peer.send(b"\x20\x21")
+                await wait_for(lambda: len(got) == 2)
+                assert got[0].timestamp == 123.0  # the frame's own stamp is kept
+                made[0].peer.send(b"D")
+                await wait_for(lambda: source.reconnects == 1)
+                made[1].peer.send(b"\x22")
+                await wait_for(lambda: len(got) == 3)
+            finally:
+                task.cancel()
+                await asyncio.gather(task, return_exceptions=True)
+                await source.close()
+        down = next(e for e in logs if e["event"] == "can_down")
+        assert down["errno"] == errno.ENETDOWN
+
+    asyncio.run(asyncio.wait_for(main(), 10))
+
+
+def test_a_handler_error_is_not_a_bus_failure():
+    channel = f"test-can-{next(_channels)}"
+    calls: list[int] = []
+
+    def handler(msg: can.Message) -> None:
+        calls.append(msg.arbitration_id)
+        raise ZeroDivisionError("bug")
+
+    async def main() -> None:
+        source = CanSource(lambda: can.Bus(channel=channel, interface="virtual"), handler, name=channel,
+                           thread_poll_s=0.02)
+        source.open()
+        task = asyncio.create_task(source.run())
+        sender = can.Bus(channel=channel, interface="virtual")
+        try:
+            for n in range(3):
+                sender.send(can.Message(arbitration_id=n, data=b""))
+            await wait_for(lambda: len(calls) == 3)
+            assert source.failures == 0 and source.frames == 3
+        finally:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+            await source.close()
+            sender.shutdown()
+
+    asyncio.run(asyncio.wait_for(main(), 10))
+
+
+def test_socketcan_factory_waits_for_the_link_to_exist_and_be_up(tmp_path, monkeypatch):
+    monkeypatch.setattr(can_bus, "SYS_NET", tmp_path)
+    factory = make_bus_factory("vcan9", "socketcan", None)
+    with pytest.raises(OSError) as gone:
+        factory()
+    assert gone.value.errno == errno.ENODEV
+    (tmp_path / "vcan9").mkdir()
+    (tmp_path / "vcan9" / "flags").write_text("0x80\n")  # exists, IFF_UP clear
+    with pytest.raises(OSError) as down:
+        factory()
+    assert down.value.errno == errno.ENETDOWN
+
+
+def test_absent_socketcan_interface_is_one_line_source_error():
+    with pytest.raises(SourceError) as err:
+        open_can_source("nosuchcan0", "socketcan", lambda m: None, filters=None)
+    text = str(err.value)
+    assert "nosuchcan0 does not exist" in text and "ip link add dev nosuchcan0 type vcan" in text
+    assert "\n" not in text
+
+
+def test_unknown_interface_type_is_source_error():
+    with pytest.raises(SourceError, match="--can-interface"):
+        open_can_source("x", "no-such-python-can-interface", lambda m: None, filters=None)
