@@ -98,9 +98,10 @@ if [ ! -e "$KDIR/kernel.ok" ]; then
     trap 'rm -rf "$work"' EXIT
     # apt-get download + dpkg -x: get the kernel's files without installing
     # a kernel on the host (we do not want to touch the host's boot setup).
-    ( cd "$work" && apt-get download -qq "$KPKG" >&2 ) || {
+    # Sandbox::User=root: _apt may not write into our private mktemp dir.
+    ( cd "$work" && apt-get download -qq -o APT::Sandbox::User=root "$KPKG" >&2 ) || {
         apt_update_once
-        ( cd "$work" && apt-get download -qq "$KPKG" >&2 ) || die "apt-get download $KPKG failed"
+        ( cd "$work" && apt-get download -qq -o APT::Sandbox::User=root "$KPKG" >&2 ) || die "apt-get download $KPKG failed"
     }
     dpkg -x "$work"/"$KPKG"_*.deb "$work/root"
     kver=$(ls "$work/root/lib/modules" | head -n1)
