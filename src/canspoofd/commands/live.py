@@ -3,17 +3,59 @@
 from __future__ import annotations
 
 import argparse
+import asyncio
+import sys
+from pathlib import Path
 
 from canspoofd.commands.common import add_core_options
-from canspoofd.profile import DEFAULT_PROFILE_PATH
+from canspoofd.daemon import DEFAULT_ALERT_SOCKET, DaemonConfig, route_library_logs, run_daemon
+from canspoofd.errors import CanspoofdError, SourceError
+from canspoofd.log import configure, get_logger
+from canspoofd.profile import DEFAULT_PROFILE_PATH, load_profile
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("live daemon")
     group.add_argument("--iface", help="SocketCAN interface, e.g. can0 or vcan0")
     group.add_argument("--gps", help="GPS serial port (e.g. /dev/ttyUSB0) or an NMEA file")
+    group.add_argument("--can-interface", default="socketcan",
+                       help="python-can interface type (default socketcan; 'virtual' for tests)")
+    group.add_argument("--gps-baud", type=int, default=9600, help="GPS serial baud rate (default 9600)")
+    group.add_argument("--alert-socket", default=str(DEFAULT_ALERT_SOCKET),
+                       help=f"Unix socket streaming events as JSON lines (default {DEFAULT_ALERT_SOCKET}; "
+                            "'none' to disable)")
+    group.add_argument("--events", default=None, metavar="PATH",
+                       help="also append events as JSON lines to this file")
     add_core_options(parser, profile_default=str(DEFAULT_PROFILE_PATH))
 
 
+def config_from_args(args: argparse.Namespace) -> DaemonConfig:
+    if not args.iface or not args.gps:
+        raise SourceError("the live daemon needs --iface (e.g. can0) and --gps (e.g. /dev/ttyUSB0), "
+                          "or a subcommand (canspoofd --help)")
+    if args.gps_baud <= 0:
+        raise SourceError(f"--gps-baud must be positive, got {args.gps_baud}")
+    profile = load_profile(args.profile)
+    socket = None if args.alert_socket.lower() in ("", "none", "off") else Path(args.alert_socket)
+    return DaemonConfig(profile=profile, iface=args.iface, gps=args.gps, can_interface=args.can_interface,
+                        gps_baud=args.gps_baud, alert_socket=socket,
+                        events_path=Path(args.events) if args.events else None,
+                        method=args.method, detector=args.detector, threshold_m=args.threshold_m,
+                        consecutive=args.consecutive, positions=args.positions)
+
+
 def run(args: argparse.Namespace) -> int:
-    raise NotImplementedError("live daemon: in progress")
+    config = config_from_args(args)  # profile and option errors: one line, before any logging
+    # Live logs are JSON lines on stdout: journald stores them as they are.
+    configure(json=True, stream=sys.stdout)
+    route_library_logs()
+    log = get_logger("daemon").bind(logger="daemon")
+    try:
+        summary = asyncio.run(run_daemon(config, handle_signals=True))
+    except CanspoofdError:
+        raise  # cli.main prints it as one line, exit status 2
+    except Exception as exc:
+        log.exception("daemon_failed", error=repr(exc))
+        return 1
+    log.info("stopped", bad_inputs=summary.counts.get("bad_inputs", 0))
+    return 0

@@ -1,7 +1,9 @@
 """The alert socket: a Unix stream socket that fans the JSON-lines event stream out to local clients.
 
 Any number of clients may connect (`socat - UNIX-CONNECT:/run/canspoofd/alerts.sock`)
-and each receives every event published after it connected. Detection never
+and each receives the running daemon's ``started`` event first (so it knows
+what it is listening to, whenever it joined), then every event published
+after it connected. Detection never
 waits for a client: ``publish`` only puts the line on each client's bounded
 queue, and a per-client task writes it out. When a client's queue is full (it
 stopped reading) the line is dropped for that client alone, counted and
@@ -18,7 +20,7 @@ import stat
 from pathlib import Path
 
 from canspoofd.errors import SourceError
-from canspoofd.events import Event
+from canspoofd.events import Event, Started
 from canspoofd.log import get_logger
 
 DEFAULT_QUEUE_SIZE = 256
@@ -75,6 +77,7 @@ class AlertSocketServer:
         self._clients: dict[int, _Client] = {}
         self._tasks: set[asyncio.Task[None]] = set()
         self._inode: int | None = None
+        self._started: bytes | None = None
         self.connected_total = 0
         self.dropped = 0
 
@@ -116,6 +119,8 @@ class AlertSocketServer:
         self.connected_total += 1
         client = _Client(self, self.connected_total, reader, writer, self.queue_size)
         self._clients[client.number] = client
+        if self._started is not None:
+            client.offer(self._started)
         self.log.info("alert_client_connected", client=client.number, clients=len(self._clients))
         pump = asyncio.create_task(client.pump())
         hangup = asyncio.create_task(client.watch_hangup())
@@ -141,9 +146,9 @@ class AlertSocketServer:
                           sent=client.sent, dropped=client.dropped, clients=len(self._clients))
 
     def publish(self, event: Event) -> None:
-        if not self._clients:
-            return
         line = (event.to_json() + "\n").encode()
+        if event.kind == Started.kind:
+            self._started = line
         for client in list(self._clients.values()):
             client.offer(line)
 

@@ -1,0 +1,325 @@
+"""The live daemon: the pure Engine wired to the CAN bus, the GPS port and the event sinks.
+
+Everything runs on one asyncio loop thread. The sources call back into the
+engine as input arrives (a CAN frame stamped with its own, kernel, timestamp;
+an NMEA line stamped with its receive time), and the events the engine
+returns go straight to the sinks, none of which can block. Wall-clock time is
+read here only for receive stamps, the start and summary times, the status
+line and the watchdog.
+
+``run_daemon(config, stop_event=...)`` is the whole daemon, in-process, so
+that tests drive it with a virtual CAN bus and a pty; ``commands/live.py``
+adds argument parsing, logging set-up and signal handling.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import signal
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Protocol
+
+import can
+
+from canspoofd.decode import FrameDecoder
+from canspoofd.engine import Engine
+from canspoofd.events import Event, Summary
+from canspoofd.log import RejectLogger, get_logger
+from canspoofd.profile import VehicleProfile
+from canspoofd.sdnotify import SdNotifier
+from canspoofd.sinks.alert_socket import DEFAULT_QUEUE_SIZE, AlertSocketServer
+from canspoofd.sinks.jsonl_file import JsonLinesFile
+from canspoofd.sinks.log_sink import LogSink
+from canspoofd.sources.can_bus import Backoff, BusFactory, CanSource, open_can_source
+from canspoofd.sources.nmea_source import GpsSource, open_gps_source
+
+DEFAULT_ALERT_SOCKET = Path("/run/canspoofd/alerts.sock")
+
+
+@dataclass(frozen=True, slots=True)
+class DaemonConfig:
+    profile: VehicleProfile
+    iface: str
+    gps: str
+    can_interface: str = "socketcan"
+    gps_baud: int = 9600
+    alert_socket: Path | None = DEFAULT_ALERT_SOCKET
+    events_path: Path | None = None
+    method: str = "kinematic"
+    detector: str = "paper"
+    threshold_m: float | None = None
+    consecutive: int | None = None
+    positions: bool = False
+    log_events: bool = True  # events as structlog JSON lines on stdout
+    can_backoff: Backoff = Backoff()
+    gps_backoff: Backoff = Backoff()
+    status_period_s: float = 5.0
+    log_status_period_s: float = 60.0
+    # The watchdog is fed only while a CAN frame arrived this recently: a silent
+    # bus means the car's data is gone, and a restart is the cure systemd offers.
+    watchdog_input_s: float = 5.0
+    client_queue_size: int = DEFAULT_QUEUE_SIZE
+    # Tests inject failures here; None is python-can on iface / can_interface with kernel filters.
+    can_bus_factory: BusFactory | None = None
+
+
+class Sink(Protocol):
+    def publish(self, event: Event) -> None: ...
+
+
+class Daemon:
+    def __init__(self, config: DaemonConfig, notifier: SdNotifier) -> None:
+        self.config = config
+        self.notifier = notifier
+        self.log = get_logger("daemon").bind(logger="daemon")
+        reject_log = get_logger("input").bind(logger="input")
+        self.decoder = FrameDecoder(config.profile)
+        self.engine = Engine(profile=config.profile, decoder=self.decoder, method=config.method,
+                             detector_name=config.detector, positions=config.positions, mode="live",
+                             threshold_m=config.threshold_m, consecutive=config.consecutive,
+                             on_reject=RejectLogger(reject_log))
+        self.can: CanSource | None = None
+        self.gps: GpsSource | None = None
+        self.alerts: AlertSocketServer | None = None
+        self.events_file: JsonLinesFile | None = None
+        self.sinks: list[Sink] = []
+        self.internal_errors = 0
+        self._started_monotonic = time.monotonic()
+        self._watchdog_fed = True
+
+    # -- input callbacks (loop thread) ----------------------------------------------------
+
+    def on_frame(self, msg: can.Message) -> None:
+        # The frame's own timestamp: kernel receive time on socketcan, UNIX seconds.
+        stamp = msg.timestamp or time.time()
+        try:
+            events = self.engine.feed_frame(msg.arbitration_id, bytes(msg.data or b""), stamp,
+                                            is_error_frame=msg.is_error_frame)
+        except Exception as exc:  # a core bug on odd input must not end detection
+            self._internal_error("can", exc)
+            return
+        self.publish(events)
+
+    def on_line(self, line: str, received: float) -> None:
+        try:
+            events = self.engine.feed_sentence(line, received)
+        except Exception as exc:
+            self._internal_error("nmea", exc)
+            return
+        self.publish(events)
+
+    def _internal_error(self, source: str, exc: Exception) -> None:
+        self.internal_errors += 1
+        self.engine.reject(source, "internal_error", repr(exc))
+        if self.internal_errors <= 3:
+            self.log.exception("engine_failed_on_input", source=source)
+
+    def publish(self, events: Iterable[Event]) -> None:
+        for event in events:
+            for sink in self.sinks:
+                try:
+                    sink.publish(event)
+                except Exception:  # one broken sink must not silence the others
+                    self.log.exception("sink_failed", sink=type(sink).__name__)
+
+    # -- lifecycle ------------------------------------------------------------------------
+
+    async def open(self) -> None:
+        """Open every input and output; any failure is a SourceError and nothing stays open."""
+        cfg = self.config
+        try:
+            self.can = open_can_source(cfg.iface, cfg.can_interface, self.on_frame,
+                                       filters=self.decoder.can_filters(), backoff=cfg.can_backoff,
+                                       factory=cfg.can_bus_factory)
+            self.gps = open_gps_source(cfg.gps, cfg.gps_baud, self.on_line, backoff=cfg.gps_backoff)
+            if cfg.log_events:
+                self.sinks.append(LogSink())
+            if cfg.events_path is not None:
+                self.events_file = JsonLinesFile(cfg.events_path)
+                self.sinks.append(self.events_file)
+            if cfg.alert_socket is not None:
+                self.alerts = AlertSocketServer(cfg.alert_socket, queue_size=cfg.client_queue_size)
+                await self.alerts.start()
+                self.sinks.append(self.alerts)
+        except BaseException:
+            await self._close_all()
+            raise
+
+    async def _close_all(self) -> None:
+        for closer in (self.can, self.gps):
+            if closer is not None:
+                try:
+                    await closer.close()
+                except Exception:
+                    self.log.exception("source_close_failed")
+        if self.alerts is not None:
+            await self.alerts.close()
+        if self.events_file is not None:
+            self.events_file.close()
+
+    def status(self) -> str:
+        engine = self.engine
+        if engine.last_fix is None:
+            gps = "no fix yet"
+        elif engine.gps_lost:
+            gps = "GPS lost"
+        else:
+            gps = "GPS trusted" if engine.gps_trusted else "GPS SPOOFED"
+        counts = engine.counts
+        parts = [gps, f"{counts['fixes']} fixes", f"{counts['frames']} frames",
+                 f"can {self.can.state if self.can else '-'}", f"gps port {self.gps.state if self.gps else '-'}"]
+        if self.alerts is not None:
+            parts.append(f"{self.alerts.clients} alert clients")
+        return ", ".join(parts)
+
+    def input_flowing(self, now_monotonic: float) -> bool:
+        last = self.can.last_frame_monotonic if self.can else None
+        # Before the first frame, start-up counts as input: the bus gets its grace period too.
+        last = self._started_monotonic if last is None else last
+        return now_monotonic - last <= self.config.watchdog_input_s
+
+    async def status_loop(self) -> None:
+        last_logged = time.monotonic()
+        while True:
+            await asyncio.sleep(self.config.status_period_s)
+            text = self.status()
+            self.notifier.status(text)
+            now = time.monotonic()
+            if now - last_logged >= self.config.log_status_period_s:
+                last_logged = now
+                self.log.info("status", status=text, **self._extra_counts())
+
+    async def watchdog_loop(self, interval_s: float) -> None:
+        while True:
+            if self.input_flowing(time.monotonic()):
+                self.notifier.watchdog()
+                if not self._watchdog_fed:
+                    self._watchdog_fed = True
+                    self.log.warning("watchdog_fed_again")
+            elif self._watchdog_fed:
+                self._watchdog_fed = False
+                self.log.error("watchdog_starved", silent_for_s=self.config.watchdog_input_s,
+                               detail="no CAN frames: not feeding the systemd watchdog, expect a restart")
+            await asyncio.sleep(interval_s)
+
+    def _extra_counts(self) -> dict[str, int]:
+        extra = {"internal_errors": self.internal_errors}
+        if self.can is not None:
+            extra.update(can_failures=self.can.failures, can_reconnects=self.can.reconnects)
+        if self.gps is not None:
+            extra.update(gps_lines=self.gps.lines, gps_failures=self.gps.failures,
+                         gps_reconnects=self.gps.reconnects)
+        if self.alerts is not None:
+            extra.update(alert_clients_total=self.alerts.connected_total, alert_events_dropped=self.alerts.dropped)
+        return extra
+
+    def summary(self) -> Summary:
+        summary = self.engine.finish(time.time())
+        return replace(summary, counts={**summary.counts, **self._extra_counts()})
+
+    async def serve(self, stop_event: asyncio.Event, *, handle_signals: bool = False) -> Summary:
+        """run() with SIGTERM/SIGINT setting ``stop_event``; the notifier is closed afterwards."""
+        loop = asyncio.get_running_loop()
+        installed: list[int] = []
+
+        def on_signal(signum: int) -> None:
+            self.log.info("signal_received", signal=signal.Signals(signum).name)
+            stop_event.set()
+
+        try:
+            if handle_signals:
+                for signum in (signal.SIGTERM, signal.SIGINT):
+                    loop.add_signal_handler(signum, on_signal, signum)
+                    installed.append(signum)
+            return await self.run(stop_event)
+        finally:
+            for signum in installed:
+                loop.remove_signal_handler(signum)
+            self.notifier.close()
+
+    async def run(self, stop_event: asyncio.Event) -> Summary:
+        await self.open()
+        assert self.can is not None and self.gps is not None
+        self._started_monotonic = time.monotonic()
+        self.publish(self.engine.start(time.time()))
+        self.notifier.ready(self.status())
+        self.log.info("ready", iface=self.config.iface, gps=self.config.gps,
+                      watchdog_s=self.notifier.watchdog_interval_s, notify=self.notifier.enabled)
+        tasks = {asyncio.create_task(self.can.run(), name="can"),
+                 asyncio.create_task(self.gps.run(), name="gps"),
+                 asyncio.create_task(self.status_loop(), name="status")}
+        if self.notifier.watchdog_interval_s:
+            tasks.add(asyncio.create_task(self.watchdog_loop(self.notifier.watchdog_interval_s), name="watchdog"))
+        stopper = asyncio.create_task(stop_event.wait(), name="stop")
+        failure: BaseException | None = None
+        try:
+            pending = set(tasks)
+            while True:
+                done, pending = await asyncio.wait({stopper, *pending}, return_when=asyncio.FIRST_COMPLETED)
+                pending.discard(stopper)
+                if stopper in done:
+                    break
+                for task in done:
+                    if task.exception() is not None:
+                        failure = task.exception()
+                        self.log.error("task_failed", task=task.get_name(), error=repr(failure))
+                    else:
+                        # A GPS file that has run out: keep dead-reckoning on CAN alone.
+                        self.log.info("task_finished", task=task.get_name())
+                if failure is not None:
+                    break
+        finally:
+            self.notifier.stopping("stopping")
+            stopper.cancel()
+            for task in tasks:
+                task.cancel()
+            await asyncio.gather(stopper, *tasks, return_exceptions=True)
+            await self.can.close()
+            await self.gps.close()
+            summary = self.summary()
+            self.publish([summary])
+            if self.alerts is not None:
+                await self.alerts.flush()
+            await self._close_all()
+        if failure is not None:
+            raise failure
+        return summary
+
+
+class _ToStructlog(logging.Handler):
+    """python-can reports through stdlib logging; route it into the JSON log so journald gets one format."""
+
+    def __init__(self) -> None:
+        super().__init__(level=logging.WARNING)
+        self._log = get_logger("python-can").bind(logger="python-can")
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            self._log.warning("library_log", library=record.name, level_name=record.levelname,
+                              message=record.getMessage())
+        except Exception:
+            self.handleError(record)
+
+
+def route_library_logs() -> None:
+    logger = logging.getLogger("can")
+    if not any(isinstance(h, _ToStructlog) for h in logger.handlers):
+        logger.addHandler(_ToStructlog())
+    logger.propagate = False
+
+
+async def run_daemon(config: DaemonConfig, *, stop_event: asyncio.Event | None = None,
+                     notifier: SdNotifier | None = None, handle_signals: bool = False) -> Summary:
+    """Run until ``stop_event`` is set (or SIGTERM/SIGINT with ``handle_signals``); return the summary.
+
+    Raises SourceError/ProfileError before anything starts if an input cannot
+    be opened. Tests that need to look inside use ``Daemon`` directly.
+    """
+    return await Daemon(config, notifier or SdNotifier.from_env()).serve(
+        stop_event or asyncio.Event(), handle_signals=handle_signals)
+
+
