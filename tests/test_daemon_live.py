@@ -363,3 +363,66 @@ def test_process_sigterm_exit_zero(tmp_path):
     assert any(r["event"] == "signal_received" and r["signal"] == "SIGTERM" for r in records)
     assert notify.seen("STOPPING=1")
     notify.close()
+
+
+def test_watchdog_fed_only_while_can_flows(tmp_path):
+    profile = fast_profile()
+    db = load_dbc(profile.dbc_path)
+    speed_id, speed_data = encode_speed_and_steering(db, profile, speed_mps=SPEED_MPS)
+    channel = f"wd-{uuid.uuid4().hex[:8]}"
+    pty = Pty()
+    notify = NotifySocket(tmp_path / "notify.sock")
+    config = DaemonConfig(profile=profile, iface=channel, gps=pty.name, can_interface="virtual",
+                          alert_socket=None, log_events=False, watchdog_input_s=0.3)
+
+    def pings() -> int:
+        return notify.poll().count("WATCHDOG=1")
+
+    async def main():
+        daemon = Daemon(config, SdNotifier(str(notify.path), watchdog_usec=100_000))
+        stop = asyncio.Event()
+        run = asyncio.create_task(daemon.serve(stop))
+        sender = can.Bus(channel=channel, interface="virtual")
+        try:
+            await wait_for(lambda: notify.seen("READY=1") or run.done(), 10, "READY=1")
+            await wait_for(lambda: pings() >= 1, 5, "a ping in the start-up grace period")
+            # No frames: after watchdog_input_s the pings stop.
+            await wait_for(lambda: not daemon._watchdog_fed, 5, "watchdog starved")
+            starved_at = pings()
+            await asyncio.sleep(0.3)
+            assert pings() == starved_at
+            # Frames again: pings resume.
+            for _ in range(3):
+                sender.send(can.Message(arbitration_id=speed_id, data=speed_data, is_extended_id=False))
+            await wait_for(lambda: pings() > starved_at, 5, "pings resume")
+        finally:
+            stop.set()
+            await asyncio.wait_for(run, 10)
+            sender.shutdown()
+
+    try:
+        asyncio.run(asyncio.wait_for(main(), 20))
+    finally:
+        pty.close()
+        notify.close()
+
+
+def test_gps_file_is_fed_at_its_recorded_rate(tmp_path):
+    from canspoofd.sources.nmea_source import NmeaFileSource, open_gps_source
+
+    path = tmp_path / "drive.nmea"
+    t0 = 1_700_000_000.0
+    path.write_text("".join(line + "\n" for n in range(6)
+                            for line in format_fix(t0 + 0.1 * n, LAT0, LON0, speed_mps=0.0, course_deg=0.0)))
+    got: list[tuple[str, float]] = []
+
+    async def main():
+        source = open_gps_source(str(path), 9600, lambda line, t: got.append((line, t)))
+        assert isinstance(source, NmeaFileSource)
+        await asyncio.wait_for(source.run(), 5)
+        assert source.state == "finished"
+
+    asyncio.run(main())
+    assert len(got) == 12
+    spread = got[-1][1] - got[0][1]
+    assert 0.4 <= spread < 0.8  # five 0.1 s steps, stamped with the receive time

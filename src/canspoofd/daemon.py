@@ -194,6 +194,9 @@ class Daemon:
                 self.log.info("status", status=text, **self._extra_counts())
 
     async def watchdog_loop(self, interval_s: float) -> None:
+        # Checked at least every second, not just every interval_s: after a bus outage the
+        # first ping must come as soon as frames flow again, before systemd's deadline.
+        period_s = min(interval_s, 1.0)
         while True:
             if self.input_flowing(time.monotonic()):
                 self.notifier.watchdog()
@@ -204,7 +207,7 @@ class Daemon:
                 self._watchdog_fed = False
                 self.log.error("watchdog_starved", silent_for_s=self.config.watchdog_input_s,
                                detail="no CAN frames: not feeding the systemd watchdog, expect a restart")
-            await asyncio.sleep(interval_s)
+            await asyncio.sleep(period_s)
 
     def _extra_counts(self) -> dict[str, int]:
         extra = {"internal_errors": self.internal_errors}
