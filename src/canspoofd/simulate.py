@@ -775,8 +775,9 @@ class Drive:
             "duration_s": cfg.duration_s,
             "start_time": cfg.start_time,
             "origin": {"lat": cfg.origin_lat_deg, "lon": cfg.origin_lon_deg},
-            "profile": {"path": profile_path, "name": self.profile.name,
-                        "wheelbase_m": self.profile.wheelbase_m,
+            # A path relative to the repository root, as canspoofd.fixtures reads it.
+            "profile": profile_path,
+            "vehicle": {"name": self.profile.name, "wheelbase_m": self.profile.wheelbase_m,
                         "steering_ratio": self.profile.steering_ratio},
             "true_steering_ratio": self.true_steering_ratio,
             "true_steering_offset_deg": cfg.true_steering_offset_deg,
