@@ -9,8 +9,9 @@ on the heading change per metre travelled, i.e. the path curvature:
     dx = l cos(theta_h),  dy = l sin(theta_h)
 
 `canspoofd calibrate` fits c_k by least squares against the GPS track. With
-no fit in the profile, c_k come from Method I's curvature tan(delta/r)/l to
-third order, so Method II still runs on an uncalibrated car.
+no fit in the profile, c_k come from Method I to third order, so Method II
+still runs on an uncalibrated car: Method I turns sin(phi)/l radians per
+metre of v, phi = delta/r.
 """
 
 from __future__ import annotations
@@ -24,9 +25,9 @@ DEGREE = 3
 
 
 def default_coeffs(wheelbase_m: float, steering_ratio: float) -> tuple[float, ...]:
-    """tan(d/r)/l = d/(r l) + d^3/(3 r^3 l) + O(d^5)."""
+    """sin(d/r)/l = d/(r l) - d^3/(6 r^3 l) + O(d^5): Method I's heading change per metre of v."""
     r, l = steering_ratio, wheelbase_m
-    return (0.0, 1.0 / (r * l), 0.0, 1.0 / (3.0 * r**3 * l))
+    return (0.0, 1.0 / (r * l), 0.0, -1.0 / (6.0 * r**3 * l))
 
 
 @dataclass(frozen=True, slots=True)
