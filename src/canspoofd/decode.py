@@ -117,5 +117,17 @@ def encode_speed_and_steering(db: cantools.database.Database, profile: VehiclePr
     hi = signal.maximum if signal.maximum is not None else float("inf")
     fields = {s.name: (s.minimum or 0) if (s.minimum or 0) > 0 else 0 for s in message.signals}
     fields.update(extra or {})
-    fields[spec.signal] = min(max(value, lo), hi)
+    value = min(max(value, lo), hi)
+    if spec.add:
+        # A coarse part plus a fine part (Toyota: 1.5 deg + 0.1 deg): the coarse signal takes
+        # whole steps, the first added signal the remainder, within its own range.
+        step = signal.scale or 1.0
+        coarse = round(value / step) * step
+        fine = message.get_signal_by_name(spec.add[0])
+        rest = value - coarse
+        fine_lo = fine.minimum if fine.minimum is not None else -float("inf")
+        fine_hi = fine.maximum if fine.maximum is not None else float("inf")
+        fields[spec.add[0]] = min(max(rest, fine_lo), fine_hi)
+        value = coarse
+    fields[spec.signal] = value
     return message.frame_id, message.encode(fields, scaling=True, strict=False)
