@@ -169,6 +169,13 @@ def test_live_drive_detects_jump_and_survives_faults(tmp_path):
     async def main():
         daemon = Daemon(config, notifier)
         stop = asyncio.Event()
+
+        async def drain_notify():  # as systemd would: the kernel queues only 10 datagrams
+            while True:
+                notify.poll()
+                await asyncio.sleep(0.01)
+
+        poller = asyncio.create_task(drain_notify())
         run = asyncio.create_task(daemon.serve(stop))
         await wait_for(lambda: notify.seen("READY=1") or run.done(), 10, "READY=1")
         assert not run.done(), run
@@ -237,6 +244,7 @@ def test_live_drive_detects_jump_and_survives_faults(tmp_path):
             await driver
             stop.set()
             summary = await asyncio.wait_for(run, 10)
+            poller.cancel()
             sender.shutdown()
         await wait_for(lambda: first.has("summary") and second.has("summary"), 5, "summary on the socket")
         stuck.close()

@@ -11,6 +11,9 @@ import os
 import socket
 from collections.abc import Mapping
 
+# How long READY=1 / STOPPING=1 may wait for room in the manager's queue.
+IMPORTANT_WAIT_S = 0.5
+
 
 class SdNotifier:
     """Talks to the service manager; never raises, because a lost notification must not stop detection."""
@@ -22,9 +25,6 @@ class SdNotifier:
         self.failures = 0
         if self._address is not None:
             self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
-            # A datagram that cannot be delivered at once is dropped: the manager is gone or busy,
-            # and the event loop must never wait on it.
-            self._sock.setblocking(False)
 
     @classmethod
     def from_env(cls, environ: Mapping[str, str] | None = None) -> "SdNotifier":
@@ -40,10 +40,17 @@ class SdNotifier:
         """How often to send WATCHDOG=1: half the manager's timeout, as sd_watchdog_enabled(3) advises."""
         return None if not self.watchdog_usec else self.watchdog_usec / 2e6
 
-    def notify(self, *fields: str) -> bool:
+    def notify(self, *fields: str, wait_s: float = 0.0) -> bool:
+        """Send one datagram; with ``wait_s`` 0 it is dropped if the manager's queue is full.
+
+        The kernel queues only a few datagrams per receiver (net.unix.max_dgram_qlen, 10),
+        so a busy manager can refuse one. Periodic STATUS/WATCHDOG must never stall the
+        event loop and the next one will do; READY and STOPPING wait up to ``wait_s``.
+        """
         if self._sock is None or self._address is None:
             return False
         try:
+            self._sock.settimeout(wait_s if wait_s > 0 else 0.0)
             self._sock.sendto("\n".join(fields).encode(), self._address)
         except OSError:
             self.failures += 1
@@ -51,7 +58,7 @@ class SdNotifier:
         return True
 
     def ready(self, status: str | None = None) -> bool:
-        return self.notify("READY=1", *((f"STATUS={status}",) if status else ()))
+        return self.notify("READY=1", *((f"STATUS={status}",) if status else ()), wait_s=IMPORTANT_WAIT_S)
 
     def status(self, status: str) -> bool:
         return self.notify(f"STATUS={status}")
@@ -60,7 +67,7 @@ class SdNotifier:
         return self.notify("WATCHDOG=1")
 
     def stopping(self, status: str | None = None) -> bool:
-        return self.notify("STOPPING=1", *((f"STATUS={status}",) if status else ()))
+        return self.notify("STOPPING=1", *((f"STATUS={status}",) if status else ()), wait_s=IMPORTANT_WAIT_S)
 
     def close(self) -> None:
         if self._sock is not None:

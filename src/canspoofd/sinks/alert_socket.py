@@ -26,6 +26,7 @@ from canspoofd.log import get_logger
 DEFAULT_QUEUE_SIZE = 256
 # Owner and group may connect; GPS positions are personal data, so not everyone.
 SOCKET_MODE = 0o660
+CLOSE_TIMEOUT_S = 1.0
 
 
 def _power_of_ten(n: int) -> bool:
@@ -76,6 +77,7 @@ class AlertSocketServer:
         self._server: asyncio.AbstractServer | None = None
         self._clients: dict[int, _Client] = {}
         self._tasks: set[asyncio.Task[None]] = set()
+        self._handlers: set[asyncio.Task[None]] = set()
         self._inode: int | None = None
         self._started: bytes | None = None
         self.connected_total = 0
@@ -122,6 +124,9 @@ class AlertSocketServer:
         if self._started is not None:
             client.offer(self._started)
         self.log.info("alert_client_connected", client=client.number, clients=len(self._clients))
+        handler = asyncio.current_task()
+        if handler is not None:
+            self._handlers.add(handler)
         pump = asyncio.create_task(client.pump())
         hangup = asyncio.create_task(client.watch_hangup())
         self._tasks.update((pump, hangup))
@@ -139,9 +144,12 @@ class AlertSocketServer:
             self._clients.pop(client.number, None)
             writer.close()
             try:
-                await writer.wait_closed()
-            except (OSError, asyncio.CancelledError):
-                pass
+                # A client that stopped reading never lets the close complete: cut it off.
+                await asyncio.wait_for(writer.wait_closed(), CLOSE_TIMEOUT_S)
+            except (OSError, asyncio.TimeoutError):
+                writer.transport.abort()
+            if handler is not None:
+                self._handlers.discard(handler)
             self.log.info("alert_client_disconnected", client=client.number, reason=reason,
                           sent=client.sent, dropped=client.dropped, clients=len(self._clients))
 
@@ -167,9 +175,12 @@ class AlertSocketServer:
             self._server.close()
         for task in list(self._tasks):
             task.cancel()
-        await asyncio.gather(*self._tasks, return_exceptions=True)
+        # Let each connection handler finish its own clean-up (close, log) before the loop
+        # ends; a handler left running would be cancelled by asyncio.run mid-close.
+        if self._handlers:
+            await asyncio.wait(set(self._handlers), timeout=2 * CLOSE_TIMEOUT_S)
         for client in list(self._clients.values()):
-            client.writer.close()
+            client.writer.transport.abort()
         self._clients.clear()
         if self._server is not None:
             await self._server.wait_closed()
