@@ -211,3 +211,45 @@ def test_absent_socketcan_interface_is_one_line_source_error():
 def test_unknown_interface_type_is_source_error():
     with pytest.raises(SourceError, match="--can-interface"):
         open_can_source("x", "no-such-python-can-interface", lambda m: None, filters=None)
+
+
+def test_link_coming_back_up_cuts_the_backoff_short():
+    """A 10 s backoff, but the (socketcan) link probe sees the link up after ~0.5 s: re-open then."""
+    channel = f"test-can-{next(_channels)}"
+    link = {"up": True, "probes": 0}
+    made: list[can.BusABC] = []
+
+    def factory() -> can.BusABC:
+        if not link["up"]:
+            raise OSError(errno.ENETDOWN, "Network is down")
+        made.append(can.Bus(channel=channel, interface="virtual"))
+        return made[-1]
+
+    def probe() -> bool:
+        link["probes"] += 1
+        return link["up"]
+
+    slept: list[float] = []
+
+    async def fake_sleep(seconds: float) -> None:
+        slept.append(seconds)
+        if len(slept) == 2:
+            link["up"] = True  # the link returns during the wait
+        await asyncio.sleep(0)
+
+    async def main() -> None:
+        source = CanSource(factory, lambda m: None, name=channel, backoff=Backoff(10.0, 10.0),
+                           sleep=fake_sleep, thread_poll_s=0.02, link_probe=probe)
+        source.open()
+        task = asyncio.create_task(source.run())
+        try:
+            link["up"] = False
+            made[0].shutdown()
+            await wait_for(lambda: source.reconnects == 1)
+        finally:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+            await source.close()
+        assert sum(slept) == pytest.approx(0.5)  # two probe periods, not the 10 s backoff
+
+    asyncio.run(asyncio.wait_for(main(), 10))

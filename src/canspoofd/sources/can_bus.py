@@ -17,7 +17,11 @@ re-created socket is accepted only once the interface exists *and* is up,
 because the kernel lets a raw socket bind to a down interface and then fails
 it at once with ENETDOWN, which would otherwise flap up/down every 0.5 s. The
 backoff resets only when a frame arrives, so a bus that opens but fails
-straight away still backs off.
+straight away still backs off. While waiting, a socketcan link is watched in
+sysfs every 0.25 s (a file read: cheap, and allowed where netlink is not), and
+the moment it goes from down or absent to up the re-open is tried at once: the
+backoff spaces out failing attempts and their log lines, but must not leave the
+detector blind for seconds after the bus is back.
 """
 
 from __future__ import annotations
@@ -39,12 +43,14 @@ from canspoofd.log import get_logger
 FrameHandler = Callable[[can.Message], None]
 BusFactory = Callable[[], can.BusABC]
 Sleep = Callable[[float], Awaitable[None]]
+LinkProbe = Callable[[], bool]  # True when the link looks usable (exists and is up)
 
 SYS_NET = Path("/sys/class/net")
 IFF_UP = 0x1
 # Frames handed over per readiness callback before yielding to the loop, so a
 # flooded bus cannot starve the GPS reader, the socket clients or the watchdog.
 DRAIN_BATCH = 256
+PROBE_PERIOD_S = 0.25
 
 
 @dataclass(frozen=True, slots=True)
@@ -83,6 +89,14 @@ def _require_link_up(iface: str) -> None:
         raise OSError(errno.ENETDOWN, f"{iface} is down")
 
 
+def link_is_up(iface: str) -> bool:
+    try:
+        _require_link_up(iface)
+    except OSError:
+        return False
+    return True
+
+
 def link_exists(iface: str) -> bool | None:
     """Whether a network interface exists (None: cannot tell)."""
     if not SYS_NET.is_dir():
@@ -115,8 +129,9 @@ class CanSource:
 
     def __init__(self, factory: BusFactory, on_frame: FrameHandler, *, name: str,
                  backoff: Backoff = Backoff(), sleep: Sleep = asyncio.sleep,
-                 thread_poll_s: float = 0.1) -> None:
+                 thread_poll_s: float = 0.1, link_probe: LinkProbe | None = None) -> None:
         self._factory = factory
+        self._probe = link_probe
         self._on_frame = on_frame
         self.name = name
         self.backoff = backoff
@@ -245,7 +260,7 @@ class CanSource:
         while True:
             delay = self.backoff.delay_s(self._attempt)
             self._attempt += 1
-            await self._sleep(delay)
+            await self._wait(delay)
             try:
                 bus = self._factory()
             except (OSError, can.CanError) as exc:
@@ -258,6 +273,20 @@ class CanSource:
             self._log.warning("can_up", attempts=self._attempt,
                               down_s=round(time.monotonic() - down_since, 3))
             return
+
+
+    async def _wait(self, delay_s: float) -> None:
+        """Sleep ``delay_s``, or less if the link is seen coming (back) up meanwhile."""
+        if self._probe is None or self._probe():
+            await self._sleep(delay_s)  # up already: the bind itself failed, so back off fully
+            return
+        waited = 0.0
+        while waited < delay_s:
+            step = min(PROBE_PERIOD_S, delay_s - waited)
+            await self._sleep(step)
+            waited += step
+            if self._probe():
+                return
 
 
 def _fileno(bus: can.BusABC) -> int | None:
@@ -282,8 +311,9 @@ def open_can_source(iface: str, interface: str, on_frame: FrameHandler, *,
     log = get_logger("can").bind(logger="can", iface=iface)
     if factory is None and interface == "socketcan" and link_exists(iface) is False:
         raise open_error(iface, interface, OSError(errno.ENODEV, "no such device"))
+    probe = (lambda: link_is_up(iface)) if interface == "socketcan" and link_exists(iface) is not None else None
     source = CanSource(factory or _startup_factory(iface, interface, filters), on_frame,
-                       name=iface, backoff=backoff)
+                       name=iface, backoff=backoff, link_probe=probe)
     try:
         source.open()
     except (OSError, can.CanError, ValueError) as exc:

@@ -106,6 +106,7 @@ class SerialNmeaSource:
         self.failures = 0
         self.reconnects = 0
         self.last_line_monotonic: float | None = None
+        self._last_stamp = 0.0
 
     def open(self) -> None:
         """The first open: a failure is a one-line SourceError and the daemon does not start."""
@@ -181,6 +182,11 @@ class SerialNmeaSource:
             fail(EOFError("end of file on the serial port"))
             return
         received = time.time()
+        # Lines read in one go share a stamp; a fix must still be later than the one before
+        # (the engine drops it otherwise), so nudge it past the last stamp. Only within a
+        # second: a real clock step back is the engine's to reject, not ours to hide.
+        if self._last_stamp - 1.0 < received <= self._last_stamp:
+            received = self._last_stamp + 1e-6
         for line in self._splitter.feed(data):
             self.lines += 1
             self.last_line_monotonic = time.monotonic()
@@ -188,6 +194,8 @@ class SerialNmeaSource:
                 self._on_line(line, received)
             except Exception:  # a handler bug must not look like an unplug
                 self._log.exception("gps_line_handler_failed")
+            self._last_stamp = received
+            received += 1e-6
 
     def _device_gone(self) -> BaseException | None:
         try:
