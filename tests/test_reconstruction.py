@@ -66,3 +66,19 @@ def test_standing_still_keeps_the_rotation():
         stand(k)
     assert rec.transform.rotation_rad == rotation
     assert rec.predict(Pose(200.0, 0.0, 0.0)).x_m == pytest.approx(stop[0], abs=0.5)
+
+
+def test_freeze_keeps_the_transform_and_drops_unvetted_fixes():
+    rec = Reconstructor(Reconstruction(anchor_lag_s=4.0, align_window_s=5.0, min_align_travel_m=15.0))
+    _straight(rec, 30.0)
+    before = rec.align(30.0)
+    rec.freeze(30.0)
+    # Fixes after the freeze pull north: the frozen transform must not follow them.
+    for k in range(100):
+        t = 30.2 + 0.2 * k
+        rec.add_trusted(Epoch(t, 10 * t, 0.0, 10 * t, 100 + 10 * t, 50 + 3.0 * k))
+        assert rec.align(t) == before
+    rec.thaw()
+    assert rec.align(50.0) != before  # window [41, 46] holds the new fixes
+    # The fixes of the last anchor_lag_s before the freeze were dropped.
+    assert all(not (26.0 < e.time <= 30.0) for e in rec._trusted)

@@ -189,6 +189,10 @@ class Engine:
             if not was_latched:
                 self.errors.add(distance)
             self.counts["fixes_tested"] += 1
+            if verdict is Verdict.DETECTED:
+                self.reconstructor.freeze(fix.time)
+            elif verdict is Verdict.CLEARED:
+                self.reconstructor.thaw()
             if self.record_trace:
                 self.trace.append(TracePoint(fix.time, gps_x, gps_y, predicted.x_m, predicted.y_m, distance,
                                              verdict.value))

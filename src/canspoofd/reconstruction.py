@@ -10,8 +10,11 @@ that ends ``anchor_lag_s`` before the fix under test:
 So each fix is compared with dead reckoning that started from GPS some
 seconds back: drift cannot pile up, and a fix never vouches for itself. A
 spoofer pulling GPS away faster than threshold / anchor_lag_s shows up as
-distance. A fix joins the windows only if it passed the detector, so once
-spoofing is suspected the transform freezes on the last trusted state and the
+distance. A fix joins the windows only if it passed the detector. When the
+detector alarms, the transform freezes on the one that caught the attack, and
+the fixes of the last ``anchor_lag_s``, which no lagged window has vetted
+yet, are dropped: an attack ramps up under the threshold before it crosses
+it, and those fixes must not pull the backup position along. The
 reconstruction keeps dead-reckoning from there. While the car is nearly still
 (less than ``min_align_travel_m`` in the window) the rotation is unobservable,
 so it is kept and only the translation is refitted.
@@ -73,10 +76,23 @@ class Reconstructor:
     def __init__(self, config: ReconstructionConfig) -> None:
         self.config = config
         self.transform: RigidTransform | None = None
+        self.frozen = False
         self._trusted: deque[Epoch] = deque()
+
+    def freeze(self, time: float) -> None:
+        """Spoofing detected at ``time``: keep the transform, forget the unvetted recent fixes."""
+        self.frozen = True
+        cutoff = time - self.config.anchor_lag_s
+        while self._trusted and self._trusted[-1].time > cutoff:
+            self._trusted.pop()
+
+    def thaw(self) -> None:
+        self.frozen = False
 
     def align(self, time: float) -> RigidTransform | None:
         """Refit the transform for a fix at ``time`` from the lagged window, if it has data."""
+        if self.frozen:
+            return self.transform
         cfg = self.config
         end = time - cfg.anchor_lag_s
         start = end - cfg.align_window_s
