@@ -239,6 +239,10 @@ class Daemon:
                     loop.add_signal_handler(signum, on_signal, signum)
                     installed.append(signum)
             return await self.run(stop_event)
+        except Exception as exc:
+            # `systemctl status` shows the last STATUS=: make it say why we are exiting.
+            self.notifier.status(f"failed: {exc}")
+            raise
         finally:
             for signum in installed:
                 loop.remove_signal_handler(signum)
