@@ -130,3 +130,13 @@ def test_same_input_same_output(demo_profile):
     a = [e.to_json() for e in run(make_engine(demo_profile, positions=True), items)]
     b = [e.to_json() for e in run(make_engine(demo_profile, positions=True), items)]
     assert a == b and len(a) > 100
+
+
+def test_can_outage_leaves_fixes_untested_then_re_anchors(demo_profile):
+    items = [i for i in straight_drive(demo_profile, seconds=60.0)
+             if not (i[1] == 0 and 30.0 <= i[0] - T0 < 35.0)]  # CAN silent for 5 s
+    events = run(make_engine(demo_profile, consecutive=1), items)
+    counts = events[-1].counts
+    assert not [e for e in events if isinstance(e, SpoofingDetected)]
+    assert counts["can_outages"] == 1
+    assert 14 <= counts["fixes_without_can"] <= 16  # the 3 s after the 2 s timeout, at 5 Hz

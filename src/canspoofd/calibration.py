@@ -5,8 +5,11 @@
 2. Method I predicts kappa = tan((delta - delta0) / r) / l ~ (delta - delta0) / (r l),
    so a robust straight-line fit of kappa l against the wheel angle delta gives
    r and the offset delta0 (least squares, 3-sigma outliers dropped twice).
-3. Like the paper, r is then swept over 11..20 (and around the LS value), then
-   refined, to minimise the mean reconstruction error of a replay of the drive.
+3. Like the paper, r is then swept over 11..20 (and around the LS value) to
+   minimise the mean reconstruction error of a replay of the drive; the
+   offset is swept around its LS value the same way, and both are refined.
+   The GPS-derived heading rate is noisy and lags, so the LS offset is only a
+   starting point (on the Ford trace it was 4 degrees off).
 4. Method II fits kappa(delta - delta0) as a cubic by least squares.
 
 Only points where the model holds are used: speed over 3 m/s and a wheel
@@ -16,6 +19,7 @@ angle under 270 degrees.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -50,6 +54,7 @@ class CalibrationResult:
     steering_ratio: float
     steering_ratio_least_squares: float
     steering_offset_deg: float
+    steering_offset_least_squares_deg: float
     speed_scale: float
     regression_coeffs: tuple[float, ...]
     curvature_rms_per_m: float
@@ -58,7 +63,7 @@ class CalibrationResult:
     before_kinematic: ErrorFigures
     after_kinematic: ErrorFigures
     after_regression: ErrorFigures
-    sweep: tuple[tuple[float, float], ...]  # (ratio, mean error m)
+    sweep: tuple[tuple[tuple[float, float], float], ...]  # ((ratio, offset deg), mean error m)
 
     def apply(self, profile: VehicleProfile) -> VehicleProfile:
         return replace(profile.with_calibration(steering_ratio=round(self.steering_ratio, 3),
@@ -169,29 +174,34 @@ def calibrate(profile: VehicleProfile, drive: Drive, *,
     if not 0.8 < scale < 1.25:
         raise CalibrationError(f"GPS and CAN speed disagree by a factor {scale:.2f}: check [can.speed] unit")
 
+    sweep: dict[tuple[float, float], float] = {}
+
+    def error_at(r: float, offset: float) -> float:
+        key = (round(r, 3), round(offset, 3))
+        if key not in sweep:
+            trial = replace(profile, steering_ratio=key[0], steering_offset_deg=key[1], speed_scale=scale)
+            sweep[key] = reconstruction_error(trial, drive).mean_m
+        return sweep[key]
+
+    # The paper's sweep over r, then the offset around the LS value, then both refined.
+    lo, hi = min(ratio_range[0], ratio_ls * 0.9), max(ratio_range[1], ratio_ls * 1.1)
+    def best_of(values: np.ndarray, error: Callable[[float], float]) -> float:
+        return float(min((float(v) for v in values), key=error))
+
+    ratio = best_of(np.arange(lo, hi + 1e-9, 0.5), lambda r: error_at(r, offset_deg))
+    offset_deg = best_of(np.arange(offset_deg - 5.0, offset_deg + 5.0 + 1e-9, 0.5), lambda o: error_at(ratio, o))
+    for _ in range(2):
+        ratio = best_of(np.arange(ratio - 0.5, ratio + 0.5 + 1e-9, 0.05), lambda r: error_at(r, offset_deg))
+        offset_deg = best_of(np.arange(offset_deg - 0.5, offset_deg + 0.5 + 1e-9, 0.1), lambda o: error_at(ratio, o))
+    best, offset_deg = round(ratio, 3), round(offset_deg, 3)
+    offset_rad = math.radians(offset_deg)
     coeffs, rms = _robust_polyfit(points.wheel_rad - offset_rad, points.curvature_per_m, DEGREE)
     regression = tuple(float(c) for c in coeffs[::-1])  # lowest power first
-
-    base = replace(profile, steering_offset_deg=offset_deg, speed_scale=scale)
-    sweep: dict[float, float] = {}
-
-    def error_at(r: float) -> float:
-        r = round(r, 3)
-        if r not in sweep:
-            sweep[r] = reconstruction_error(replace(base, steering_ratio=r), drive).mean_m
-        return sweep[r]
-
-    lo, hi = min(ratio_range[0], ratio_ls * 0.9), max(ratio_range[1], ratio_ls * 1.1)
-    for r in np.arange(lo, hi + 1e-9, 0.5):
-        error_at(float(r))
-    best = min(sweep, key=sweep.__getitem__)
-    for r in np.arange(best - 0.5, best + 0.5 + 1e-9, 0.05):
-        error_at(float(r))
-    best = min(sweep, key=sweep.__getitem__)
-
-    fitted = replace(base, steering_ratio=best, regression_coeffs=regression)
+    fitted = replace(profile, steering_ratio=best, steering_offset_deg=offset_deg, speed_scale=scale,
+                     regression_coeffs=regression)
     return CalibrationResult(
         steering_ratio=best, steering_ratio_least_squares=ratio_ls, steering_offset_deg=offset_deg,
+        steering_offset_least_squares_deg=math.degrees(-intercept / slope),
         speed_scale=scale, regression_coeffs=regression, curvature_rms_per_m=rms, points=len(points.time),
         turning_s=turning_s,
         before_kinematic=reconstruction_error(profile, drive),

@@ -139,6 +139,11 @@ class Engine:
 
     def feed_sample(self, sample: CanSample) -> list[Event]:
         self.counts["speed_samples" if isinstance(sample, SpeedSample) else "steering_samples"] += 1
+        silent_s = sample.time - self.integrator.time if self.integrator.time is not None else 0.0
+        if silent_s > self.profile.reconstruction.can_timeout_s and not self.detector.latched:
+            # Nobody knows how the car moved meanwhile; while latched, the frozen anchor is all we have.
+            self.counts["can_outages"] += 1
+            self.reconstructor.reset()
         outcome = self.integrator.feed(sample)
         if outcome is StepOutcome.BACKWARDS:
             self.reject("can", "time_backwards", f"{sample.time:.6f} < {self.integrator.time:.6f}")
@@ -172,8 +177,8 @@ class Engine:
             self.frame = LocalFrame(fix.lat_deg, fix.lon_deg)
         gps_x, gps_y = self.frame.to_xy(fix.lat_deg, fix.lon_deg)
         dr = self.integrator.pose_at(fix.time)
-        if not self.integrator.ready:
-            self.counts["fixes_before_can"] += 1
+        if not self.integrator.ready or fix.time - self.integrator.time > self.profile.reconstruction.can_timeout_s:  # type: ignore[operator]
+            self.counts["fixes_without_can"] += 1
             if self.positions:
                 events.append(Position(time=fix.time, lat=fix.lat_deg, lon=fix.lon_deg, source="gps"))
             return events

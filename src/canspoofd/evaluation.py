@@ -56,7 +56,9 @@ def evaluate_case(case: Case, method: str, detector: str = "paper") -> tuple[Res
     engine = Engine(profile=case.profile, method=method, detector_name=detector, record_trace=True)
     events = replay_drive(engine, case.drive)
     start = case.attack_start if case.attack in SPOOFING_ATTACKS else None
-    clean = [p.distance_m for p in engine.trace if start is None or p.time < start]
+    # Tested while GPS was trusted: after a (false) alarm the frozen reconstruction says nothing about accuracy.
+    clean = [p.distance_m for p in engine.trace if (start is None or p.time < start)
+             and p.verdict in ("trusted", "suspect", "detected")]
     alarms = [e for e in events if isinstance(e, SpoofingDetected)]
     false_alarms = [e for e in alarms if start is None or e.time < start]
     hits = [e for e in alarms if start is not None and e.time >= start]

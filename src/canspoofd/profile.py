@@ -45,13 +45,20 @@ class SignalSpec:
 
 @dataclass(frozen=True, slots=True)
 class Reconstruction:
-    """How the dead-reckoned track is kept aligned to trusted GPS (README: re-anchoring)."""
+    """How the dead-reckoned track is kept aligned to trusted GPS (README: re-anchoring).
 
-    anchor_lag_s: float = 8.0
-    align_window_s: float = 10.0
+    The horizon a fix is predicted over is about anchor_lag_s + align_window_s / 2.
+    Open-loop error on the urban Ford trace grows to the 15 m threshold within
+    about 10 s (bench/lag_sweep.py), so 3 s + 6 s keeps it inside.
+    """
+
+    anchor_lag_s: float = 3.0
+    align_window_s: float = 6.0
     min_align_travel_m: float = 15.0
     gps_timeout_s: float = 3.0
     max_can_gap_s: float = 0.5
+    # CAN silent this long: the pose is unknown, so fixes go untested and the track is re-anchored.
+    can_timeout_s: float = 2.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -219,6 +226,7 @@ align_window_s = {rec.align_window_s!r}
 min_align_travel_m = {rec.min_align_travel_m!r}
 gps_timeout_s = {rec.gps_timeout_s!r}
 max_can_gap_s = {rec.max_can_gap_s!r}
+can_timeout_s = {rec.can_timeout_s!r}
 
 [detector.paper]
 threshold_m = {paper.threshold_m!r}

@@ -1,25 +1,51 @@
-"""The real drives of the shared data folder, as evaluation cases (skipped when absent)."""
+"""The real drives of the shared data folder, as evaluation cases (skipped when absent).
+
+- comma2k19 RAV4: real CAN frames and u-blox fixes, decoded with opendbc's DBC.
+- OpenXC Ford: decoded measurements, re-encoded onto the demo DBC first
+  (`canspoofd encode-openxc`). Its wheelbase and ratio are unknown, so it is
+  evaluated twice: with the shipped profile, and calibrated on the same drive
+  (in-sample, as the paper fitted r = 12.4 on its own drives).
+"""
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
 
+from canspoofd.calibration import calibrate
 from canspoofd.evaluation import Case
+from canspoofd.openxc import encode, read_trace, write_encoded
 from canspoofd.profile import load_profile
 from canspoofd.replay import load_drive
 
 DEFAULT_SHARED_DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
 PROFILES = Path(__file__).resolve().parents[2] / "profiles"
+RAV4 = Path("real") / "comma2k19_rav4_highway"
+FORD = Path("real") / "openxc_ford_dearborn" / "drivingnew.trace"
 
 
 def real_cases(shared: Path, work_dir: Path, *, log: Callable[[str], None] = lambda _: None) -> list[Case]:
     cases: list[Case] = []
-    rav4 = shared / "real" / "comma2k19_rav4_highway"
+    rav4 = shared / RAV4
     if (rav4 / "can0.log").exists():
         profile = load_profile(PROFILES / "toyota_rav4_2018.toml")
         cases.append(Case("comma2k19_rav4_highway", profile,
                           load_drive(profile, rav4 / "can0.log", rav4 / "gps.nmea"), source="real"))
-    else:
+    if (shared / FORD).exists():
+        profile = load_profile(PROFILES / "ford_openxc.toml")
+        can_log, nmea = encoded_ford(shared, work_dir)
+        drive = load_drive(profile, can_log, nmea)
+        cases.append(Case("openxc_ford_dearborn", profile, drive, source="real"))
+        fitted = calibrate(profile, drive).apply(profile)
+        log(f"Ford calibrated on itself: ratio {fitted.steering_ratio}, offset {fitted.steering_offset_deg} deg, "
+            f"speed scale {fitted.speed_scale}")
+        cases.append(Case("openxc_ford_dearborn, calibrated in-sample", fitted, drive, source="real"))
+    if not cases:
         log(f"real drives not found under {shared}: evaluating the fixtures only")
     return cases
+
+
+def encoded_ford(shared: Path, work_dir: Path) -> tuple[Path, Path]:
+    """The Ford trace as a candump log and NMEA, encoded once into ``work_dir``."""
+    profile = load_profile(PROFILES / "ford_openxc.toml")
+    return write_encoded(encode(read_trace(shared / FORD), profile), work_dir / "openxc_ford_dearborn")

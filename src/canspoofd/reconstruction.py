@@ -89,6 +89,11 @@ class Reconstructor:
     def thaw(self) -> None:
         self.frozen = False
 
+    def reset(self) -> None:
+        """The dead-reckoned track broke (CAN went silent): anchor again from scratch."""
+        self.transform = None
+        self._trusted.clear()
+
     def align(self, time: float) -> RigidTransform | None:
         """Refit the transform for a fix at ``time`` from the lagged window, if it has data."""
         if self.frozen:

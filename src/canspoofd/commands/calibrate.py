@@ -35,7 +35,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"points used            {result.points} fixes ({result.turning_s:.0f} s turning)")
     print(f"steering ratio         {result.steering_ratio:.2f} (sweep; least squares {result.steering_ratio_least_squares:.2f};"
           f" profile had {profile.steering_ratio:.2f})")
-    print(f"steering offset        {result.steering_offset_deg:+.2f} deg")
+    print(f"steering offset        {result.steering_offset_deg:+.2f} deg (least squares "
+          f"{result.steering_offset_least_squares_deg:+.2f})")
     print(f"speed scale            {result.speed_scale:.4f}")
     print(f"Method II curvature    coeffs {', '.join(f'{c:.4g}' for c in result.regression_coeffs)}"
           f" (rms {result.curvature_rms_per_m:.2g} 1/m)")
