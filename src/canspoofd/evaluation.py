@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from statistics import mean
+from statistics import mean, median
 
 from canspoofd.engine import Engine
 from canspoofd.events import Event, SpoofingDetected
@@ -34,6 +34,7 @@ class Case:
     attack: str = "none"
     attack_start: float | None = None
     source: str = "fixture"  # fixture | real
+    group: str | None = None  # cases summarised as one row (the same attack at each turn of a drive)
 
 
 @dataclass(frozen=True, slots=True)
@@ -50,6 +51,7 @@ class Result:
     detected: bool | None  # None: nothing to detect
     false_alarms: int
     hours: float
+    group: str | None = None
 
 
 def evaluate_case(case: Case, method: str, detector: str = "paper") -> tuple[Result, Engine, list[Event]]:
@@ -68,29 +70,45 @@ def evaluate_case(case: Case, method: str, detector: str = "paper") -> tuple[Res
         case=case.name, source=case.source, attack=case.attack, method=method, detector=detector,
         mean_error_m=mean(clean) if clean else None, max_error_m=max(clean) if clean else None, fixes=len(clean),
         detection_delay_s=(hits[0].time - start) if hits and start is not None else None,
-        detected=None if start is None else bool(hits), false_alarms=len(false_alarms), hours=hours)
+        detected=None if start is None else bool(hits), false_alarms=len(false_alarms), hours=hours,
+        group=case.group)
     return result, engine, events
 
 
 def markdown_table(results: list[Result]) -> str:
-    def num(v: float | None, unit: str = "") -> str:
-        return "—" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.2f}{unit}"
-
     lines = ["| drive | source | attack | method | mean error | max error | detection delay | false alarms |",
              "|---|---|---|---|---|---|---|---|"]
     for method, fig in PAPER.items():
         lines.append(f"| the paper's OpenXC drives | paper | turn | {_method(method)} | {fig['mean_m']:.2f} m | "
                      f"{fig['max_m']:.2f} m | {fig['delay_s']:.0f} s | — |")
+    done: set[tuple[str, str]] = set()
     for r in results:
-        if r.detected is None:
-            delay = "—"
-        elif r.detected:
-            delay = f"{r.detection_delay_s:.1f} s"
-        else:
-            delay = "**missed**"
-        lines.append(f"| {r.case} | {r.source} | {r.attack} | {_method(r.method)} | {num(r.mean_error_m, ' m')} | "
-                     f"{num(r.max_error_m, ' m')} | {delay} | {r.false_alarms} |")
+        if r.group is None:
+            lines.append(_row(r.case, r.source, r.attack, r.method, [r]))
+        elif (r.group, r.method) not in done:
+            done.add((r.group, r.method))
+            members = [m for m in results if m.group == r.group and m.method == r.method]
+            lines.append(_row(r.group, r.source, r.attack, r.method, members))
     return "\n".join(lines)
+
+
+def _row(name: str, source: str, attack: str, method: str, members: list[Result]) -> str:
+    def num(v: float | None) -> str:
+        return "—" if v is None or math.isnan(v) else f"{v:.2f} m"
+
+    errors = [m.mean_error_m for m in members if m.mean_error_m is not None]
+    peaks = [m.max_error_m for m in members if m.max_error_m is not None]
+    delays = [m.detection_delay_s for m in members if m.detected]
+    expected = [m for m in members if m.detected is not None]
+    if not expected:
+        delay = "—"
+    elif len(members) == 1:
+        delay = f"{delays[0]:.1f} s" if delays else "**missed**"
+    else:
+        delay = (f"{len(delays)}/{len(expected)} detected" + (f"; median {median(delays):.1f} s, max "
+                                                               f"{max(delays):.1f} s" if delays else ""))
+    return (f"| {name} | {source} | {attack} | {_method(method)} | {num(mean(errors) if errors else None)} | "
+            f"{num(max(peaks) if peaks else None)} | {delay} | {sum(m.false_alarms for m in members)} |")
 
 
 def _method(method: str) -> str:

@@ -4,7 +4,8 @@
 - OpenXC Ford: decoded measurements, re-encoded onto the demo DBC first
   (`canspoofd encode-openxc`). Its wheelbase and ratio are unknown, so it is
   evaluated twice: with the shipped profile, and calibrated on the same drive
-  (in-sample, as the paper fitted r = 12.4 on its own drives).
+  (in-sample, as the paper fitted r = 12.4 on its own drives). Like the paper,
+  its real turns also carry the turn-the-other-way attack, one at a time.
 """
 
 from __future__ import annotations
@@ -12,6 +13,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
+from dataclasses import replace
+
+from canspoofd.attacks import find_turns, spoof_turn
 from canspoofd.calibration import calibrate
 from canspoofd.evaluation import Case
 from canspoofd.openxc import encode, read_trace, write_encoded
@@ -39,7 +43,14 @@ def real_cases(shared: Path, work_dir: Path, *, log: Callable[[str], None] = lam
         fitted = calibrate(profile, drive).apply(profile)
         log(f"Ford calibrated on itself: ratio {fitted.steering_ratio}, offset {fitted.steering_offset_deg} deg, "
             f"speed scale {fitted.speed_scale}")
-        cases.append(Case("openxc_ford_dearborn, calibrated in-sample", fitted, drive, source="real"))
+        cases.append(Case("openxc_ford_dearborn_calibrated_in_sample", fitted, drive, source="real"))
+        turns = find_turns(drive.fixes)
+        group = f"openxc_ford_dearborn: the paper's attack at each of its {len(turns)} real turns"
+        for turn in turns:
+            spoofed = replace(drive, fixes=spoof_turn(drive.fixes, turn))
+            offset_s = turn.start_time - drive.fixes[0].time
+            cases.append(Case(f"openxc_ford_dearborn_turn_at_{offset_s:.0f}s", profile, spoofed, "turn",
+                              turn.start_time, source="real + spoofed GPS", group=group))
     if not cases:
         log(f"real drives not found under {shared}: evaluating the fixtures only")
     return cases

@@ -39,6 +39,7 @@ import cantools.database
 import numpy as np
 
 from canspoofd import __version__
+from canspoofd.attacks import mirror_about_line, mirror_vector
 from canspoofd.decode import encode_speed_and_steering, load_dbc
 from canspoofd.geo import LocalFrame, heading_to_course_deg
 from canspoofd.kinematics import KinematicModel, Pose
@@ -635,15 +636,11 @@ def gps_track(truth: Truth, cfg: SimConfig, window: AttackWindow | None, frame: 
             y = np.where(on, truth.at(back, "y_m"), y)
             ve, vn = np.where(on, dve, ve), np.where(on, dvn, vn)
         elif kind == "turn":
-            # Mirror about the road line through the car at onset: p' = p0 + 2 (d.u) u - d.
+            # Mirror about the road line through the car at onset (canspoofd.attacks).
             h = window.detail["line_heading_rad"]
-            ux, uy = math.cos(h), math.sin(h)
             x0, y0 = float(truth.at(t0, "x_m")), float(truth.at(t0, "y_m"))
-            dx, dy = x - x0, y - y0
-            along = dx * ux + dy * uy
-            mx, my = x0 + 2.0 * along * ux - dx, y0 + 2.0 * along * uy - dy
-            vel_along = ve * ux + vn * uy
-            mve, mvn = 2.0 * vel_along * ux - ve, 2.0 * vel_along * uy - vn
+            mx, my = mirror_about_line(x, y, x0, y0, h)
+            mve, mvn = mirror_vector(ve, vn, h)
             x, y = np.where(on, mx, x), np.where(on, my, y)
             ve, vn = np.where(on, mve, ve), np.where(on, mvn, vn)
         elif kind == "freeze":
