@@ -11,7 +11,8 @@ from canspoofd.events import Event, SpoofingCleared, SpoofingDetected
 
 
 def plot_track(trace: Sequence[TracePoint], events: Sequence[Event], out: Path, *, title: str,
-               threshold_m: float | None = None, attack_start: float | None = None) -> Path:
+               threshold_m: float | None = None, attack_start: float | None = None,
+               start_time: float | None = None) -> Path:
     try:
         import matplotlib
 
@@ -21,7 +22,7 @@ def plot_track(trace: Sequence[TracePoint], events: Sequence[Event], out: Path, 
         raise CanspoofdError("plots need matplotlib: pip install 'canspoofd[plot]'") from None
     if not trace:
         raise CanspoofdError("nothing to plot: no fix was tested against the reconstruction")
-    t0 = trace[0].time
+    t0 = trace[0].time if start_time is None else start_time
     fig, (ax_map, ax_dist) = plt.subplots(1, 2, figsize=(13, 5.5), gridspec_kw={"width_ratios": [1.1, 1]})
     ax_map.plot([p.gps_x_m for p in trace], [p.gps_y_m for p in trace], ".", ms=2.5, color="tab:red",
                 label="GPS fixes")
@@ -52,7 +53,7 @@ def plot_track(trace: Sequence[TracePoint], events: Sequence[Event], out: Path, 
             ax_dist.axvline(event.time - t0, color="black", ls="-", lw=1, label="spoofing detected")
         elif isinstance(event, SpoofingCleared):
             ax_dist.axvline(event.time - t0, color="tab:green", ls="-", lw=1, label="cleared")
-    ax_dist.set_xlabel("time since first tested fix [s]")
+    ax_dist.set_xlabel("time since the drive started [s]")
     ax_dist.set_ylabel("distance [m]")
     top = max(p.distance_m for p in trace)
     ax_dist.set_ylim(0, max(top * 1.05, (threshold_m or 0) * 1.5, 1.0))

@@ -50,6 +50,6 @@ def run(args: argparse.Namespace) -> int:
             else:
                 print("the attack was NOT detected")
     out = plot_track(engine.trace, events, args.out, title=f"canspoofd demo: {fixture.name}, {args.method}",
-                     threshold_m=engine.detector.threshold_m, attack_start=fixture.attack_start)
+                     threshold_m=engine.detector.threshold_m, attack_start=fixture.attack_start, start_time=start)
     print(f"plot: {out}")
     return 0

@@ -47,7 +47,8 @@ def run(args: argparse.Namespace) -> int:
 
                 plot_track(engine.trace, events, args.out / "plots" / f"{case.name}_{method}.png",
                            title=f"{case.name}: {case.attack}, {method}, paper detector",
-                           threshold_m=engine.detector.threshold_m, attack_start=case.attack_start)
+                           threshold_m=engine.detector.threshold_m, attack_start=case.attack_start,
+                           start_time=case.drive.samples[0].time if case.drive.samples else None)
     args.out.mkdir(parents=True, exist_ok=True)
     table = markdown_table(results)
     (args.out / "results.md").write_text("# canspoofd results\n\nMade by `canspoofd evaluate`.\n\n" + table + "\n")
