@@ -1,18 +1,19 @@
 """Calibration from a drive where GPS is trusted: steering ratio, offset, speed scale, Method II.
 
-1. GPS gives the path curvature: kappa = yaw rate / speed, the yaw rate from
-   the heading of the fix-to-fix track over a ~2 s span.
-2. Method I predicts kappa = tan((delta - delta0) / r) / l ~ (delta - delta0) / (r l),
-   so a robust straight-line fit of kappa l against the wheel angle delta gives
-   r and the offset delta0 (least squares, 3-sigma outliers dropped twice).
+1. The GPS track gives the heading change over short spans (3 s; the
+   headings of ~1 s chords at the span's ends). CAN gives, over the same span, the moments
+   M_k = integral of v (delta - delta0)^k dt (speed and wheel held between samples).
+2. Both methods are linear in their unknowns on these spans, so no derivative
+   of noisy GPS is taken and CAN is not smoothed:
+       Method I,  small angles:  d(theta) = (M_1 - delta0 M_0) / (r l)
+       Method II:               d(theta) = sum_k c_k M_k
+   Least squares (3-sigma outliers dropped twice) gives r, delta0 and c_k.
 3. Like the paper, r is then swept over 11..20 (and around the LS value) to
    minimise the mean reconstruction error of a replay of the drive; the
    offset is swept around its LS value the same way, and both are refined.
-   The GPS-derived heading rate is noisy and lags, so the LS offset is only a
-   starting point (on the Ford trace it was 4 degrees off).
-4. Method II fits kappa(delta - delta0) as a cubic by least squares.
+4. The speed scale is the median of GPS over CAN distance on straight spans.
 
-Only points where the model holds are used: speed over 3 m/s and a wheel
+Only spans where the model holds are used: speed over 3 m/s and a wheel
 angle under 270 degrees.
 """
 
@@ -34,11 +35,13 @@ from canspoofd.samples import SpeedSample
 
 MIN_SPEED_MPS = 3.0
 MAX_WHEEL_RAD = math.radians(270.0)
-SPAN_S = 2.0
+SPAN_S = 3.0
+CHORD_HALF_S = 0.5
 MIN_MOVING_S = 60.0
 # A turn: radius under 200 m. Less than this much turning cannot pin the ratio down.
 TURN_CURVATURE_PER_M = 1.0 / 200.0
 MIN_TURNING_S = 10.0
+STRAIGHT_SPAN_RAD = math.radians(5.0)
 PAPER_RATIO_RANGE = (11.0, 20.0)
 
 
@@ -57,8 +60,8 @@ class CalibrationResult:
     steering_offset_least_squares_deg: float
     speed_scale: float
     regression_coeffs: tuple[float, ...]
-    curvature_rms_per_m: float
-    points: int
+    heading_rms_deg: float  # Method II's residual on the spans
+    spans: int
     turning_s: float
     before_kinematic: ErrorFigures
     after_kinematic: ErrorFigures
@@ -72,63 +75,63 @@ class CalibrationResult:
                        speed_scale=round(self.speed_scale, 4))
 
 
-@dataclass(frozen=True, slots=True)
-class CurvaturePoints:
-    time: np.ndarray
-    speed_mps: np.ndarray
-    wheel_rad: np.ndarray
-    curvature_per_m: np.ndarray
-    gps_speed_mps: np.ndarray
+class Spans:
+    """GPS heading change and CAN moments over short spans between fixes."""
+
+    def __init__(self, drive: Drive, *, span_s: float = SPAN_S) -> None:
+        if len(drive.fixes) < 10:
+            raise CalibrationError(f"the drive has {len(drive.fixes)} GPS fixes; calibration needs a drive "
+                                   "of a few minutes with GPS")
+        speeds = [s for s in drive.samples if isinstance(s, SpeedSample)]
+        wheels = [s for s in drive.samples if not isinstance(s, SpeedSample)]
+        if len(speeds) < 10 or len(wheels) < 10:
+            raise CalibrationError("the CAN log has no speed or no steering samples for this profile: "
+                                   "check [can.speed] and [can.steering]")
+        # The zero-order-hold grid of both signals, as the integrator sees them.
+        st, sv = np.array([s.time for s in speeds]), np.array([s.speed_mps for s in speeds])
+        wt, wv = np.array([s.time for s in wheels]), np.array([s.steering_wheel_rad for s in wheels])
+        grid = np.union1d(st, wt)
+        self._t = grid
+        self._v = sv[np.clip(np.searchsorted(st, grid, side="right") - 1, 0, None)]
+        self._d = wv[np.clip(np.searchsorted(wt, grid, side="right") - 1, 0, None)]
+        self._dt = np.diff(grid, append=grid[-1])
+
+        frame = LocalFrame(drive.fixes[0].lat_deg, drive.fixes[0].lon_deg)
+        t = np.array([f.time for f in drive.fixes])
+        xy = np.array([frame.to_xy(f.lat_deg, f.lon_deg) for f in drive.fixes])
+        rate_hz = (len(t) - 1) / max(t[-1] - t[0], 1e-9)
+        # Chords about a second long: shorter ones turn receiver noise into degrees of heading.
+        h = max(1, int(round(CHORD_HALF_S * rate_hz)))
+        chord = xy[2 * h:] - xy[:-2 * h]
+        heading = np.unwrap(np.arctan2(chord[:, 1], chord[:, 0]))
+        chord_ok = np.hypot(chord[:, 0], chord[:, 1]) > 2.0
+        tc, xc = t[h:-h], xy[h:-h]
+        m = max(1, int(round(span_s * rate_hz)))
+        a, b = np.arange(len(tc) - m), np.arange(m, len(tc))
+        self.start, self.end = tc[a], tc[b]
+        self.heading_change_rad = heading[b] - heading[a]
+        self.gps_distance_m = np.hypot(*(xc[b] - xc[a]).T)
+        self.can_distance_m = self.moment(0)
+        duration = self.end - self.start
+        lo = np.searchsorted(grid, self.start)
+        hi = np.searchsorted(grid, self.end, side="right")
+        wheel_peak = np.array([np.max(np.abs(self._d[i:j])) if j > i else np.inf for i, j in zip(lo, hi)])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            self.valid = (chord_ok[a] & chord_ok[b] & (self.can_distance_m > MIN_SPEED_MPS * duration)
+                          & (wheel_peak < MAX_WHEEL_RAD) & (duration < 3 * span_s))
+        self.fix_period_s = 1.0 / rate_hz
+
+    def moment(self, k: int, offset_rad: float = 0.0) -> np.ndarray:
+        """Per span: the integral of v (delta - offset)^k dt."""
+        cumulative = np.concatenate([[0.0], np.cumsum(self._v * (self._d - offset_rad) ** k * self._dt)])[:-1]
+        return np.interp(self.end, self._t, cumulative) - np.interp(self.start, self._t, cumulative)
 
 
-def curvature_points(drive: Drive) -> CurvaturePoints:
-    """GPS-derived curvature at each fix, with the CAN speed and wheel angle averaged over the same span."""
-    if len(drive.fixes) < 10:
-        raise CalibrationError(f"the drive has {len(drive.fixes)} GPS fixes; calibration needs a drive "
-                               "of a few minutes with GPS")
-    speeds = [s for s in drive.samples if isinstance(s, SpeedSample)]
-    wheels = [s for s in drive.samples if not isinstance(s, SpeedSample)]
-    if len(speeds) < 10 or len(wheels) < 10:
-        raise CalibrationError("the CAN log has no speed or no steering samples for this profile: "
-                               "check [can.speed] and [can.steering]")
-    frame = LocalFrame(drive.fixes[0].lat_deg, drive.fixes[0].lon_deg)
-    t = np.array([f.time for f in drive.fixes])
-    xy = np.array([frame.to_xy(f.lat_deg, f.lon_deg) for f in drive.fixes])
-    rate_hz = (len(t) - 1) / max(t[-1] - t[0], 1e-9)
-    k = max(1, int(round(SPAN_S * rate_hz / 2)))
-    # Heading of the chord through each fix, then its rate over the same half-span.
-    d = xy[2 * k:] - xy[:-2 * k]
-    heading = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
-    chord_speed = np.hypot(d[:, 0], d[:, 1]) / (t[2 * k:] - t[:-2 * k])
-    tc = t[k:-k]
-    rate = (heading[2 * k:] - heading[:-2 * k]) / (tc[2 * k:] - tc[:-2 * k])
-    tm = tc[k:-k]
-    gps_speed = chord_speed[k:-k]
-
-    st, sv = np.array([s.time for s in speeds]), np.array([s.speed_mps for s in speeds])
-    wt, wv = np.array([s.time for s in wheels]), np.array([s.steering_wheel_rad for s in wheels])
-    speed = _window_mean(st, sv, tm, SPAN_S)
-    wheel = _window_mean(wt, wv, tm, SPAN_S)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        curvature = rate / speed
-    ok = np.isfinite(curvature) & np.isfinite(wheel) & (speed > MIN_SPEED_MPS) & (np.abs(wheel) < MAX_WHEEL_RAD)
-    return CurvaturePoints(tm[ok], speed[ok], wheel[ok], curvature[ok], gps_speed[ok])
-
-
-def _window_mean(t: np.ndarray, v: np.ndarray, at: np.ndarray, span_s: float) -> np.ndarray:
-    csum = np.concatenate([[0.0], np.cumsum(v)])
-    lo = np.searchsorted(t, at - span_s, side="left")
-    hi = np.searchsorted(t, at + span_s, side="right")
-    n = hi - lo
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(n > 0, (csum[hi] - csum[lo]) / np.maximum(n, 1), np.nan)
-
-
-def _robust_polyfit(x: np.ndarray, y: np.ndarray, degree: int) -> tuple[np.ndarray, float]:
-    keep = np.ones(len(x), dtype=bool)
+def _robust_lstsq(features: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, float]:
+    keep = np.ones(len(target), dtype=bool)
     for _ in range(3):
-        coeffs = np.polyfit(x[keep], y[keep], degree)
-        resid = y - np.polyval(coeffs, x)
+        coeffs = np.linalg.lstsq(features[keep], target[keep], rcond=None)[0]
+        resid = target - features @ coeffs
         sigma = float(np.std(resid[keep]))
         keep = np.abs(resid) <= 3.0 * sigma + 1e-12
     return coeffs, float(np.sqrt(np.mean(resid[keep] ** 2)))
@@ -146,31 +149,33 @@ def reconstruction_error(profile: VehicleProfile, drive: Drive, method: str = "k
 
 def calibrate(profile: VehicleProfile, drive: Drive, *,
               ratio_range: tuple[float, float] = PAPER_RATIO_RANGE) -> CalibrationResult:
-    points = curvature_points(drive)
-    dt = np.diff(points.time, prepend=points.time[0])
-    moving_s = float(np.sum(np.minimum(dt, 1.0)))
+    spans = Spans(drive)
+    ok = spans.valid
+    moving_s = float(np.sum(ok)) * spans.fix_period_s
     if moving_s < MIN_MOVING_S:
         raise CalibrationError(f"drive too short: {moving_s:.0f} s above {MIN_SPEED_MPS:.0f} m/s with GPS; "
                                f"calibration needs at least {MIN_MOVING_S:.0f} s")
-    turning = np.abs(points.curvature_per_m) > TURN_CURVATURE_PER_M
-    turning_s = float(np.sum(np.minimum(dt, 1.0)[turning]))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        curvature = np.abs(spans.heading_change_rad) / spans.can_distance_m
+    turning_s = float(np.sum(ok & (curvature > TURN_CURVATURE_PER_M))) * spans.fix_period_s
     if turning_s < MIN_TURNING_S:
         raise CalibrationError(f"drive too straight: {turning_s:.0f} s of turning tighter than a 200 m radius; "
                                f"calibration needs at least {MIN_TURNING_S:.0f} s (drive a few junctions or a "
                                "roundabout)")
 
-    (slope, intercept), _ = _robust_polyfit(points.wheel_rad, points.curvature_per_m * profile.wheelbase_m, 1)
-    if slope <= 0:
+    target = spans.heading_change_rad[ok]
+    (a, b), _ = _robust_lstsq(np.column_stack([spans.moment(1)[ok], spans.moment(0)[ok]]), target)
+    if a <= 0:
         flip = "right" if profile.steering.positive == "left" else "left"
         raise CalibrationError("the steering sign looks inverted (the car turns against the wheel): set "
                                f'positive = "{flip}" under [can.steering] and calibrate again')
-    ratio_ls = 1.0 / slope
-    offset_rad = -intercept / slope
-    offset_deg = math.degrees(offset_rad)
+    ratio_ls = 1.0 / (a * profile.wheelbase_m)
+    offset_ls_deg = math.degrees(-b / a)
+    offset_deg = offset_ls_deg
 
-    moving = points.speed_mps > 5.0
-    scale = float(np.median(points.gps_speed_mps[moving] / points.speed_mps[moving])) if moving.any() else 1.0
-    scale = scale * profile.speed_scale
+    straight = ok & (np.abs(spans.heading_change_rad) < STRAIGHT_SPAN_RAD) & (spans.can_distance_m > 10.0)
+    scale = (float(np.median(spans.gps_distance_m[straight] / spans.can_distance_m[straight]))
+             if straight.any() else 1.0) * profile.speed_scale
     if not 0.8 < scale < 1.25:
         raise CalibrationError(f"GPS and CAN speed disagree by a factor {scale:.2f}: check [can.speed] unit")
 
@@ -195,14 +200,16 @@ def calibrate(profile: VehicleProfile, drive: Drive, *,
         offset_deg = best_of(np.arange(offset_deg - 0.5, offset_deg + 0.5 + 1e-9, 0.1), lambda o: error_at(ratio, o))
     best, offset_deg = round(ratio, 3), round(offset_deg, 3)
     offset_rad = math.radians(offset_deg)
-    coeffs, rms = _robust_polyfit(points.wheel_rad - offset_rad, points.curvature_per_m, DEGREE)
-    regression = tuple(float(c) for c in coeffs[::-1])  # lowest power first
+    # Method II's moments are in CAN metres; the scale turns them into true ones.
+    features = np.column_stack([scale * spans.moment(k, offset_rad)[ok] for k in range(DEGREE + 1)])
+    coeffs, rms = _robust_lstsq(features, target)
+    regression = tuple(float(c) for c in coeffs)
     fitted = replace(profile, steering_ratio=best, steering_offset_deg=offset_deg, speed_scale=scale,
                      regression_coeffs=regression)
     return CalibrationResult(
         steering_ratio=best, steering_ratio_least_squares=ratio_ls, steering_offset_deg=offset_deg,
-        steering_offset_least_squares_deg=math.degrees(-intercept / slope),
-        speed_scale=scale, regression_coeffs=regression, curvature_rms_per_m=rms, points=len(points.time),
+        steering_offset_least_squares_deg=offset_ls_deg,
+        speed_scale=scale, regression_coeffs=regression, heading_rms_deg=math.degrees(rms), spans=int(np.sum(ok)),
         turning_s=turning_s,
         before_kinematic=reconstruction_error(profile, drive),
         after_kinematic=reconstruction_error(fitted, drive),

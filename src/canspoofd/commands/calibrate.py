@@ -32,14 +32,14 @@ def run(args: argparse.Namespace) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(render_profile(result.apply(profile), relative_to=out.parent.resolve()))
     b, k, r = result.before_kinematic, result.after_kinematic, result.after_regression
-    print(f"points used            {result.points} fixes ({result.turning_s:.0f} s turning)")
+    print(f"spans used             {result.spans} ({result.turning_s:.0f} s turning)")
     print(f"steering ratio         {result.steering_ratio:.2f} (sweep; least squares {result.steering_ratio_least_squares:.2f};"
           f" profile had {profile.steering_ratio:.2f})")
     print(f"steering offset        {result.steering_offset_deg:+.2f} deg (least squares "
           f"{result.steering_offset_least_squares_deg:+.2f})")
     print(f"speed scale            {result.speed_scale:.4f}")
     print(f"Method II curvature    coeffs {', '.join(f'{c:.4g}' for c in result.regression_coeffs)}"
-          f" (rms {result.curvature_rms_per_m:.2g} 1/m)")
+          f" (heading rms {result.heading_rms_deg:.2f} deg per span)")
     print(f"reconstruction error   before: mean {b.mean_m:.2f} m, max {b.max_m:.2f} m")
     print(f"                       after, Method I: mean {k.mean_m:.2f} m, max {k.max_m:.2f} m")
     print(f"                       after, Method II: mean {r.mean_m:.2f} m, max {r.max_m:.2f} m")

@@ -1,0 +1,94 @@
+"""Calibration recovers a known steering ratio and offset from a simulated drive, and refuses bad drives."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import pytest
+
+from canspoofd.calibration import calibrate, reconstruction_error
+from canspoofd.errors import CalibrationError
+from canspoofd.profile import load_profile, render_profile
+from canspoofd.replay import load_drive
+from canspoofd.simulate import SimConfig, simulate, write_drive
+
+from conftest import FORD, PROFILES, RAV4, require_shared_data
+
+TRUE_RATIO, TRUE_OFFSET_DEG = 15.0, 2.0
+
+
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory):
+    """A 4-minute urban drive of a car whose real ratio and offset differ from its profile's."""
+    profile = load_profile(PROFILES / "demo.toml")
+    cfg = SimConfig(duration_s=240.0, seed=11, true_steering_ratio=TRUE_RATIO,
+                    true_steering_offset_deg=TRUE_OFFSET_DEG)
+    prefix = tmp_path_factory.mktemp("cal") / "drive"
+    write_drive(simulate(cfg, profile), prefix, command=["test"], profile_path=str(PROFILES / "demo.toml"))
+    return profile, load_drive(profile, f"{prefix}.log", f"{prefix}.nmea")
+
+
+def test_recovers_a_known_ratio_and_offset(simulated):
+    profile, drive = simulated
+    assert profile.steering_ratio == 12.4  # what the profile wrongly believes
+    result = calibrate(profile, drive)
+    assert result.steering_ratio == pytest.approx(TRUE_RATIO, abs=0.4)
+    assert result.steering_offset_deg == pytest.approx(TRUE_OFFSET_DEG, abs=0.5)
+    assert result.speed_scale == pytest.approx(1.0, abs=0.02)
+    assert result.after_kinematic.mean_m < result.before_kinematic.mean_m
+    # Method II's fitted curvature where the drive turned: the truth is sin(delta / r) / l.
+    fitted = result.apply(profile)
+    from canspoofd.regression import RegressionModel
+
+    model = RegressionModel(result.regression_coeffs)
+    for wheel_rad in (1.5, 3.0, -1.5, -3.0):
+        truth = math.sin(wheel_rad / TRUE_RATIO) / profile.wheelbase_m
+        assert model.curvature_per_m(wheel_rad) == pytest.approx(truth, rel=0.12)
+    assert reconstruction_error(fitted, drive, "regression").mean_m < 2.0
+
+
+def test_calibrated_profile_is_written_and_loads(simulated, tmp_path):
+    profile, drive = simulated
+    out = tmp_path / "cal.toml"
+    out.write_text(render_profile(calibrate(profile, drive).apply(profile), relative_to=tmp_path))
+    again = load_profile(out)
+    assert again.steering_ratio == pytest.approx(TRUE_RATIO, abs=0.4) and len(again.regression_coeffs) == 4
+
+
+def test_too_short_a_drive_is_refused(simulated):
+    profile, drive = simulated
+    short = replace(drive, fixes=drive.fixes[:200])  # 40 s at 5 Hz
+    with pytest.raises(CalibrationError, match="drive too short"):
+        calibrate(profile, short)
+
+
+def test_inverted_sign_is_named(simulated):
+    profile, drive = simulated
+    flipped = replace(profile, steering=replace(profile.steering, positive="right"))
+    from canspoofd.samples import SteeringSample
+
+    mirrored = replace(drive, samples=[replace(s, steering_wheel_rad=-s.steering_wheel_rad)
+                                       if isinstance(s, SteeringSample) else s for s in drive.samples])
+    with pytest.raises(CalibrationError, match='set positive = "left"'):
+        calibrate(flipped, mirrored)
+
+
+def test_straight_highway_is_refused_on_real_data():
+    require_shared_data()
+    profile = load_profile(PROFILES / "toyota_rav4_2018.toml")
+    drive = load_drive(profile, RAV4 / "can0.log", RAV4 / "gps.nmea")
+    with pytest.raises(CalibrationError, match="too short|too straight"):
+        calibrate(profile, drive)
+
+
+def test_calibrates_the_real_ford(tmp_path):
+    require_shared_data()
+    from canspoofd.real_drives import encoded_ford
+
+    profile = load_profile(PROFILES / "ford_openxc.toml")
+    can_log, nmea = encoded_ford(FORD.parent.parent, tmp_path)
+    result = calibrate(profile, load_drive(profile, can_log, nmea))
+    assert 11.0 <= result.steering_ratio <= 20.0
+    assert result.after_kinematic.mean_m <= result.before_kinematic.mean_m
+    assert math.isfinite(result.after_regression.mean_m) and result.after_regression.max_m < 30.0
