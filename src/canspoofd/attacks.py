@@ -68,9 +68,10 @@ def find_turns(fixes: Sequence[GpsFix], *, min_turn_deg: float = 60.0, within_s:
         if len(change) and np.max(np.abs(change)) >= math.radians(min_turn_deg):
             k = i + int(np.argmax(np.abs(change) >= math.radians(onset_deg)))
             begin = max(k - 1, 0)
-            end = i + int(np.argmax(np.abs(change)))
+            # The whole turn, which may run past the window that found it.
+            whole = heading[begin:int(np.searchsorted(tt, tt[k] + within_s))] - heading[max(begin - 1, 0)]
             turns.append(RealTurn(float(tt[begin]), float(heading[max(begin - 1, 0)]),
-                                  math.degrees(float(heading[end] - heading[i]))))
+                                  math.degrees(float(whole[np.argmax(np.abs(whole))]))))
             i = int(np.searchsorted(tt, turns[-1].start_time + within_s))  # one attack per turn
         else:
             i += 1

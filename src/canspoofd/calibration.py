@@ -13,8 +13,8 @@
    offset is swept around its LS value the same way, and both are refined.
 4. The speed scale is the median of GPS over CAN distance on straight spans.
 
-Only spans where the model holds are used: speed over 3 m/s and a wheel
-angle under 270 degrees.
+Only spans where the model holds are used: speed over 3 m/s, and a wheel
+angle within two turns of centre.
 """
 
 from __future__ import annotations
@@ -34,7 +34,9 @@ from canspoofd.replay import Drive, replay_drive
 from canspoofd.samples import SpeedSample
 
 MIN_SPEED_MPS = 3.0
-MAX_WHEEL_RAD = math.radians(270.0)
+# Past full lock (about 1.5 turns on most cars) a reading is bogus. No tighter cap: the Method II
+# polynomial must be fitted over every wheel angle it will be used at, a cubic extrapolates badly.
+MAX_WHEEL_RAD = math.radians(720.0)
 SPAN_S = 3.0
 CHORD_HALF_S = 0.5
 MIN_MOVING_S = 60.0

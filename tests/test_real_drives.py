@@ -1,0 +1,48 @@
+"""The real drives in ../shared/data (skipped when absent): no false alarm, and the paper's attack on real turns."""
+
+from __future__ import annotations
+
+from statistics import median
+
+import pytest
+
+from canspoofd.evaluation import PAPER, evaluate_case
+from canspoofd.real_drives import real_cases
+
+from conftest import SHARED_DATA, require_shared_data
+
+
+@pytest.fixture(scope="module")
+def cases(tmp_path_factory):
+    require_shared_data()
+    return {c.name: c for c in real_cases(SHARED_DATA, tmp_path_factory.mktemp("real"))}
+
+
+@pytest.mark.parametrize("method", ["kinematic", "regression"])
+@pytest.mark.parametrize("name", ["comma2k19_rav4_highway", "openxc_ford_dearborn",
+                                  "openxc_ford_dearborn_calibrated_in_sample"])
+def test_clean_real_drive_raises_no_alarm(cases, name, method):
+    result, _, _ = evaluate_case(cases[name], method)
+    assert result.false_alarms == 0
+    assert result.fixes > 100
+    # Both drives re-anchor well inside the paper's reported mean errors.
+    assert result.mean_error_m < PAPER[method]["mean_m"]
+
+
+@pytest.mark.parametrize("method", ["kinematic", "regression"])
+def test_paper_attack_on_every_real_ford_turn_is_detected(cases, method):
+    attacked = [c for c in cases.values() if c.attack == "turn"]
+    assert len(attacked) >= 5  # the Dearborn drive has 6 usable turns
+    results = [evaluate_case(c, method)[0] for c in attacked]
+    assert all(r.false_alarms == 0 for r in results)
+    assert all(r.detected for r in results), [r.case for r in results if not r.detected]
+    # The paper: 18 s (Method I) and 15 s (Method II) to detect.
+    assert median(r.detection_delay_s for r in results) <= PAPER[method]["delay_s"]
+
+
+def test_rav4_speeds_and_error(cases):
+    drive = cases["comma2k19_rav4_highway"].drive
+    speeds_kmh = [s.speed_mps * 3.6 for s in drive.samples if hasattr(s, "speed_mps")]
+    assert 28 < min(speeds_kmh) < 31 and 71 < max(speeds_kmh) < 75
+    result, _, _ = evaluate_case(cases["comma2k19_rav4_highway"], "kinematic")
+    assert result.max_error_m < 5.0
