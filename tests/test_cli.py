@@ -1,0 +1,80 @@
+"""The command line as a user runs it: subprocesses, exit codes, one-line errors, files written."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from conftest import FIXTURES, PROFILES, REPO
+
+
+def canspoofd(*args: str, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "canspoofd", *args], capture_output=True, text=True,
+                          cwd=REPO, timeout=300, **kw)
+
+
+def test_replay_writes_json_lines_events(tmp_path):
+    out = tmp_path / "events.jsonl"
+    done = canspoofd("replay", "--can", str(FIXTURES / "attack_jump.log"), "--gps", str(FIXTURES / "attack_jump.nmea"),
+                     "--profile", str(PROFILES / "demo.toml"), "--events", str(out), "--positions", "--quiet")
+    assert done.returncode == 0, done.stderr
+    events = [json.loads(line) for line in out.read_text().splitlines()]
+    kinds = [e["event"] for e in events]
+    assert kinds[0] == "started" and kinds[-1] == "summary" and "spoofing_detected" in kinds
+    alarm = next(e for e in events if e["event"] == "spoofing_detected")
+    assert set(alarm) >= {"time", "gps", "reconstructed", "distance_m", "method", "detector"}
+    assert set(alarm["gps"]) == {"lat", "lon"}
+    sources = {e["source"] for e in events if e["event"] == "position"}
+    assert sources == {"gps", "reconstructed"}
+
+
+def test_replay_to_stdout_is_deterministic():
+    args = ("replay", "--can", str(FIXTURES / "attack_turn.log"), "--gps", str(FIXTURES / "attack_turn.nmea"),
+            "--profile", str(PROFILES / "demo.toml"), "--method", "regression", "--quiet")
+    first, second = canspoofd(*args), canspoofd(*args)
+    assert first.returncode == 0 and first.stdout == second.stdout and first.stdout.count("\n") >= 3
+
+
+def test_demo_prints_alerts_and_writes_a_png(tmp_path):
+    png = tmp_path / "demo.png"
+    done = canspoofd("demo", "--out", str(png))
+    assert done.returncode == 0, done.stderr
+    assert "SPOOFING DETECTED" in done.stdout and "summary:" in done.stdout
+    assert "detected" in done.stdout.splitlines()[-2]
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+
+
+@pytest.mark.parametrize("args,message", [
+    (("replay", "--can", "nope.log", "--gps", "nope.nmea", "--profile", "profiles/demo.toml"), "does not exist"),
+    (("replay", "--can", "x.log", "--gps", "x.nmea", "--profile", "nope.toml"), "profile nope.toml does not exist"),
+    (("demo", "--fixture", "no_such_drive"), "no fixture 'no_such_drive'"),
+])
+def test_errors_are_one_line_with_nonzero_status(args, message):
+    done = canspoofd(*args)
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("canspoofd: error:") and message in lines[0]
+
+
+def test_calibrate_refuses_a_short_drive(tmp_path):
+    short = tmp_path / "short.nmea"
+    short.write_text("".join(line + "\n" for line in (FIXTURES / "clean_urban.nmea").read_text().splitlines()[:200]))
+    done = canspoofd("calibrate", "--can", str(FIXTURES / "clean_urban.log"), "--gps", str(short),
+                     "--profile", str(PROFILES / "demo.toml"), "--out", str(tmp_path / "p.toml"))
+    assert done.returncode == 2 and "drive too short" in done.stderr
+
+
+def test_calibrate_writes_a_profile_that_loads(tmp_path):
+    out = tmp_path / "sub" / "calibrated.toml"
+    done = canspoofd("calibrate", "--can", str(FIXTURES / "clean_urban.log"), "--gps",
+                     str(FIXTURES / "clean_urban.nmea"), "--profile", str(PROFILES / "demo.toml"), "--out", str(out))
+    assert done.returncode == 0, done.stderr
+    assert "steering ratio" in done.stdout and f"wrote {out}" in done.stdout
+    from canspoofd.profile import load_profile
+
+    profile = load_profile(out)
+    assert profile.dbc_path == (REPO / "dbc" / "canspoofd_demo.dbc").resolve()
+    assert 11.0 <= profile.steering_ratio <= 14.0 and len(profile.regression_coeffs) == 4
