@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import time
 from pathlib import Path
 
 import pytest
@@ -25,3 +27,12 @@ def demo_profile():
     from canspoofd.profile import load_profile
 
     return load_profile(PROFILES / "demo.toml")
+
+
+async def wait_for(predicate, timeout_s: float = 10.0, what: str = "condition") -> None:
+    """Poll a condition from a coroutine: tests wait on state, never on fixed sleeps."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        await asyncio.sleep(0.01)

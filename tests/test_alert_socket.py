@@ -12,13 +12,9 @@ from canspoofd.errors import SourceError
 from canspoofd.events import GpsLost, Position
 from canspoofd.sinks.alert_socket import AlertSocketServer
 
+from conftest import wait_for
 
-async def wait_for(predicate, timeout_s: float = 5.0) -> None:
-    deadline = asyncio.get_running_loop().time() + timeout_s
-    while not predicate():
-        if asyncio.get_running_loop().time() > deadline:
-            raise AssertionError("condition not reached in time")
-        await asyncio.sleep(0.01)
+
 
 
 def test_fan_out_and_slow_client(tmp_path):

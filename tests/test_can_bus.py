@@ -21,15 +21,11 @@ from canspoofd.errors import SourceError
 from canspoofd.sources import can_bus
 from canspoofd.sources.can_bus import Backoff, CanSource, make_bus_factory, open_can_source
 
+from conftest import wait_for
+
 _channels = itertools.count()
 
 
-async def wait_for(predicate, timeout_s: float = 5.0) -> None:
-    deadline = asyncio.get_running_loop().time() + timeout_s
-    while not predicate():
-        if asyncio.get_running_loop().time() > deadline:
-            raise AssertionError("condition not reached in time")
-        await asyncio.sleep(0.01)
 
 
 class FdBus(can.BusABC):

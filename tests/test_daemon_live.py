@@ -35,6 +35,8 @@ from canspoofd.profile import load_profile
 from canspoofd.sdnotify import SdNotifier
 from canspoofd.sources.can_bus import Backoff
 
+from conftest import wait_for
+
 REPO = Path(__file__).resolve().parents[1]
 DEMO = REPO / "profiles" / "demo.toml"
 CANSPOOFD = Path(sys.executable).with_name("canspoofd")
@@ -51,12 +53,6 @@ def fast_profile():
     return dataclasses.replace(profile, reconstruction=rec)
 
 
-async def wait_for(predicate, timeout_s: float = 10.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        await asyncio.sleep(0.01)
 
 
 class NotifySocket:
