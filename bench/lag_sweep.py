@@ -1,0 +1,49 @@
+"""How far dead reckoning runs open-loop before it meets the 15 m threshold: the re-anchoring lag.
+
+For each (anchor_lag_s, align_window_s) it replays the real drives (when
+../shared/data is present) and the bundled fixtures with the paper's detector,
+and prints the mean/max distance on clean fixes and the false alarms. This
+is the measurement behind the 3 s / 6 s defaults in profile.Reconstruction.
+Run: .venv/bin/python bench/lag_sweep.py
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+from canspoofd.engine import METHODS
+from canspoofd.evaluation import Case, evaluate_case
+from canspoofd.fixtures import list_fixtures
+from canspoofd.profile import load_profile
+from canspoofd.real_drives import DEFAULT_SHARED_DATA, real_cases
+from canspoofd.replay import load_drive
+
+SETTINGS = [(2.0, 4.0), (3.0, 6.0), (4.0, 6.0), (6.0, 10.0), (8.0, 10.0)]
+
+
+def main() -> int:
+    out = Path("out/lag_sweep")
+    cases = [c for c in real_cases(DEFAULT_SHARED_DATA, out) if c.attack == "none"]
+    for fixture in list_fixtures():
+        profile = load_profile(fixture.profile_path)
+        cases.append(Case(fixture.name, profile, load_drive(profile, fixture.can_log, fixture.nmea),
+                          fixture.attack, fixture.attack_start))
+    print("| lag s | window s | drive | method | mean m | max m | false alarms | detection delay s |")
+    print("|---|---|---|---|---|---|---|---|")
+    for lag, window in SETTINGS:
+        for case in cases:
+            rec = replace(case.profile.reconstruction, anchor_lag_s=lag, align_window_s=window)
+            tuned = replace(case, profile=replace(case.profile, reconstruction=rec))
+            for method in METHODS:
+                r, _, _ = evaluate_case(tuned, method)
+                delay = "—" if r.detected is None else (f"{r.detection_delay_s:.1f}" if r.detected else "missed")
+                print(f"| {lag:g} | {window:g} | {case.name} | {method} | {r.mean_error_m:.2f} | "
+                      f"{r.max_error_m:.1f} | {r.false_alarms} | {delay} |")
+        sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
