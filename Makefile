@@ -25,7 +25,7 @@ test-fast: $(VENV)/.stamp
 	$(PY) -m pytest -q
 
 test-vcan: $(VENV)/.stamp
-	tests/vcan/run
+	tests/vcan/run $(PY) -m pytest -q tests/vcan
 
 results: $(VENV)/.stamp
 	$(VENV)/bin/canspoofd evaluate --out out/results
