@@ -139,4 +139,14 @@ def test_can_outage_leaves_fixes_untested_then_re_anchors(demo_profile):
     counts = events[-1].counts
     assert not [e for e in events if isinstance(e, SpoofingDetected)]
     assert counts["can_outages"] == 1
-    assert 14 <= counts["fixes_without_can"] <= 16  # the 3 s after the 2 s timeout, at 5 Hz
+    assert 22 <= counts["fixes_without_can"] <= 23  # from 0.5 s after the last frame, at 5 Hz
+
+
+@pytest.mark.parametrize("method", ["kinematic", "regression"])
+def test_short_can_outage_is_no_false_alarm(demo_profile, method):
+    # Shorter than can_timeout_s: no re-anchoring, but fixes must not meet a pose that stopped moving.
+    items = [i for i in straight_drive(demo_profile, seconds=40.0)
+             if not (i[1] == 0 and 20.0 <= i[0] - T0 < 21.8)]
+    events = run(make_engine(demo_profile, method=method), items)
+    assert not [e for e in events if isinstance(e, SpoofingDetected)]
+    assert "can_outages" not in events[-1].counts and events[-1].counts["fixes_without_can"] >= 6

@@ -177,7 +177,8 @@ class Engine:
             self.frame = LocalFrame(fix.lat_deg, fix.lon_deg)
         gps_x, gps_y = self.frame.to_xy(fix.lat_deg, fix.lon_deg)
         dr = self.integrator.pose_at(fix.time)
-        if not self.integrator.ready or fix.time - self.integrator.time > self.profile.reconstruction.can_timeout_s:  # type: ignore[operator]
+        # A pose held past one CAN gap stops moving with the car: testing against it is a false alarm.
+        if not self.integrator.ready or fix.time - self.integrator.time > self.profile.reconstruction.max_can_gap_s:  # type: ignore[operator]
             self.counts["fixes_without_can"] += 1
             if self.positions:
                 events.append(Position(time=fix.time, lat=fix.lat_deg, lon=fix.lon_deg, source="gps"))
