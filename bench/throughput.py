@@ -35,10 +35,10 @@ def main(argv: list[str]) -> int:
     if len(argv) == 3:
         can_log, nmea, profile_path = (Path(a) for a in argv)
     elif (RAV4 / "can0.log").exists():
-        can_log, nmea, profile_path = RAV4 / "can0.log", RAV4 / "gps.nmea", REPO / "profiles" / "toyota_rav4_2018.toml"
+        can_log, nmea, profile_path = RAV4 / "can0.log", RAV4 / "gps.nmea", REPO / "dbc" / "toyota_rav4_2018.toml"
     else:
         can_log, nmea = REPO / "vcan_fixtures" / "clean_urban.log", REPO / "vcan_fixtures" / "clean_urban.nmea"
-        profile_path = REPO / "profiles" / "demo.toml"
+        profile_path = REPO / "dbc" / "demo.toml"
     profile = load_profile(profile_path)
     frames = sum(1 for _ in read_can_log(can_log))
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-PROFILES = REPO / "profiles"
+PROFILES = REPO / "dbc"
 FIXTURES = REPO / "vcan_fixtures"
 SHARED_DATA = REPO.parent / "shared" / "data"
 RAV4 = SHARED_DATA / "real" / "comma2k19_rav4_highway"

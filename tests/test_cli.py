@@ -48,7 +48,7 @@ def test_demo_prints_alerts_and_writes_a_png(tmp_path):
 
 
 @pytest.mark.parametrize("args,message", [
-    (("replay", "--can", "nope.log", "--gps", "nope.nmea", "--profile", "profiles/demo.toml"), "does not exist"),
+    (("replay", "--can", "nope.log", "--gps", "nope.nmea", "--profile", "dbc/demo.toml"), "does not exist"),
     (("replay", "--can", "x.log", "--gps", "x.nmea", "--profile", "nope.toml"), "profile nope.toml does not exist"),
     (("demo", "--fixture", "no_such_drive"), "no fixture 'no_such_drive'"),
 ])

@@ -1,6 +1,6 @@
 """The live daemon, in-process: a python-can virtual bus, a pty as the GPS port, the alert socket.
 
-The drive is built from profiles/demo.toml: a straight run north at 10 m/s,
+The drive is built from dbc/demo.toml: a straight run north at 10 m/s,
 CAN speed + steering at 50 Hz, RMC + GGA at 10 Hz, then the GPS jumps 100 m
 east. Along the way the GPS port is unplugged and re-plugged (the path is a
 symlink swapped to a new pty), the CAN bus fails and comes back after two
@@ -38,7 +38,7 @@ from canspoofd.sources.can_bus import Backoff
 from conftest import wait_for
 
 REPO = Path(__file__).resolve().parents[1]
-DEMO = REPO / "profiles" / "demo.toml"
+DEMO = REPO / "dbc" / "demo.toml"
 CANSPOOFD = Path(sys.executable).with_name("canspoofd")
 LAT0, LON0 = 48.1374, 11.5755
 SPEED_MPS = 10.0

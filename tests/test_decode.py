@@ -26,7 +26,7 @@ def test_speed_units_to_mps(demo_profile):
 @pytest.mark.parametrize("positive,sign", [("left", 1.0), ("right", -1.0)])
 def test_steering_sign_is_left_positive(positive, sign, tmp_path):
     text = (PROFILES / "demo.toml").read_text().replace('positive = "left"', f'positive = "{positive}"')
-    text = text.replace("../dbc/", str(PROFILES.parent / "dbc") + "/")
+    text = text.replace('dbc = "canspoofd_demo.dbc"', f'dbc = "{PROFILES / "canspoofd_demo.dbc"}"')
     path = tmp_path / "p.toml"
     path.write_text(text)
     profile = load_profile(path)

@@ -23,7 +23,7 @@ from canspoofd.samples import SpeedSample, SteeringSample  # noqa: E402
 from canspoofd.sources.logs import FrameRecord, read_candump, read_nmea_file  # noqa: E402
 
 pytestmark = pytest.mark.realdata
-PROFILE = Path(__file__).resolve().parents[1] / "profiles" / "ford_openxc.toml"
+PROFILE = Path(__file__).resolve().parents[1] / "dbc" / "ford_openxc.toml"
 
 
 def trace_values(name: str) -> list[tuple[float, float]]:

@@ -13,7 +13,7 @@ from conftest import PROFILES
 def _raw(**over):
     raw = {
         "vehicle": {"name": "t", "wheelbase_m": 2.7, "steering_ratio": 12.4},
-        "can": {"dbc": str(PROFILES.parent / "dbc" / "canspoofd_demo.dbc"),
+        "can": {"dbc": str(PROFILES / "canspoofd_demo.dbc"),
                 "speed": {"message": "VEHICLE_SPEED", "signal": "SPEED", "unit": "km/h"},
                 "steering": {"message": "STEERING_WHEEL", "signal": "STEER_ANGLE", "unit": "deg",
                              "positive": "left"}},

@@ -21,7 +21,7 @@ from canspoofd.simulate import SPEED_SENSOR_MIN_MPS, AttackSpec, Drive, SimConfi
 from canspoofd.sources.logs import FrameRecord, read_candump, read_nmea_file
 
 ROOT = Path(__file__).resolve().parents[1]
-PROFILE_PATH = ROOT / "profiles" / "demo.toml"
+PROFILE_PATH = ROOT / "dbc" / "demo.toml"
 START = 1767225600.0
 
 

@@ -6,7 +6,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CANSPOOFD=${CANSPOOFD:-.venv/bin/canspoofd}
-PROFILE=profiles/demo.toml
+PROFILE=dbc/demo.toml
 OUT=vcan_fixtures
 sim() { "$CANSPOOFD" simulate --profile "$PROFILE" --duration 150 "$@"; }
 

@@ -32,7 +32,7 @@ class Fixture:
 
     @property
     def profile_path(self) -> Path:
-        name = self.meta.get("profile", "profiles/demo.toml")
+        name = self.meta.get("profile", "dbc/demo.toml")
         path = Path(name)
         return path if path.is_absolute() else self.can_log.parent.parent / path
 

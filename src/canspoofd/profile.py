@@ -106,7 +106,7 @@ def load_profile(path: str | Path) -> VehicleProfile:
         raw = tomllib.loads(path.read_text())
     except FileNotFoundError:
         raise ProfileError(f"profile {path} does not exist: pass --profile PATH "
-                           f"(examples in profiles/) or install one at {DEFAULT_PROFILE_PATH}") from None
+                           f"(examples in dbc/) or install one at {DEFAULT_PROFILE_PATH}") from None
     except OSError as exc:
         raise ProfileError(f"cannot read profile {path}: {exc.strerror}") from None
     except tomllib.TOMLDecodeError as exc:

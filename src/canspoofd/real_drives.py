@@ -23,7 +23,7 @@ from canspoofd.profile import load_profile
 from canspoofd.replay import load_drive
 
 DEFAULT_SHARED_DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
-PROFILES = Path(__file__).resolve().parents[2] / "profiles"
+PROFILES = Path(__file__).resolve().parents[2] / "dbc"
 RAV4 = Path("real") / "comma2k19_rav4_highway"
 FORD = Path("real") / "openxc_ford_dearborn" / "drivingnew.trace"
 

@@ -37,7 +37,7 @@ from typing import Any, Callable
 
 REPO = Path(__file__).resolve().parents[2]
 FIXTURES = REPO / "vcan_fixtures"
-PROFILE = REPO / "profiles" / "demo.toml"
+PROFILE = REPO / "dbc" / "demo.toml"
 IFACE = "vcan0"
 LOG_IFACE = "vcan0"  # the interface named in the fixtures' candump lines
 SO_TIMESTAMP = 29  # Linux: kernel receive time as a struct timeval in ancillary data

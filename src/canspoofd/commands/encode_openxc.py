@@ -8,7 +8,7 @@ from canspoofd.errors import SourceError
 from canspoofd.openxc import encode, read_trace, write_encoded
 from canspoofd.profile import load_profile
 
-DEFAULT_PROFILE = "profiles/ford_openxc.toml"
+DEFAULT_PROFILE = "dbc/ford_openxc.toml"
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:

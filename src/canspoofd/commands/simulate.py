@@ -10,7 +10,7 @@ from canspoofd.profile import load_profile
 from canspoofd.simulate import (ATTACKS, DEFAULT_ORIGIN, DEFAULT_START_TIME, SCENARIOS, AttackSpec, SimConfig,
                                 reproduce_command, simulate, write_drive)
 
-DEFAULT_PROFILE = "profiles/demo.toml"
+DEFAULT_PROFILE = "dbc/demo.toml"
 
 
 def _origin(text: str) -> tuple[float, float]:
