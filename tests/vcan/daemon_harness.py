@@ -206,14 +206,23 @@ class PtyGps:
         os.symlink(os.ttyname(self.slave), tmp)
         os.replace(tmp, self.link)  # atomic: the daemon never sees the path missing
 
-    def write(self, data: bytes) -> bool:
+    def write(self, data: bytes, *, patience_s: float = 1.0) -> bool:
+        """The whole line or nothing counted as sent: a short write would hand the daemon a torn sentence."""
         with self._lock:
-            try:
-                os.write(self.master, data)
-                return True
-            except OSError:  # EAGAIN (nobody reading) or EIO
-                self.write_failures += 1
-                return False
+            view = memoryview(data)
+            deadline = time.monotonic() + patience_s
+            while view:
+                try:
+                    view = view[os.write(self.master, view):]
+                except BlockingIOError:  # the daemon is behind (a TCG guest stalls): give it a moment
+                    if time.monotonic() > deadline:
+                        self.write_failures += 1
+                        return False
+                    time.sleep(0.005)
+                except OSError:  # EIO: the slave side is gone (mid-swap)
+                    self.write_failures += 1
+                    return False
+            return True
 
     def swap(self) -> None:
         master, slave = self._new_pty()

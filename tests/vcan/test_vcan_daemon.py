@@ -10,7 +10,7 @@ real time, so the drives are windows of the fixtures: an attack from 25 s before
 engine is warmed up after ~9 s; offline `canspoofd replay` of these windows detects at exactly the
 same log times as of the whole drives), and 70 s of the clean urban drive with the faults in it.
 
-Detection bounds are in log time: replay delay (vcan_fixtures/README.md, re-checked at 056e65b)
+Detection bounds are in log time: the replay delay in the golden files (tests/golden/)
 plus PACING_TOLERANCE_S for pacing and receive-stamp jitter. Event times are receive times (wall
 clock) and are mapped back to log time through the playback's start.
 """
@@ -18,13 +18,14 @@ clock) and are mapped back to log time through the playback's start.
 from __future__ import annotations
 
 import errno
+import json
 import os
 import subprocess
 import time
 
 import pytest
 
-from daemon_harness import (IFACE, can_stats, decoded_ids, figure, frame_id, ip, link_stats, load_drive,
+from daemon_harness import (IFACE, REPO, can_stats, decoded_ids, figure, frame_id, ip, link_stats, load_drive,
                             wait_for)
 
 IN_TIER = bool(os.environ.get("CANSPOOFD_VCAN_TIER"))
@@ -46,15 +47,23 @@ def assert_clean_stop(daemon, stopped) -> None:
 
 # -- detection ------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("name, method, replay_delay_s", [
-    ("attack_turn", "kinematic", 6.1),    # the paper's attack, Method I (10 fixes > 15 m)
-    ("attack_jump", "regression", 0.0),   # a 50 m jump, Method II (1 fix > 15 m)
+def replay_delay_s(name: str, method: str, onset: float) -> float:
+    """Onset to alarm in offline replay: the golden file the host tier checks (tests/golden/)."""
+    golden = REPO / "tests" / "golden" / f"{name}.{method}.jsonl"
+    alarms = [json.loads(line) for line in golden.read_text().splitlines()]
+    return next(a["time"] for a in alarms if a["event"] == "spoofing_detected") - onset
+
+
+@pytest.mark.parametrize("name, method", [
+    ("attack_turn", "kinematic"),    # the paper's attack, Method I (10 fixes > 15 m)
+    ("attack_jump", "regression"),   # a 50 m jump, Method II (1 fix > 15 m)
 ])
-def test_attack_detected_live(vcan_link, daemon, playback, name, method, replay_delay_s):
+def test_attack_detected_live(vcan_link, daemon, playback, name, method):
     t_test = time.monotonic()
     full = load_drive(name)
     onset = full.onset
-    bound = replay_delay_s + PACING_TOLERANCE_S
+    replay_delay = replay_delay_s(name, method, onset)
+    bound = replay_delay + PACING_TOLERANCE_S
     drive = full.window(onset - full.start - WARMUP_S, onset - full.start + bound + 2.0)
 
     d = daemon("--method", method)
@@ -69,7 +78,7 @@ def test_attack_detected_live(vcan_link, daemon, playback, name, method, replay_
     pb.stop()
     stopped = d.stop()
 
-    figure(f"{name} ({method}): detected {delay:+.2f} s after onset (log time; replay {replay_delay_s:+.1f} s, "
+    figure(f"{name} ({method}): detected {delay:+.2f} s after onset (log time; replay {replay_delay:+.1f} s, "
            f"bound {bound:.1f} s), distance {first['distance_m']:.1f} m; daemon ready in {d.ready_s:.1f} s, "
            f"stop {stopped.stop_s:.1f} s, canplayer sync latency {pb.latency_s * 1e3:.0f} ms, "
            f"test {time.monotonic() - t_test:.0f} s")
@@ -78,7 +87,7 @@ def test_attack_detected_live(vcan_link, daemon, playback, name, method, replay_
     assert first["method"] == method
     assert_clean_stop(d, stopped)
     assert stopped.counts.get("spoofing_detected") == 1
-    assert stopped.counts["bad_inputs"] == 0
+    assert stopped.counts["bad_inputs"] == 0, {k: v for k, v in stopped.counts.items() if v and k.startswith(("can_", "nmea_", "gps_"))}
 
 
 # -- a clean drive with the link and the GPS port failing under it --------------------------------
@@ -86,11 +95,8 @@ def test_attack_detected_live(vcan_link, daemon, playback, name, method, replay_
 def test_clean_drive_survives_link_and_gps_faults(vcan_link, daemon, playback):
     """clean_urban 10-80 s: link down 3 s, link deleted 3 s and re-added, GPS pty swapped; no alarm.
 
-    Method I (the default). For the first can_timeout_s (2 s) of an outage the engine still tests
-    fixes, against a pose held after max_can_gap_s; here that peaks near 11.7 m (< 15 m), and
-    Method I would need 10 such fixes in a row. Method II (1 fix) does alarm on a 1.5-3 s CAN
-    outage above ~12 m/s (offline: replay clean_urban with its frames of 9-11 s removed, or
-    clean_highway 60-61.5 s, with --method regression): an engine issue, reported, not tested here.
+    Method II, whose one-fix rule is the stricter test of outages: fixes more than max_can_gap_s
+    after the last frame go untested, and after can_timeout_s the track is re-anchored.
     """
     t_test = time.monotonic()
     full = load_drive("clean_urban")
@@ -100,7 +106,7 @@ def test_clean_drive_survives_link_and_gps_faults(vcan_link, daemon, playback):
     gone, back = S + 40.0, S + 43.0          # ip link del / add + up
     swap = S + 55.0                          # GPS unplugged and plugged in again
 
-    d = daemon(watchdog_usec=WATCHDOG_USEC)  # Method I, the default
+    d = daemon("--method", "regression", watchdog_usec=WATCHDOG_USEC)
     pb = playback(drive)
     pb.start(until=down)
 
