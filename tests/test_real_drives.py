@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from statistics import median
-
 import pytest
 
 from canspoofd.evaluation import PAPER, evaluate_case
@@ -32,12 +30,12 @@ def test_clean_real_drive_raises_no_alarm(cases, name, method):
 @pytest.mark.parametrize("method", ["kinematic", "regression"])
 def test_paper_attack_on_every_real_ford_turn_is_detected(cases, method):
     attacked = [c for c in cases.values() if c.attack == "turn"]
-    assert len(attacked) >= 5  # the Dearborn drive has 6 usable turns
+    assert len(attacked) == 5  # the Dearborn drive's turns, away from its first 20 s and last 30 s
     results = [evaluate_case(c, method)[0] for c in attacked]
     assert all(r.false_alarms == 0 for r in results)
     assert all(r.detected for r in results), [r.case for r in results if not r.detected]
-    # The paper: 18 s (Method I) and 15 s (Method II) to detect.
-    assert median(r.detection_delay_s for r in results) <= PAPER[method]["delay_s"]
+    # The paper: 18 s (Method I) and 15 s (Method II) to detect; every turn here is at least as quick.
+    assert max(r.detection_delay_s for r in results) <= PAPER[method]["delay_s"]
 
 
 def test_rav4_speeds_and_error(cases):

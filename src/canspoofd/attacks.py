@@ -33,6 +33,9 @@ def mirror_vector(vx: np.ndarray, vy: np.ndarray, heading_rad: float) -> tuple[n
     return 2.0 * along * ux - vx, 2.0 * along * uy - vy
 
 
+MIN_TURN_SPEED_MPS = 2.0
+
+
 @dataclass(frozen=True, slots=True)
 class RealTurn:
     start_time: float  # where the mirrored track begins, just before the heading starts to change
@@ -53,7 +56,8 @@ def find_turns(fixes: Sequence[GpsFix], *, min_turn_deg: float = 60.0, within_s:
     t = np.array([f.time for f in fixes])
     xy = np.array([frame.to_xy(f.lat_deg, f.lon_deg) for f in fixes])
     step = np.diff(xy, axis=0)
-    moving = np.hypot(step[:, 0], step[:, 1]) > 1.0
+    # Below walking pace the fix-to-fix bearing is receiver noise, not the car's heading.
+    moving = np.hypot(step[:, 0], step[:, 1]) > MIN_TURN_SPEED_MPS * np.diff(t)
     tt, heading = t[1:][moving], np.unwrap(np.arctan2(step[moving, 1], step[moving, 0]))
     turns: list[RealTurn] = []
     i = 0
@@ -64,13 +68,15 @@ def find_turns(fixes: Sequence[GpsFix], *, min_turn_deg: float = 60.0, within_s:
         if t[-1] - tt[i] < before_end_s:
             break
         j = int(np.searchsorted(tt, tt[i] + within_s))
-        change = heading[i:j] - heading[i]
-        if len(change) and np.max(np.abs(change)) >= math.radians(min_turn_deg):
-            k = i + int(np.argmax(np.abs(change) >= math.radians(onset_deg)))
-            begin = max(k - 1, 0)
-            # The whole turn, which may run past the window that found it.
-            whole = heading[begin:int(np.searchsorted(tt, tt[k] + within_s))] - heading[max(begin - 1, 0)]
-            turns.append(RealTurn(float(tt[begin]), float(heading[max(begin - 1, 0)]),
+        change = np.abs(heading[i:j] - heading[i])
+        if len(change) and np.max(change) >= math.radians(min_turn_deg):
+            peak = int(np.argmax(change))
+            # The turn begins after the last heading still near the old road's (one step back:
+            # at 1 Hz that step may already hold a few degrees of the turn).
+            still = np.nonzero(change[:peak + 1] < math.radians(onset_deg))[0]
+            begin = max(i + int(still[-1]) - 1, i)
+            whole = heading[begin:int(np.searchsorted(tt, tt[begin] + within_s))] - heading[begin]
+            turns.append(RealTurn(float(tt[begin]), float(heading[begin]),
                                   math.degrees(float(whole[np.argmax(np.abs(whole))]))))
             i = int(np.searchsorted(tt, turns[-1].start_time + within_s))  # one attack per turn
         else:
