@@ -150,3 +150,15 @@ def test_short_can_outage_is_no_false_alarm(demo_profile, method):
     events = run(make_engine(demo_profile, method=method), items)
     assert not [e for e in events if isinstance(e, SpoofingDetected)]
     assert "can_outages" not in events[-1].counts and events[-1].counts["fixes_without_can"] >= 6
+
+
+def test_every_epoch_has_one_position_and_suspect_ones_are_reconstructed(demo_profile):
+    events = run(make_engine(demo_profile, positions=True), straight_drive(demo_profile, seconds=60.0, jump_at=40.0))
+    alarm = next(e for e in events if isinstance(e, SpoofingDetected))
+    positions = [e for e in events if isinstance(e, Position)]
+    before = [p for p in positions if p.time < T0 + 40.0 - 1e-6]
+    suspect = [p for p in positions if T0 + 40.0 - 1e-6 <= p.time < alarm.time]
+    assert all(p.source == "gps" for p in before) and len(before) == 200
+    assert len(suspect) == 9 and all(p.source == "reconstructed" for p in suspect)  # the 9 fixes before the 10th
+    after = [p for p in positions if p.time > alarm.time]
+    assert after and all(p.source == "reconstructed" for p in after)

@@ -208,6 +208,10 @@ class Engine:
                                                  gps_x, gps_y))
             if self.positions:
                 events.append(Position(time=fix.time, lat=fix.lat_deg, lon=fix.lon_deg, source="gps"))
+        elif verdict is Verdict.SUSPECT and self.positions and predicted is not None:
+            # Not yet an alarm, but not a fix to steer by: this epoch's position is the reconstruction.
+            lat, lon = self.frame.to_latlon(predicted.x_m, predicted.y_m)
+            events.append(Position(time=fix.time, lat=lat, lon=lon, source="reconstructed"))
         return events
 
     def finish(self, time: float | None = None) -> Summary:
