@@ -31,9 +31,9 @@ def vcan_link():
 
 @pytest.fixture
 def workdir():
-    # Unix sockets must live on a local filesystem: in the VM /tmp is tmpfs (the rest is 9p).
+    # Unix sockets must live on a local filesystem: in the VM $TMPDIR is tmpfs (the rest is 9p).
     # A short path, too (108-byte limit on socket paths).
-    path = Path(tempfile.mkdtemp(prefix="csd-", dir="/tmp"))
+    path = Path(tempfile.mkdtemp(prefix="csd-"))
     yield path
     shutil.rmtree(path, ignore_errors=True)
 

@@ -1,6 +1,6 @@
 """The live daemon as a real process on a kernel vcan0: detection, link and GPS faults, SIGTERM, throughput.
 
-`python -m canspoofd --iface vcan0 --gps /tmp/.../gps --alert-socket /tmp/.../alerts.sock` runs as a
+`python -m canspoofd --iface vcan0 --gps $TMPDIR/.../gps --alert-socket $TMPDIR/.../alerts.sock` runs as a
 separate process with NOTIFY_SOCKET pointing at a datagram socket the test reads. Recorded drives
 from vcan_fixtures/ are played onto vcan0 by canplayer at their recorded pace, and their NMEA is
 written into a pty (behind a symlink) on the same clock; see daemon_harness.py.
