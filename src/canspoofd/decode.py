@@ -6,7 +6,6 @@ to the left. Calibration (offset, speed scale) is the estimator's business.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -64,10 +63,6 @@ class FrameDecoder:
                 raise DbcError(f"[{where}] signal '{signal}' is not in message '{spec.message}' "
                                f"(it has: {', '.join(sorted(names))})")
         return _Binding(message.frame_id, message, spec.signals, spec.scale, is_speed)
-
-    @property
-    def frame_ids(self) -> Sequence[int]:
-        return tuple(self._by_id)
 
     def can_filters(self) -> list[dict[str, int | bool]]:
         """Kernel receive filters for exactly the profile's messages."""

@@ -115,7 +115,6 @@ class Engine:
         self.last_fix: GpsFix | None = None
         self.gps_lost = False
         self._last_position_time = -math.inf
-        self._last_can_time: float | None = None
 
     # -- inputs ---------------------------------------------------------------------------
 
@@ -150,7 +149,6 @@ class Engine:
             return []
         if outcome is StepOutcome.GAP:
             self.counts["can_gaps"] += 1
-        self._last_can_time = sample.time
         return self._on_clock(sample.time)
 
     def feed_sentence(self, line: str, time: float | None = None) -> list[Event]:
@@ -180,7 +178,7 @@ class Engine:
         # A pose held past one CAN gap stops moving with the car: testing against it is a false alarm.
         if not self.integrator.ready or fix.time - self.integrator.time > self.profile.reconstruction.max_can_gap_s:  # type: ignore[operator]
             self.counts["fixes_without_can"] += 1
-            if self.positions:
+            if self.positions and not self.detector.latched:
                 events.append(Position(time=fix.time, lat=fix.lat_deg, lon=fix.lon_deg, source="gps"))
             return events
         self.reconstructor.align(fix.time)
@@ -215,7 +213,7 @@ class Engine:
         return events
 
     def finish(self, time: float | None = None) -> Summary:
-        end = time if time is not None else max(self._last_can_time or 0.0,
+        end = time if time is not None else max(self.integrator.time or 0.0,
                                                 self.last_fix.time if self.last_fix else 0.0)
         counts = dict(sorted(self.counts.items()))
         counts["bad_inputs"] = sum(self.counts[k] for k in BAD_INPUTS)
