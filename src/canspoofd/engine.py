@@ -18,7 +18,7 @@ from canspoofd.detector import PaperDetector, Verdict
 from canspoofd.errors import FrameRejected, NmeaRejected
 from canspoofd.events import (Event, GpsLost, GpsRestored, LatLon, Position, SpoofingCleared,
                               SpoofingDetected, Started, Summary)
-from canspoofd.geo import LocalFrame
+from canspoofd.geo import LocalFrame, heading_to_course_deg
 from canspoofd.integrator import StepOutcome, StreamingIntegrator
 from canspoofd.kinematics import KinematicModel, Pose
 from canspoofd.nmea import NmeaParser
@@ -179,7 +179,7 @@ class Engine:
         if not self.integrator.ready or fix.time - self.integrator.time > self.profile.reconstruction.max_can_gap_s:  # type: ignore[operator]
             self.counts["fixes_without_can"] += 1
             if self.positions and not self.detector.latched:
-                events.append(Position(time=fix.time, lat=fix.lat_deg, lon=fix.lon_deg, source="gps"))
+                events.append(self._gps_position(fix))
             return events
         self.reconstructor.align(fix.time)
         predicted = self.reconstructor.predict(dr)
@@ -205,11 +205,10 @@ class Engine:
             self.reconstructor.add_trusted(Epoch(fix.time, dr.x_m, dr.y_m, self.integrator.odometer_m,
                                                  gps_x, gps_y))
             if self.positions:
-                events.append(Position(time=fix.time, lat=fix.lat_deg, lon=fix.lon_deg, source="gps"))
+                events.append(self._gps_position(fix))
         elif verdict is Verdict.SUSPECT and self.positions and predicted is not None:
             # Not yet an alarm, but not a fix to steer by: this epoch's position is the reconstruction.
-            lat, lon = self.frame.to_latlon(predicted.x_m, predicted.y_m)
-            events.append(Position(time=fix.time, lat=lat, lon=lon, source="reconstructed"))
+            events.append(self._reconstructed_position(fix.time, predicted))
         return events
 
     def finish(self, time: float | None = None) -> Summary:
@@ -225,11 +224,16 @@ class Engine:
     def gps_trusted(self) -> bool:
         return not self.gps_lost and not self.detector.latched
 
-    def reconstructed_latlon(self, time: float) -> LatLon | None:
-        predicted = self.reconstructor.predict(self.integrator.pose_at(time))
-        if predicted is None or self.frame is None:
-            return None
-        return LatLon(*self.frame.to_latlon(predicted.x_m, predicted.y_m))
+    def _gps_position(self, fix: GpsFix) -> Position:
+        return Position(time=fix.time, lat=fix.lat_deg, lon=fix.lon_deg, source="gps",
+                        speed_mps=fix.speed_mps, course_deg=fix.course_deg)
+
+    def _reconstructed_position(self, time: float, predicted: Pose) -> Position:
+        assert self.frame is not None
+        lat, lon = self.frame.to_latlon(predicted.x_m, predicted.y_m)
+        return Position(time=time, lat=lat, lon=lon, source="reconstructed",
+                        speed_mps=self.integrator.speed_mps,
+                        course_deg=heading_to_course_deg(predicted.heading_rad))
 
     # -- internals ------------------------------------------------------------------------
 
@@ -241,10 +245,10 @@ class Engine:
             self.counts["gps_lost"] += 1
             events.append(GpsLost(time=time, last_fix_time=self.last_fix.time))
         if self.positions and not self.gps_trusted and time - self._last_position_time >= POSITION_PERIOD_S:
-            where = self.reconstructed_latlon(time)
-            if where is not None:
+            predicted = self.reconstructor.predict(self.integrator.pose_at(time))
+            if predicted is not None and self.frame is not None:
                 self._last_position_time = time
-                events.append(Position(time=time, lat=where.lat, lon=where.lon, source="reconstructed"))
+                events.append(self._reconstructed_position(time, predicted))
         return events
 
     def _alert(self, verdict: Verdict, fix: GpsFix, predicted: Pose, distance: float) -> list[Event]:

@@ -80,6 +80,8 @@ class Position(Event):
     lat: float = 0.0
     lon: float = 0.0
     source: str = "gps"  # gps | reconstructed
+    speed_mps: float | None = None
+    course_deg: float | None = None  # clockwise from north
 
 
 @dataclass(frozen=True, slots=True)
