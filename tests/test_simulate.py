@@ -260,6 +260,18 @@ def test_delay_reports_the_truth_delay_s_ago(profile):
     assert [f.speed_mps for f in late] == pytest.approx(np.hypot(ve, vn).tolist(), abs=0.01)
 
 
+def test_push_reports_the_truth_delay_s_ahead(profile):
+    drive, fixes = exact(profile, AttackSpec("push", start_s=12.0, delay_s=3.0))
+    early = [f for f in fixes if f.time - START < 12.0]
+    late = [f for f in fixes if 12.0 <= f.time - START < 40.0 - 3.0]
+    assert all(d < 0.05 for _, d in offsets(drive, early))
+    assert all(d < 0.05 for _, d in offsets(drive, late, delay_s=-3.0))
+    assert max(d for _, d in offsets(drive, late)) > 10.0  # ahead of the car, by about 3 s of driving
+    ve, vn = drive.truth.ground_velocity(np.array([f.time - START + 3.0 for f in late]))
+    assert [f.speed_mps for f in late] == pytest.approx(np.hypot(ve, vn).tolist(), abs=0.01)
+    assert drive.config.attack.params()["push_s"] == 3.0
+
+
 def test_turn_mirrors_the_true_turn(profile):
     drive, fixes = exact(profile, AttackSpec("turn", start_s=5.0), duration_s=40.0)
     window = drive.attack

@@ -23,7 +23,7 @@ PAPER = {
     "kinematic": {"mean_m": 10.13, "max_m": 18.57, "delay_s": 18.0},
     "regression": {"mean_m": 6.25, "max_m": 12.92, "delay_s": 15.0},
 }
-SPOOFING_ATTACKS = frozenset({"turn", "jump", "drift", "freeze", "delay"})
+SPOOFING_ATTACKS = frozenset({"turn", "jump", "drift", "freeze", "delay", "push"})
 
 
 @dataclass(frozen=True, slots=True)

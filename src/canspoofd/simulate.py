@@ -50,7 +50,7 @@ DEFAULT_START_TIME = 1767225600.0  # 2026-01-01T00:00:00Z
 # Dearborn, Michigan: where the paper's Ford (and the OpenXC trace) drove.
 DEFAULT_ORIGIN = (42.3000, -83.2300)
 SCENARIOS = ("urban", "highway")
-ATTACKS = ("none", "turn", "jump", "drift", "freeze", "delay", "dropout")
+ATTACKS = ("none", "turn", "jump", "drift", "freeze", "delay", "push", "dropout")
 STEP_S = 0.005
 PATH_DS_M = 0.25
 
@@ -98,7 +98,9 @@ class AttackSpec:
     """What the spoofer does to the GPS. ``start_s`` counts from the drive start.
 
     ``duration_s`` None lasts to the end of the drive; for ``dropout`` the
-    window is ``dropout_s`` long unless ``duration_s`` is given.
+    window is ``dropout_s`` long unless ``duration_s`` is given. ``delay_s`` is
+    the time shift of both ``delay`` (the truth that long ago) and ``push``
+    (a time push: the truth that long ahead, where the car will be).
     """
 
     kind: str = "none"
@@ -114,6 +116,7 @@ class AttackSpec:
         extra = {"jump": {"jump_m": self.jump_m, "direction": "left of the true heading at onset"},
                  "drift": {"drift_mps": self.drift_mps, "direction": "left of the true heading at onset"},
                  "delay": {"delay_s": self.delay_s},
+                 "push": {"push_s": self.delay_s},
                  "dropout": {"dropout_s": self.dropout_s},
                  "freeze": {"reports": "the last pre-attack fix repeated, speed 0"},
                  "turn": {"mirror": "true future track mirrored about the road line at the first turn"}}
@@ -635,6 +638,13 @@ def gps_track(truth: Truth, cfg: SimConfig, window: AttackWindow | None, frame: 
             x = np.where(on, truth.at(back, "x_m"), x)
             y = np.where(on, truth.at(back, "y_m"), y)
             ve, vn = np.where(on, dve, ve), np.where(on, dvn, vn)
+        elif kind == "push":
+            # The receiver's clock pushed forward: it reports where the car will be delay_s later.
+            ahead = np.minimum(t + cfg.attack.delay_s, truth.time_s[-1])
+            pve, pvn = truth.ground_velocity(ahead)
+            x = np.where(on, truth.at(ahead, "x_m"), x)
+            y = np.where(on, truth.at(ahead, "y_m"), y)
+            ve, vn = np.where(on, pve, ve), np.where(on, pvn, vn)
         elif kind == "turn":
             # Mirror about the road line through the car at onset (canspoofd.attacks).
             h = window.detail["line_heading_rad"]
@@ -830,7 +840,7 @@ def reproduce_command(cfg: SimConfig, *, profile_path: str, out: str) -> list[st
         if a.duration_s is not None:
             cmd += ["--attack-duration", repr(a.duration_s)]
         param = {"jump": ("--jump-m", a.jump_m), "drift": ("--drift-mps", a.drift_mps),
-                 "delay": ("--delay-s", a.delay_s), "dropout": ("--dropout-s", a.dropout_s)}.get(a.kind)
+                 "delay": ("--delay-s", a.delay_s), "push": ("--delay-s", a.delay_s), "dropout": ("--dropout-s", a.dropout_s)}.get(a.kind)
         if param:
             cmd += [param[0], repr(param[1])]
     return cmd
