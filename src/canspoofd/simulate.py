@@ -632,19 +632,15 @@ def gps_track(truth: Truth, cfg: SimConfig, window: AttackWindow | None, frame: 
                 x, y = x + grow * ux, y + grow * uy
                 # A careful spoofer keeps the Doppler velocity consistent with the drift.
                 ve, vn = ve + on * cfg.attack.drift_mps * ux, vn + on * cfg.attack.drift_mps * uy
-        elif kind == "delay":
-            back = np.maximum(t - cfg.attack.delay_s, 0.0)
-            dve, dvn = truth.ground_velocity(back)
-            x = np.where(on, truth.at(back, "x_m"), x)
-            y = np.where(on, truth.at(back, "y_m"), y)
-            ve, vn = np.where(on, dve, ve), np.where(on, dvn, vn)
-        elif kind == "push":
-            # The receiver's clock pushed forward: it reports where the car will be delay_s later.
-            ahead = np.minimum(t + cfg.attack.delay_s, truth.time_s[-1])
-            pve, pvn = truth.ground_velocity(ahead)
-            x = np.where(on, truth.at(ahead, "x_m"), x)
-            y = np.where(on, truth.at(ahead, "y_m"), y)
-            ve, vn = np.where(on, pve, ve), np.where(on, pvn, vn)
+        elif kind in ("delay", "push"):
+            # delay: the truth delay_s ago; push (the receiver's clock pushed forward): where the
+            # car will be delay_s later.
+            shift = cfg.attack.delay_s if kind == "push" else -cfg.attack.delay_s
+            source = np.clip(t + shift, 0.0, truth.time_s[-1])
+            sve, svn = truth.ground_velocity(source)
+            x = np.where(on, truth.at(source, "x_m"), x)
+            y = np.where(on, truth.at(source, "y_m"), y)
+            ve, vn = np.where(on, sve, ve), np.where(on, svn, vn)
         elif kind == "turn":
             # Mirror about the road line through the car at onset (canspoofd.attacks).
             h = window.detail["line_heading_rad"]
