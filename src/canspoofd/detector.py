@@ -13,6 +13,22 @@ from dataclasses import dataclass
 from enum import Enum
 
 
+@dataclass(frozen=True, slots=True)
+class Evidence:
+    """What one fix says, next to what CAN says at the same time."""
+
+    time: float
+    distance_m: float
+    horizon_m: float  # metres driven since the newest anchoring fix
+    can_speed_mps: float
+    predicted_heading_rad: float
+    gps_speed_mps: float | None = None
+    gps_course_deg: float | None = None
+    hdop: float | None = None
+    yaw_rate_rps: float = 0.0  # CAN's: how fast the heading turns under the fix
+    fix_interval_s: float = 0.0
+
+
 class Verdict(Enum):
     TRUSTED = "trusted"  # passed: may re-anchor the reconstruction
     SUSPECT = "suspect"  # over the threshold, not yet enough in a row
@@ -32,16 +48,17 @@ class PaperDetector:
     clear_consecutive: int = 10
     name: str = "paper"
     test: str = "distance"
+    statistic: float = 0.0  # the distance that raised the alarm
     _over: int = 0
     _under: int = 0
     latched: bool = False
 
-    def update(self, distance_m: float) -> Verdict:
-        over = distance_m > self.threshold_m
+    def update(self, ev: Evidence) -> Verdict:
+        over = ev.distance_m > self.threshold_m
         if not self.latched:
             self._over = self._over + 1 if over else 0
             if self._over >= self.consecutive:
-                self.latched, self._under = True, 0
+                self.latched, self._under, self.statistic = True, 0, ev.distance_m
                 return Verdict.DETECTED
             return Verdict.SUSPECT if over else Verdict.TRUSTED
         self._under = 0 if over else self._under + 1

@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 
 from canspoofd import __version__
 from canspoofd.decode import FrameDecoder
-from canspoofd.detector import PaperDetector, Verdict
+from canspoofd.consistency import ConsistencyDetector
+from canspoofd.detector import Evidence, PaperDetector, Verdict
 from canspoofd.errors import FrameRejected, NmeaRejected
 from canspoofd.events import (Event, GpsLost, GpsRestored, LatLon, Position, SpoofingCleared,
                               SpoofingDetected, Started, Summary)
@@ -28,7 +29,7 @@ from canspoofd.regression import RegressionModel, default_coeffs
 from canspoofd.samples import CanSample, GpsFix, SpeedSample
 
 METHODS = ("kinematic", "regression")
-DETECTORS = ("paper",)
+DETECTORS = ("paper", "consistency")
 POSITION_PERIOD_S = 1.0
 # Inputs that are wrong, as opposed to merely ignored (other IDs, no-fix epochs, bus error frames).
 BAD_INPUTS = ("can_wrong_dlc", "can_undecodable", "can_time_backwards", "can_malformed_line",
@@ -47,8 +48,13 @@ def build_model(profile: VehicleProfile, method: str) -> KinematicModel | Regres
     raise ValueError(f"unknown method {method!r}: choose one of {', '.join(METHODS)}")
 
 
-def build_detector(profile: VehicleProfile, method: str, *, threshold_m: float | None = None,
-                   consecutive: int | None = None) -> PaperDetector:
+def build_detector(profile: VehicleProfile, method: str, detector: str = "paper", *,
+                   threshold_m: float | None = None,
+                   consecutive: int | None = None) -> PaperDetector | ConsistencyDetector:
+    if detector == "consistency":
+        return ConsistencyDetector()
+    if detector != "paper":
+        raise ValueError(f"unknown detector {detector!r}: choose one of {', '.join(DETECTORS)}")
     cfg = profile.paper
     default_run = cfg.consecutive_kinematic if method == "kinematic" else cfg.consecutive_regression
     return PaperDetector(threshold_m=cfg.threshold_m if threshold_m is None else threshold_m,
@@ -101,13 +107,11 @@ class Engine:
     trace: list[TracePoint] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        if self.detector_name not in DETECTORS:
-            raise ValueError(f"unknown detector {self.detector_name!r}: choose one of {', '.join(DETECTORS)}")
         self.integrator = StreamingIntegrator(build_model(self.profile, self.method),
                                               speed_scale=self.profile.speed_scale,
                                               max_gap_s=self.profile.reconstruction.max_can_gap_s)
-        self.detector = build_detector(self.profile, self.method, threshold_m=self.threshold_m,
-                                       consecutive=self.consecutive)
+        self.detector = build_detector(self.profile, self.method, self.detector_name,
+                                       threshold_m=self.threshold_m, consecutive=self.consecutive)
         self.reconstructor = Reconstructor(self.profile.reconstruction)
         self.parser = NmeaParser()
         self.frame: LocalFrame | None = None
@@ -165,6 +169,7 @@ class Engine:
         if self.last_fix is not None and fix.time <= self.last_fix.time:
             self.reject("gps", "time_backwards", f"{fix.time:.3f} <= {self.last_fix.time:.3f}")
             return []
+        interval_s = fix.time - self.last_fix.time if self.last_fix is not None else 0.0
         self.counts["fixes"] += 1
         events: list[Event] = []
         if self.gps_lost:
@@ -189,7 +194,12 @@ class Engine:
         else:
             distance = math.hypot(predicted.x_m - gps_x, predicted.y_m - gps_y)
             was_latched = self.detector.latched
-            verdict = self.detector.update(distance)
+            verdict = self.detector.update(Evidence(
+                time=fix.time, distance_m=distance,
+                horizon_m=self.integrator.odometer_m - self.reconstructor.anchor_odometer_m,
+                can_speed_mps=self.integrator.speed_mps or 0.0, predicted_heading_rad=predicted.heading_rad,
+                gps_speed_mps=fix.speed_mps, gps_course_deg=fix.course_deg, hdop=fix.hdop,
+                yaw_rate_rps=self._yaw_rate_rps(), fix_interval_s=min(interval_s, 1.0)))
             if not was_latched:
                 self.errors.add(distance)
             self.counts["fixes_tested"] += 1
@@ -223,6 +233,13 @@ class Engine:
     @property
     def gps_trusted(self) -> bool:
         return not self.gps_lost and not self.detector.latched
+
+    def _yaw_rate_rps(self) -> float:
+        """The model's heading rate now: one explicit step of one second from rest."""
+        if not self.integrator.ready:
+            return 0.0
+        return self.integrator.model.step(Pose(), self.integrator.speed_mps,  # type: ignore[arg-type]
+                                          self.integrator.steering_wheel_rad, 1.0).heading_rad  # type: ignore[arg-type]
 
     def _gps_position(self, fix: GpsFix) -> Position:
         return Position(time=fix.time, lat=fix.lat_deg, lon=fix.lon_deg, source="gps",
@@ -261,7 +278,7 @@ class Engine:
         self.counts["alerts"] += 1
         if verdict is Verdict.DETECTED:
             self.counts["spoofing_detected"] += 1
-            return [SpoofingDetected(**common, test=self.detector.test, statistic=distance)]
+            return [SpoofingDetected(**common, test=self.detector.test, statistic=self.detector.statistic)]
         self.counts["spoofing_cleared"] += 1
         return [SpoofingCleared(**common)]
 
