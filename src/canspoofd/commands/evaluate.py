@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
+import time
 from dataclasses import asdict
 from pathlib import Path
 
 from canspoofd.engine import METHODS
+from canspoofd.errors import CanspoofdError
 from canspoofd.evaluation import PAPER, Case, evaluate_case, markdown_table
 from canspoofd.fixtures import DEFAULT_DIR, list_fixtures
 from canspoofd.profile import load_profile
@@ -20,16 +23,29 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("evaluate", help="reconstruction error, detection delay and false alarms, side by side",
                             description="Replay every bundled fixture, and the real drives in the shared data "
                                         "folder when present, with both methods; write a Markdown table, JSON "
-                                        "and one track plot per drive.")
+                                        "and one track plot per drive. With --matrix: the simulated "
+                                        "scenario matrix instead.")
     parser.add_argument("--fixtures-dir", type=Path, default=DEFAULT_DIR)
     parser.add_argument("--shared-data", type=Path, default=DEFAULT_SHARED_DATA,
                         help=f"folder with real/ and dbc/ (default {DEFAULT_SHARED_DATA}); skipped when absent")
-    parser.add_argument("--out", type=Path, default=Path("out/results"))
+    parser.add_argument("--out", type=Path, default=None, help="default out/results (out/matrix with --matrix)")
     parser.add_argument("--no-plots", action="store_true")
-    parser.set_defaults(func=run)
+    matrix = parser.add_argument_group("the scenario matrix (--matrix)")
+    matrix.add_argument("--matrix", action="store_true",
+                        help="instead: every attack on simulated urban and highway drives over --seeds seeds, "
+                             "every method and detector, with a slightly wrong profile per seed; writes "
+                             "matrix.md, matrix.json and plots to --out (default out/matrix)")
+    matrix.add_argument("--seeds", type=int, default=5, help="matrix: seeds per scenario (default 5)")
+    matrix.add_argument("--duration", type=float, default=240.0, help="matrix: seconds per drive (default 240)")
+    matrix.add_argument("--quick", action="store_true", help="matrix: 1 seed, 150 s, a subset of the attacks")
+    matrix.add_argument("--workers", type=int, default=2, help="matrix: processes (default 2)")
+    parser.set_defaults(func=run, out=None)
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.matrix:
+        return run_matrix(args)
+    args.out = args.out or Path("out/results")
     cases: list[Case] = []
     for fixture in list_fixtures(args.fixtures_dir):
         profile = load_profile(fixture.profile_path)
@@ -57,3 +73,58 @@ def run(args: argparse.Namespace) -> int:
     print(table)
     print(f"\nwrote {args.out / 'results.md'}, {args.out / 'results.json'}", file=sys.stderr)
     return 0
+
+
+def run_matrix(args: argparse.Namespace) -> int:
+    from canspoofd import matrix
+
+    if args.quick:
+        args.seeds, args.duration = 1, 150.0
+    if args.seeds < 1 or args.duration < matrix.ONSET_S + 30.0:
+        raise CanspoofdError(f"--matrix needs --seeds >= 1 and --duration >= {matrix.ONSET_S + 30.0:g} s")
+    out = args.out or Path("out/matrix")
+    command = shlex.join(["canspoofd", "evaluate", "--matrix", *(["--quick"] if args.quick else
+                          ["--seeds", str(args.seeds), "--duration", f"{args.duration:g}"]), "--out", str(out)])
+    items = matrix.scenarios(args.seeds, args.duration, quick=args.quick)
+    began = time.monotonic()
+
+    def done(n: int, total: int, sc: matrix.Scenario) -> None:
+        spent = time.monotonic() - began
+        print(f"[{n}/{total}] {sc.scenario} seed {sc.seed}: {sc.label}; {spent:.0f} s, "
+              f"ETA {spent / n * (total - n):.0f} s", file=sys.stderr)
+
+    raw = matrix.run_matrix(items, workers=args.workers, on_done=done)
+    summary = matrix.summarise(raw)
+    elapsed = time.monotonic() - began
+    plots = [] if args.no_plots else write_matrix_plots(raw, items, out)
+    out.mkdir(parents=True, exist_ok=True)
+    profile = load_profile(matrix.DEFAULT_PROFILE)
+    (out / "matrix.md").write_text(matrix.markdown_report(raw, summary, command=command, seeds=args.seeds,
+                                                          duration_s=args.duration, elapsed_s=elapsed,
+                                                          profile=profile, plots=plots))
+    (out / "matrix.json").write_text(json.dumps(matrix_json(raw, summary, command, args), indent=1) + "\n")
+    print(matrix.summary_table(summary))
+    print(f"\n{len(items)} drives in {elapsed:.0f} s; wrote {out / 'matrix.md'}, {out / 'matrix.json'}",
+          file=sys.stderr)
+    return 0
+
+
+def matrix_json(raw: dict, summary: dict, command: str, args: argparse.Namespace) -> dict:
+    """Everything but the run time, so two runs of the same command give the same file."""
+    return {"command": command, "seeds": args.seeds, "duration_s": args.duration, "quick": args.quick,
+            "summary": summary, **raw}
+
+
+def write_matrix_plots(raw: dict, items: list, out: Path) -> list[str]:
+    from canspoofd import matrix
+    from canspoofd.engine import DETECTORS, METHODS
+    from canspoofd.plot import plot_delay_vs_drift, plot_error_vs_outage, plot_track
+
+    sc = next(s for s in items if s.kind == "turn")
+    method, detector = METHODS[0], DETECTORS[0]
+    trace, events, threshold, onset, start = matrix.example(sc, method, detector)
+    plot_track(trace, events, out / "example_turn.png", title=f"{sc.scenario} seed {sc.seed}: the paper's "
+               f"turn, {method}, {detector} detector", threshold_m=threshold, attack_start=onset, start_time=start)
+    plot_delay_vs_drift(raw["runs"], out / "delay_vs_drift.png")
+    plot_error_vs_outage(raw["open_loop"], raw["fallback"], out / "error_vs_outage.png")
+    return ["example_turn.png", "delay_vs_drift.png", "error_vs_outage.png"]
