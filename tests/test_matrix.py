@@ -53,6 +53,8 @@ def test_aggregates_agree_with_the_rows(raw):
         rows = [r for r in raw["runs"] if r["method"] == fa["method"] and r["detector"] == fa["detector"]]
         assert fa["all_clean_time"]["false_alarms"] == sum(r["false_alarms"] for r in rows)
         assert fa["all_clean_time"]["hours"] == pytest.approx(sum(r["clean_hours"] for r in rows), abs=1e-4)
+        dropouts = [r for r in rows if r["attack"] == "dropout"]
+        assert fa["dropout_drives"]["false_alarms"] == sum(r["false_alarms"] for r in dropouts)
         clean = [r for r in rows if r["attack"] == "none"]
         assert fa["clean_drives"]["hours"] == pytest.approx(sum(r["clean_hours"] for r in clean), abs=1e-4)
     for ol in summary["open_loop"]:

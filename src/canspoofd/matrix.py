@@ -304,7 +304,8 @@ def false_alarm_summary(runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
         mine = [r for r in runs if r["method"] == method and r["detector"] == detector]
         clean = [r for r in mine if r["attack"] == "none"]
         row: dict[str, Any] = {"method": method, "detector": detector}
-        for name, rows in (("clean_drives", clean), ("all_clean_time", mine)):
+        dropouts = [r for r in mine if r["attack"] == "dropout"]
+        for name, rows in (("clean_drives", clean), ("dropout_drives", dropouts), ("all_clean_time", mine)):
             alarms, hours = sum(r["false_alarms"] for r in rows), sum(r["clean_hours"] for r in rows)
             row[name] = {"false_alarms": alarms, "hours": round(hours, 4),
                          "per_hour": round(alarms / hours, 3) if hours else None}
@@ -410,12 +411,14 @@ def markdown_report(raw: dict[str, list[dict[str, Any]]], summary: dict[str, Any
                        f"{r['false_alarms_before_onset']} |")
         out.append("")
     out += ["## False alarms", "",
-            "| method | detector | clean drives: alarms / hours | per hour | all clean time: alarms / hours | "
-            "per hour |", "|---|---|---|---|---|---|"]
+            "All clean time: the clean drives, the dropout drives and every attacked drive before its onset. "
+            "An alarm on a dropout drive is raised when the fix comes back and the reconstruction has drifted.", "",
+            "| method | detector | clean drives: alarms / hours | per hour | dropout drives: alarms / hours | "
+            "per hour | all clean time: alarms / hours | per hour |", "|---|---|---|---|---|---|---|---|"]
     for r in summary["false_alarms"]:
-        c, a = r["clean_drives"], r["all_clean_time"]
-        out.append(f"| {r['method']} | {r['detector']} | {c['false_alarms']} / {c['hours']:.2f} h | "
-                   f"{_s(c['per_hour'], '', 2)} | {a['false_alarms']} / {a['hours']:.2f} h | {_s(a['per_hour'], '', 2)} |")
+        cells = [f"{g['false_alarms']} / {g['hours']:.2f} h | {_s(g['per_hour'], '', 2)}"
+                 for g in (r["clean_drives"], r["dropout_drives"], r["all_clean_time"])]
+        out.append(f"| {r['method']} | {r['detector']} | " + " | ".join(cells) + " |")
     out += ["", "## Open-loop reconstruction error", "",
             f"On the clean drives, from every {OPEN_LOOP_EVERY_S:g} s after {OPEN_LOOP_FIRST_S:g} s: dead reckoning "
             "anchored on the truth, then CAN only with the (slightly wrong) profile; distance to the truth.", "",
