@@ -27,13 +27,14 @@ import can
 
 from canspoofd.decode import FrameDecoder
 from canspoofd.engine import Engine
-from canspoofd.events import Event, Summary
+from canspoofd.events import Event, Position, Summary
 from canspoofd.log import RejectLogger, get_logger
 from canspoofd.profile import VehicleProfile
 from canspoofd.sdnotify import SdNotifier
 from canspoofd.sinks.alert_socket import DEFAULT_QUEUE_SIZE, AlertSocketServer
 from canspoofd.sinks.jsonl_file import JsonLinesFile
 from canspoofd.sinks.log_sink import LogSink
+from canspoofd.sinks.nmea_out import NmeaOut
 from canspoofd.sources.can_bus import Backoff, BusFactory, CanSource, open_can_source
 from canspoofd.sources.nmea_source import GpsSource, open_gps_source
 
@@ -53,7 +54,10 @@ class DaemonConfig:
     detector: str = "paper"
     threshold_m: float | None = None
     consecutive: int | None = None
-    positions: bool = False
+    positions: bool = False  # position events to the JSON sinks
+    # A pty (symlinked here) or FIFO carrying the receiver's sentences while trusted,
+    # dead-reckoned RMC + GGA otherwise; needs the engine's positions whatever `positions` says.
+    nmea_out: Path | None = None
     log_events: bool = True  # events as structlog JSON lines on stdout
     can_backoff: Backoff = Backoff()
     gps_backoff: Backoff = Backoff()
@@ -78,15 +82,22 @@ class Daemon:
         self.log = get_logger("daemon").bind(logger="daemon")
         reject_log = get_logger("input").bind(logger="input")
         self.decoder = FrameDecoder(config.profile)
+        self._reject_log = RejectLogger(reject_log)
+        self.rejections = 0
         self.engine = Engine(profile=config.profile, decoder=self.decoder, method=config.method,
-                             detector_name=config.detector, positions=config.positions, mode="live",
+                             detector_name=config.detector,
+                             positions=config.positions or config.nmea_out is not None, mode="live",
                              threshold_m=config.threshold_m, consecutive=config.consecutive,
-                             on_reject=RejectLogger(reject_log))
+                             on_reject=self._on_reject)
         self.can: CanSource | None = None
         self.gps: GpsSource | None = None
         self.alerts: AlertSocketServer | None = None
         self.events_file: JsonLinesFile | None = None
-        self.sinks: list[Sink] = []
+        self.nmea_out: NmeaOut | None = None
+        # The last GPS epoch was suspect (a reconstructed position): not trusted for --nmea-out
+        # even though the engine has not latched.
+        self._suspect_epoch = False
+        self.sinks: list[Sink] = []  # the JSON-event sinks
         self.internal_errors = 0
         self._started_monotonic = time.monotonic()
         self._watchdog_fed = True
@@ -102,15 +113,36 @@ class Daemon:
         except Exception as exc:  # a core bug on odd input must not end detection
             self._internal_error("can", exc)
             return
+        self._update_trust(events)
         self.publish(events)
 
     def on_line(self, line: str, received: float) -> None:
+        rejections = self.rejections
         try:
             events = self.engine.feed_sentence(line, received)
         except Exception as exc:
             self._internal_error("nmea", exc)
             return
+        self._update_trust(events, epoch=True)
+        if self.nmea_out is not None and self.rejections == rejections:
+            try:
+                self.nmea_out.forward(line)  # written only while trusted
+            except Exception:
+                self.log.exception("sink_failed", sink="NmeaOut")
         self.publish(events)
+
+    def _on_reject(self, source: str, reason: str, detail: str, count: int) -> None:
+        self.rejections += 1
+        self._reject_log(source, reason, detail, count)
+
+    def _update_trust(self, events: list[Event], *, epoch: bool = False) -> None:
+        if epoch:
+            # A GPS epoch's verdict shows in its position event: "gps" trusted, "reconstructed" suspect.
+            for event in events:
+                if isinstance(event, Position):
+                    self._suspect_epoch = event.source == "reconstructed"
+        if self.nmea_out is not None:
+            self.nmea_out.trusted = self.engine.gps_trusted and not self._suspect_epoch
 
     def _internal_error(self, source: str, exc: Exception) -> None:
         self.internal_errors += 1
@@ -120,6 +152,13 @@ class Daemon:
 
     def publish(self, events: Iterable[Event]) -> None:
         for event in events:
+            if self.nmea_out is not None:
+                try:
+                    self.nmea_out.publish(event)
+                except Exception:
+                    self.log.exception("sink_failed", sink="NmeaOut")
+            if isinstance(event, Position) and not self.config.positions:
+                continue  # the engine makes them for --nmea-out; JSON consumers did not ask
             for sink in self.sinks:
                 try:
                     sink.publish(event)
@@ -145,6 +184,9 @@ class Daemon:
                 self.alerts = AlertSocketServer(cfg.alert_socket, queue_size=cfg.client_queue_size)
                 await self.alerts.start()
                 self.sinks.append(self.alerts)
+            if cfg.nmea_out is not None:
+                self.nmea_out = NmeaOut(cfg.nmea_out)
+                self.nmea_out.open()
         except BaseException:
             await self._close_all()
             raise
@@ -160,6 +202,8 @@ class Daemon:
             await self.alerts.close()
         if self.events_file is not None:
             self.events_file.close()
+        if self.nmea_out is not None:
+            self.nmea_out.close()
 
     def status(self) -> str:
         engine = self.engine
@@ -218,6 +262,8 @@ class Daemon:
                          gps_reconnects=self.gps.reconnects)
         if self.alerts is not None:
             extra.update(alert_clients_total=self.alerts.connected_total, alert_events_dropped=self.alerts.dropped)
+        if self.nmea_out is not None:
+            extra.update(nmea_out_written=self.nmea_out.written, nmea_out_dropped=self.nmea_out.dropped)
         return extra
 
     def summary(self) -> Summary:

@@ -26,6 +26,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                             "'none' to disable)")
     group.add_argument("--events", default=None, metavar="PATH",
                        help="also append events as JSON lines to this file")
+    group.add_argument("--nmea-out", default=None, metavar="PATH",
+                       help="publish a trusted NMEA stream (RMC + GGA) for gpsd or a nav app: the receiver's "
+                            "sentences while GPS is trusted, dead-reckoned ones (mode E) otherwise. PATH becomes "
+                            "a symlink to a new pty, or is written to if it is an existing FIFO")
     add_core_options(parser, profile_default=str(DEFAULT_PROFILE_PATH))
 
 
@@ -37,11 +41,13 @@ def config_from_args(args: argparse.Namespace) -> DaemonConfig:
         raise SourceError(f"--gps-baud must be positive, got {args.gps_baud}")
     profile = load_profile(args.profile)
     socket = None if args.alert_socket.lower() in ("", "none", "off") else Path(args.alert_socket)
+    nmea_out = None if (args.nmea_out or "none").lower() in ("", "none", "off") else Path(args.nmea_out)
     return DaemonConfig(profile=profile, iface=args.iface, gps=args.gps, can_interface=args.can_interface,
                         gps_baud=args.gps_baud, alert_socket=socket,
                         events_path=Path(args.events) if args.events else None,
                         method=args.method, detector=args.detector, threshold_m=args.threshold_m,
-                        consecutive=args.consecutive, positions=args.positions)
+                        consecutive=args.consecutive, positions=args.positions,
+                        nmea_out=nmea_out)
 
 
 def run(args: argparse.Namespace) -> int:
