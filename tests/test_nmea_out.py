@@ -231,7 +231,10 @@ def test_fifo_without_reader_then_with_one_then_full_then_gone(tmp_path):
 
 # -- in the live daemon ---------------------------------------------------------------------
 
-def test_daemon_switches_to_dead_reckoning_on_a_gps_jump(tmp_path):
+@pytest.mark.parametrize("consecutive", [1, 3])
+def test_daemon_switches_to_dead_reckoning_on_a_gps_jump(tmp_path, consecutive):
+    """consecutive=3: the first jumped epochs are only suspect (the engine has not latched), and
+    are already withheld: what goes out for them is the reconstruction."""
     profile = fast_profile()
     db = load_dbc(profile.dbc_path)
     channel = f"nmea-out-{uuid.uuid4().hex[:8]}"
@@ -241,7 +244,7 @@ def test_daemon_switches_to_dead_reckoning_on_a_gps_jump(tmp_path):
     speed_id, speed_data = encode_speed_and_steering(db, profile, speed_mps=SPEED_MPS)
     steer_id, steer_data = encode_speed_and_steering(db, profile, steering_wheel_rad=0.0)
     config = DaemonConfig(profile=profile, iface=channel, gps=gps.name, can_interface="virtual",
-                          alert_socket=None, log_events=False, events_path=events_path, consecutive=1,
+                          alert_socket=None, log_events=False, events_path=events_path, consecutive=consecutive,
                           nmea_out=out_path, status_period_s=0.2)
     frame = FRAME
     sent: dict[str, bool] = {}  # every line the receiver sent -> jumped?
