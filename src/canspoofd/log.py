@@ -38,11 +38,14 @@ class RejectLogger:
     def __call__(self, source: str, reason: str, detail: str, count: int) -> None:
         if f"{source}_{reason}" in self._quiet:
             return
-        if count <= 3 or _power_of_ten(count):
+        if worth_logging(count):
             self._log.warning("input_rejected", source=source, reason=reason, detail=detail, count=count)
 
 
-def _power_of_ten(n: int) -> bool:
-    while n >= 10 and n % 10 == 0:
-        n //= 10
-    return n == 1
+def worth_logging(count: int) -> bool:
+    """The 1st, 2nd and 3rd of a kind, then every power of ten: floods stay readable, nothing is hidden."""
+    if count <= 3:
+        return True
+    while count >= 10 and count % 10 == 0:
+        count //= 10
+    return count == 1

@@ -21,18 +21,12 @@ from pathlib import Path
 
 from canspoofd.errors import SourceError
 from canspoofd.events import Event, Started
-from canspoofd.log import get_logger
+from canspoofd.log import get_logger, worth_logging
 
 DEFAULT_QUEUE_SIZE = 256
 # Owner and group may connect; GPS positions are personal data, so not everyone.
 SOCKET_MODE = 0o660
 CLOSE_TIMEOUT_S = 1.0
-
-
-def _power_of_ten(n: int) -> bool:
-    while n >= 10 and n % 10 == 0:
-        n //= 10
-    return n == 1
 
 
 class _Client:
@@ -52,7 +46,7 @@ class _Client:
         except asyncio.QueueFull:
             self.dropped += 1
             self.server.dropped += 1
-            if self.dropped <= 1 or _power_of_ten(self.dropped):
+            if worth_logging(self.dropped):
                 self.server.log.warning("alert_client_slow", client=self.number, dropped=self.dropped,
                                         queue=self.queue.maxsize)
 

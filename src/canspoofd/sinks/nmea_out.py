@@ -45,7 +45,7 @@ from pathlib import Path
 
 from canspoofd.errors import SourceError
 from canspoofd.events import Event, Position
-from canspoofd.log import _power_of_ten, get_logger
+from canspoofd.log import get_logger, worth_logging
 from canspoofd.nmea import format_fix
 
 # About a second of a chatty 10 Hz receiver; gpsd reads each line as it comes.
@@ -247,7 +247,7 @@ class NmeaOut:
         before = self.dropped
         self.dropped += lines
         # Log when the count passes 1, 2, 3 or a power of ten.
-        crossed = any(n <= 3 or _power_of_ten(n) for n in range(before + 1, self.dropped + 1)) \
+        crossed = any(worth_logging(n) for n in range(before + 1, self.dropped + 1)) \
             if lines < 1000 else True
         if crossed:
             self._drop_log(reason, self.dropped, **extra)
