@@ -58,14 +58,14 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                         help="turn: at the first turn after --attack-start the GPS turns the other way; "
                              "jump: a --jump-m offset to the left; drift: a left offset growing at --drift-mps; "
                              "freeze: the last fix repeated with speed 0; delay: the truth --delay-s ago; "
-                             "dropout: --dropout-s of no-fix sentences")
+                             "push: the truth --delay-s ahead; dropout: --dropout-s of no-fix sentences")
     attack.add_argument("--attack-start", type=float, default=60.0,
                         help="seconds from the drive start (default 60)")
     attack.add_argument("--attack-duration", type=float, default=None,
                         help="seconds (default: to the end of the drive; dropout: --dropout-s)")
     attack.add_argument("--jump-m", type=float, default=50.0, help="jump: offset in metres (default 50)")
     attack.add_argument("--drift-mps", type=float, default=1.0, help="drift: rate in m/s (default 1.0)")
-    attack.add_argument("--delay-s", type=float, default=3.0, help="delay: seconds behind the truth (default 3)")
+    attack.add_argument("--delay-s", type=float, default=3.0, help="delay / push: seconds behind / ahead of the truth (default 3)")
     attack.add_argument("--dropout-s", type=float, default=30.0, help="dropout: seconds without fix (default 30)")
     parser.set_defaults(func=run)
 
