@@ -162,3 +162,18 @@ def test_every_epoch_has_one_position_and_suspect_ones_are_reconstructed(demo_pr
     assert len(suspect) == 9 and all(p.source == "reconstructed" for p in suspect)  # the 9 fixes before the 10th
     after = [p for p in positions if p.time > alarm.time]
     assert after and all(p.source == "reconstructed" for p in after)
+
+
+def test_online_learning_uses_only_vetted_fixes_and_freezes_on_an_alarm(demo_profile):
+    from canspoofd.online_calibration import OnlineCalibrator
+
+    learner = OnlineCalibrator(demo_profile)
+    engine = make_engine(demo_profile, learner=learner)
+    run(engine, straight_drive(demo_profile, seconds=60.0, jump_at=40.0))
+    counts = learner.counts
+    assert learner.frozen  # the jump latched the detector
+    assert counts["fixes_untrusted"] + counts["fixes_while_frozen"] >= 100  # every fix from the jump on
+    learned = learner.current()
+    assert learned.spans_used > 100
+    assert learned.updated_time < T0 + 40.0  # nothing learned from the jump on
+    assert learned.speed_scale == pytest.approx(1.0, abs=0.01)

@@ -34,7 +34,9 @@ from canspoofd.sdnotify import SdNotifier
 from canspoofd.sinks.alert_socket import DEFAULT_QUEUE_SIZE, AlertSocketServer
 from canspoofd.sinks.jsonl_file import JsonLinesFile
 from canspoofd.sinks.log_sink import LogSink
+from canspoofd.online_calibration import OnlineCalibrator
 from canspoofd.sinks.nmea_out import NmeaOut
+from canspoofd.state_file import apply_learned, load_state, save_state
 from canspoofd.sources.can_bus import Backoff, BusFactory, CanSource, open_can_source
 from canspoofd.sources.nmea_source import GpsSource, open_gps_source
 
@@ -58,6 +60,9 @@ class DaemonConfig:
     # A pty (symlinked here) or FIFO carrying the receiver's sentences while trusted,
     # dead-reckoned RMC + GGA otherwise; needs the engine's positions whatever `positions` says.
     nmea_out: Path | None = None
+    # Where online calibration persists (systemd's StateDirectory); None: no learning.
+    state_dir: Path | None = None
+    state_save_period_s: float = 300.0
     log_events: bool = True  # events as structlog JSON lines on stdout
     can_backoff: Backoff = Backoff()
     gps_backoff: Backoff = Backoff()
@@ -84,7 +89,15 @@ class Daemon:
         self.decoder = FrameDecoder(config.profile)
         self._reject_log = RejectLogger(reject_log)
         self.rejections = 0
-        self.engine = Engine(profile=config.profile, decoder=self.decoder, method=config.method,
+        self.learner: OnlineCalibrator | None = None
+        profile = config.profile
+        if config.state_dir is not None:
+            # What earlier runs learned drives this one; the learner's bounds stay around the configured car.
+            loaded = load_state(config.profile, config.state_dir)
+            profile = apply_learned(config.profile, loaded.calibration)
+            self.learner = OnlineCalibrator(config.profile, prior=loaded.calibration)
+        self._saved_spans = self.learner.current().spans_used if self.learner else 0
+        self.engine = Engine(profile=profile, decoder=self.decoder, method=config.method, learner=self.learner,
                              detector_name=config.detector,
                              positions=config.positions or config.nmea_out is not None, mode="live",
                              threshold_m=config.threshold_m, consecutive=config.consecutive,
@@ -237,6 +250,24 @@ class Daemon:
                 last_logged = now
                 self.log.info("status", status=text, **self._extra_counts())
 
+    def save_learned(self) -> None:
+        """Persist what was learned since the last save; a full or read-only disk is logged, never fatal."""
+        if self.learner is None or self.config.state_dir is None:
+            return
+        learned = self.learner.current()
+        if learned.spans_used <= self._saved_spans:
+            return
+        try:
+            save_state(learned, self.config.profile, self.config.state_dir)
+            self._saved_spans = learned.spans_used
+        except OSError as exc:
+            self.log.error("calibration_save_failed", error=str(exc), state_dir=str(self.config.state_dir))
+
+    async def state_loop(self) -> None:
+        while True:
+            await asyncio.sleep(self.config.state_save_period_s)
+            self.save_learned()
+
     async def watchdog_loop(self, interval_s: float) -> None:
         # Checked at least every second, not just every interval_s: after a bus outage the
         # first ping must come as soon as frames flow again, before systemd's deadline.
@@ -304,7 +335,8 @@ class Daemon:
                       watchdog_s=self.notifier.watchdog_interval_s, notify=self.notifier.enabled)
         tasks = {asyncio.create_task(self.can.run(), name="can"),
                  asyncio.create_task(self.gps.run(), name="gps"),
-                 asyncio.create_task(self.status_loop(), name="status")}
+                 asyncio.create_task(self.status_loop(), name="status"),
+                 asyncio.create_task(self.state_loop(), name="state")}
         if self.notifier.watchdog_interval_s:
             tasks.add(asyncio.create_task(self.watchdog_loop(self.notifier.watchdog_interval_s), name="watchdog"))
         stopper = asyncio.create_task(stop_event.wait(), name="stop")
@@ -333,6 +365,7 @@ class Daemon:
             await asyncio.gather(stopper, *tasks, return_exceptions=True)
             await self.can.close()
             await self.gps.close()
+            self.save_learned()
             summary = self.summary()
             self.publish([summary])
             if self.alerts is not None:

@@ -23,6 +23,7 @@ from canspoofd.geo import LocalFrame, heading_to_course_deg
 from canspoofd.integrator import StepOutcome, StreamingIntegrator
 from canspoofd.kinematics import KinematicModel, Pose
 from canspoofd.nmea import NmeaParser
+from canspoofd.online_calibration import OnlineCalibrator
 from canspoofd.profile import VehicleProfile
 from canspoofd.reconstruction import Epoch, Reconstructor
 from canspoofd.regression import RegressionModel, default_coeffs
@@ -102,6 +103,8 @@ class Engine:
     threshold_m: float | None = None
     consecutive: int | None = None
     on_reject: RejectHook | None = None
+    # Online calibration while GPS is trusted (live); what it learns takes effect at the next start.
+    learner: OnlineCalibrator | None = None
     record_trace: bool = False
     counts: Counter[str] = field(default_factory=Counter)
     trace: list[TracePoint] = field(default_factory=list)
@@ -153,6 +156,8 @@ class Engine:
             return []
         if outcome is StepOutcome.GAP:
             self.counts["can_gaps"] += 1
+        if self.learner is not None:
+            self.learner.feed_sample(sample)
         return self._on_clock(sample.time)
 
     def feed_sentence(self, line: str, time: float | None = None) -> list[Event]:
@@ -183,6 +188,7 @@ class Engine:
         # A pose held past one CAN gap stops moving with the car: testing against it is a false alarm.
         if not self.integrator.ready or fix.time - self.integrator.time > self.profile.reconstruction.max_can_gap_s:  # type: ignore[operator]
             self.counts["fixes_without_can"] += 1
+            self._learn(fix, None)
             if self.positions and not self.detector.latched:
                 events.append(self._gps_position(fix))
             return events
@@ -211,6 +217,7 @@ class Engine:
                 self.trace.append(TracePoint(fix.time, gps_x, gps_y, predicted.x_m, predicted.y_m, distance,
                                              verdict.value))
             events.extend(self._alert(verdict, fix, predicted, distance))
+        self._learn(fix, verdict if predicted is not None else None)
         if verdict.trusted:
             self.reconstructor.add_trusted(Epoch(fix.time, dr.x_m, dr.y_m, self.integrator.odometer_m,
                                                  gps_x, gps_y))
@@ -233,6 +240,17 @@ class Engine:
     @property
     def gps_trusted(self) -> bool:
         return not self.gps_lost and not self.detector.latched
+
+    def _learn(self, fix: GpsFix, verdict: Verdict | None) -> None:
+        """Only fixes that passed a test teach; anything suspicious freezes learning (no poisoning)."""
+        if self.learner is None:
+            return
+        passed = verdict is Verdict.TRUSTED and not self.gps_lost
+        if passed and self.learner.frozen:
+            self.learner.thaw()
+        elif not passed and verdict is not None:
+            self.learner.freeze(verdict.value)
+        self.learner.feed_fix(fix, trusted=passed)
 
     def _yaw_rate_rps(self) -> float:
         """The model's heading rate now: one explicit step of one second from rest."""
@@ -259,6 +277,8 @@ class Engine:
         timeout = self.profile.reconstruction.gps_timeout_s
         if self.last_fix is not None and not self.gps_lost and time - self.last_fix.time > timeout:
             self.gps_lost = True
+            if self.learner is not None:
+                self.learner.freeze("gps_lost")
             self.counts["gps_lost"] += 1
             events.append(GpsLost(time=time, last_fix_time=self.last_fix.time))
         if self.positions and not self.gps_trusted and time - self._last_position_time >= POSITION_PERIOD_S:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import os
 import sys
 from pathlib import Path
 
@@ -30,6 +31,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="publish a trusted NMEA stream (RMC + GGA) for gpsd or a nav app: the receiver's "
                             "sentences while GPS is trusted, dead-reckoned ones (mode E) otherwise. PATH becomes "
                             "a symlink to a new pty, or is written to if it is an existing FIFO")
+    group.add_argument("--state-dir", default=os.environ.get("STATE_DIRECTORY", "").split(":")[0] or None,
+                       metavar="DIR",
+                       help="learn steering ratio, offset and speed scale online while GPS is trusted, and keep "
+                            "them in DIR across restarts (default: $STATE_DIRECTORY, which systemd's "
+                            "StateDirectory= sets; without either, nothing is learned)")
     add_core_options(parser, profile_default=str(DEFAULT_PROFILE_PATH))
 
 
@@ -47,7 +53,7 @@ def config_from_args(args: argparse.Namespace) -> DaemonConfig:
                         events_path=Path(args.events) if args.events else None,
                         method=args.method, detector=args.detector, threshold_m=args.threshold_m,
                         consecutive=args.consecutive, positions=args.positions,
-                        nmea_out=nmea_out)
+                        nmea_out=nmea_out, state_dir=Path(args.state_dir) if args.state_dir else None)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -1,0 +1,66 @@
+"""The daemon's online calibration: what a run learns is saved, and the next run starts from it."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import pytest
+
+from canspoofd.daemon import Daemon, DaemonConfig
+from canspoofd.online_calibration import LearnedCalibration
+from canspoofd.sdnotify import SdNotifier
+from canspoofd.state_file import save_state, state_path
+
+from test_engine import straight_drive
+
+
+def _daemon(profile, state_dir) -> Daemon:
+    config = DaemonConfig(profile=profile, iface="vcan0", gps="/dev/null", alert_socket=None,
+                          log_events=False, state_dir=state_dir)
+    return Daemon(config, SdNotifier(None))
+
+
+def test_no_state_dir_no_learning(demo_profile):
+    daemon = _daemon(demo_profile, None)
+    assert daemon.learner is None and daemon.engine.learner is None
+
+
+def test_a_saved_calibration_drives_the_next_run(demo_profile, tmp_path):
+    save_state(LearnedCalibration(13.0, 1.0, 1.01, 500, 1.0), demo_profile, tmp_path)
+    daemon = _daemon(demo_profile, tmp_path)
+    assert daemon.engine.profile.steering_ratio == pytest.approx(13.0)
+    assert daemon.engine.profile.steering_offset_deg == pytest.approx(1.0)
+    assert daemon.engine.profile.speed_scale == pytest.approx(1.01)
+    # Another car's file is ignored: the configured profile stands.
+    other = replace(demo_profile, name="another car")
+    assert _daemon(other, tmp_path).engine.profile.steering_ratio == other.steering_ratio
+
+
+def test_what_a_run_learns_is_saved_only_when_it_grew(demo_profile, tmp_path):
+    daemon = _daemon(demo_profile, tmp_path)
+    daemon.save_learned()
+    assert not state_path(tmp_path).exists()  # nothing learned yet, nothing written
+    for t, kind, payload in straight_drive(demo_profile, seconds=30.0):
+        if kind == 0:
+            daemon.engine.feed_frame(payload[0], payload[1], t)
+        else:
+            daemon.engine.feed_sentence(payload)
+    daemon.save_learned()
+    body = json.loads(state_path(tmp_path).read_text())
+    assert body["spans_used"] > 50 and body["vehicle"]["name"] == demo_profile.name
+    before = state_path(tmp_path).stat().st_mtime_ns
+    daemon.save_learned()  # nothing new: no rewrite
+    assert state_path(tmp_path).stat().st_mtime_ns == before
+
+
+def test_an_unwritable_state_dir_is_logged_not_fatal(demo_profile, tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    daemon = _daemon(demo_profile, blocker / "state")
+    for t, kind, payload in straight_drive(demo_profile, seconds=20.0):
+        if kind == 0:
+            daemon.engine.feed_frame(payload[0], payload[1], t)
+        else:
+            daemon.engine.feed_sentence(payload)
+    daemon.save_learned()  # must not raise
