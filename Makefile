@@ -5,7 +5,7 @@ PYTHON ?= python3
 VENV   ?= .venv
 PY      = $(VENV)/bin/python
 
-.PHONY: demo test test-fast test-vcan results fixtures bench clean
+.PHONY: demo test test-fast test-vcan results matrix fixtures bench clean
 
 $(VENV)/.stamp: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -29,6 +29,9 @@ test-vcan: $(VENV)/.stamp
 
 results: $(VENV)/.stamp
 	$(VENV)/bin/canspoofd evaluate --out out/results
+
+matrix: $(VENV)/.stamp
+	$(VENV)/bin/canspoofd evaluate --matrix --out out/matrix
 
 fixtures: $(VENV)/.stamp
 	bash vcan_fixtures/generate.sh
