@@ -199,14 +199,13 @@ class Engine:
             self.counts["fixes_untested"] += 1
         else:
             distance = math.hypot(predicted.x_m - gps_x, predicted.y_m - gps_y)
-            was_latched = self.detector.latched
             verdict = self.detector.update(Evidence(
                 time=fix.time, distance_m=distance,
                 horizon_m=self.integrator.odometer_m - self.reconstructor.anchor_odometer_m,
                 can_speed_mps=self.integrator.speed_mps or 0.0, predicted_heading_rad=predicted.heading_rad,
                 gps_speed_mps=fix.speed_mps, gps_course_deg=fix.course_deg, hdop=fix.hdop,
                 yaw_rate_rps=self._yaw_rate_rps(), fix_interval_s=min(interval_s, 1.0)))
-            if not was_latched:
+            if verdict is Verdict.TRUSTED:  # the error of the backup against GPS that passed
                 self.errors.add(distance)
             self.counts["fixes_tested"] += 1
             if verdict is Verdict.DETECTED:
