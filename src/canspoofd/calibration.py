@@ -28,22 +28,19 @@ import numpy as np
 from canspoofd.engine import Engine
 from canspoofd.errors import CalibrationError
 from canspoofd.geo import LocalFrame
+# One span definition for offline and online calibration; a turn is a radius under 200 m.
+from canspoofd.online_calibration import (CHORD_HALF_S, MIN_TURNING_S, SPAN_S, STRAIGHT_SPAN_RAD,
+                                          TURN_CURVATURE_PER_M)
+from canspoofd.online_calibration import MIN_HEADING_SPEED_MPS as MIN_SPEED_MPS
 from canspoofd.profile import VehicleProfile
 from canspoofd.regression import DEGREE
 from canspoofd.replay import Drive, replay_drive
 from canspoofd.samples import SpeedSample
 
-MIN_SPEED_MPS = 3.0
 # Past full lock (about 1.5 turns on most cars) a reading is bogus. No tighter cap: the Method II
 # polynomial must be fitted over every wheel angle it will be used at, a cubic extrapolates badly.
 MAX_WHEEL_RAD = math.radians(720.0)
-SPAN_S = 3.0
-CHORD_HALF_S = 0.5
 MIN_MOVING_S = 60.0
-# A turn: radius under 200 m. Less than this much turning cannot pin the ratio down.
-TURN_CURVATURE_PER_M = 1.0 / 200.0
-MIN_TURNING_S = 10.0
-STRAIGHT_SPAN_RAD = math.radians(5.0)
 PAPER_RATIO_RANGE = (11.0, 20.0)
 
 

@@ -52,6 +52,7 @@ import math
 from collections import Counter, deque
 from dataclasses import dataclass
 
+from canspoofd.geo import LocalFrame, wrap_pi
 from canspoofd.profile import VehicleProfile
 from canspoofd.samples import CanSample, GpsFix, SpeedSample
 
@@ -77,11 +78,6 @@ MAX_CAN_GAP_S = 0.5
 # A fix more than this many nominal periods after the previous one breaks the spans.
 MAX_FIX_GAP_PERIODS = 2.5
 
-# WGS84, for metre deltas between nearby fixes.
-_A = 6378137.0
-_E2 = 6.69437999014e-3
-
-
 @dataclass(frozen=True, slots=True)
 class LearnedCalibration:
     steering_ratio: float
@@ -94,8 +90,8 @@ class LearnedCalibration:
 @dataclass(slots=True)
 class _FixRecord:
     time: float
-    lat_deg: float
-    lon_deg: float
+    x_m: float  # in the local frame of the first fix (geo.LocalFrame)
+    y_m: float
     m0: float  # running integral of v dt at the fix time
     m1: float  # running integral of v * delta dt
     m2: float  # ... of v * delta^2 dt
@@ -105,19 +101,8 @@ class _FixRecord:
     heading_rad: float | None = None  # heading of the chord centred here, when computed
 
 
-def _delta_m(a: _FixRecord | GpsFix, b: _FixRecord | GpsFix) -> tuple[float, float]:
-    """East and north metres from a to b (a few tens of metres apart at most)."""
-    lat = math.radians(0.5 * (a.lat_deg + b.lat_deg))
-    s = math.sin(lat)
-    w = math.sqrt(1.0 - _E2 * s * s)
-    north_radius = _A * (1.0 - _E2) / w**3
-    east_radius = _A / w * math.cos(lat)
-    dlon = (b.lon_deg - a.lon_deg + 180.0) % 360.0 - 180.0
-    return math.radians(dlon) * east_radius, math.radians(b.lat_deg - a.lat_deg) * north_radius
-
-
-def _wrap(angle: float) -> float:
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+def _delta_m(a: _FixRecord, b: _FixRecord) -> tuple[float, float]:
+    return b.x_m - a.x_m, b.y_m - a.y_m
 
 
 class OnlineCalibrator:
@@ -145,6 +130,7 @@ class OnlineCalibrator:
         self._peak = 0.0
         self._can_ok = True
         self._fixes: deque[_FixRecord] = deque()
+        self._frame: LocalFrame | None = None
         # Exponentially weighted normal equations for (a, b), and the ratio estimator's sums.
         self._saa = self._sab = self._sbb = self._say = self._sby = 0.0
         self._syy = 0.0
@@ -186,7 +172,9 @@ class OnlineCalibrator:
             return
         m = self._moments_at(fix.time)
         can_ok = self._can_ok and fix.time - self._can_time <= MAX_CAN_GAP_S
-        record = _FixRecord(fix.time, fix.lat_deg, fix.lon_deg, *m, self._peak, can_ok)
+        if self._frame is None:
+            self._frame = LocalFrame(fix.lat_deg, fix.lon_deg)
+        record = _FixRecord(fix.time, *self._frame.to_xy(fix.lat_deg, fix.lon_deg), *m, self._peak, can_ok)
         if self._fixes:
             period = self._period()
             if period is not None and fix.time - self._fixes[-1].time > MAX_FIX_GAP_PERIODS * period:
@@ -319,7 +307,7 @@ class OnlineCalibrator:
         if m0 <= MIN_SPEED_MPS * duration:
             self.counts["spans_slow"] += 1
             return
-        dtheta = _wrap(end.heading_rad - start.heading_rad)
+        dtheta = wrap_pi(end.heading_rad - start.heading_rad)
         # The linear model's small-angle error, sin(x) = x - x^3/6, taken off the target with the current
         # estimate (a fixed-point iteration): at a 360 deg wheel and r = 15 it is 3 %, a ratio bias.
         now = self.current()
