@@ -14,11 +14,9 @@ from dataclasses import replace
 from pathlib import Path
 
 from canspoofd.engine import METHODS
-from canspoofd.evaluation import Case, evaluate_case
-from canspoofd.fixtures import list_fixtures
-from canspoofd.profile import load_profile
+from canspoofd.evaluation import evaluate_case, fixture_cases
+from canspoofd.fixtures import DEFAULT_DIR
 from canspoofd.real_drives import DEFAULT_SHARED_DATA, real_cases
-from canspoofd.replay import load_drive
 
 SETTINGS = [(2.0, 4.0), (3.0, 6.0), (4.0, 6.0), (6.0, 10.0), (8.0, 10.0)]
 
@@ -26,10 +24,7 @@ SETTINGS = [(2.0, 4.0), (3.0, 6.0), (4.0, 6.0), (6.0, 10.0), (8.0, 10.0)]
 def main() -> int:
     out = Path("out/lag_sweep")
     cases = [c for c in real_cases(DEFAULT_SHARED_DATA, out) if c.attack == "none"]
-    for fixture in list_fixtures():
-        profile = load_profile(fixture.profile_path)
-        cases.append(Case(fixture.name, profile, load_drive(profile, fixture.can_log, fixture.nmea),
-                          fixture.attack, fixture.attack_start))
+    cases += fixture_cases(DEFAULT_DIR)
     print("| lag s | window s | drive | method | mean m | max m | false alarms | detection delay s |")
     print("|---|---|---|---|---|---|---|---|")
     for lag, window in SETTINGS:

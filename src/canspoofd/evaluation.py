@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from statistics import mean, median
 
 from canspoofd.engine import Engine
 from canspoofd.events import Event, SpoofingDetected
-from canspoofd.profile import VehicleProfile
-from canspoofd.replay import Drive, replay_drive
+from canspoofd.fixtures import list_fixtures
+from canspoofd.profile import VehicleProfile, load_profile
+from canspoofd.replay import Drive, load_drive, replay_drive
 
 # The paper's Table of results on its OpenXC drives (Method I, Method II).
 PAPER = {
@@ -52,6 +54,16 @@ class Result:
     false_alarms: int
     hours: float
     group: str | None = None
+
+
+def fixture_cases(directory: Path) -> list[Case]:
+    """Every bundled drive in ``directory`` (vcan_fixtures/), decoded with the profile that made it."""
+    cases = []
+    for fixture in list_fixtures(directory):
+        profile = load_profile(fixture.profile_path)
+        cases.append(Case(fixture.name, profile, load_drive(profile, fixture.can_log, fixture.nmea),
+                          fixture.attack, fixture.attack_start))
+    return cases
 
 
 def evaluate_case(case: Case, method: str, detector: str = "paper") -> tuple[Result, Engine, list[Event]]:

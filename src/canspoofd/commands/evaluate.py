@@ -12,11 +12,10 @@ from pathlib import Path
 
 from canspoofd.engine import METHODS
 from canspoofd.errors import CanspoofdError
-from canspoofd.evaluation import PAPER, Case, evaluate_case, markdown_table
-from canspoofd.fixtures import DEFAULT_DIR, list_fixtures
+from canspoofd.evaluation import PAPER, evaluate_case, fixture_cases, markdown_table
+from canspoofd.fixtures import DEFAULT_DIR
 from canspoofd.profile import load_profile
 from canspoofd.real_drives import DEFAULT_SHARED_DATA, real_cases
-from canspoofd.replay import load_drive
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
@@ -46,11 +45,7 @@ def run(args: argparse.Namespace) -> int:
     if args.matrix:
         return run_matrix(args)
     args.out = args.out or Path("out/results")
-    cases: list[Case] = []
-    for fixture in list_fixtures(args.fixtures_dir):
-        profile = load_profile(fixture.profile_path)
-        cases.append(Case(fixture.name, profile, load_drive(profile, fixture.can_log, fixture.nmea),
-                          fixture.attack, fixture.attack_start))
+    cases = fixture_cases(args.fixtures_dir)
     cases.extend(real_cases(args.shared_data, args.out / "real", log=lambda m: print(m, file=sys.stderr)))
     results = []
     for n, case in enumerate(cases, 1):
