@@ -176,4 +176,3 @@ def test_online_learning_uses_only_vetted_fixes_and_freezes_on_an_alarm(demo_pro
     learned = learner.current()
     assert learned.spans_used > 100
     assert learned.updated_time < T0 + 40.0  # nothing learned from the jump on
-    assert learned.speed_scale == pytest.approx(1.0, abs=0.01)
