@@ -130,6 +130,35 @@ def point_link(link: Path, target: str) -> None:
     os.replace(tmp, link)  # atomic: the daemon sees the old device or the new one
 
 
+class StraightDrive:
+    """A car driving north at SPEED_MPS on a virtual bus: speed and steering at 50 Hz, and RMC+GGA
+    at 10 Hz handed to ``write_gps``. Setting ``jump_m`` moves the GPS that far east."""
+
+    def __init__(self, sender: can.BusABC, profile, write_gps, *, on_lines=lambda lines, jumped: None) -> None:
+        db = load_dbc(profile.dbc_path)
+        self._frames = [encode_speed_and_steering(db, profile, speed_mps=SPEED_MPS),
+                        encode_speed_and_steering(db, profile, steering_wheel_rad=0.0)]
+        self._sender, self._write_gps, self._on_lines = sender, write_gps, on_lines
+        self._frame = LocalFrame(LAT0, LON0)
+        self.start = time.time()  # when the car passed (LAT0, LON0)
+        self.jump_m = 0.0
+        self.stop = False
+
+    async def run(self) -> None:
+        tick = 0
+        while not self.stop:
+            now = time.time()
+            for frame_id, data in self._frames:
+                self._sender.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+            if tick % 5 == 0:
+                lat, lon = self._frame.to_latlon(self.jump_m, SPEED_MPS * (now - self.start))
+                lines = format_fix(now, lat, lon, speed_mps=SPEED_MPS, course_deg=0.0)
+                self._on_lines(lines, self.jump_m > 0)
+                self._write_gps("".join(line + "\r\n" for line in lines))
+            tick += 1
+            await asyncio.sleep(0.02)
+
+
 def test_live_drive_detects_jump_and_survives_faults(tmp_path):
     profile = fast_profile()
     db = load_dbc(profile.dbc_path)
@@ -153,8 +182,7 @@ def test_live_drive_detects_jump_and_survives_faults(tmp_path):
 
     from canspoofd.decode import FrameDecoder
     filters = FrameDecoder(profile).can_filters()
-    speed_id, speed_data = encode_speed_and_steering(db, profile, speed_mps=SPEED_MPS)
-    steer_id, steer_data = encode_speed_and_steering(db, profile, steering_wheel_rad=0.0)
+    speed_id, _ = encode_speed_and_steering(db, profile, speed_mps=SPEED_MPS)
 
     config = DaemonConfig(profile=profile, iface=channel, gps=str(link), can_interface="virtual",
                           alert_socket=alerts, events_path=tmp_path / "events.jsonl", consecutive=1,
@@ -183,25 +211,9 @@ def test_live_drive_detects_jump_and_survives_faults(tmp_path):
         await wait_for(lambda: daemon.alerts.clients == 3, 5, "three clients")
 
         sender = can.Bus(channel=channel, interface="virtual")
-        frame = LocalFrame(LAT0, LON0)
-        start = time.time()
-        state = {"jump_m": 0.0, "stop": False, "pty": ptys[0]}
-
-        async def drive():
-            tick = 0
-            while not state["stop"]:
-                now = time.time()
-                sender.send(can.Message(arbitration_id=speed_id, data=speed_data, is_extended_id=False))
-                sender.send(can.Message(arbitration_id=steer_id, data=steer_data, is_extended_id=False))
-                if tick % 5 == 0:
-                    north_m = SPEED_MPS * (now - start)
-                    lat, lon = frame.to_latlon(state["jump_m"], north_m)
-                    lines = format_fix(now, lat, lon, speed_mps=SPEED_MPS, course_deg=0.0)
-                    state["pty"].write("".join(line + "\r\n" for line in lines))
-                tick += 1
-                await asyncio.sleep(0.02)
-
-        driver = asyncio.create_task(drive())
+        state = {"pty": ptys[0]}
+        car = StraightDrive(sender, profile, lambda text: state["pty"].write(text))
+        driver = asyncio.create_task(car.run())
         try:
             await wait_for(lambda: daemon.engine.counts["fixes"] >= 5, 10, "first fixes")
             # Bad input: none of it may stop the daemon; all of it is counted.
@@ -231,12 +243,12 @@ def test_live_drive_detects_jump_and_survives_faults(tmp_path):
             # Enough trusted driving for the reconstruction to be aligned, then the spoof.
             await wait_for(lambda: daemon.engine.counts["fixes_tested"] >= 5, 10, "tested fixes")
             assert not first.has("spoofing_detected")
-            state["jump_m"] = 100.0
+            car.jump_m = 100.0
             await wait_for(lambda: first.has("spoofing_detected") and second.has("spoofing_detected"),
                            5, "spoofing_detected on both clients")
             assert notify.seen("WATCHDOG=1")
         finally:
-            state["stop"] = True
+            car.stop = True
             await driver
             stop.set()
             summary = await asyncio.wait_for(run, 10)

@@ -22,7 +22,6 @@ import pytest
 from structlog.testing import capture_logs
 
 from canspoofd.daemon import Daemon, DaemonConfig
-from canspoofd.decode import encode_speed_and_steering, load_dbc
 from canspoofd.errors import SourceError
 from canspoofd.events import Position
 from canspoofd.geo import LocalFrame
@@ -31,7 +30,7 @@ from canspoofd.sdnotify import SdNotifier
 from canspoofd.sinks.nmea_out import NmeaOut
 
 from conftest import wait_for
-from test_daemon_live import LAT0, LON0, SPEED_MPS, Pty, fast_profile
+from test_daemon_live import LAT0, LON0, SPEED_MPS, Pty, StraightDrive, fast_profile
 
 T0 = 1_765_000_000.0
 FRAME = LocalFrame(LAT0, LON0)  # built once: a frame is slow to set up
@@ -236,13 +235,10 @@ def test_daemon_switches_to_dead_reckoning_on_a_gps_jump(tmp_path, consecutive):
     """consecutive=3: the first jumped epochs are only suspect (the engine has not latched), and
     are already withheld: what goes out for them is the reconstruction."""
     profile = fast_profile()
-    db = load_dbc(profile.dbc_path)
     channel = f"nmea-out-{uuid.uuid4().hex[:8]}"
     gps = Pty()
     out_path = tmp_path / "run" / "nmea"
     events_path = tmp_path / "events.jsonl"
-    speed_id, speed_data = encode_speed_and_steering(db, profile, speed_mps=SPEED_MPS)
-    steer_id, steer_data = encode_speed_and_steering(db, profile, steering_wheel_rad=0.0)
     config = DaemonConfig(profile=profile, iface=channel, gps=gps.name, can_interface="virtual",
                           alert_socket=None, log_events=False, events_path=events_path, consecutive=consecutive,
                           nmea_out=out_path, status_period_s=0.2)
@@ -261,43 +257,29 @@ def test_daemon_switches_to_dead_reckoning_on_a_gps_jump(tmp_path, consecutive):
         loop = asyncio.get_running_loop()
         loop.add_reader(reader, lambda: received.extend(os.read(reader, 65536)))
         sender = can.Bus(channel=channel, interface="virtual")
-        start = time.time()
-        state = {"jump_m": 0.0, "stop": False}
-
-        async def drive():
-            tick = 0
-            while not state["stop"]:
-                now = time.time()
-                sender.send(can.Message(arbitration_id=speed_id, data=speed_data, is_extended_id=False))
-                sender.send(can.Message(arbitration_id=steer_id, data=steer_data, is_extended_id=False))
-                if tick % 5 == 0:
-                    lat, lon = frame.to_latlon(state["jump_m"], SPEED_MPS * (now - start))
-                    lines = format_fix(now, lat, lon, speed_mps=SPEED_MPS, course_deg=0.0)
-                    sent.update((line, state["jump_m"] > 0) for line in lines)
-                    gps.write("".join(line + "\r\n" for line in lines))
-                tick += 1
-                await asyncio.sleep(0.02)
+        car = StraightDrive(sender, profile, gps.write,
+                            on_lines=lambda lines, jumped: sent.update((line, jumped) for line in lines))
 
         def estimated() -> int:
             return sum(1 for line in bytes(received).decode().splitlines() if line.endswith(",E*", 0, -2))
 
-        driver = asyncio.create_task(drive())
+        driver = asyncio.create_task(car.run())
         try:
             await wait_for(lambda: daemon.engine.counts["fixes_tested"] >= 5, 10, "tested fixes")
             await wait_for(lambda: received.count(b"\n") >= 10, 5, "pass-through on the NMEA output")
             assert estimated() == 0
-            state["jump_m"] = 100.0
+            car.jump_m = 100.0
             await wait_for(lambda: daemon.engine.counts["spoofing_detected"] == 1, 5, "spoofing detected")
             await wait_for(lambda: estimated() >= 2, 5, "two dead-reckoned RMC on the NMEA output")
         finally:
-            state["stop"] = True
+            car.stop = True
             await driver
             stop.set()
             summary = await asyncio.wait_for(run, 10)
             loop.remove_reader(reader)
             os.close(reader)
             sender.shutdown()
-        return start, summary
+        return car.start, summary
 
     try:
         start, summary = asyncio.run(asyncio.wait_for(main(), 30))

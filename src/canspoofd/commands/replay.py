@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from canspoofd.commands.common import add_core_options, make_engine, open_output
-from canspoofd.events import SpoofingDetected, Summary
+from canspoofd.events import Summary
 from canspoofd.log import RejectLogger, configure, get_logger
 from canspoofd.replay import replay
 
