@@ -109,7 +109,6 @@ class Daemon:
         self.nmea_out: NmeaOut | None = None
         # The last GPS epoch was suspect (a reconstructed position): not trusted for --nmea-out
         # even though the engine has not latched.
-        self._suspect_epoch = False
         self.sinks: list[Sink] = []  # the JSON-event sinks
         self.internal_errors = 0
         self._started_monotonic = time.monotonic()
@@ -126,7 +125,7 @@ class Daemon:
         except Exception as exc:  # a core bug on odd input must not end detection
             self._internal_error("can", exc)
             return
-        self._update_trust(events)
+        self._update_trust()
         self.publish(events)
 
     def on_line(self, line: str, received: float) -> None:
@@ -136,7 +135,7 @@ class Daemon:
         except Exception as exc:
             self._internal_error("nmea", exc)
             return
-        self._update_trust(events, epoch=True)
+        self._update_trust()
         if self.nmea_out is not None and self.rejections == rejections:
             try:
                 self.nmea_out.forward(line)  # written only while trusted
@@ -148,14 +147,9 @@ class Daemon:
         self.rejections += 1
         self._reject_log(source, reason, detail, count)
 
-    def _update_trust(self, events: list[Event], *, epoch: bool = False) -> None:
-        if epoch:
-            # A GPS epoch's verdict shows in its position event: "gps" trusted, "reconstructed" suspect.
-            for event in events:
-                if isinstance(event, Position):
-                    self._suspect_epoch = event.source == "reconstructed"
+    def _update_trust(self) -> None:
         if self.nmea_out is not None:
-            self.nmea_out.trusted = self.engine.gps_trusted and not self._suspect_epoch
+            self.nmea_out.trusted = self.engine.gps_usable
 
     def _internal_error(self, source: str, exc: Exception) -> None:
         self.internal_errors += 1

@@ -121,6 +121,7 @@ class Engine:
         self.errors = _ErrorStats()
         self.last_fix: GpsFix | None = None
         self.gps_lost = False
+        self.last_fix_suspect = False  # over the threshold, not (yet) an alarm
         self._last_position_time = -math.inf
 
     # -- inputs ---------------------------------------------------------------------------
@@ -216,6 +217,7 @@ class Engine:
                 self.trace.append(TracePoint(fix.time, gps_x, gps_y, predicted.x_m, predicted.y_m, distance,
                                              verdict.value))
             events.extend(self._alert(verdict, fix, predicted, distance))
+        self.last_fix_suspect = verdict is Verdict.SUSPECT
         self._learn(fix, verdict if predicted is not None else None)
         if verdict.trusted:
             self.reconstructor.add_trusted(Epoch(fix.time, dr.x_m, dr.y_m, self.integrator.odometer_m,
@@ -239,6 +241,11 @@ class Engine:
     @property
     def gps_trusted(self) -> bool:
         return not self.gps_lost and not self.detector.latched
+
+    @property
+    def gps_usable(self) -> bool:
+        """A fix to steer by: GPS trusted and its latest fix passed (a suspect one is withheld)."""
+        return self.gps_trusted and not self.last_fix_suspect
 
     def _learn(self, fix: GpsFix, verdict: Verdict | None) -> None:
         """Only fixes that passed a test teach; anything suspicious freezes learning (no poisoning)."""
