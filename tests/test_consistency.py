@@ -1,58 +1,74 @@
 import math
+import random
 
 import pytest
 
-from canspoofd.consistency import RUN, ConsistencyDetector, chi2_2dof_gate, normal_gate
-from canspoofd.detector import Evidence, Verdict
+from canspoofd.consistency import ConsistencyDetector, chi2_gate
+from canspoofd.detector import Verdict
+from canspoofd.estimator import Assessment, Innovation
 
 
-def ev(t, *, distance=1.0, horizon=50.0, can=10.0, gps_speed=10.0, course=90.0, heading=0.0, hdop=1.0):
-    return Evidence(time=t, distance_m=distance, horizon_m=horizon, can_speed_mps=can,
-                    predicted_heading_rad=heading, gps_speed_mps=gps_speed, gps_course_deg=course, hdop=hdop,
-                    fix_interval_s=0.2)
+def fix(t, *, position=None, speed=None, course=None, horizon=None, looks=1):
+    """An assessment whose NIS values are drawn from their chi-square laws unless given."""
+    rng = random.Random(int(t * 1000))
+    inn = {"position": Innovation(position if position is not None else rng.expovariate(0.5), 2, ()),
+           "speed": Innovation(speed if speed is not None else rng.gauss(0, 1) ** 2, 1, ()),
+           "course": Innovation(course if course is not None else rng.gauss(0, 1) ** 2, 1, ())}
+    looks_by = {k: 1 for k in inn}
+    if horizon is not None:
+        inn["horizon"] = Innovation(horizon, 2, ())
+        looks_by["horizon"] = looks
+    return Assessment(t, 0.0, 0.0, 0.0, inn, looks_by)
 
 
-def test_gates_are_the_noise_quantiles():
-    # chi-square(2) survival is exp(-x/2); a two-sided normal at 1e-7 is 5.33 sigma.
-    assert math.exp(-chi2_2dof_gate(1e-7) / 2) == pytest.approx(1e-7)
-    assert normal_gate(1e-7) == pytest.approx(5.33, abs=0.01)
+def test_gates_are_the_chi_square_quantiles():
+    assert math.exp(-chi2_gate(2, 1e-7) / 2) == pytest.approx(1e-7)
+    assert math.sqrt(chi2_gate(1, 1e-7)) == pytest.approx(5.33, abs=0.01)
+    # Wilson-Hilferty against the tabulated chi-square(20) 0.999 quantile, 45.31.
+    assert chi2_gate(20, 1e-3) == pytest.approx(45.31, rel=0.01)
 
 
-def test_consistent_fixes_pass():
-    det = ConsistencyDetector()
-    assert all(det.update(ev(k * 0.2)) is Verdict.TRUSTED for k in range(200))
+def test_a_consistent_stream_passes():
+    det = ConsistencyDetector(spacing_s=1.0)
+    assert all(det.update(fix(k * 0.2)) is Verdict.TRUSTED for k in range(3000))
 
 
-def test_a_jump_fires_the_position_test():
-    det = ConsistencyDetector()
-    for k in range(10):
-        det.update(ev(k * 0.2))
-    assert det.update(ev(2.0, distance=40.0)) is Verdict.DETECTED
-    assert det.test == "position" and det.statistic > chi2_2dof_gate(1e-7)
-
-
-def test_a_frozen_receiver_fires_the_speed_test_within_a_run():
-    det = ConsistencyDetector()
-    for k in range(10):
-        det.update(ev(k * 0.2))
-    verdicts = [det.update(ev(2.0 + k * 0.2, gps_speed=0.0)) for k in range(RUN)]
-    assert Verdict.DETECTED in verdicts and det.test == "speed"
-
-
-def test_a_course_the_other_way_fires_the_course_test():
+def test_one_outlier_is_not_an_attack_two_in_a_row_are():
     det = ConsistencyDetector()
     for k in range(10):
-        det.update(ev(k * 0.2))
-    verdicts = [det.update(ev(2.0 + k * 0.2, course=90.0 - 30.0)) for k in range(RUN)]  # 30 deg off
-    assert Verdict.DETECTED in verdicts and det.test == "course"
+        det.update(fix(k * 0.2))
+    assert det.update(fix(2.0, speed=40.0)) is Verdict.TRUSTED
+    assert det.update(fix(2.2)) is Verdict.TRUSTED
+    assert det.update(fix(2.4, position=80.0)) is Verdict.TRUSTED
+    assert det.update(fix(2.6, position=80.0)) is Verdict.DETECTED
+    assert det.test == "position" and det.statistic == 80.0
+
+
+def test_a_small_persistent_bias_is_caught_by_the_window_only():
+    det = ConsistencyDetector(spacing_s=1.0, window_s=10.0)
+    verdicts = []
+    for k in range(60):
+        # NIS 12 per fix: under the single-fix gate (32.2), ten of them far over chi-square(20)'s.
+        verdicts.append(det.update(fix(float(k), position=12.0)))
+        if verdicts[-1] is Verdict.DETECTED:
+            break
+    assert verdicts[-1] is Verdict.DETECTED and det.test == "position_window"
+    assert 12.0 < chi2_gate(2, 1e-7)
+
+
+def test_the_horizon_gate_is_corrected_for_the_runs_it_is_the_worst_of():
+    one, five = ConsistencyDetector(), ConsistencyDetector()
+    one.update(fix(0.0, horizon=33.0, looks=1))
+    five.update(fix(0.0, horizon=33.0, looks=5))
+    assert one.last["horizon"][1] < 33.0 < five.last["horizon"][1]
 
 
 def test_latched_until_thirty_seconds_of_consistency():
     det = ConsistencyDetector(clear_s=30.0)
-    det.update(ev(0.0, distance=100.0))
+    det.update(fix(0.0, position=100.0))
+    det.update(fix(0.2, position=100.0))
     assert det.latched
-    # Consistent again, but one bad fix at 20 s restarts the clock.
-    verdicts = [det.update(ev(0.2 * k, distance=100.0 if k == 100 else 1.0)) for k in range(1, 240)]
-    assert Verdict.CLEARED not in verdicts
-    cleared = [det.update(ev(0.2 * k)) for k in range(240, 260)]
-    assert cleared.count(Verdict.CLEARED) == 1 and not det.latched
+    # Consistent again, but one bad fix at 20 s restarts the clock (and stays in its window 10 s).
+    verdicts = [(0.2 * k, det.update(fix(0.2 * k, position=100.0 if k == 100 else None))) for k in range(2, 400)]
+    cleared = [t for t, v in verdicts if v is Verdict.CLEARED]
+    assert len(cleared) == 1 and 20.0 + 30.0 <= cleared[0] <= 20.0 + 10.0 + 30.0 + 0.2 and not det.latched

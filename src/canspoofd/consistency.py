@@ -1,26 +1,31 @@
-"""Beyond the paper: independent consistency tests on each fix, fused into one verdict.
+"""Beyond the paper: independent consistency tests on the estimator's innovations, one verdict.
 
-Each test compares what GPS claims with what CAN says, normalised by the
-noise both should have, and fires at a false-alarm probability per fix of
-``P_FALSE`` (at 5 Hz, 18,000 fixes an hour: about 0.002 false alarms an hour
-per test if the noise model holds):
+Every test is a normalised innovation squared (NIS) against the estimator's
+own covariance, S = H P H^T + R, so it is chi-square distributed while GPS
+tells the truth; each gate is the chi-square quantile at a false-alarm
+probability of ``P_FALSE`` per test and fix (canspoofd.estimator):
 
-- position: the normalised innovation squared, NIS = |r|^2 / sigma^2 with
-  sigma^2 = gps^2 + (dead reckoning)^2, is chi-square with 2 degrees of
-  freedom; gate at -2 ln(P_FALSE).
-- speed: GNSS speed against CAN speed, averaged over the last few fixes and
-  z-scored (white noise averages down, a scale error does not); a frozen or
-  replayed receiver reports the wrong speed at once.
-- course: GNSS course over ground against the reconstructed heading, only
-  above walking pace where the course means something (the car turns right,
-  the spoofed GPS turns left: the courses part within a second or two).
+- position: the fix against the filter, 2 degrees of freedom;
+- speed: the receiver's speed against CAN's (freeze, stop, replay delay);
+- course: the course over ground against the heading (turn the other way);
+- horizon: the fix against the bank's dead reckoning from anchors 10-60 s
+  old (a pull-off the filter followed); the gate is corrected for the runs
+  it is the worst of;
+- clock: the receiver's UTC step against the receive-time step (a time
+  push), where both clocks are known (live);
+- the windowed tests (``position_window``, ``speed_window``,
+  ``course_window``): the sum of the last ``window_s`` seconds of one test's
+  NIS, chi-square with the summed degrees of freedom. A consistent filter's
+  innovations are white (one per receiver correlation time), so a slow drift well under the single-fix gate adds
+  up here.
 
-The noise figures are a consumer receiver's (about 1.5 m per axis, 0.3 m/s,
-from the simulator's and u-blox's published figures) and dead reckoning's
-growth with distance (bench/lag_sweep.py). Once an alarm is raised it
-latches: GPS is trusted again only after ``clear_s`` seconds in which every
-test passes, so a spoofer cannot pull the estimate back by waiting (the
-snap-back of EKF2/EKF3 after a few seconds of rejections).
+A test must fail on ``confirm`` (2) fixes in a row to raise the alarm: a
+real receiver's isolated outlier (the RAV4's u-blox has a 0.6 m/s speed
+glitch) is not an attack, and a spoofer's effect persists. Latch, no snap-back: once an alarm is raised the estimator takes no fix,
+and GPS is trusted again only after ``clear_s`` seconds in which every test
+passes (the EKF2/EKF3 reset after a few seconds of rejections is how a slow
+spoofer takes over). The alert names the test furthest over its gate, and its
+statistic.
 """
 
 from __future__ import annotations
@@ -28,85 +33,73 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from functools import lru_cache
 from statistics import NormalDist
 
-from canspoofd.detector import Evidence, Verdict
-from canspoofd.geo import course_to_heading_rad, wrap_pi
+from canspoofd.detector import Verdict
+from canspoofd.estimator import Assessment
 
 P_FALSE = 1e-7
-GPS_SIGMA_M = 1.5  # per axis, HDOP 1
-GPS_SPEED_SIGMA_MPS = 0.3
-SPEED_SCALE_SIGMA = 0.02  # the CAN speed's scale uncertainty (tyre wear, calibration)
-DR_SIGMA_PER_M = 0.05  # dead-reckoning growth per metre since the anchor (5 %)
-DR_SIGMA_FLOOR_M = 0.5
-HEADING_SIGMA_RAD = math.radians(3.0)
-COURSE_MIN_SPEED_MPS = 5.0
-RUN = 5  # fixes averaged by the speed and course tests
+WINDOWED = ("position", "speed", "course")
 
 
-def chi2_2dof_gate(p_false: float) -> float:
-    """Chi-square with 2 degrees of freedom has survival exp(-x / 2)."""
-    return -2.0 * math.log(p_false)
-
-
-def normal_gate(p_false: float) -> float:
-    return NormalDist().inv_cdf(1.0 - p_false / 2.0)
-
-
-def _run_z(residuals: deque[float], white_sigma: float, bias_sigma: float) -> float:
-    """|mean| over its own sigma: white noise averages down over the run, a bias does not."""
-    n = len(residuals)
-    return abs(sum(residuals) / n) / math.sqrt(white_sigma ** 2 / n + bias_sigma ** 2)
+@lru_cache(maxsize=512)
+def chi2_gate(dof: int, p_false: float) -> float:
+    """The chi-square(dof) quantile at 1 - p_false: exact for 1 and 2 dof, Wilson-Hilferty above."""
+    if dof == 2:
+        return -2.0 * math.log(p_false)
+    z = NormalDist().inv_cdf(1.0 - p_false / (2.0 if dof == 1 else 1.0))
+    if dof == 1:
+        return z * z
+    a = 2.0 / (9.0 * dof)
+    return dof * (1.0 - a + z * math.sqrt(a)) ** 3
 
 
 @dataclass(slots=True)
 class ConsistencyDetector:
     p_false: float = P_FALSE
+    window_s: float = 10.0
     clear_s: float = 30.0
+    # Windows take one innovation per receiver correlation time, so their sums stay chi-square.
+    spacing_s: float = 1.0
+    # Fixes in a row a test must fail: real receivers have isolated outliers, spoofing persists.
+    confirm: int = 2
     name: str = "consistency"
-    threshold_m: float | None = None  # no fixed distance: the gate scales with the noise
+    threshold_m: float | None = None  # no fixed distance: the gates scale with the covariance
     test: str = ""
     statistic: float = 0.0
     latched: bool = False
-    _speed: deque[float] = field(default_factory=lambda: deque(maxlen=RUN))
-    _course: deque[float] = field(default_factory=lambda: deque(maxlen=RUN))
+    last: dict[str, tuple[float, float]] = field(default_factory=dict)  # test -> (statistic, gate)
+    _history: dict[str, deque[tuple[float, float, int]]] = field(default_factory=dict)
     _consistent_since: float | None = None
-    _nis_gate: float = 0.0
-    _z_gate: float = 0.0
+    _failing: dict[str, int] = field(default_factory=dict)
 
-    def __post_init__(self) -> None:
-        self._nis_gate = chi2_2dof_gate(self.p_false)
-        self._z_gate = normal_gate(self.p_false)
-
-    def statistics(self, ev: Evidence) -> dict[str, tuple[float, float]]:
+    def statistics(self, a: Assessment) -> dict[str, tuple[float, float]]:
         """Each test's statistic and gate for this fix."""
         out: dict[str, tuple[float, float]] = {}
-        gps_var = (GPS_SIGMA_M * max(ev.hdop or 1.0, 1.0)) ** 2
-        dr_sigma = DR_SIGMA_FLOOR_M + DR_SIGMA_PER_M * max(ev.horizon_m, 0.0)
-        # Both axes of the residual: |r|^2 over the per-axis variance is chi-square(2).
-        out["position"] = (ev.distance_m ** 2 / (gps_var + dr_sigma ** 2), self._nis_gate)
-        if ev.gps_speed_mps is not None:
-            self._speed.append(ev.gps_speed_mps - ev.can_speed_mps)
-            if len(self._speed) == RUN:
-                out["speed"] = (_run_z(self._speed, GPS_SPEED_SIGMA_MPS, SPEED_SCALE_SIGMA * ev.can_speed_mps),
-                                self._z_gate)
-        if ev.gps_course_deg is not None and min(ev.can_speed_mps, ev.gps_speed_mps or 0.0) > COURSE_MIN_SPEED_MPS:
-            self._course.append(wrap_pi(course_to_heading_rad(ev.gps_course_deg) - ev.predicted_heading_rad))
-            # A course is a velocity's direction over part of an epoch (or, on receivers that derive it,
-            # the bearing from the last fix): in a turn it lags the heading by up to half an epoch.
-            lag = abs(ev.yaw_rate_rps) * ev.fix_interval_s / 2.0
-            if len(self._course) == RUN:
-                out["course"] = (_run_z(self._course, GPS_SPEED_SIGMA_MPS / ev.can_speed_mps,
-                                        math.hypot(HEADING_SIGMA_RAD, lag)), self._z_gate)
-        else:
-            self._course.clear()
+        for name, inn in a.innovations.items():
+            out[name] = (inn.nis, chi2_gate(inn.dof, self.p_false / a.looks.get(name, 1)))
+            if name in WINDOWED:
+                hist = self._history.setdefault(name, deque())
+                if hist and a.time - hist[-1][0] < self.spacing_s - 1e-3:
+                    continue
+                hist.append((a.time, inn.nis, inn.dof))
+                while hist and hist[0][0] <= a.time - self.window_s:
+                    hist.popleft()
+                if len(hist) >= 2:
+                    dof = sum(d for _, _, d in hist)
+                    out[f"{name}_window"] = (sum(v for _, v, _ in hist), chi2_gate(dof, self.p_false))
         return out
 
-    def update(self, ev: Evidence) -> Verdict:
-        stats = self.statistics(ev)
-        # The test furthest over its gate is the one an alert names.
-        name, (value, gate) = max(stats.items(), key=lambda kv: kv[1][0] / kv[1][1])
-        failed = value > gate
+    def update(self, a: Assessment) -> Verdict:
+        stats = self.last = self.statistics(a)
+        over = {k for k, (value, gate) in stats.items() if value > gate}
+        self._failing = {k: self._failing.get(k, 0) + 1 for k in over}
+        confirmed = [k for k, n in self._failing.items() if n >= self.confirm]
+        failed = bool(confirmed) if not self.latched else bool(over)
+        if failed:
+            name = max(confirmed or over, key=lambda k: stats[k][0] / stats[k][1])
+            value = stats[name][0]
         if not self.latched:
             if failed:
                 self.latched, self.test, self.statistic = True, name, value
@@ -116,10 +109,13 @@ class ConsistencyDetector:
         if failed:
             self._consistent_since = None
             return Verdict.SPOOFED
-        self._consistent_since = ev.time if self._consistent_since is None else self._consistent_since
-        if ev.time - self._consistent_since >= self.clear_s:
+        self._consistent_since = a.time if self._consistent_since is None else self._consistent_since
+        if a.time - self._consistent_since >= self.clear_s:
             self.latched = False
-            self._speed.clear()
-            self._course.clear()
+            self._history.clear()
             return Verdict.CLEARED
         return Verdict.SPOOFED
+
+    def reset_windows(self) -> None:
+        """The estimator started again: old innovations belong to another filter."""
+        self._history.clear()

@@ -17,6 +17,7 @@ from canspoofd.decode import FrameDecoder
 from canspoofd.consistency import ConsistencyDetector
 from canspoofd.detector import Evidence, PaperDetector, Verdict
 from canspoofd.errors import FrameRejected, NmeaRejected
+from canspoofd.estimator import Assessment, Estimator, Innovation, Measurement
 from canspoofd.events import (Event, GpsLost, GpsRestored, LatLon, Position, SpoofingCleared,
                               SpoofingDetected, Started, Summary)
 from canspoofd.geo import LocalFrame, heading_to_course_deg
@@ -32,6 +33,11 @@ from canspoofd.samples import CanSample, GpsFix, SpeedSample
 METHODS = ("kinematic", "regression")
 DETECTORS = ("paper", "consistency")
 POSITION_PERIOD_S = 1.0
+# GGA fix quality the receiver itself vouches for (1 GPS, 2 DGPS, 4/5 RTK); 6 is its own dead reckoning.
+GOOD_QUALITY = frozenset({1, 2, 4, 5})
+MIN_SATELLITES = 4
+# The serial line's jitter on a receive time: a UTC step further from the receive step is a clock jump.
+CLOCK_SIGMA_S = 0.1
 # Inputs that are wrong, as opposed to merely ignored (other IDs, no-fix epochs, bus error frames).
 BAD_INPUTS = ("can_wrong_dlc", "can_undecodable", "can_time_backwards", "can_malformed_line",
               "nmea_bad_checksum", "nmea_parse_error", "gps_time_backwards")
@@ -53,7 +59,7 @@ def build_detector(profile: VehicleProfile, method: str, detector: str = "paper"
                    threshold_m: float | None = None,
                    consecutive: int | None = None) -> PaperDetector | ConsistencyDetector:
     if detector == "consistency":
-        return ConsistencyDetector()
+        return ConsistencyDetector(spacing_s=profile.estimator.gps_noise_tau_s)
     if detector != "paper":
         raise ValueError(f"unknown detector {detector!r}: choose one of {', '.join(DETECTORS)}")
     cfg = profile.paper
@@ -116,12 +122,16 @@ class Engine:
         self.detector = build_detector(self.profile, self.method, self.detector_name,
                                        threshold_m=self.threshold_m, consecutive=self.consecutive)
         self.reconstructor = Reconstructor(self.profile.reconstruction)
+        # The statistical detector tests against the EKF; the paper's against the re-anchored track.
+        self.estimator = (Estimator(self.integrator.model, self.profile.estimator)  # type: ignore[arg-type]
+                          if isinstance(self.detector, ConsistencyDetector) else None)
         self.parser = NmeaParser()
         self.frame: LocalFrame | None = None
         self.errors = _ErrorStats()
         self.last_fix: GpsFix | None = None
         self.gps_lost = False
         self.last_fix_suspect = False  # over the threshold, not (yet) an alarm
+        self._clock_prev: tuple[float, float] | None = None
         self._last_position_time = -math.inf
 
     # -- inputs ---------------------------------------------------------------------------
@@ -151,12 +161,20 @@ class Engine:
             # Nobody knows how the car moved meanwhile; while latched, the frozen anchor is all we have.
             self.counts["can_outages"] += 1
             self.reconstructor.reset()
+            if self.estimator is not None:
+                self.estimator.reset()
+                self.detector.reset_windows()  # type: ignore[union-attr]
         outcome = self.integrator.feed(sample)
         if outcome is StepOutcome.BACKWARDS:
             self.reject("can", "time_backwards", f"{sample.time:.6f} < {self.integrator.time:.6f}")
             return []
         if outcome is StepOutcome.GAP:
             self.counts["can_gaps"] += 1
+        if self.estimator is not None:
+            if isinstance(sample, SpeedSample):
+                self.estimator.feed_speed(sample.time, sample.speed_mps * self.profile.speed_scale)
+            else:
+                self.estimator.feed_steering(sample.time, sample.steering_wheel_rad)
         if self.learner is not None:
             self.learner.feed_sample(sample)
         return self._on_clock(sample.time)
@@ -193,6 +211,8 @@ class Engine:
             if self.positions and not self.detector.latched:
                 events.append(self._gps_position(fix))
             return events
+        if self.estimator is not None:
+            return events + self._test_against_estimator(fix, gps_x, gps_y, interval_s)
         self.reconstructor.align(fix.time)
         predicted = self.reconstructor.predict(dr)
         if predicted is None:
@@ -228,6 +248,58 @@ class Engine:
             # Not yet an alarm, but not a fix to steer by: this epoch's position is the reconstruction.
             events.append(self._reconstructed_position(fix.time, predicted))
         return events
+
+    def _test_against_estimator(self, fix: GpsFix, gps_x: float, gps_y: float, interval_s: float) -> list[Event]:
+        assert self.estimator is not None
+        events: list[Event] = []
+        if not self._receiver_vouches(fix):
+            # The receiver says this fix is poor: it neither teaches nor accuses.
+            self.counts["fixes_receiver_degraded"] += 1
+            self.last_fix_suspect = True
+            return events
+        assessment = self.estimator.assess(Measurement(fix.time, gps_x, gps_y, fix.speed_mps, fix.course_deg,
+                                                       fix.hdop, interval_s))
+        if assessment is None:
+            self.counts["fixes_untested"] += 1
+            self.last_fix_suspect = False
+            self._learn(fix, None)
+            if self.positions and not self.detector.latched:
+                events.append(self._gps_position(fix))
+            return events
+        self._add_clock_test(fix, assessment)
+        verdict = self.detector.update(assessment)  # type: ignore[arg-type]
+        predicted = Pose(assessment.x_m, assessment.y_m, assessment.heading_rad)
+        distance = math.hypot(predicted.x_m - gps_x, predicted.y_m - gps_y)
+        self.counts["fixes_tested"] += 1
+        if verdict.trusted:
+            self.estimator.accept(fix.time)
+            if verdict is Verdict.TRUSTED:
+                self.errors.add(distance)
+        else:
+            self.estimator.reject()
+        if self.record_trace:
+            self.trace.append(TracePoint(fix.time, gps_x, gps_y, predicted.x_m, predicted.y_m, distance,
+                                         verdict.value))
+        events.extend(self._alert(verdict, fix, predicted, distance))
+        self.last_fix_suspect = False
+        self._learn(fix, verdict)
+        if verdict.trusted and self.positions:
+            events.append(self._gps_position(fix))
+        return events
+
+    def _receiver_vouches(self, fix: GpsFix) -> bool:
+        if fix.quality is not None and fix.quality not in GOOD_QUALITY:
+            return False
+        return fix.satellites is None or fix.satellites >= MIN_SATELLITES
+
+    def _add_clock_test(self, fix: GpsFix, assessment: Assessment) -> None:
+        """Live, a fix has a receive time and the receiver's UTC: their steps must agree."""
+        prev = self._clock_prev
+        self._clock_prev = (fix.time, fix.utc_time) if fix.utc_time is not None else None
+        if prev is None or fix.utc_time is None or fix.utc_time == fix.time:
+            return
+        jump_s = (fix.utc_time - prev[1]) - (fix.time - prev[0])
+        assessment.innovations["clock"] = Innovation((jump_s / CLOCK_SIGMA_S) ** 2, 1, (jump_s,))
 
     def finish(self, time: float | None = None) -> Summary:
         end = time if time is not None else max(self.integrator.time or 0.0,
@@ -288,11 +360,18 @@ class Engine:
             self.counts["gps_lost"] += 1
             events.append(GpsLost(time=time, last_fix_time=self.last_fix.time))
         if self.positions and not self.gps_trusted and time - self._last_position_time >= POSITION_PERIOD_S:
-            predicted = self.reconstructor.predict(self.integrator.pose_at(time))
+            predicted = self.reconstruction_at(time)
             if predicted is not None and self.frame is not None:
                 self._last_position_time = time
                 events.append(self._reconstructed_position(time, predicted))
         return events
+
+    def reconstruction_at(self, time: float) -> Pose | None:
+        """The backup position: the estimator's, or the re-anchored dead reckoning's."""
+        if self.estimator is not None:
+            pose = self.estimator.pose(time)
+            return None if pose is None else Pose(*pose)
+        return self.reconstructor.predict(self.integrator.pose_at(time))
 
     def _alert(self, verdict: Verdict, fix: GpsFix, predicted: Pose, distance: float) -> list[Event]:
         if verdict not in (Verdict.DETECTED, Verdict.CLEARED):

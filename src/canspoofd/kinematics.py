@@ -35,6 +35,11 @@ class KinematicModel:
     def road_wheel_angle_rad(self, steering_wheel_rad: float) -> float:
         return (steering_wheel_rad - self.steering_offset_rad) / self.steering_ratio
 
+    def motion(self, steering_wheel_rad: float) -> tuple[float, float]:
+        """(cos phi, sin phi / l): metres along and radians turned per metre of v dt."""
+        phi = self.road_wheel_angle_rad(steering_wheel_rad)
+        return math.cos(phi), math.sin(phi) / self.wheelbase_m
+
     def step(self, pose: Pose, speed_mps: float, steering_wheel_rad: float, dt_s: float) -> Pose:
         phi = self.road_wheel_angle_rad(steering_wheel_rad)
         along = speed_mps * math.cos(phi) * dt_s

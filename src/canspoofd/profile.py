@@ -61,6 +61,55 @@ class Reconstruction:
     can_timeout_s: float = 2.0
 
 
+GPS_MOTION_SOURCES = ("doppler", "derived", "none")
+
+
+@dataclass(frozen=True, slots=True)
+class EstimatorConfig:
+    """The noise the estimator assumes (README: the estimator), by source.
+
+    Receiver: a u-blox-class single-frequency receiver under open sky, as
+    the simulator's (a bias wandering over tens of seconds plus white
+    noise; Doppler velocity to about 0.1 m/s). ``gps_speed``/``gps_course``
+    say where the receiver's speed and course come from: its Doppler
+    velocity, the bearing between fixes (``derived``), or nowhere usable
+    (``none``: e.g. a speed copied from the car). Calibration priors: how
+    wrong a shipped profile typically is (steering offset, ratio as a
+    curvature gain, tyre rolling radius). Model: the kinematic model's error
+    in turns and a slip term per metre.
+    """
+
+    gps_white_sigma_m: float = 0.4
+    gps_bias_sigma_m: float = 1.2
+    gps_bias_tau_s: float = 45.0
+    gps_velocity_sigma_mps: float = 0.1
+    gps_latency_s: float = 0.0
+    # A receiver's output is its navigation filter's: errors stay correlated about this long, so
+    # fixes closer together carry less than one fix's worth of news each.
+    gps_noise_tau_s: float = 1.0
+    gps_speed: str = "doppler"
+    gps_course: str = "doppler"
+    offset_sigma_deg: float = 1.5
+    gain_sigma: float = 0.05
+    speed_scale_sigma: float = 0.03
+    yaw_model_rel: float = 0.05
+    yaw_model_tau_s: float = 1.0
+    slip_m2_per_m: float = 0.01
+    steering_sigma_deg: float = 0.1
+    speed_sigma_mps: float = 0.05
+    offset_walk_rad2_per_s: float = 3e-8
+    scale_walk_per_s: float = 1e-8
+    gain_walk_per_s: float = 1e-8
+
+    def __post_init__(self) -> None:
+        for key in ("gps_speed", "gps_course"):
+            if getattr(self, key) not in GPS_MOTION_SOURCES:
+                raise ValueError(f"[estimator] {key} must be one of {', '.join(GPS_MOTION_SOURCES)}, "
+                                 f"got {getattr(self, key)!r}")
+        if self.gps_speed == "derived":
+            raise ValueError("[estimator] gps_speed may be 'doppler' or 'none'")
+
+
 @dataclass(frozen=True, slots=True)
 class PaperDetectorConfig:
     """The paper's rule: distance over ``threshold_m`` for ``consecutive`` fixes in a row."""
@@ -87,6 +136,7 @@ class VehicleProfile:
     regression_coeffs: tuple[float, ...] = ()
     reconstruction: Reconstruction = field(default_factory=Reconstruction)
     paper: PaperDetectorConfig = field(default_factory=PaperDetectorConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     source_path: Path | None = None
 
     @property
@@ -139,9 +189,11 @@ def parse_profile(raw: dict[str, Any], *, base_dir: Path, source: Path | None = 
             regression_coeffs=tuple(float(c) for c in regression.get("curvature_coeffs", ())),
             reconstruction=Reconstruction(**{k: float(v) for k, v in rec_raw.items()}),
             paper=PaperDetectorConfig(**paper_raw),
+            estimator=EstimatorConfig(**{k: (v if isinstance(v, str) else float(v))
+                                         for k, v in raw.get("estimator", {}).items()}),
             source_path=source,
         )
-    except TypeError as exc:  # an unknown key in [reconstruction] or [detector.paper]
+    except (TypeError, ValueError) as exc:  # an unknown key or bad value in [reconstruction], [estimator], ...
         raise ProfileError(f"{where}: {exc}") from None
     return profile
 

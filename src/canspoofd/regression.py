@@ -44,6 +44,10 @@ class RegressionModel:
             total = total * delta + c
         return total
 
+    def motion(self, steering_wheel_rad: float) -> tuple[float, float]:
+        """Method II drives along the heading: (1, kappa)."""
+        return 1.0, self.curvature_per_m(steering_wheel_rad)
+
     def step(self, pose: Pose, speed_mps: float, steering_wheel_rad: float, dt_s: float) -> Pose:
         l = speed_mps * dt_s
         return Pose(

@@ -1,0 +1,482 @@
+"""The estimator: an extended Kalman filter on the CAN-driven kinematic model.
+
+State (8): position x, y [m], heading theta [rad], steering-wheel offset
+error b [rad], speed scale k, curvature gain g, and the receiver's slowly
+wandering position bias ex, ey [m]. Prediction is the model driven by CAN,
+one explicit Euler step per sample, as the paper's Method I (or Method II,
+whose curvature it uses instead):
+
+    v = k v_can,  (a, c) = model.motion(delta - b)      a: along factor, c: curvature per metre
+    x += v a cos(theta) dt,  y += v a sin(theta) dt,  theta += g v c dt
+    e  <- e exp(-dt / tau)                              (Gauss-Markov receiver bias)
+
+The Jacobian of that map is carried along the nominal trajectory as
+sensitivities of (x, y, theta) to (theta, b, k, g) at the last covariance
+flush, so P = F P F^T + Q is folded in only when a fix needs it (or every
+``FLUSH_S``): exact chain rule, at a fraction of a matrix product per sample.
+
+Q comes from the sensors, not from a tuned knob: the steering and speed
+sensors' noise and the error of holding a 3 Hz signal between samples (a
+change of curvature dc over a hold of T seconds leaves v T dc / 2 of heading
+unexplained), the model's error in turns (``yaw_model_rel`` of the yaw rate)
+and a slip term per metre. The prior on b, k and g is how wrong a shipped
+profile typically is. P therefore grows with distance and time since the
+last trusted fix, and with calibration uncertainty.
+
+Updates: GPS position (with the receiver's bias), speed and course. The
+receiver reports where the car was ``latency_s`` before the fix is stamped;
+the measurement model walks the state back along the velocity by that much
+(at 30 m/s, 100 ms is 3 m). Only a Doppler course is used: one derived
+from the bearing between fixes is a function of positions the filter has
+already taken, so using it again would count them twice.
+
+Pure: driven by sample timestamps only.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from canspoofd.geo import course_to_heading_rad, wrap_pi
+from canspoofd.profile import EstimatorConfig
+
+X, Y, TH, B, K, G, EX, EY = range(8)
+N_STATES = 8
+FLUSH_S = 0.25
+# A course from a crawl is noise: below this the course is not used.
+COURSE_MIN_SPEED_MPS = 3.0
+_CURVE_H = 1e-4  # rad: step of the numerical derivative of the curvature
+
+
+class Motion(Protocol):
+    """What the estimator needs of a model: along factor and curvature per metre of v dt."""
+
+    def motion(self, steering_wheel_rad: float) -> tuple[float, float]: ...
+
+
+@dataclass(frozen=True, slots=True)
+class Innovation:
+    """One test's residual against the filter: NIS and its degrees of freedom."""
+
+    nis: float
+    dof: int
+    residual: tuple[float, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class Measurement:
+    """One receiver epoch in the local frame, with what its noise should be."""
+
+    time: float
+    x_m: float
+    y_m: float
+    speed_mps: float | None
+    course_deg: float | None
+    hdop: float | None
+    interval_s: float  # since the previous fix
+
+
+class DeadReckoner:
+    """Nominal state, covariance and the sensitivities since the last flush."""
+
+    def __init__(self, model: Motion, cfg: EstimatorConfig, state: np.ndarray, cov: np.ndarray,
+                 time: float) -> None:
+        self.model, self.cfg = model, cfg
+        self.s = state.astype(float).copy()
+        self.P = cov.astype(float).copy()
+        self.time = time
+        self.v_raw = 0.0
+        self.delta = 0.0
+        self.speed_interval_s = 0.0
+        self.steer_interval_s = 0.0
+        self._speed_time: float | None = None
+        self._steer_time: float | None = None
+        self._refresh_motion()
+        self._reset_sensitivities()
+
+    def copy(self) -> "DeadReckoner":
+        self.flush()
+        other = DeadReckoner(self.model, self.cfg, self.s, self.P, self.time)
+        other.v_raw, other.delta = self.v_raw, self.delta
+        other.speed_interval_s, other.steer_interval_s = self.speed_interval_s, self.steer_interval_s
+        other._speed_time, other._steer_time = self._speed_time, self._steer_time
+        other._refresh_motion()
+        return other
+
+    # -- inputs ---------------------------------------------------------------------------
+
+    def set_speed(self, time: float, speed_raw_mps: float) -> None:
+        self.advance(time)
+        if self._speed_time is not None:
+            self.speed_interval_s = time - self._speed_time
+            # The held speed was wrong by up to the change over the hold: along-track error.
+            hold = (speed_raw_mps - self.v_raw) * self.s[K] * self.speed_interval_s / 2.0
+            self._q_along += hold * hold / 3.0
+        self._speed_time = time
+        self.v_raw = speed_raw_mps
+
+    def set_steering(self, time: float, steering_wheel_rad: float) -> None:
+        self.advance(time)
+        if self._steer_time is not None:
+            self.steer_interval_s = time - self._steer_time
+            old_c = self._curv
+            self.delta = steering_wheel_rad
+            self._refresh_motion()
+            hold = self.s[G] * self.s[K] * self.v_raw * self.steer_interval_s * (self._curv - old_c) / 2.0
+            self._q_heading += hold * hold / 3.0
+        else:
+            self.delta = steering_wheel_rad
+            self._refresh_motion()
+        self._steer_time = time
+
+    def advance(self, time: float) -> None:
+        """Euler from self.time to ``time`` on the held inputs."""
+        dt = time - self.time
+        if dt <= 0.0:
+            return
+        s, cfg = self.s, self.cfg
+        k, g = s[K], s[G]
+        v = k * self.v_raw
+        ds = v * self._along * dt
+        dth = g * v * self._curv * dt
+        c, sn = math.cos(s[TH]), math.sin(s[TH])
+        sx, sy, st = self._sx, self._sy, self._st
+        for j in range(4):
+            sx[j] -= ds * sn * st[j]
+            sy[j] += ds * c * st[j]
+        if k:
+            sx[2] += ds * c / k
+            sy[2] += ds * sn / k
+            st[2] += dth / k
+        if g:
+            st[3] += dth / g
+        st[1] -= g * v * self._dcurv * dt
+        dds_db = -v * self._dalong_db * dt
+        sx[1] += dds_db * c
+        sy[1] += dds_db * sn
+        s[X] += ds * c
+        s[Y] += ds * sn
+        s[TH] += dth
+        yaw_rate = dth / dt
+        self._q_heading += ((cfg.yaw_model_rel * yaw_rate) ** 2 * cfg.yaw_model_tau_s
+                            + (g * v * self._dcurv * self._steer_sigma) ** 2 * max(self.steer_interval_s, dt)) * dt
+        self._q_along += (k * cfg.speed_sigma_mps) ** 2 * max(self.speed_interval_s, dt) * dt
+        self._q_slip += cfg.slip_m2_per_m * abs(ds)
+        self._distance += abs(ds)
+        self._elapsed += dt
+        self.time = time
+        if self._elapsed >= FLUSH_S:
+            self.flush()
+
+    # -- covariance ---------------------------------------------------------------------------
+
+    def flush(self) -> None:
+        """Fold the sensitivities and the noise gathered since the last flush into P."""
+        if self._elapsed <= 0.0:
+            return
+        cfg, s = self.cfg, self.s
+        F = np.eye(N_STATES)
+        F[X, [TH, B, K, G]] = self._sx
+        F[Y, [TH, B, K, G]] = self._sy
+        F[TH, [TH, B, K, G]] = self._st
+        decay = math.exp(-self._elapsed / cfg.gps_bias_tau_s)
+        F[EX, EX] = F[EY, EY] = decay
+        s[EX] *= decay
+        s[EY] *= decay
+        Q = np.zeros((N_STATES, N_STATES))
+        c, sn = math.cos(s[TH]), math.sin(s[TH])
+        # Along and across the road: speed error along, slip across.
+        along, across = self._q_along + self._q_slip, self._q_slip
+        Q[X, X] = along * c * c + across * sn * sn
+        Q[Y, Y] = along * sn * sn + across * c * c
+        Q[X, Y] = Q[Y, X] = (along - across) * c * sn
+        # Heading noise injected through the interval reaches the position by about half its length.
+        half = self._distance / 2.0
+        Q[TH, TH] = self._q_heading
+        Q[X, X] += self._q_heading * (half * sn) ** 2
+        Q[Y, Y] += self._q_heading * (half * c) ** 2
+        Q[X, Y] -= self._q_heading * half * half * c * sn
+        Q[Y, X] = Q[X, Y]
+        Q[X, TH] = Q[TH, X] = -self._q_heading * half * sn
+        Q[Y, TH] = Q[TH, Y] = self._q_heading * half * c
+        Q[B, B] = cfg.offset_walk_rad2_per_s * self._elapsed
+        Q[K, K] = cfg.scale_walk_per_s * self._elapsed
+        Q[G, G] = cfg.gain_walk_per_s * self._elapsed
+        Q[EX, EX] = Q[EY, EY] = cfg.gps_bias_sigma_m ** 2 * (1.0 - decay * decay)
+        self.P = F @ self.P @ F.T + Q
+        self._reset_sensitivities()
+
+    def _reset_sensitivities(self) -> None:
+        self._sx = [0.0, 0.0, 0.0, 0.0]
+        self._sy = [0.0, 0.0, 0.0, 0.0]
+        self._st = [1.0, 0.0, 0.0, 0.0]
+        self._q_heading = self._q_along = self._q_slip = 0.0
+        self._distance = self._elapsed = 0.0
+
+    def _refresh_motion(self) -> None:
+        d = self.delta - self.s[B]
+        self._along, self._curv = self.model.motion(d)
+        up, down = self.model.motion(d + _CURVE_H), self.model.motion(d - _CURVE_H)
+        self._dcurv = (up[1] - down[1]) / (2 * _CURVE_H)
+        self._dalong_db = (up[0] - down[0]) / (2 * _CURVE_H)
+        self._steer_sigma = math.radians(self.cfg.steering_sigma_deg)
+
+    # -- what the state says ------------------------------------------------------------------
+
+    @property
+    def speed_mps(self) -> float:
+        return self.s[K] * self.v_raw * self._along
+
+    @property
+    def yaw_rate_rps(self) -> float:
+        return self.s[G] * self.s[K] * self.v_raw * self._curv
+
+    def predicted_at(self, time: float) -> tuple[float, float, float]:
+        """(x, y, heading) carried on the held inputs to ``time`` (not committed)."""
+        dt = time - self.time
+        v = self.speed_mps
+        th = self.s[TH]
+        return (self.s[X] + v * math.cos(th) * dt, self.s[Y] + v * math.sin(th) * dt,
+                th + self.yaw_rate_rps * dt)
+
+    def position_innovation(self, m: Measurement) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Residual, H, R of the position at the fix's epoch (latency walked back), and S."""
+        self.advance(m.time)
+        self.flush()
+        s, cfg = self.s, self.cfg
+        lat = cfg.gps_latency_s
+        v, th = self.speed_mps, s[TH]
+        c, sn = math.cos(th), math.sin(th)
+        h = np.array([s[X] + s[EX] - lat * v * c, s[Y] + s[EY] - lat * v * sn])
+        H = np.zeros((2, N_STATES))
+        H[0, X] = H[1, Y] = H[0, EX] = H[1, EY] = 1.0
+        H[0, TH], H[1, TH] = lat * v * sn, -lat * v * c
+        if s[K]:
+            H[0, K], H[1, K] = -lat * v / s[K] * c, -lat * v / s[K] * sn
+        sigma = cfg.gps_white_sigma_m * max(m.hdop or 1.0, 1.0)
+        R = np.eye(2) * sigma * sigma
+        r = np.array([m.x_m, m.y_m]) - h
+        return r, H, R, H @ self.P @ H.T + R
+
+    def motion_innovations(self, m: Measurement) -> list[tuple[str, float, np.ndarray, float]]:
+        """(test, residual, H row, R) for the receiver's speed and course, where they mean something."""
+        s, cfg = self.s, self.cfg
+        out: list[tuple[str, float, np.ndarray, float]] = []
+        v = self.speed_mps
+        if cfg.gps_speed == "doppler" and m.speed_mps is not None:
+            H = np.zeros(N_STATES)
+            if s[K]:
+                H[K] = v / s[K]
+            H[B] = -s[K] * self.v_raw * self._dalong_db
+            out.append(("speed", m.speed_mps - v, H, cfg.gps_velocity_sigma_mps ** 2))
+        moving = min(v, m.speed_mps if m.speed_mps is not None else v) > COURSE_MIN_SPEED_MPS
+        # A course derived from the bearing between fixes is not a measurement: its positions already are.
+        if cfg.gps_course == "doppler" and m.course_deg is not None and moving:
+            H = np.zeros(N_STATES)
+            H[TH] = 1.0
+            heading = s[TH] - self.yaw_rate_rps * cfg.gps_latency_s
+            out.append(("course", wrap_pi(course_to_heading_rad(m.course_deg) - heading), H,
+                        (cfg.gps_velocity_sigma_mps / v) ** 2))
+        return out
+        return out
+
+    def update(self, residual: np.ndarray, H: np.ndarray, R: np.ndarray) -> None:
+        """The Joseph-form Kalman update."""
+        S = H @ self.P @ H.T + R
+        Kg = np.linalg.solve(S, H @ self.P).T
+        self.s += Kg @ residual
+        self.s[TH] = wrap_pi(self.s[TH])
+        I_KH = np.eye(N_STATES) - Kg @ H
+        self.P = I_KH @ self.P @ I_KH.T + Kg @ R @ Kg.T
+        self._refresh_motion()
+
+
+def nis(residual: np.ndarray, S: np.ndarray) -> float:
+    return float(residual @ np.linalg.solve(S, residual))
+
+
+def initial_covariance(cfg: EstimatorConfig, heading_sigma_rad: float) -> np.ndarray:
+    P = np.zeros((N_STATES, N_STATES))
+    P[X, X] = P[Y, Y] = cfg.gps_white_sigma_m ** 2 + cfg.gps_bias_sigma_m ** 2
+    P[TH, TH] = heading_sigma_rad ** 2
+    P[B, B] = math.radians(cfg.offset_sigma_deg) ** 2
+    P[K, K] = cfg.speed_scale_sigma ** 2
+    P[G, G] = cfg.gain_sigma ** 2
+    P[EX, EX] = P[EY, EY] = cfg.gps_bias_sigma_m ** 2
+    # Position and bias start fully correlated: the first fix cannot tell them apart.
+    P[X, EX] = P[EX, X] = P[Y, EY] = P[EY, Y] = -cfg.gps_bias_sigma_m ** 2
+    return P
+
+
+def initial_state(x_m: float, y_m: float, heading_rad: float) -> np.ndarray:
+    s = np.zeros(N_STATES)
+    s[X], s[Y], s[TH], s[K], s[G] = x_m, y_m, heading_rad, 1.0, 1.0
+    return s
+
+
+# -- the filter, its start and its long-horizon bank --------------------------------------------
+
+BANK_SPAWN_S = 10.0
+BANK_MAX_AGE_S = 60.0
+BANK_MIN_AGE_S = 10.0
+# How far the first two fixes must be apart before their bearing says the heading.
+INIT_CHORD_M = 10.0
+
+
+@dataclass(frozen=True, slots=True)
+class Assessment:
+    """One fix against the filter: the tests' innovations and the pose it was tested against."""
+
+    time: float
+    x_m: float
+    y_m: float
+    heading_rad: float
+    innovations: dict[str, Innovation]
+    looks: dict[str, int]  # how many comparisons a test is the worst of (its gate is corrected)
+
+
+class Estimator:
+    """The EKF, started from GPS, plus dead-reckoning runs from anchors up to a minute old.
+
+    Only fixes the detector accepted update it (``accept``); a rejected fix
+    leaves it dead-reckoning on CAN with a growing P. The bank's runs are
+    copies of the filter taken every ``BANK_SPAWN_S`` after an accepted fix,
+    so each one predicts the present from an anchor 10-60 s old: a spoofer
+    who pulls the filter along slowly inside its per-fix gate still parts
+    from them.
+    """
+
+    def __init__(self, model: Motion, cfg: EstimatorConfig) -> None:
+        self.model, self.cfg = model, cfg
+        self.filter: DeadReckoner | None = None
+        self.bank: list[DeadReckoner] = []
+        self._spawned: list[float] = []
+        self._first: Measurement | None = None
+        self._pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._inputs: tuple[float | None, float | None, float | None, float | None] = (None, None, None, None)
+        self.updates = 0
+
+    @property
+    def ready(self) -> bool:
+        return self.filter is not None
+
+    def reset(self) -> None:
+        """CAN broke off: the pose is unknown; start again from the next fixes."""
+        self.filter, self.bank, self._spawned, self._first, self._pending = None, [], [], None, None
+
+    def feed_speed(self, time: float, speed_mps: float) -> None:
+        self._inputs = (time, speed_mps, self._inputs[2], self._inputs[3])
+        for run in self._runs():
+            run.set_speed(time, speed_mps)
+
+    def feed_steering(self, time: float, steering_wheel_rad: float) -> None:
+        self._inputs = (self._inputs[0], self._inputs[1], time, steering_wheel_rad)
+        for run in self._runs():
+            run.set_steering(time, steering_wheel_rad)
+
+    def _runs(self) -> list[DeadReckoner]:
+        return ([self.filter] if self.filter is not None else []) + self.bank
+
+    def assess(self, m: Measurement) -> Assessment | None:
+        """Test a fix against the filter and the bank; None while the filter is still starting."""
+        if self.filter is None:
+            self._try_start(m)
+            return None
+        f = self.filter
+        r, H, R, S = f.position_innovation(m)
+        innovations = {"position": Innovation(nis(r, S), 2, tuple(r))}
+        rows, residuals, noise = [H], [r], [R]
+        for name, res, h, var in f.motion_innovations(m):
+            s_var = float(h @ f.P @ h) + var
+            innovations[name] = Innovation(res * res / s_var, 1, (res,))
+            rows.append(h[None, :])
+            residuals.append(np.array([res]))
+            noise.append(np.array([[var]]))
+        worst, looks = None, 0
+        for run, born in zip(self.bank, self._spawned):
+            if m.time - born < BANK_MIN_AGE_S:
+                continue
+            rr, _, _, ss = run.position_innovation(m)
+            looks += 1
+            value = nis(rr, ss)
+            if worst is None or value > worst.nis:
+                worst = Innovation(value, 2, tuple(rr))
+        looks_by_test = {name: 1 for name in innovations}
+        if worst is not None:
+            innovations["horizon"] = worst
+            looks_by_test["horizon"] = looks
+        # Fixes closer than the receiver's correlation time: each teaches only its share.
+        share = max(1.0, self.cfg.gps_noise_tau_s / m.interval_s) if m.interval_s > 0.0 else 1.0
+        self._pending = (np.concatenate(residuals), np.vstack(rows), _block_diag(noise) * share)
+        return Assessment(m.time, float(f.s[X]), float(f.s[Y]), float(f.s[TH]), innovations, looks_by_test)
+
+    def accept(self, time: float) -> None:
+        """The detector trusted the assessed fix: update, and anchor a new bank run when due."""
+        if self.filter is None or self._pending is None:
+            return
+        self.filter.update(*self._pending)
+        self._pending = None
+        self.updates += 1
+        keep = [(run, born) for run, born in zip(self.bank, self._spawned) if time - born <= BANK_MAX_AGE_S]
+        self.bank = [run for run, _ in keep]
+        self._spawned = [born for _, born in keep]
+        if not self._spawned or time - self._spawned[-1] >= BANK_SPAWN_S:
+            self.bank.append(self.filter.copy())
+            self._spawned.append(time)
+
+    def reject(self) -> None:
+        self._pending = None
+
+    def pose(self, time: float) -> tuple[float, float, float] | None:
+        """The reconstruction (receiver bias left out) at ``time``."""
+        return None if self.filter is None else self.filter.predicted_at(time)
+
+    def _try_start(self, m: Measurement) -> None:
+        t_speed, v, t_steer, delta = self._inputs
+        if v is None or delta is None:
+            return
+        cfg = self.cfg
+        heading = sigma = None
+        if cfg.gps_course == "doppler" and m.course_deg is not None and (m.speed_mps or 0.0) > COURSE_MIN_SPEED_MPS:
+            heading = course_to_heading_rad(m.course_deg)
+            sigma = 3.0 * cfg.gps_velocity_sigma_mps / m.speed_mps  # type: ignore[operator]
+        elif self._first is not None:
+            dx, dy = m.x_m - self._first.x_m, m.y_m - self._first.y_m
+            chord = math.hypot(dx, dy)
+            if chord >= INIT_CHORD_M:
+                if m.time - self._first.time > 3.0:
+                    self._first = m  # the car may have turned meanwhile: a bearing over 3 s is no heading
+                    return
+                heading = math.atan2(dy, dx)
+                sigma = 3.0 * math.sqrt(2.0) * cfg.gps_white_sigma_m / chord + 0.05
+        else:
+            self._first = m
+            return
+        if heading is None or sigma is None:
+            if self._first is None or m.time - self._first.time > 3.0:
+                self._first = m
+            return
+        P = initial_covariance(cfg, sigma)
+        # The fix says where the car was latency_s ago.
+        ahead = cfg.gps_latency_s * v
+        self.filter = DeadReckoner(self.model, cfg, initial_state(m.x_m + ahead * math.cos(heading),
+                                                                  m.y_m + ahead * math.sin(heading), heading),
+                                   P, m.time)
+        self.filter.set_speed(t_speed or m.time, v)
+        self.filter.set_steering(t_steer or m.time, delta)
+        self.filter.time = m.time
+
+
+def _block_diag(blocks: list[np.ndarray]) -> np.ndarray:
+    n = sum(b.shape[0] for b in blocks)
+    out = np.zeros((n, n))
+    i = 0
+    for b in blocks:
+        j = i + b.shape[0]
+        out[i:j, i:j] = b
+        i = j
+    return out

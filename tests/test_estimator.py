@@ -1,0 +1,142 @@
+"""The estimator: closed-form motion, its Jacobian, and what GPS teaches it."""
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from canspoofd.estimator import (B, G, K, TH, X, Y, DeadReckoner, Estimator, Measurement,
+                                 initial_covariance, initial_state)
+from canspoofd.kinematics import KinematicModel
+from canspoofd.profile import EstimatorConfig
+
+CFG = EstimatorConfig()
+MODEL = KinematicModel(wheelbase_m=2.7, steering_ratio=12.4)
+
+
+def drive(run: DeadReckoner, speed_mps: float, wheel_rad: float, seconds: float, t0: float = 0.0,
+          step_s: float = 0.01) -> float:
+    n = int(round(seconds / step_s))
+    for i in range(1, n + 1):
+        t = t0 + i * step_s
+        run.set_speed(t, speed_mps)
+        run.set_steering(t, wheel_rad)
+    return t0 + n * step_s
+
+
+def reckoner(heading: float = 0.0, state=None, speed_mps: float = 0.0, wheel_rad: float = 0.0) -> DeadReckoner:
+    s = initial_state(0.0, 0.0, heading) if state is None else state
+    run = DeadReckoner(MODEL, CFG, s, initial_covariance(CFG, math.radians(1.0)), 0.0)
+    run.set_speed(0.0, speed_mps)
+    run.set_steering(0.0, wheel_rad)
+    return run
+
+
+def test_straight_line_goes_v_t_and_the_along_track_variance_grows_with_the_scale_prior():
+    run = reckoner(heading=math.radians(30.0), speed_mps=10.0)
+    drive(run, 10.0, 0.0, 20.0)
+    run.flush()
+    assert (run.s[X], run.s[Y]) == pytest.approx((200.0 * math.cos(math.radians(30)),
+                                                  200.0 * math.sin(math.radians(30))), abs=1e-6)
+    c, s = math.cos(math.radians(30)), math.sin(math.radians(30))
+    along = np.array([c, s]) @ run.P[:2, :2] @ np.array([c, s])
+    across = np.array([-s, c]) @ run.P[:2, :2] @ np.array([-s, c])
+    # At least the speed scale's 3 % of 200 m along, and the 1 deg heading's share across.
+    assert along >= (CFG.speed_scale_sigma * 200.0) ** 2
+    assert across >= (math.radians(1.0) * 200.0) ** 2
+
+
+def test_constant_steering_drives_the_circle_of_radius_l_over_tan_phi():
+    wheel, v = math.radians(90.0), 5.0
+    run = reckoner(speed_mps=v, wheel_rad=wheel)
+    radius = 2.7 / math.tan(wheel / 12.4)
+    rate = v * math.sin(wheel / 12.4) / 2.7
+    # Half a lap from the origin heading east: the far side of the circle centred at (0, R).
+    drive(run, v, wheel, math.pi / rate, step_s=0.001)
+    assert run.s[TH] == pytest.approx(math.pi, abs=1e-3)
+    assert (run.s[X], run.s[Y]) == pytest.approx((0.0, 2.0 * radius), abs=0.05)
+    drive(run, v, wheel, math.pi / rate, t0=math.pi / rate, step_s=0.001)
+    assert math.hypot(run.s[X], run.s[Y]) < 0.05
+
+
+@pytest.mark.parametrize("index, eps", [(TH, 1e-6), (B, 1e-7), (K, 1e-7), (G, 1e-7)])
+def test_the_carried_jacobian_is_the_derivative_of_the_euler_map(index, eps):
+    """F from the sensitivities against a finite difference of the nominal state after 1 s."""
+    base = initial_state(0.0, 0.0, 0.3)
+    base[B] = math.radians(0.5)
+
+    def end(state):
+        run = reckoner(state=state.copy())
+        run.set_speed(0.0, 12.0)
+        run.set_steering(0.0, math.radians(40.0))
+        run.advance(0.2)
+        return run
+
+    a = end(base)
+    sx, sy, st = list(a._sx), list(a._sy), list(a._st)
+    bumped = base.copy()
+    bumped[index] += eps
+    b = end(bumped)
+    col = {TH: 0, B: 1, K: 2, G: 3}[index]
+    assert (b.s[X] - a.s[X]) / eps == pytest.approx(sx[col], rel=1e-3, abs=1e-5)
+    assert (b.s[Y] - a.s[Y]) / eps == pytest.approx(sy[col], rel=1e-3, abs=1e-5)
+    assert (b.s[TH] - a.s[TH]) / eps == pytest.approx(st[col], rel=1e-3, abs=1e-5)
+
+
+def straight_fixes(est: Estimator, *, offset_rad: float, seconds: float, v: float = 15.0,
+                   latency_s: float = 0.0, rng=None):
+    """A car going east at v with its steering sensor reading offset_rad; GPS at 5 Hz, noise-free."""
+    nis = []
+    t, next_fix, last_fix = 0.0, 0.2, None
+    while t < seconds:
+        t = round(t + 0.01, 6)
+        est.feed_speed(t, v)
+        est.feed_steering(t, offset_rad)
+        if t >= next_fix - 1e-9:
+            x = v * (t - latency_s)
+            noise = rng.normal(0.0, 0.4, 2) if rng is not None else (0.0, 0.0)
+            m = Measurement(t, x + noise[0], noise[1], v, 90.0, 1.0, 0.2 if last_fix else 0.0)
+            a = est.assess(m)
+            if a is not None:
+                nis.append(a.innovations["position"].nis)
+                est.accept(t)
+            last_fix, next_fix = t, next_fix + 0.2
+    return nis
+
+
+def test_a_steering_offset_is_learned_from_gps_on_a_straight_road():
+    est = Estimator(MODEL, CFG)
+    straight_fixes(est, offset_rad=math.radians(1.0), seconds=120.0)
+    assert math.degrees(est.filter.s[B]) == pytest.approx(1.0, abs=0.1)
+    assert abs(est.filter.s[TH]) < math.radians(0.2)
+
+
+def test_innovations_are_consistent_on_clean_noisy_gps():
+    """Mean NIS of a consistent filter is its dof (2) or less: the gates then mean what they say."""
+    est = Estimator(MODEL, CFG)
+    nis = straight_fixes(est, offset_rad=0.0, seconds=120.0, rng=np.random.default_rng(3))
+    assert 0.5 < float(np.mean(nis[25:])) < 2.5
+
+
+def test_latency_is_walked_back():
+    late = replace(CFG, gps_latency_s=0.2)
+    on_time, compensated = Estimator(MODEL, CFG), Estimator(MODEL, late)
+    raw = straight_fixes(on_time, offset_rad=0.0, seconds=20.0, latency_s=0.2)
+    fixed = straight_fixes(compensated, offset_rad=0.0, seconds=20.0, latency_s=0.2)
+    # 3 m behind at 15 m/s: the filter without compensation is dragged; the compensated one is not.
+    assert abs(on_time.filter.s[X] - 15.0 * 20.0) > 1.0
+    assert compensated.filter.s[X] == pytest.approx(15.0 * 20.0, abs=0.3)
+    assert max(fixed[5:]) < 1e-2 < max(raw[:5] + [1.0])
+
+
+def test_without_gps_the_covariance_only_grows():
+    est = Estimator(MODEL, CFG)
+    straight_fixes(est, offset_rad=0.0, seconds=10.0)
+    before = np.trace(est.filter.P[:2, :2])
+    t = est.filter.time
+    for i in range(1, 3001):
+        est.feed_speed(t + i * 0.01, 15.0)
+        est.feed_steering(t + i * 0.01, 0.0)
+    est.filter.flush()
+    assert np.trace(est.filter.P[:2, :2]) > before
