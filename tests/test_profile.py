@@ -87,3 +87,15 @@ def test_render_round_trips(tmp_path):
     assert again.regression_coeffs == (0.0, 0.02, 0.0, 1e-4)
     assert again.steering.add == ("STEER_FRACTION",) and again.dbc_strict is False
     assert math.isclose(again.steering_offset_rad, math.radians(-1.25))
+    # The receiver's figures travel with the calibrated profile.
+    assert again.estimator == profile.estimator and again.estimator.gps_course == "derived"
+
+
+def test_estimator_section_is_validated():
+    raw = _raw()
+    raw["estimator"] = {"gps_course": "magnetometer"}
+    with pytest.raises(ProfileError, match="gps_course must be one of doppler, derived, none"):
+        parse_profile(raw, base_dir=Path("."))
+    raw["estimator"] = {"gps_white_sigma": 1.0}
+    with pytest.raises(ProfileError, match="gps_white_sigma"):
+        parse_profile(raw, base_dir=Path("."))

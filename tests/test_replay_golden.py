@@ -38,14 +38,20 @@ BOUNDS_S = {
     "attack_freeze": (12.0, 10.0),  # the gap grows at the car's speed, from a stop sign
     "attack_drift": (20.0, 18.0),  # 3 m/s against a 3 s lag + 6 s window
 }
+# The consistency detector, same methods: the targets (turn <= 5 s; jump, freeze, delay <= 3 s;
+# the 3 m/s drift well inside the 1 m/s target of 15 s).
+CONSISTENCY_BOUNDS_S = {"attack_turn": 5.0, "attack_jump": 3.0, "attack_delay": 3.0, "attack_freeze": 3.0,
+                        "attack_drift": 15.0}
 CLEAN = ("clean_urban", "clean_highway", "dropout_30s")
+METHODS = ("kinematic", "regression")
 
 
 @functools.lru_cache(maxsize=None)
-def _run(name: str, method: str) -> tuple:
+def _run(name: str, method: str, detector: str = "paper", positions: bool = False) -> tuple:
     fixture = find_fixture(name, FIXTURES)
     profile = load_profile(fixture.profile_path)
-    engine = Engine(profile=profile, decoder=FrameDecoder(profile), method=method)
+    engine = Engine(profile=profile, decoder=FrameDecoder(profile), method=method, detector_name=detector,
+                    positions=positions)
     return tuple(replay(engine, fixture.can_log, fixture.nmea))
 
 
@@ -81,21 +87,31 @@ def test_attack_is_detected_within_its_bound(name, method):
     assert alarms[0].distance_m > 15.0 and alarms[0].method == method
 
 
-@pytest.mark.parametrize("method", ["kinematic", "regression"])
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("name", sorted(CONSISTENCY_BOUNDS_S))
+def test_consistency_detector_meets_the_targets(name, method):
+    fixture = find_fixture(name, FIXTURES)
+    alarms = [e for e in _run(name, method, "consistency") if isinstance(e, SpoofingDetected)]
+    assert alarms and alarms[0].time >= fixture.attack_start
+    assert alarms[0].time - fixture.attack_start <= CONSISTENCY_BOUNDS_S[name]
+    assert alarms[0].detector == "consistency" and alarms[0].test
+
+
+@pytest.mark.parametrize("detector", ["paper", "consistency"])
+@pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("name", CLEAN)
-def test_clean_drive_raises_no_alarm(name, method):
-    events = _run(name, method)
+def test_clean_drive_raises_no_alarm(name, method, detector):
+    events = _run(name, method, detector)
     assert not [e for e in events if isinstance(e, SpoofingDetected)]
     summary = events[-1]
     assert summary.counts["bad_inputs"] == 0
     assert summary.reconstruction_error_m["max"] < 15.0
 
 
-def test_dropout_is_lost_and_restored_with_reconstructed_positions():
+@pytest.mark.parametrize("detector", ["paper", "consistency"])
+def test_dropout_is_lost_and_restored_with_reconstructed_positions(detector):
     fixture = find_fixture("dropout_30s", FIXTURES)
-    profile = load_profile(fixture.profile_path)
-    engine = Engine(profile=profile, decoder=FrameDecoder(profile), positions=True)
-    events = list(replay(engine, fixture.can_log, fixture.nmea))
+    events = list(_run("dropout_30s", "kinematic", detector, positions=True))
     kinds = [e.kind for e in events if e.kind in ALERT_KINDS]
     assert kinds == ["gps_lost", "gps_restored"]
     lost = next(e for e in events if e.kind == "gps_lost")
@@ -111,11 +127,12 @@ def test_dropout_is_lost_and_restored_with_reconstructed_positions():
     assert len(errors) >= 25 and max(errors) < 10.0
 
 
-@pytest.mark.parametrize("method", ["kinematic", "regression"])
+@pytest.mark.parametrize("detector", ["paper", "consistency"])
+@pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("name", sorted(set(BOUNDS_S) | set(CLEAN)))
-def test_alert_events_match_the_golden_file(name, method):
-    path = GOLDEN / f"{name}.{method}.jsonl"
-    lines = _alert_lines(_run(name, method))
+def test_alert_events_match_the_golden_file(name, method, detector):
+    path = GOLDEN / (f"{name}.{method}.jsonl" if detector == "paper" else f"{name}.{method}.{detector}.jsonl")
+    lines = _alert_lines(_run(name, method, detector))
     if os.environ.get("CANSPOOFD_UPDATE_GOLDEN"):
         path.write_text("".join(line + "\n" for line in lines))
     assert path.exists(), f"no golden file {path}: see this module's docstring"

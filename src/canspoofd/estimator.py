@@ -323,6 +323,9 @@ def initial_state(x_m: float, y_m: float, heading_rad: float) -> np.ndarray:
 BANK_SPAWN_S = 10.0
 BANK_MAX_AGE_S = 60.0
 BANK_MIN_AGE_S = 10.0
+# Past this heading uncertainty a run's error is an arc, not the line its covariance describes:
+# its chi-square no longer means anything, so it is not tested.
+BANK_MAX_HEADING_SIGMA_RAD = math.radians(5.0)
 # How far the first two fixes must be apart before their bearing says the heading.
 INIT_CHORD_M = 10.0
 
@@ -401,6 +404,8 @@ class Estimator:
             if m.time - born < BANK_MIN_AGE_S:
                 continue
             rr, _, _, ss = run.position_innovation(m)
+            if run.P[TH, TH] > BANK_MAX_HEADING_SIGMA_RAD ** 2:
+                continue
             looks += 1
             value = nis(rr, ss)
             if worst is None or value > worst.nis:

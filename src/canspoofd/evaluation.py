@@ -2,23 +2,26 @@
 
 Reconstruction error is measured on fixes before the attack starts (the
 whole drive when there is none): how far trusted GPS is from the
-re-anchored dead reckoning. A false alarm is a spoofing_detected raised
+reconstruction it is tested against (the paper's re-anchored dead
+reckoning, or the estimator's prediction before the fix updates it). A false alarm is a spoofing_detected raised
 before the attack starts, or anywhere on a drive without one (a GPS dropout
 is not an attack).
 """
 
 from __future__ import annotations
 
+import bisect
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from statistics import mean, median
 
 from canspoofd.engine import Engine
-from canspoofd.events import Event, SpoofingDetected
+from canspoofd.events import Event, GpsRestored, Position, SpoofingDetected
 from canspoofd.fixtures import list_fixtures
 from canspoofd.profile import VehicleProfile, load_profile
 from canspoofd.replay import Drive, load_drive, replay_drive
+from canspoofd.samples import GpsFix
 
 # The paper's Table of results on its OpenXC drives (Method I, Method II).
 PAPER = {
@@ -88,23 +91,78 @@ def evaluate_case(case: Case, method: str, detector: str = "paper") -> tuple[Res
 
 
 def markdown_table(results: list[Result]) -> str:
-    lines = ["| drive | source | attack | method | mean error | max error | detection delay | false alarms |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| drive | source | attack | method | detector | mean error | max error | detection delay "
+             "| false alarms |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for method, fig in PAPER.items():
-        lines.append(f"| the paper's OpenXC drives | paper | turn | {_method(method)} | {fig['mean_m']:.2f} m | "
+        lines.append(f"| the paper's OpenXC drives | paper | turn | {_method(method)} | paper | {fig['mean_m']:.2f} m | "
                      f"{fig['max_m']:.2f} m | {fig['delay_s']:.0f} s | — |")
-    done: set[tuple[str, str]] = set()
+    done: set[tuple[str, str, str]] = set()
     for r in results:
         if r.group is None:
-            lines.append(_row(r.case, r.source, r.attack, r.method, [r]))
-        elif (r.group, r.method) not in done:
-            done.add((r.group, r.method))
-            members = [m for m in results if m.group == r.group and m.method == r.method]
-            lines.append(_row(r.group, r.source, r.attack, r.method, members))
+            lines.append(_row(r.case, r.source, r.attack, r.method, r.detector, [r]))
+        elif (r.group, r.method, r.detector) not in done:
+            done.add((r.group, r.method, r.detector))
+            members = [m for m in results if (m.group, m.method, m.detector) == (r.group, r.method, r.detector)]
+            lines.append(_row(r.group, r.source, r.attack, r.method, r.detector, members))
     return "\n".join(lines)
 
 
-def _row(name: str, source: str, attack: str, method: str, members: list[Result]) -> str:
+@dataclass(frozen=True, slots=True)
+class Fallback:
+    """The backup position at the end of a GPS dropout cut into a real drive, against the withheld fixes."""
+
+    case: str
+    method: str
+    detector: str
+    dropout_s: float
+    errors_m: tuple[float, ...]  # one per start point
+
+
+def dropout_fallback(case: Case, method: str, detector: str, *, dropout_s: float = 30.0, every_s: float = 5.0,
+                     warmup_s: float = 15.0) -> Fallback:
+    """Cut ``dropout_s`` of fixes at every ``every_s`` from ``warmup_s`` on; compare the last
+    reconstructed position before GPS is back with the real fixes withheld at that time."""
+    fixes = case.drive.fixes
+    errors: list[float] = []
+    start = fixes[0].time + warmup_s
+    while start + dropout_s < fixes[-1].time - 1.0:
+        kept = [f for f in fixes if not start <= f.time < start + dropout_s]
+        engine = Engine(profile=case.profile, method=method, detector_name=detector, positions=True)
+        last: Position | None = None
+        for event in replay_drive(engine, replace(case.drive, fixes=kept)):
+            if isinstance(event, Position) and event.source == "reconstructed":
+                last = event
+            elif isinstance(event, GpsRestored):
+                break
+        if last is not None and engine.frame is not None:
+            errors.append(_distance_to_track(engine, last, fixes))
+        start += every_s
+    return Fallback(case.name, method, detector, dropout_s, tuple(errors))
+
+
+def _distance_to_track(engine: Engine, pos: Position, fixes: list[GpsFix]) -> float:
+    """Distance from a position to the real track, interpolated between its fixes at the same time."""
+    assert engine.frame is not None
+    i = max(1, min(bisect.bisect_left([f.time for f in fixes], pos.time), len(fixes) - 1))
+    a, b = fixes[i - 1], fixes[i]
+    w = (pos.time - a.time) / (b.time - a.time) if b.time > a.time else 0.0
+    ax, ay = engine.frame.to_xy(a.lat_deg, a.lon_deg)
+    bx, by = engine.frame.to_xy(b.lat_deg, b.lon_deg)
+    x, y = engine.frame.to_xy(pos.lat, pos.lon)
+    return math.hypot(x - (ax + w * (bx - ax)), y - (ay + w * (by - ay)))
+
+
+def fallback_table(rows: list[Fallback]) -> str:
+    lines = ["| drive | method | detector | dropouts | mean error at the end | max |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        if r.errors_m:
+            lines.append(f"| {r.case} | {_method(r.method)} | {r.detector} | {len(r.errors_m)} x {r.dropout_s:g} s | "
+                         f"{mean(r.errors_m):.1f} m | {max(r.errors_m):.1f} m |")
+    return "\n".join(lines)
+
+
+def _row(name: str, source: str, attack: str, method: str, detector: str, members: list[Result]) -> str:
     def num(v: float | None) -> str:
         return "—" if v is None or math.isnan(v) else f"{v:.2f} m"
 
@@ -119,7 +177,8 @@ def _row(name: str, source: str, attack: str, method: str, members: list[Result]
     else:
         delay = (f"{len(delays)}/{len(expected)} detected" + (f"; median {median(delays):.1f} s, max "
                                                                f"{max(delays):.1f} s" if delays else ""))
-    return (f"| {name} | {source} | {attack} | {_method(method)} | {num(mean(errors) if errors else None)} | "
+    return (f"| {name} | {source} | {attack} | {_method(method)} | {detector} | "
+            f"{num(mean(errors) if errors else None)} | "
             f"{num(max(peaks) if peaks else None)} | {delay} | {sum(m.false_alarms for m in members)} |")
 
 

@@ -285,4 +285,15 @@ threshold_m = {paper.threshold_m!r}
 consecutive_kinematic = {paper.consecutive_kinematic!r}
 consecutive_regression = {paper.consecutive_regression!r}
 clear_consecutive = {paper.clear_consecutive!r}
-"""
+""" + _render_estimator(profile.estimator)
+
+
+def _render_estimator(cfg: EstimatorConfig) -> str:
+    """Only what differs from the defaults, so a calibrated profile keeps its receiver's figures."""
+    from dataclasses import fields
+
+    changed = [(f.name, getattr(cfg, f.name)) for f in fields(cfg) if getattr(cfg, f.name) != f.default]
+    if not changed:
+        return ""
+    return "\n[estimator]\n" + "".join(f"{k} = {v!r}\n" if not isinstance(v, str) else f'{k} = "{v}"\n'
+                                        for k, v in changed)

@@ -10,9 +10,9 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from canspoofd.engine import METHODS
+from canspoofd.engine import DETECTORS, METHODS
 from canspoofd.errors import CanspoofdError
-from canspoofd.evaluation import PAPER, evaluate_case, fixture_cases, markdown_table
+from canspoofd.evaluation import PAPER, dropout_fallback, evaluate_case, fallback_table, fixture_cases, markdown_table
 from canspoofd.fixtures import DEFAULT_DIR
 from canspoofd.profile import load_profile
 from canspoofd.real_drives import DEFAULT_SHARED_DATA, real_cases
@@ -50,21 +50,34 @@ def run(args: argparse.Namespace) -> int:
     results = []
     for n, case in enumerate(cases, 1):
         for method in METHODS:
-            print(f"[{n}/{len(cases)}] {case.name} ({case.source}, {case.attack}), {method}", file=sys.stderr)
-            result, engine, events = evaluate_case(case, method)
-            results.append(result)
-            if not args.no_plots and engine.trace:
-                from canspoofd.plot import plot_track
+            for detector in DETECTORS:
+                print(f"[{n}/{len(cases)}] {case.name} ({case.source}, {case.attack}), {method}, {detector}",
+                      file=sys.stderr)
+                result, engine, events = evaluate_case(case, method, detector)
+                results.append(result)
+                if not args.no_plots and engine.trace:
+                    from canspoofd.plot import plot_track
 
-                plot_track(engine.trace, events, args.out / "plots" / f"{case.name}_{method}.png",
-                           title=f"{case.name}: {case.attack}, {method}, paper detector",
-                           threshold_m=engine.detector.threshold_m, attack_start=case.attack_start,
-                           start_time=case.drive.samples[0].time if case.drive.samples else None)
+                    plot_track(engine.trace, events, args.out / "plots" / f"{case.name}_{method}_{detector}.png",
+                               title=f"{case.name}: {case.attack}, {method}, {detector} detector",
+                               threshold_m=engine.detector.threshold_m, attack_start=case.attack_start,
+                               start_time=case.drive.samples[0].time if case.drive.samples else None)
+    fallbacks = []
+    for case in cases:
+        if case.source == "real" and case.group is None and "calibrated" not in case.name:
+            print(f"{case.name}: 30 s dropouts", file=sys.stderr)
+            fallbacks += [dropout_fallback(case, m, d) for m in METHODS for d in DETECTORS]
     args.out.mkdir(parents=True, exist_ok=True)
     table = markdown_table(results)
-    (args.out / "results.md").write_text("# canspoofd results\n\nMade by `canspoofd evaluate`.\n\n" + table + "\n")
-    (args.out / "results.json").write_text(json.dumps({"paper": PAPER, "results": [asdict(r) for r in results]},
-                                                      indent=1))
+    text = "# canspoofd results\n\nMade by `canspoofd evaluate`.\n\n" + table + "\n"
+    if fallbacks:
+        table += ("\n\nFallback: 30 s GPS dropouts cut into the real drives every 5 s (from 15 s in); the "
+                  "last reconstructed position before GPS is back, against the real fixes withheld.\n\n"
+                  + fallback_table(fallbacks))
+        text = "# canspoofd results\n\nMade by `canspoofd evaluate`.\n\n" + table + "\n"
+    (args.out / "results.md").write_text(text)
+    (args.out / "results.json").write_text(json.dumps({"paper": PAPER, "results": [asdict(r) for r in results],
+                                                       "fallback": [asdict(f) for f in fallbacks]}, indent=1))
     print(table)
     print(f"\nwrote {args.out / 'results.md'}, {args.out / 'results.json'}", file=sys.stderr)
     return 0
