@@ -1,7 +1,7 @@
 """Replay throughput and memory: how many candump frames per second the full pipeline takes.
 
 Figures are ratios within one run (this machine is noisy): the full replay
-(parse + DBC decode + integrate + test) against parsing the log alone.
+(parse + DBC decode + integrate or filter + test), per method and detector, against parsing the log alone.
 Run: make bench   (or .venv/bin/python bench/throughput.py [CAN_LOG NMEA PROFILE])
 """
 
@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from canspoofd.decode import FrameDecoder
-from canspoofd.engine import Engine
+from canspoofd.engine import DETECTORS, METHODS, Engine
 from canspoofd.profile import load_profile
 from canspoofd.replay import replay
 from canspoofd.sources.logs import read_can_log
@@ -46,17 +46,19 @@ def main(argv: list[str]) -> int:
         for _ in read_can_log(can_log):
             pass
 
-    def full(method: str) -> None:
-        engine = Engine(profile=profile, decoder=FrameDecoder(profile), method=method)
+    def full(method: str, detector: str) -> None:
+        engine = Engine(profile=profile, decoder=FrameDecoder(profile), method=method, detector_name=detector)
         for _ in replay(engine, can_log, nmea):
             pass
 
     t_parse = best_of(3, parse_only)
     print(f"log: {can_log} ({frames} frames)")
     print(f"parse only:            {frames / t_parse:10.0f} frames/s")
-    for method in ("kinematic", "regression"):
-        t_full = best_of(3, lambda: full(method))
-        print(f"full replay, {method:10s} {frames / t_full:10.0f} frames/s  ({t_full / t_parse:.2f}x the parse time)")
+    for detector in DETECTORS:
+        for method in METHODS:
+            t_full = best_of(3, lambda: full(method, detector))
+            print(f"full replay, {method:10s} {detector:11s} {frames / t_full:10.0f} frames/s  "
+                  f"({t_full / t_parse:.2f}x the parse time)")
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak RSS:              {rss_mb:10.1f} MB")
     return 0

@@ -37,9 +37,10 @@ def test_one_outlier_is_not_an_attack_two_in_a_row_are():
     det = ConsistencyDetector()
     for k in range(10):
         det.update(fix(k * 0.2))
-    assert det.update(fix(2.0, speed=40.0)) is Verdict.TRUSTED
+    # The first failing fix is held back (suspect), not an alarm.
+    assert det.update(fix(2.0, speed=40.0)) is Verdict.SUSPECT
     assert det.update(fix(2.2)) is Verdict.TRUSTED
-    assert det.update(fix(2.4, position=80.0)) is Verdict.TRUSTED
+    assert det.update(fix(2.4, position=80.0)) is Verdict.SUSPECT
     assert det.update(fix(2.6, position=80.0)) is Verdict.DETECTED
     assert det.test == "position" and det.statistic == 80.0
 

@@ -272,7 +272,8 @@ def test_live_drive_detects_jump_and_survives_faults(tmp_path):
     assert SCHEMA <= detected.keys()
     assert set(detected["gps"]) == {"lat", "lon"} and set(detected["reconstructed"]) == {"lat", "lon"}
     assert 80.0 < detected["distance_m"] < 120.0
-    assert detected["method"] == "kinematic" and detected["detector"] == "paper"
+    assert detected["method"] == "kinematic" and detected["detector"] == "consistency"  # the default
+    assert detected["test"] == "position" and detected["statistic"] > detected["gate"] > 0
     assert kinds.count("spoofing_detected") == 1
     assert kinds[-1] == "summary"
     # Both clients saw the same stream (the second connected just after the first).

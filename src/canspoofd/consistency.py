@@ -21,7 +21,8 @@ probability of ``P_FALSE`` per test and fix (canspoofd.estimator):
 
 A test must fail on ``confirm`` (2) fixes in a row to raise the alarm: a
 real receiver's isolated outlier (the RAV4's u-blox has a 0.6 m/s speed
-glitch) is not an attack, and a spoofer's effect persists. Latch, no snap-back: once an alarm is raised the estimator takes no fix,
+glitch) is not an attack, and a spoofer's effect persists. The first failing
+fix is ``SUSPECT``: it does not update the estimator and is not passed on. Latch, no snap-back: once an alarm is raised the estimator takes no fix,
 and GPS is trusted again only after ``clear_s`` seconds in which every test
 passes (the EKF2/EKF3 reset after a few seconds of rejections is how a slow
 spoofer takes over). The alert names the test furthest over its gate, and its
@@ -68,6 +69,7 @@ class ConsistencyDetector:
     threshold_m: float | None = None  # no fixed distance: the gates scale with the covariance
     test: str = ""
     statistic: float = 0.0
+    gate: float = 0.0
     latched: bool = False
     last: dict[str, tuple[float, float]] = field(default_factory=dict)  # test -> (statistic, gate)
     _history: dict[str, deque[tuple[float, float, int]]] = field(default_factory=dict)
@@ -99,13 +101,14 @@ class ConsistencyDetector:
         failed = bool(confirmed) if not self.latched else bool(over)
         if failed:
             name = max(confirmed or over, key=lambda k: stats[k][0] / stats[k][1])
-            value = stats[name][0]
+            value, gate = stats[name]
         if not self.latched:
             if failed:
-                self.latched, self.test, self.statistic = True, name, value
+                self.latched, self.test, self.statistic, self.gate = True, name, value, gate
                 self._consistent_since = None
                 return Verdict.DETECTED
-            return Verdict.TRUSTED
+            # Over a gate, not yet confirmed: neither an alarm nor a fix to steer by.
+            return Verdict.SUSPECT if over else Verdict.TRUSTED
         if failed:
             self._consistent_since = None
             return Verdict.SPOOFED

@@ -26,7 +26,7 @@ from typing import Protocol
 import can
 
 from canspoofd.decode import FrameDecoder
-from canspoofd.engine import Engine
+from canspoofd.engine import DEFAULT_DETECTOR, Engine
 from canspoofd.events import Event, Position, Summary
 from canspoofd.log import RejectLogger, get_logger
 from canspoofd.profile import VehicleProfile
@@ -53,7 +53,7 @@ class DaemonConfig:
     alert_socket: Path | None = DEFAULT_ALERT_SOCKET
     events_path: Path | None = None
     method: str = "kinematic"
-    detector: str = "paper"
+    detector: str = DEFAULT_DETECTOR
     threshold_m: float | None = None
     consecutive: int | None = None
     positions: bool = False  # position events to the JSON sinks

@@ -49,6 +49,7 @@ class PaperDetector:
     name: str = "paper"
     test: str = "distance"
     statistic: float = 0.0  # the distance that raised the alarm
+    gate: float = 0.0
     _over: int = 0
     _under: int = 0
     latched: bool = False
@@ -58,7 +59,7 @@ class PaperDetector:
         if not self.latched:
             self._over = self._over + 1 if over else 0
             if self._over >= self.consecutive:
-                self.latched, self._under, self.statistic = True, 0, ev.distance_m
+                self.latched, self._under, self.statistic, self.gate = True, 0, ev.distance_m, self.threshold_m
                 return Verdict.DETECTED
             return Verdict.SUSPECT if over else Verdict.TRUSTED
         self._under = 0 if over else self._under + 1

@@ -32,6 +32,8 @@ from canspoofd.samples import CanSample, GpsFix, SpeedSample
 
 METHODS = ("kinematic", "regression")
 DETECTORS = ("paper", "consistency")
+# What the command line and the daemon run. The core's own default stays the paper's rule, the baseline.
+DEFAULT_DETECTOR = "consistency"
 POSITION_PERIOD_S = 1.0
 # GGA fix quality the receiver itself vouches for (1 GPS, 2 DGPS, 4/5 RTK); 6 is its own dead reckoning.
 GOOD_QUALITY = frozenset({1, 2, 4, 5})
@@ -281,10 +283,12 @@ class Engine:
             self.trace.append(TracePoint(fix.time, gps_x, gps_y, predicted.x_m, predicted.y_m, distance,
                                          verdict.value))
         events.extend(self._alert(verdict, fix, predicted, distance))
-        self.last_fix_suspect = False
+        self.last_fix_suspect = verdict is Verdict.SUSPECT
         self._learn(fix, verdict)
-        if verdict.trusted and self.positions:
+        if self.positions and verdict.trusted:
             events.append(self._gps_position(fix))
+        elif self.positions and verdict is Verdict.SUSPECT:
+            events.append(self._reconstructed_position(fix.time, predicted))
         return events
 
     def _receiver_vouches(self, fix: GpsFix) -> bool:
@@ -383,7 +387,8 @@ class Engine:
         self.counts["alerts"] += 1
         if verdict is Verdict.DETECTED:
             self.counts["spoofing_detected"] += 1
-            return [SpoofingDetected(**common, test=self.detector.test, statistic=self.detector.statistic)]
+            return [SpoofingDetected(**common, test=self.detector.test, statistic=self.detector.statistic,
+                                     gate=self.detector.gate)]
         self.counts["spoofing_cleared"] += 1
         return [SpoofingCleared(**common)]
 

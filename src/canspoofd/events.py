@@ -48,8 +48,9 @@ class SpoofingDetected(Event):
     distance_m: float = 0.0
     method: str = ""
     detector: str = ""
-    test: str = ""  # which consistency test fired
-    statistic: float = 0.0
+    test: str = ""  # which test fired: "distance" (paper), or a consistency test ("course", "horizon", ...)
+    statistic: float = 0.0  # its value: metres for the paper's distance, a NIS for consistency
+    gate: float = 0.0  # what it crossed: the threshold, or the chi-square quantile
 
 
 @dataclass(frozen=True, slots=True)

@@ -47,26 +47,28 @@ def assert_clean_stop(daemon, stopped) -> None:
 
 # -- detection ------------------------------------------------------------------------------------
 
-def replay_delay_s(name: str, method: str, onset: float) -> float:
+def replay_delay_s(name: str, method: str, detector: str, onset: float) -> float:
     """Onset to alarm in offline replay: the golden file the host tier checks (tests/golden/)."""
-    golden = REPO / "tests" / "golden" / f"{name}.{method}.jsonl"
+    stem = f"{name}.{method}" if detector == "paper" else f"{name}.{method}.{detector}"
+    golden = REPO / "tests" / "golden" / f"{stem}.jsonl"
     alarms = [json.loads(line) for line in golden.read_text().splitlines()]
     return next(a["time"] for a in alarms if a["event"] == "spoofing_detected") - onset
 
 
-@pytest.mark.parametrize("name, method", [
-    ("attack_turn", "kinematic"),    # the paper's attack, Method I (10 fixes > 15 m)
-    ("attack_jump", "regression"),   # a 50 m jump, Method II (1 fix > 15 m)
+@pytest.mark.parametrize("name, method, detector", [
+    ("attack_turn", "kinematic", "paper"),         # the paper's attack under its rule (10 fixes > 15 m)
+    ("attack_jump", "regression", "paper"),        # a 50 m jump, Method II (1 fix > 15 m)
+    ("attack_turn", "kinematic", "consistency"),   # the paper's attack, the default detector (course test)
 ])
-def test_attack_detected_live(vcan_link, daemon, playback, name, method):
+def test_attack_detected_live(vcan_link, daemon, playback, name, method, detector):
     t_test = time.monotonic()
     full = load_drive(name)
     onset = full.onset
-    replay_delay = replay_delay_s(name, method, onset)
+    replay_delay = replay_delay_s(name, method, detector, onset)
     bound = replay_delay + PACING_TOLERANCE_S
     drive = full.window(onset - full.start - WARMUP_S, onset - full.start + bound + 2.0)
 
-    d = daemon("--method", method)
+    d = daemon("--method", method, "--detector", detector)
     pb = playback(drive)
     pb.start()
     # Wait until (log) onset + bound, plus what a TCG guest may need to hand the event on.
@@ -78,13 +80,13 @@ def test_attack_detected_live(vcan_link, daemon, playback, name, method):
     pb.stop()
     stopped = d.stop()
 
-    figure(f"{name} ({method}): detected {delay:+.2f} s after onset (log time; replay {replay_delay:+.1f} s, "
+    figure(f"{name} ({method}, {detector}): detected {delay:+.2f} s after onset (log time; replay {replay_delay:+.1f} s, "
            f"bound {bound:.1f} s), distance {first['distance_m']:.1f} m; daemon ready in {d.ready_s:.1f} s, "
            f"stop {stopped.stop_s:.1f} s, canplayer sync latency {pb.latency_s * 1e3:.0f} ms, "
            f"test {time.monotonic() - t_test:.0f} s")
     assert -0.1 <= delay <= bound, f"detected {delay:+.2f} s after onset, bound {bound:.1f} s"
     assert len(d.alerts.events("spoofing_detected")) == 1
-    assert first["method"] == method
+    assert first["method"] == method and first["detector"] == detector
     assert_clean_stop(d, stopped)
     assert stopped.counts.get("spoofing_detected") == 1
     assert stopped.counts["bad_inputs"] == 0, {k: v for k, v in stopped.counts.items() if v and k.startswith(("can_", "nmea_", "gps_"))}

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import TextIO
 
 from canspoofd.decode import FrameDecoder
-from canspoofd.engine import DETECTORS, METHODS, Engine, RejectHook
+from canspoofd.engine import DEFAULT_DETECTOR, DETECTORS, METHODS, Engine, RejectHook
 from canspoofd.profile import VehicleProfile, load_profile
 
 
@@ -19,7 +19,8 @@ def add_core_options(parser: argparse.ArgumentParser, *, profile_default: str | 
                         help="vehicle profile TOML" + (f" (default {profile_default})" if profile_default else ""))
     parser.add_argument("--method", choices=METHODS, default="kinematic",
                         help="reconstruction: the kinematic model (Method I) or the regression (Method II)")
-    parser.add_argument("--detector", choices=DETECTORS, default="paper", help="detection rule")
+    parser.add_argument("--detector", choices=DETECTORS, default=DEFAULT_DETECTOR,
+                        help="detection rule: the estimator's consistency tests (default) or the paper's")
     parser.add_argument("--threshold-m", type=float, default=None,
                         help="paper detector: distance threshold (default from the profile, 15 m)")
     parser.add_argument("--consecutive", type=int, default=None,

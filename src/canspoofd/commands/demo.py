@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from canspoofd.decode import FrameDecoder
-from canspoofd.engine import METHODS, Engine
+from canspoofd.engine import DEFAULT_DETECTOR, DETECTORS, METHODS, Engine
 from canspoofd.events import Position, Summary
 from canspoofd.fixtures import DEFAULT_DIR, DEMO_FIXTURE, find_fixture
 from canspoofd.log import configure
@@ -23,6 +23,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--fixture", default=DEMO_FIXTURE, help=f"fixture name (default {DEMO_FIXTURE})")
     parser.add_argument("--fixtures-dir", type=Path, default=DEFAULT_DIR)
     parser.add_argument("--method", choices=METHODS, default="kinematic")
+    parser.add_argument("--detector", choices=DETECTORS, default=DEFAULT_DETECTOR)
     parser.add_argument("--out", type=Path, default=Path("out/demo.png"), help="the PNG plot")
     parser.set_defaults(func=run)
 
@@ -31,11 +32,15 @@ def run(args: argparse.Namespace) -> int:
     configure(json=False)
     fixture = find_fixture(args.fixture, args.fixtures_dir)
     profile = load_profile(fixture.profile_path)
-    engine = Engine(profile=profile, decoder=FrameDecoder(profile), method=args.method, record_trace=True)
+    engine = Engine(profile=profile, decoder=FrameDecoder(profile), method=args.method, detector_name=args.detector,
+                    record_trace=True)
+    rule = (f"the paper's detector ({engine.detector.threshold_m:g} m, {engine.detector.consecutive} fixes in a row)"
+            if args.detector == "paper" else "the consistency detector (chi-square gates on the estimator, "
+                                             "1e-7 per test and fix)")
     print(f"canspoofd demo: {fixture.name} ({fixture.attack} attack"
           + (f", starting {fixture.attack_start - float(fixture.meta.get('start_time', fixture.attack_start)):.0f} s in"
              if fixture.attack_start is not None else "") + f"), Method {'I' if args.method == 'kinematic' else 'II'}, "
-          f"the paper's detector ({engine.detector.threshold_m:g} m, {engine.detector.consecutive} fixes in a row)")
+          + rule)
     events = []
     start = None
     for event in replay(engine, fixture.can_log, fixture.nmea):
@@ -49,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
                 print(f"detected {detected[0].time - fixture.attack_start:.1f} s after the attack began")
             else:
                 print("the attack was NOT detected")
-    out = plot_track(engine.trace, events, args.out, title=f"canspoofd demo: {fixture.name}, {args.method}",
+    out = plot_track(engine.trace, events, args.out, title=f"canspoofd demo: {fixture.name}, {args.method}, {args.detector}",
                      threshold_m=engine.detector.threshold_m, attack_start=fixture.attack_start, start_time=start)
     print(f"plot: {out}")
     return 0

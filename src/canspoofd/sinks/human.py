@@ -20,7 +20,7 @@ def format_event(event: Event, *, start_time: float | None = None) -> str:
     if isinstance(event, SpoofingDetected):
         return (f"{head}SPOOFING DETECTED  GPS {event.gps.lat:.6f},{event.gps.lon:.6f} is {event.distance_m:.1f} m "
                 f"from the reconstruction {event.reconstructed.lat:.6f},{event.reconstructed.lon:.6f} "
-                f"[{event.test}, {event.method}/{event.detector}]")
+                f"[{event.test} {event.statistic:.1f} > {event.gate:.1f}, {event.method}/{event.detector}]")
     if isinstance(event, SpoofingCleared):
         return f"{head}spoofing cleared: GPS back within {event.distance_m:.1f} m of the reconstruction"
     if isinstance(event, GpsLost):
