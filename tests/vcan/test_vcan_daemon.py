@@ -97,8 +97,8 @@ def test_attack_detected_live(vcan_link, daemon, playback, name, method, detecto
 def test_clean_drive_survives_link_and_gps_faults(vcan_link, daemon, playback):
     """clean_urban 10-80 s: link down 3 s, link deleted 3 s and re-added, GPS pty swapped; no alarm.
 
-    Method II, whose one-fix rule is the stricter test of outages: fixes more than max_can_gap_s
-    after the last frame go untested, and after can_timeout_s the track is re-anchored.
+    Method II under the default detector (consistency): fixes more than max_can_gap_s after the last
+    frame go untested, and after can_timeout_s the estimator starts again from the next fixes.
     """
     t_test = time.monotonic()
     full = load_drive("clean_urban")

@@ -12,7 +12,8 @@ from pathlib import Path
 
 from canspoofd.engine import DETECTORS, METHODS
 from canspoofd.errors import CanspoofdError
-from canspoofd.evaluation import PAPER, dropout_fallback, evaluate_case, fallback_table, fixture_cases, markdown_table
+from canspoofd.evaluation import (PAPER, Case, Fallback, Result, dropout_fallback, evaluate_case, fallback_table,
+                                  fixture_cases, markdown_table)
 from canspoofd.fixtures import DEFAULT_DIR
 from canspoofd.profile import load_profile
 from canspoofd.real_drives import DEFAULT_SHARED_DATA, real_cases
@@ -47,6 +48,19 @@ def run(args: argparse.Namespace) -> int:
     args.out = args.out or Path("out/results")
     cases = fixture_cases(args.fixtures_dir)
     cases.extend(real_cases(args.shared_data, args.out / "real", log=lambda m: print(m, file=sys.stderr)))
+    results, fallbacks = evaluate_cases(cases, None if args.no_plots else args.out / "plots")
+    args.out.mkdir(parents=True, exist_ok=True)
+    table = cases_report(results, fallbacks)
+    (args.out / "results.md").write_text("# canspoofd results\n\nMade by `canspoofd evaluate`.\n\n" + table + "\n")
+    (args.out / "results.json").write_text(json.dumps({"paper": PAPER, "results": [asdict(r) for r in results],
+                                                       "fallback": [asdict(f) for f in fallbacks]}, indent=1))
+    print(table)
+    print(f"\nwrote {args.out / 'results.md'}, {args.out / 'results.json'}", file=sys.stderr)
+    return 0
+
+
+def evaluate_cases(cases: list[Case], plots: Path | None) -> tuple[list[Result], list[Fallback]]:
+    """Every case under every method and detector, and 30 s dropouts cut into the real drives."""
     results = []
     for n, case in enumerate(cases, 1):
         for method in METHODS:
@@ -55,10 +69,10 @@ def run(args: argparse.Namespace) -> int:
                       file=sys.stderr)
                 result, engine, events = evaluate_case(case, method, detector)
                 results.append(result)
-                if not args.no_plots and engine.trace:
+                if plots is not None and engine.trace:
                     from canspoofd.plot import plot_track
 
-                    plot_track(engine.trace, events, args.out / "plots" / f"{case.name}_{method}_{detector}.png",
+                    plot_track(engine.trace, events, plots / f"{case.name}_{method}_{detector}.png",
                                title=f"{case.name}: {case.attack}, {method}, {detector} detector",
                                threshold_m=engine.detector.threshold_m, attack_start=case.attack_start,
                                start_time=case.drive.samples[0].time if case.drive.samples else None)
@@ -67,20 +81,16 @@ def run(args: argparse.Namespace) -> int:
         if case.source == "real" and case.group is None and "calibrated" not in case.name:
             print(f"{case.name}: 30 s dropouts", file=sys.stderr)
             fallbacks += [dropout_fallback(case, m, d) for m in METHODS for d in DETECTORS]
-    args.out.mkdir(parents=True, exist_ok=True)
+    return results, fallbacks
+
+
+def cases_report(results: list[Result], fallbacks: list[Fallback]) -> str:
     table = markdown_table(results)
-    text = "# canspoofd results\n\nMade by `canspoofd evaluate`.\n\n" + table + "\n"
     if fallbacks:
         table += ("\n\nFallback: 30 s GPS dropouts cut into the real drives every 5 s (from 15 s in); the "
                   "last reconstructed position before GPS is back, against the real fixes withheld.\n\n"
                   + fallback_table(fallbacks))
-        text = "# canspoofd results\n\nMade by `canspoofd evaluate`.\n\n" + table + "\n"
-    (args.out / "results.md").write_text(text)
-    (args.out / "results.json").write_text(json.dumps({"paper": PAPER, "results": [asdict(r) for r in results],
-                                                       "fallback": [asdict(f) for f in fallbacks]}, indent=1))
-    print(table)
-    print(f"\nwrote {args.out / 'results.md'}, {args.out / 'results.json'}", file=sys.stderr)
-    return 0
+    return table
 
 
 def run_matrix(args: argparse.Namespace) -> int:
@@ -103,33 +113,40 @@ def run_matrix(args: argparse.Namespace) -> int:
 
     raw = matrix.run_matrix(items, workers=args.workers, on_done=done)
     summary = matrix.summarise(raw)
+    real = real_cases(args.shared_data, out / "real", log=lambda m: print(m, file=sys.stderr))
+    real_results, real_fallbacks = evaluate_cases(real, None)
     elapsed = time.monotonic() - began
     plots = [] if args.no_plots else write_matrix_plots(raw, items, out)
     out.mkdir(parents=True, exist_ok=True)
     profile = load_profile(matrix.DEFAULT_PROFILE)
     (out / "matrix.md").write_text(matrix.markdown_report(raw, summary, command=command, seeds=args.seeds,
                                                           duration_s=args.duration, elapsed_s=elapsed,
-                                                          profile=profile, plots=plots))
-    (out / "matrix.json").write_text(json.dumps(matrix_json(raw, summary, command, args), indent=1) + "\n")
+                                                          profile=profile, plots=plots)
+                                 + ("\n## The real drives\n\nThe same detectors and methods on the drives in "
+                                    f"`{args.shared_data}` (`canspoofd evaluate` without `--matrix` adds the "
+                                    "fixtures).\n\n" + cases_report(real_results, real_fallbacks) + "\n"
+                                    if real else ""))
+    extra = {"real": [asdict(r) for r in real_results], "real_fallback": [asdict(f) for f in real_fallbacks]}
+    (out / "matrix.json").write_text(json.dumps(matrix_json(raw, summary, command, args, extra), indent=1) + "\n")
     print(matrix.summary_table(summary))
     print(f"\n{len(items)} drives in {elapsed:.0f} s; wrote {out / 'matrix.md'}, {out / 'matrix.json'}",
           file=sys.stderr)
     return 0
 
 
-def matrix_json(raw: dict, summary: dict, command: str, args: argparse.Namespace) -> dict:
+def matrix_json(raw: dict, summary: dict, command: str, args: argparse.Namespace, extra: dict) -> dict:
     """Everything but the run time, so two runs of the same command give the same file."""
     return {"command": command, "seeds": args.seeds, "duration_s": args.duration, "quick": args.quick,
-            "summary": summary, **raw}
+            "summary": summary, **raw, **extra}
 
 
 def write_matrix_plots(raw: dict, items: list, out: Path) -> list[str]:
     from canspoofd import matrix
-    from canspoofd.engine import DETECTORS, METHODS
+    from canspoofd.engine import DEFAULT_DETECTOR, METHODS
     from canspoofd.plot import plot_delay_vs_drift, plot_error_vs_outage, plot_track
 
     sc = next(s for s in items if s.kind == "turn")
-    method, detector = METHODS[0], DETECTORS[0]
+    method, detector = METHODS[0], DEFAULT_DETECTOR
     trace, events, threshold, onset, start = matrix.example(sc, method, detector)
     plot_track(trace, events, out / "example_turn.png", title=f"{sc.scenario} seed {sc.seed}: the paper's "
                f"turn, {method}, {detector} detector", threshold_m=threshold, attack_start=onset, start_time=start)
