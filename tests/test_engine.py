@@ -176,3 +176,63 @@ def test_online_learning_uses_only_vetted_fixes_and_freezes_on_an_alarm(demo_pro
     learned = learner.current()
     assert learned.spans_used > 100
     assert learned.updated_time < T0 + 40.0  # nothing learned from the jump on
+
+
+# -- the consistency detector on the estimator -------------------------------------------------
+
+def live_drive(profile, *, push_at=None, push_s=2.0, degraded_after=None, jump_at=None):
+    """straight_drive's car with live stamps: each sentence received 50 ms after its UTC epoch.
+
+    push_at: from then on the receiver's clock runs push_s ahead (a time push), positions still true.
+    degraded_after: from then on GGA says 3 satellites, and GPS also jumps 50 m (jump_at).
+    """
+    db = load_dbc(profile.dbc_path)
+    frame = LocalFrame(LAT0, LON0)
+    items = []
+    for k in range(6000):
+        t = T0 + k / 100
+        if k % 2 == 0:
+            items.append((t, 0, encode_speed_and_steering(db, profile, speed_mps=SPEED_MPS)))
+        items.append((t, 0, encode_speed_and_steering(db, profile, steering_wheel_rad=0.0)))
+    for k in range(300):
+        t = T0 + k / 5
+        x = SPEED_MPS * (t - T0) + 0.4 * math.sin(k * 1.7)
+        y = 0.4 * math.cos(k * 2.3) + (50.0 if jump_at is not None and t - T0 >= jump_at else 0.0)
+        utc = t + (push_s if push_at is not None and t - T0 >= push_at else 0.0)
+        sats = 3 if degraded_after is not None and t - T0 >= degraded_after else 9
+        for line in format_fix(utc, *frame.to_latlon(x, y), speed_mps=SPEED_MPS, course_deg=90.0, satellites=sats):
+            items.append((t + 0.05, 1, line))
+    items.sort(key=lambda item: (item[0], item[1]))
+    return items
+
+
+def run_live(engine, items):
+    events = []
+    for t, kind, payload in items:
+        events += engine.feed_frame(payload[0], payload[1], t) if kind == 0 else engine.feed_sentence(payload, t)
+    return events
+
+
+def test_consistency_passes_a_clean_live_drive(demo_profile):
+    engine = make_engine(demo_profile, detector_name="consistency", mode="live")
+    assert not [e for e in run_live(engine, live_drive(demo_profile)) if isinstance(e, SpoofingDetected)]
+    assert engine.counts["fixes_tested"] > 250
+
+
+def test_a_time_push_fires_the_clock_test(demo_profile):
+    engine = make_engine(demo_profile, detector_name="consistency", mode="live")
+    alarms = [e for e in run_live(engine, live_drive(demo_profile, push_at=40.0)) if isinstance(e, SpoofingDetected)]
+    assert len(alarms) == 1 and alarms[0].test == "clock"
+    # Two fixes in a row at 5 Hz (the second confirms), and the statistic is the 2 s jump over 0.1 s.
+    assert alarms[0].time - T0 == pytest.approx(40.2 + 0.05, abs=1e-6)
+    assert alarms[0].statistic == pytest.approx((2.0 / 0.1) ** 2, rel=0.05) and alarms[0].gate < alarms[0].statistic
+
+
+def test_a_fix_the_receiver_calls_poor_neither_teaches_nor_accuses(demo_profile):
+    engine = make_engine(demo_profile, detector_name="consistency", mode="live")
+    events = run_live(engine, live_drive(demo_profile, degraded_after=40.0, jump_at=40.0))
+    assert not [e for e in events if isinstance(e, SpoofingDetected)]
+    # Every fix from 40 s on but the first, which still carries the last good epoch's GGA
+    # (a fix is its RMC with the latest GGA before it): that one is tested, jumped, and held back as suspect.
+    assert engine.counts["fixes_receiver_degraded"] == engine.counts["fixes"] - 201
+    assert not engine.gps_usable

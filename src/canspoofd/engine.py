@@ -38,8 +38,9 @@ POSITION_PERIOD_S = 1.0
 # GGA fix quality the receiver itself vouches for (1 GPS, 2 DGPS, 4/5 RTK); 6 is its own dead reckoning.
 GOOD_QUALITY = frozenset({1, 2, 4, 5})
 MIN_SATELLITES = 4
-# The serial line's jitter on a receive time: a UTC step further from the receive step is a clock jump.
+# The serial line's jitter on a receive time (a 9600-baud epoch takes ~0.15 s to arrive).
 CLOCK_SIGMA_S = 0.1
+CLOCK_REF_GAIN = 0.05
 # Inputs that are wrong, as opposed to merely ignored (other IDs, no-fix epochs, bus error frames).
 BAD_INPUTS = ("can_wrong_dlc", "can_undecodable", "can_time_backwards", "can_malformed_line",
               "nmea_bad_checksum", "nmea_parse_error", "gps_time_backwards")
@@ -133,7 +134,8 @@ class Engine:
         self.last_fix: GpsFix | None = None
         self.gps_lost = False
         self.last_fix_suspect = False  # over the threshold, not (yet) an alarm
-        self._clock_prev: tuple[float, float] | None = None
+        self._clock_ref: float | None = None  # receiver UTC - receive time, over trusted fixes
+        self._clock_offset: float | None = None
         self._last_position_time = -math.inf
 
     # -- inputs ---------------------------------------------------------------------------
@@ -275,6 +277,7 @@ class Engine:
         self.counts["fixes_tested"] += 1
         if verdict.trusted:
             self.estimator.accept(fix.time)
+            self._trust_clock()
             if verdict is Verdict.TRUSTED:
                 self.errors.add(distance)
         else:
@@ -297,13 +300,26 @@ class Engine:
         return fix.satellites is None or fix.satellites >= MIN_SATELLITES
 
     def _add_clock_test(self, fix: GpsFix, assessment: Assessment) -> None:
-        """Live, a fix has a receive time and the receiver's UTC: their steps must agree."""
-        prev = self._clock_prev
-        self._clock_prev = (fix.time, fix.utc_time) if fix.utc_time is not None else None
-        if prev is None or fix.utc_time is None or fix.utc_time == fix.time:
+        """Live, a fix has a receive time and the receiver's UTC: their offset must hold still.
+
+        The reference is a slow average of the offset over trusted fixes, so a time push (the
+        receiver's clock jumped) stays visible for as long as it lasts, not only at the step.
+        """
+        if fix.utc_time is None or fix.utc_time == fix.time:
+            return  # replay: the fix is stamped with the receiver's own UTC
+        offset = fix.utc_time - fix.time
+        self._clock_offset = offset
+        if self._clock_ref is None:
+            self._clock_ref = offset
             return
-        jump_s = (fix.utc_time - prev[1]) - (fix.time - prev[0])
+        jump_s = offset - self._clock_ref
         assessment.innovations["clock"] = Innovation((jump_s / CLOCK_SIGMA_S) ** 2, 1, (jump_s,))
+        assessment.looks["clock"] = 1
+
+    def _trust_clock(self) -> None:
+        if self._clock_offset is not None and self._clock_ref is not None:
+            self._clock_ref += CLOCK_REF_GAIN * (self._clock_offset - self._clock_ref)
+        self._clock_offset = None
 
     def finish(self, time: float | None = None) -> Summary:
         end = time if time is not None else max(self.integrator.time or 0.0,
