@@ -223,9 +223,9 @@ def test_a_time_push_fires_the_clock_test(demo_profile):
     engine = make_engine(demo_profile, detector_name="consistency", mode="live")
     alarms = [e for e in run_live(engine, live_drive(demo_profile, push_at=40.0)) if isinstance(e, SpoofingDetected)]
     assert len(alarms) == 1 and alarms[0].test == "clock"
-    # Two fixes in a row at 5 Hz (the second confirms), and the statistic is the 2 s jump over 0.1 s.
+    # Two fixes in a row at 5 Hz (the second confirms), and the statistic is the 2 s jump over 0.25 s.
     assert alarms[0].time - T0 == pytest.approx(40.2 + 0.05, abs=1e-6)
-    assert alarms[0].statistic == pytest.approx((2.0 / 0.1) ** 2, rel=0.05) and alarms[0].gate < alarms[0].statistic
+    assert alarms[0].statistic == pytest.approx((2.0 / 0.25) ** 2, rel=0.05) and alarms[0].gate < alarms[0].statistic
 
 
 def test_a_fix_the_receiver_calls_poor_neither_teaches_nor_accuses(demo_profile):

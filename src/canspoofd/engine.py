@@ -38,8 +38,9 @@ POSITION_PERIOD_S = 1.0
 # GGA fix quality the receiver itself vouches for (1 GPS, 2 DGPS, 4/5 RTK); 6 is its own dead reckoning.
 GOOD_QUALITY = frozenset({1, 2, 4, 5})
 MIN_SATELLITES = 4
-# The serial line's jitter on a receive time (a 9600-baud epoch takes ~0.15 s to arrive).
-CLOCK_SIGMA_S = 0.1
+# How late a receive stamp may be: a 9600-baud epoch takes ~0.15 s to arrive, and a loaded box
+# may schedule the reader late by as much again. The gate (5.3 sigma) is then a 1.3 s clock jump.
+CLOCK_SIGMA_S = 0.25
 CLOCK_REF_GAIN = 0.05
 # Inputs that are wrong, as opposed to merely ignored (other IDs, no-fix epochs, bus error frames).
 BAD_INPUTS = ("can_wrong_dlc", "can_undecodable", "can_time_backwards", "can_malformed_line",
