@@ -326,8 +326,9 @@ BANK_MIN_AGE_S = 10.0
 # Past this heading uncertainty a run's error is an arc, not the line its covariance describes:
 # its chi-square no longer means anything, so it is not tested.
 BANK_MAX_HEADING_SIGMA_RAD = math.radians(5.0)
-# How far the first two fixes must be apart before their bearing says the heading.
+# How far apart, and how close in time, two fixes must be for their bearing to say the heading.
 INIT_CHORD_M = 10.0
+INIT_CHORD_S = 3.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -445,26 +446,21 @@ class Estimator:
         if v is None or delta is None:
             return
         cfg = self.cfg
-        heading = sigma = None
         if cfg.gps_course == "doppler" and m.course_deg is not None and (m.speed_mps or 0.0) > COURSE_MIN_SPEED_MPS:
             heading = course_to_heading_rad(m.course_deg)
             sigma = 3.0 * cfg.gps_velocity_sigma_mps / m.speed_mps  # type: ignore[operator]
-        elif self._first is not None:
+        else:
+            # No Doppler course: the bearing between two fixes INIT_CHORD_M apart within INIT_CHORD_S.
+            if self._first is None or m.time - self._first.time > INIT_CHORD_S:
+                self._first = m
+                return
             dx, dy = m.x_m - self._first.x_m, m.y_m - self._first.y_m
             chord = math.hypot(dx, dy)
-            if chord >= INIT_CHORD_M:
-                if m.time - self._first.time > 3.0:
-                    self._first = m  # the car may have turned meanwhile: a bearing over 3 s is no heading
-                    return
-                heading = math.atan2(dy, dx)
-                sigma = 3.0 * math.sqrt(2.0) * cfg.gps_white_sigma_m / chord + 0.05
-        else:
-            self._first = m
-            return
-        if heading is None or sigma is None:
-            if self._first is None or m.time - self._first.time > 3.0:
-                self._first = m
-            return
+            if chord < INIT_CHORD_M:
+                return
+            heading = math.atan2(dy, dx)
+            # Two fixes' white noise across the chord (the bias cancels), and 3 deg for a car turning meanwhile.
+            sigma = 3.0 * math.sqrt(2.0) * cfg.gps_white_sigma_m / chord + math.radians(3.0)
         P = initial_covariance(cfg, sigma)
         # The fix says where the car was latency_s ago.
         ahead = cfg.gps_latency_s * v
