@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from canspoofd.evaluation import PAPER, evaluate_case
+from canspoofd.evaluation import PAPER, dropout_fallback, evaluate_case
 from canspoofd.real_drives import real_cases
 
 from conftest import SHARED_DATA, require_shared_data
@@ -16,15 +16,39 @@ def cases(tmp_path_factory):
     return {c.name: c for c in real_cases(SHARED_DATA, tmp_path_factory.mktemp("real"))}
 
 
+CLEAN = ["comma2k19_rav4_highway", "openxc_ford_dearborn", "openxc_ford_dearborn_calibrated_in_sample"]
+
+
 @pytest.mark.parametrize("method", ["kinematic", "regression"])
-@pytest.mark.parametrize("name", ["comma2k19_rav4_highway", "openxc_ford_dearborn",
-                                  "openxc_ford_dearborn_calibrated_in_sample"])
+@pytest.mark.parametrize("name", CLEAN)
 def test_clean_real_drive_raises_no_alarm(cases, name, method):
     result, _, _ = evaluate_case(cases[name], method)
     assert result.false_alarms == 0
     assert result.fixes > 100
     # Both drives re-anchor well inside the paper's reported mean errors.
     assert result.mean_error_m < PAPER[method]["mean_m"]
+
+
+@pytest.mark.parametrize("method", ["kinematic", "regression"])
+@pytest.mark.parametrize("name", CLEAN)
+def test_clean_real_drive_raises_no_alarm_under_consistency(cases, name, method):
+    result, engine, _ = evaluate_case(cases[name], method, "consistency")
+    assert result.false_alarms == 0
+    assert engine.counts["fixes_tested"] > 150
+
+
+def test_consistency_sees_the_paper_attack_on_every_real_ford_turn_within_8_s(cases):
+    results = [evaluate_case(c, "kinematic", "consistency")[0] for c in cases.values() if c.attack == "turn"]
+    assert len(results) == 5 and all(r.detected and r.false_alarms == 0 for r in results)
+    assert max(r.detection_delay_s for r in results) <= 8.0  # the 5 s is not met on this trace: README
+
+
+def test_rav4_fallback_after_30_s_dropouts_beats_the_paper_reconstruction(cases):
+    ekf = dropout_fallback(cases["comma2k19_rav4_highway"], "kinematic", "consistency")
+    paper = dropout_fallback(cases["comma2k19_rav4_highway"], "kinematic", "paper")
+    assert len(ekf.errors_m) == len(paper.errors_m) == 3
+    # The target is 4 m (a naive dead reckoning: 6.1 m).
+    assert sum(ekf.errors_m) / 3 <= 4.0 < sum(paper.errors_m) / 3
 
 
 @pytest.mark.parametrize("method", ["kinematic", "regression"])
