@@ -220,78 +220,69 @@ class Engine:
             return events + self._test_against_estimator(fix, gps_x, gps_y, interval_s)
         self.reconstructor.align(fix.time)
         predicted = self.reconstructor.predict(dr)
-        if predicted is None:
-            verdict = Verdict.TRUSTED  # warming up: nothing to test against yet
+        if predicted is None:  # warming up: nothing to test against yet
             self.counts["fixes_untested"] += 1
-        else:
-            distance = math.hypot(predicted.x_m - gps_x, predicted.y_m - gps_y)
-            verdict = self.detector.update(Evidence(
-                time=fix.time, distance_m=distance,
-                horizon_m=self.integrator.odometer_m - self.reconstructor.anchor_odometer_m,
-                can_speed_mps=self.integrator.speed_mps or 0.0, predicted_heading_rad=predicted.heading_rad,
-                gps_speed_mps=fix.speed_mps, gps_course_deg=fix.course_deg, hdop=fix.hdop,
-                yaw_rate_rps=self._yaw_rate_rps(), fix_interval_s=min(interval_s, 1.0)))
-            if verdict is Verdict.TRUSTED:  # the error of the backup against GPS that passed
-                self.errors.add(distance)
-            self.counts["fixes_tested"] += 1
-            if verdict is Verdict.DETECTED:
-                self.reconstructor.freeze(fix.time)
-            elif verdict is Verdict.CLEARED:
-                self.reconstructor.thaw()
-            if self.record_trace:
-                self.trace.append(TracePoint(fix.time, gps_x, gps_y, predicted.x_m, predicted.y_m, distance,
-                                             verdict.value))
-            events.extend(self._alert(verdict, fix, predicted, distance))
-        self.last_fix_suspect = verdict is Verdict.SUSPECT
-        self._learn(fix, verdict if predicted is not None else None)
-        if verdict.trusted:
-            self.reconstructor.add_trusted(Epoch(fix.time, dr.x_m, dr.y_m, self.integrator.odometer_m,
-                                                 gps_x, gps_y))
+            self.last_fix_suspect = False
+            self._learn(fix, None)
+            self.reconstructor.add_trusted(Epoch(fix.time, dr.x_m, dr.y_m, self.integrator.odometer_m, gps_x, gps_y))
             if self.positions:
                 events.append(self._gps_position(fix))
-        elif verdict is Verdict.SUSPECT and self.positions and predicted is not None:
-            # Not yet an alarm, but not a fix to steer by: this epoch's position is the reconstruction.
-            events.append(self._reconstructed_position(fix.time, predicted))
-        return events
+            return events
+        distance = math.hypot(predicted.x_m - gps_x, predicted.y_m - gps_y)
+        verdict = self.detector.update(Evidence(  # type: ignore[arg-type]
+            time=fix.time, distance_m=distance,
+            horizon_m=self.integrator.odometer_m - self.reconstructor.anchor_odometer_m,
+            can_speed_mps=self.integrator.speed_mps or 0.0, predicted_heading_rad=predicted.heading_rad,
+            gps_speed_mps=fix.speed_mps, gps_course_deg=fix.course_deg, hdop=fix.hdop,
+            yaw_rate_rps=self._yaw_rate_rps(), fix_interval_s=min(interval_s, 1.0)))
+        if verdict is Verdict.DETECTED:
+            self.reconstructor.freeze(fix.time)
+        elif verdict is Verdict.CLEARED:
+            self.reconstructor.thaw()
+        if verdict.trusted:
+            self.reconstructor.add_trusted(Epoch(fix.time, dr.x_m, dr.y_m, self.integrator.odometer_m, gps_x, gps_y))
+        return events + self._conclude(fix, verdict, predicted, gps_x, gps_y)
 
     def _test_against_estimator(self, fix: GpsFix, gps_x: float, gps_y: float, interval_s: float) -> list[Event]:
         assert self.estimator is not None
-        events: list[Event] = []
         if not self._receiver_vouches(fix):
             # The receiver says this fix is poor: it neither teaches nor accuses.
             self.counts["fixes_receiver_degraded"] += 1
             self.last_fix_suspect = True
-            return events
+            return []
         assessment = self.estimator.assess(Measurement(fix.time, gps_x, gps_y, fix.speed_mps, fix.course_deg,
                                                        fix.hdop, interval_s))
-        if assessment is None:
+        if assessment is None:  # the filter is still starting
             self.counts["fixes_untested"] += 1
             self.last_fix_suspect = False
             self._learn(fix, None)
-            if self.positions and not self.detector.latched:
-                events.append(self._gps_position(fix))
-            return events
+            return [self._gps_position(fix)] if self.positions and not self.detector.latched else []
         self._add_clock_test(fix, assessment)
         verdict = self.detector.update(assessment)  # type: ignore[arg-type]
-        predicted = Pose(assessment.x_m, assessment.y_m, assessment.heading_rad)
-        distance = math.hypot(predicted.x_m - gps_x, predicted.y_m - gps_y)
-        self.counts["fixes_tested"] += 1
         if verdict.trusted:
             self.estimator.accept(fix.time)
             self._trust_clock()
-            if verdict is Verdict.TRUSTED:
-                self.errors.add(distance)
         else:
             self.estimator.reject()
+        return self._conclude(fix, verdict, Pose(assessment.x_m, assessment.y_m, assessment.heading_rad),
+                              gps_x, gps_y)
+
+    def _conclude(self, fix: GpsFix, verdict: Verdict, predicted: Pose, gps_x: float, gps_y: float) -> list[Event]:
+        """What a tested fix leaves behind, for either detector: counts, trace, alert, learning, position."""
+        distance = math.hypot(predicted.x_m - gps_x, predicted.y_m - gps_y)
+        self.counts["fixes_tested"] += 1
+        if verdict is Verdict.TRUSTED:  # the error of the backup against GPS that passed
+            self.errors.add(distance)
         if self.record_trace:
             self.trace.append(TracePoint(fix.time, gps_x, gps_y, predicted.x_m, predicted.y_m, distance,
                                          verdict.value))
-        events.extend(self._alert(verdict, fix, predicted, distance))
+        events = self._alert(verdict, fix, predicted, distance)
         self.last_fix_suspect = verdict is Verdict.SUSPECT
         self._learn(fix, verdict)
         if self.positions and verdict.trusted:
             events.append(self._gps_position(fix))
         elif self.positions and verdict is Verdict.SUSPECT:
+            # Not yet an alarm, but not a fix to steer by: this epoch's position is the reconstruction.
             events.append(self._reconstructed_position(fix.time, predicted))
         return events
 
