@@ -236,3 +236,37 @@ def test_a_fix_the_receiver_calls_poor_neither_teaches_nor_accuses(demo_profile)
     # (a fix is its RMC with the latest GGA before it): that one is tested, jumped, and held back as suspect.
     assert engine.counts["fixes_receiver_degraded"] == engine.counts["fixes"] - 201
     assert not engine.gps_usable
+
+
+def test_a_held_speed_goes_stale_while_can_is_late_under_consistency(demo_profile):
+    """The car brakes at 4 m/s^2 and CAN pauses under max_can_gap_s: the fixes still test, no alarm.
+
+    The vcan tier found it: a link deleted under a braking car left the held speed over 1 m/s off
+    by the next fixes. A held speed's variance now grows with its age at a car's acceleration.
+    """
+    db = load_dbc(demo_profile.dbc_path)
+    frame = LocalFrame(LAT0, LON0)
+
+    def speed(t):
+        return max(10.0 - 4.0 * max(t - 40.0, 0.0), 2.0)
+
+    def x(t):  # the integral of speed
+        brake = min(max(t - 40.0, 0.0), 2.0)
+        return 10.0 * min(t, 40.0) + 10.0 * brake - 2.0 * brake * brake + 2.0 * max(t - 42.0, 0.0)
+
+    items = []
+    for k in range(5000):
+        t = k / 100
+        if 40.5 <= t < 41.0:
+            continue  # CAN late
+        if k % 2 == 0:
+            items.append((T0 + t, 0, encode_speed_and_steering(db, demo_profile, speed_mps=speed(t))))
+        items.append((T0 + t, 0, encode_speed_and_steering(db, demo_profile, steering_wheel_rad=0.0)))
+    for k in range(500):  # 10 Hz: four fixes fall in the pause
+        t = k / 10
+        for line in format_fix(T0 + t, *frame.to_latlon(x(t), 0.0), speed_mps=speed(t), course_deg=90.0):
+            items.append((T0 + t, 1, line))
+    items.sort(key=lambda item: (item[0], item[1]))
+    engine = make_engine(demo_profile, detector_name="consistency")
+    assert not [e for e in run(engine, items) if isinstance(e, SpoofingDetected)]
+    assert engine.counts["fixes_without_can"] <= 1  # 40.6-40.9 were tested (41.0 may come before CAN)

@@ -259,6 +259,9 @@ class DeadReckoner:
             H[0, K], H[1, K] = -lat * v / s[K] * c, -lat * v / s[K] * sn
         sigma = cfg.gps_white_sigma_m * max(m.hdop or 1.0, 1.0)
         R = np.eye(2) * sigma * sigma
+        # A speed held since its last sample: the car may have sped up or braked meanwhile.
+        along = 0.5 * cfg.accel_sigma_mps2 * self._speed_age(m.time) ** 2
+        R += along * along * np.outer((c, sn), (c, sn))
         r = np.array([m.x_m, m.y_m]) - h
         return r, H, R, H @ self.P @ H.T + R
 
@@ -272,7 +275,8 @@ class DeadReckoner:
             if s[K]:
                 H[K] = v / s[K]
             H[B] = -s[K] * self.v_raw * self._dalong_db
-            out.append(("speed", m.speed_mps - v, H, cfg.gps_velocity_sigma_mps ** 2))
+            stale = cfg.accel_sigma_mps2 * self._speed_age(m.time)
+            out.append(("speed", m.speed_mps - v, H, cfg.gps_velocity_sigma_mps ** 2 + stale * stale))
         moving = min(v, m.speed_mps if m.speed_mps is not None else v) > COURSE_MIN_SPEED_MPS
         # A course derived from the bearing between fixes is not a measurement: its positions already are.
         if cfg.gps_course == "doppler" and m.course_deg is not None and moving:
@@ -283,6 +287,9 @@ class DeadReckoner:
                         (cfg.gps_velocity_sigma_mps / v) ** 2))
         return out
         return out
+
+    def _speed_age(self, time: float) -> float:
+        return max(time - self._speed_time, 0.0) if self._speed_time is not None else 0.0
 
     def update(self, residual: np.ndarray, H: np.ndarray, R: np.ndarray) -> None:
         """The Joseph-form Kalman update."""

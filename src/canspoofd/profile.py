@@ -97,6 +97,8 @@ class EstimatorConfig:
     slip_m2_per_m: float = 0.01
     steering_sigma_deg: float = 0.1
     speed_sigma_mps: float = 0.05
+    # How fast a held speed goes stale when CAN is late: a car's acceleration or braking in normal driving.
+    accel_sigma_mps2: float = 2.0
     offset_walk_rad2_per_s: float = 3e-8
     scale_walk_per_s: float = 1e-8
     gain_walk_per_s: float = 1e-8

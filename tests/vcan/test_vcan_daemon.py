@@ -174,7 +174,9 @@ def test_clean_drive_survives_link_and_gps_faults(vcan_link, daemon, playback):
            f"test {time.monotonic() - t_test:.0f} s")
 
     # the point: faults are not spoofing (the engine re-anchors and leaves fixes untested meanwhile)
-    assert not d.alerts.events("spoofing_detected"), d.alerts.events("spoofing_detected")
+    alarms = [(round(pb.log_time(a["time"]) - S, 2), a.get("test"), a.get("statistic"), a.get("gate"))
+              for a in d.alerts.events("spoofing_detected")]
+    assert not alarms, f"(seconds into the drive, test, statistic, gate): {alarms}"
     assert c.get("spoofing_detected", 0) == 0
     assert_clean_stop(d, stopped)
     assert can_down.get("errno") == errno.ENETDOWN
