@@ -250,8 +250,8 @@ class Engine:
             self.counts["fixes_receiver_degraded"] += 1
             self.last_fix_suspect = True
             return []
-        assessment = self.estimator.assess(Measurement(fix.time, gps_x, gps_y, fix.speed_mps, fix.course_deg,
-                                                       fix.hdop, interval_s))
+        assessment = self.estimator.assess(Measurement(self._epoch_time(fix), gps_x, gps_y, fix.speed_mps,
+                                                       fix.course_deg, fix.hdop, interval_s))
         if assessment is None:  # the filter is still starting
             self.counts["fixes_untested"] += 1
             self.last_fix_suspect = False
@@ -291,20 +291,30 @@ class Engine:
             return False
         return fix.satellites is None or fix.satellites >= MIN_SATELLITES
 
+    def _epoch_time(self, fix: GpsFix) -> float:
+        """Live, when the epoch was, on the system clock: the receiver's UTC less the smoothed offset.
+
+        A line is stamped when it is read, late by the serial line and the scheduler, and by a
+        varying amount; the receiver's own UTC steps exactly. In replay the fix is its UTC already.
+        """
+        if fix.utc_time is None or fix.utc_time == fix.time:
+            self._clock_offset = None
+            return fix.time
+        self._clock_offset = fix.utc_time - fix.time
+        if self._clock_ref is None:
+            self._clock_ref = self._clock_offset
+        # Never after it was read: a receiver clock pushed forward must not drag the filter ahead.
+        return min(fix.utc_time - self._clock_ref, fix.time)
+
     def _add_clock_test(self, fix: GpsFix, assessment: Assessment) -> None:
-        """Live, a fix has a receive time and the receiver's UTC: their offset must hold still.
+        """The offset between the receiver's UTC and the receive time must hold still.
 
         The reference is a slow average of the offset over trusted fixes, so a time push (the
         receiver's clock jumped) stays visible for as long as it lasts, not only at the step.
         """
-        if fix.utc_time is None or fix.utc_time == fix.time:
-            return  # replay: the fix is stamped with the receiver's own UTC
-        offset = fix.utc_time - fix.time
-        self._clock_offset = offset
-        if self._clock_ref is None:
-            self._clock_ref = offset
+        if self._clock_offset is None or self._clock_ref is None:
             return
-        jump_s = offset - self._clock_ref
+        jump_s = self._clock_offset - self._clock_ref
         assessment.innovations["clock"] = Innovation((jump_s / CLOCK_SIGMA_S) ** 2, 1, (jump_s,))
         assessment.looks["clock"] = 1
 

@@ -244,11 +244,11 @@ class DeadReckoner:
                 th + self.yaw_rate_rps * dt)
 
     def position_innovation(self, m: Measurement) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Residual, H, R of the position at the fix's epoch (latency walked back), and S."""
+        """Residual, H, R of the position at the fix's epoch (walked back along the velocity), and S."""
         self.advance(m.time)
         self.flush()
         s, cfg = self.s, self.cfg
-        lat = cfg.gps_latency_s
+        lat = self._back_s(m.time)
         v, th = self.speed_mps, s[TH]
         c, sn = math.cos(th), math.sin(th)
         h = np.array([s[X] + s[EX] - lat * v * c, s[Y] + s[EY] - lat * v * sn])
@@ -282,14 +282,20 @@ class DeadReckoner:
         if cfg.gps_course == "doppler" and m.course_deg is not None and moving:
             H = np.zeros(N_STATES)
             H[TH] = 1.0
-            heading = s[TH] - self.yaw_rate_rps * cfg.gps_latency_s
+            heading = s[TH] - self.yaw_rate_rps * self._back_s(m.time)
             out.append(("course", wrap_pi(course_to_heading_rad(m.course_deg) - heading), H,
                         (cfg.gps_velocity_sigma_mps / v) ** 2))
         return out
         return out
 
     def _speed_age(self, time: float) -> float:
-        return max(time - self._speed_time, 0.0) if self._speed_time is not None else 0.0
+        """How far the held speed's sample is from the epoch it is compared at, either way."""
+        return abs(time - self.cfg.gps_latency_s - self._speed_time) if self._speed_time is not None else 0.0
+
+    def _back_s(self, time: float) -> float:
+        """How far the state is ahead of the fix's epoch: the receiver's latency, plus any CAN
+        sample already taken after the epoch (a fix stamped by its epoch can be older than the bus)."""
+        return self.cfg.gps_latency_s + max(self.time - time, 0.0)
 
     def update(self, residual: np.ndarray, H: np.ndarray, R: np.ndarray) -> None:
         """The Joseph-form Kalman update."""
