@@ -47,6 +47,7 @@ from canspoofd.profile import EstimatorConfig
 X, Y, TH, B, K, G, EX, EY = range(8)
 N_STATES = 8
 FLUSH_S = 0.25
+ACCEL_TAU_S = 0.5
 # A course from a crawl is noise: below this the course is not used.
 COURSE_MIN_SPEED_MPS = 3.0
 _CURVE_H = 1e-4  # rad: step of the numerical derivative of the curvature
@@ -90,6 +91,7 @@ class DeadReckoner:
         self.P = cov.astype(float).copy()
         self.time = time
         self.v_raw = 0.0
+        self.accel_mps2 = 0.0
         self.delta = 0.0
         self.speed_interval_s = 0.0
         self.steer_interval_s = 0.0
@@ -101,7 +103,7 @@ class DeadReckoner:
     def copy(self) -> "DeadReckoner":
         self.flush()
         other = DeadReckoner(self.model, self.cfg, self.s, self.P, self.time)
-        other.v_raw, other.delta = self.v_raw, self.delta
+        other.v_raw, other.delta, other.accel_mps2 = self.v_raw, self.delta, self.accel_mps2
         other.speed_interval_s, other.steer_interval_s = self.speed_interval_s, self.steer_interval_s
         other._speed_time, other._steer_time = self._speed_time, self._steer_time
         other._refresh_motion()
@@ -116,6 +118,10 @@ class DeadReckoner:
             # The held speed was wrong by up to the change over the hold: along-track error.
             hold = (speed_raw_mps - self.v_raw) * self.s[K] * self.speed_interval_s / 2.0
             self._q_along += hold * hold / 3.0
+            if self.speed_interval_s > 0.0:
+                # Smoothed over about ACCEL_TAU_S: a wheel-speed signal's quantisation is noisy per sample.
+                w = min(1.0, self.speed_interval_s / ACCEL_TAU_S)
+                self.accel_mps2 += w * ((speed_raw_mps - self.v_raw) / self.speed_interval_s - self.accel_mps2)
         self._speed_time = time
         self.v_raw = speed_raw_mps
 
@@ -276,7 +282,10 @@ class DeadReckoner:
                 H[K] = v / s[K]
             H[B] = -s[K] * self.v_raw * self._dalong_db
             stale = cfg.accel_sigma_mps2 * self._speed_age(m.time)
-            out.append(("speed", m.speed_mps - v, H, cfg.gps_velocity_sigma_mps ** 2 + stale * stale))
+            # The receiver's latency is known only to gps_latency_sigma_s: while the car speeds up
+            # or brakes, that is speed.
+            late = self.accel_mps2 * cfg.gps_latency_sigma_s
+            out.append(("speed", m.speed_mps - v, H, cfg.gps_velocity_sigma_mps ** 2 + stale * stale + late * late))
         moving = min(v, m.speed_mps if m.speed_mps is not None else v) > COURSE_MIN_SPEED_MPS
         # A course derived from the bearing between fixes is not a measurement: its positions already are.
         if cfg.gps_course == "doppler" and m.course_deg is not None and moving:

@@ -84,6 +84,8 @@ class EstimatorConfig:
     gps_bias_tau_s: float = 45.0
     gps_velocity_sigma_mps: float = 0.1
     gps_latency_s: float = 0.0
+    # ... and how well that is known (NMEA leaves a receiver 0.05-0.15 s after its epoch).
+    gps_latency_sigma_s: float = 0.1
     # A receiver's output is its navigation filter's: errors stay correlated about this long, so
     # fixes closer together carry less than one fix's worth of news each.
     gps_noise_tau_s: float = 1.0
