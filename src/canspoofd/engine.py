@@ -303,8 +303,7 @@ class Engine:
         self._clock_offset = fix.utc_time - fix.time
         if self._clock_ref is None:
             self._clock_ref = self._clock_offset
-        # Never after it was read: a receiver clock pushed forward must not drag the filter ahead.
-        return min(fix.utc_time - self._clock_ref, fix.time)
+        return fix.utc_time - self._clock_ref
 
     def _add_clock_test(self, fix: GpsFix, assessment: Assessment) -> None:
         """The offset between the receiver's UTC and the receive time must hold still.

@@ -1,8 +1,8 @@
 """The estimator: an extended Kalman filter on the CAN-driven kinematic model.
 
-State (8): position x, y [m], heading theta [rad], steering-wheel offset
-error b [rad], speed scale k, curvature gain g, and the receiver's slowly
-wandering position bias ex, ey [m]. Prediction is the model driven by CAN,
+State (9): position x, y [m], heading theta [rad], steering-wheel offset
+error b [rad], speed scale k, curvature gain g, the receiver's slowly
+wandering position bias ex, ey [m], and its latency L [s]. Prediction is the model driven by CAN,
 one explicit Euler step per sample, as the paper's Method I (or Method II,
 whose curvature it uses instead):
 
@@ -24,9 +24,11 @@ profile typically is. P therefore grows with distance and time since the
 last trusted fix, and with calibration uncertainty.
 
 Updates: GPS position (with the receiver's bias), speed and course. The
-receiver reports where the car was ``latency_s`` before the fix is stamped;
-the measurement model walks the state back along the velocity by that much
-(at 30 m/s, 100 ms is 3 m). Only a Doppler course is used: one derived
+receiver reports where the car was L before the fix is stamped; the
+measurement model walks the state back along the velocity by that much (at
+30 m/s, 100 ms is 3 m), and its speed by L times CAN's acceleration. L
+starts at the profile's ``gps_latency_s`` and is learned: it shows wherever
+the car speeds up, brakes or turns. Only a Doppler course is used: one derived
 from the bearing between fixes is a function of positions the filter has
 already taken, so using it again would count them twice.
 
@@ -44,10 +46,14 @@ import numpy as np
 from canspoofd.geo import course_to_heading_rad, wrap_pi
 from canspoofd.profile import EstimatorConfig
 
-X, Y, TH, B, K, G, EX, EY = range(8)
-N_STATES = 8
+X, Y, TH, B, K, G, EX, EY, LAT = range(9)
+N_STATES = 9
+CALIBRATION = [B, K, G, LAT]  # what the filter learns of the car and the receiver
 FLUSH_S = 0.25
+MAX_AHEAD_S = 0.5  # the engine tests no fix more than max_can_gap_s (0.5 s) past the last CAN sample
 ACCEL_TAU_S = 0.5
+# The receiver's latency drifts little: (1 ms)^2 per second keeps it learnable, not wandering.
+LATENCY_WALK_S2_PER_S = 1e-6
 # A course from a crawl is noise: below this the course is not used.
 COURSE_MIN_SPEED_MPS = 3.0
 _CURVE_H = 1e-4  # rad: step of the numerical derivative of the curvature
@@ -212,6 +218,7 @@ class DeadReckoner:
         Q[B, B] = cfg.offset_walk_rad2_per_s * self._elapsed
         Q[K, K] = cfg.scale_walk_per_s * self._elapsed
         Q[G, G] = cfg.gain_walk_per_s * self._elapsed
+        Q[LAT, LAT] = LATENCY_WALK_S2_PER_S * self._elapsed
         Q[EX, EX] = Q[EY, EY] = cfg.gps_bias_sigma_m ** 2 * (1.0 - decay * decay)
         self.P = F @ self.P @ F.T + Q
         self._reset_sensitivities()
@@ -251,7 +258,9 @@ class DeadReckoner:
 
     def position_innovation(self, m: Measurement) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Residual, H, R of the position at the fix's epoch (walked back along the velocity), and S."""
-        self.advance(m.time)
+        # Up to the fix, but never far past the bus: a receiver clock pushed forward must not drag
+        # the filter ahead (the clock test sees the push).
+        self.advance(min(m.time, self.time + MAX_AHEAD_S))
         self.flush()
         s, cfg = self.s, self.cfg
         lat = self._back_s(m.time)
@@ -261,6 +270,7 @@ class DeadReckoner:
         H = np.zeros((2, N_STATES))
         H[0, X] = H[1, Y] = H[0, EX] = H[1, EY] = 1.0
         H[0, TH], H[1, TH] = lat * v * sn, -lat * v * c
+        H[0, LAT], H[1, LAT] = -v * c, -v * sn
         if s[K]:
             H[0, K], H[1, K] = -lat * v / s[K] * c, -lat * v / s[K] * sn
         sigma = cfg.gps_white_sigma_m * max(m.hdop or 1.0, 1.0)
@@ -281,30 +291,29 @@ class DeadReckoner:
             if s[K]:
                 H[K] = v / s[K]
             H[B] = -s[K] * self.v_raw * self._dalong_db
+            # The receiver's speed is the car's latency ago: while the car speeds up or brakes, it lags.
+            H[LAT] = -self.accel_mps2
             stale = cfg.accel_sigma_mps2 * self._speed_age(m.time)
-            # The receiver's latency is known only to gps_latency_sigma_s: while the car speeds up
-            # or brakes, that is speed.
-            late = self.accel_mps2 * cfg.gps_latency_sigma_s
-            out.append(("speed", m.speed_mps - v, H, cfg.gps_velocity_sigma_mps ** 2 + stale * stale + late * late))
+            out.append(("speed", m.speed_mps - (v - self.accel_mps2 * self._back_s(m.time)), H,
+                        cfg.gps_velocity_sigma_mps ** 2 + stale * stale))
         moving = min(v, m.speed_mps if m.speed_mps is not None else v) > COURSE_MIN_SPEED_MPS
         # A course derived from the bearing between fixes is not a measurement: its positions already are.
         if cfg.gps_course == "doppler" and m.course_deg is not None and moving:
             H = np.zeros(N_STATES)
-            H[TH] = 1.0
+            H[TH], H[LAT] = 1.0, -self.yaw_rate_rps
             heading = s[TH] - self.yaw_rate_rps * self._back_s(m.time)
             out.append(("course", wrap_pi(course_to_heading_rad(m.course_deg) - heading), H,
                         (cfg.gps_velocity_sigma_mps / v) ** 2))
         return out
-        return out
 
     def _speed_age(self, time: float) -> float:
         """How far the held speed's sample is from the epoch it is compared at, either way."""
-        return abs(time - self.cfg.gps_latency_s - self._speed_time) if self._speed_time is not None else 0.0
+        return abs(time - self.s[LAT] - self._speed_time) if self._speed_time is not None else 0.0
 
     def _back_s(self, time: float) -> float:
-        """How far the state is ahead of the fix's epoch: the receiver's latency, plus any CAN
-        sample already taken after the epoch (a fix stamped by its epoch can be older than the bus)."""
-        return self.cfg.gps_latency_s + max(self.time - time, 0.0)
+        """How far the state is ahead of the fix's epoch: the receiver's latency (a state), plus any
+        CAN sample already taken after the epoch (a fix stamped by its epoch can be older than the bus)."""
+        return float(self.s[LAT]) + max(self.time - time, 0.0)
 
     def update(self, residual: np.ndarray, H: np.ndarray, R: np.ndarray) -> None:
         """The Joseph-form Kalman update."""
@@ -329,14 +338,15 @@ def initial_covariance(cfg: EstimatorConfig, heading_sigma_rad: float) -> np.nda
     P[K, K] = cfg.speed_scale_sigma ** 2
     P[G, G] = cfg.gain_sigma ** 2
     P[EX, EX] = P[EY, EY] = cfg.gps_bias_sigma_m ** 2
+    P[LAT, LAT] = cfg.gps_latency_sigma_s ** 2
     # Position and bias start fully correlated: the first fix cannot tell them apart.
     P[X, EX] = P[EX, X] = P[Y, EY] = P[EY, Y] = -cfg.gps_bias_sigma_m ** 2
     return P
 
 
-def initial_state(x_m: float, y_m: float, heading_rad: float) -> np.ndarray:
+def initial_state(x_m: float, y_m: float, heading_rad: float, latency_s: float = 0.0) -> np.ndarray:
     s = np.zeros(N_STATES)
-    s[X], s[Y], s[TH], s[K], s[G] = x_m, y_m, heading_rad, 1.0, 1.0
+    s[X], s[Y], s[TH], s[K], s[G], s[LAT] = x_m, y_m, heading_rad, 1.0, 1.0, latency_s
     return s
 
 
@@ -384,6 +394,7 @@ class Estimator:
         self._first: Measurement | None = None
         self._pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._inputs: tuple[float | None, float | None, float | None, float | None] = (None, None, None, None)
+        self._learned: tuple[np.ndarray, np.ndarray] | None = None
         self.updates = 0
 
     @property
@@ -391,7 +402,13 @@ class Estimator:
         return self.filter is not None
 
     def reset(self) -> None:
-        """CAN broke off: the pose is unknown; start again from the next fixes."""
+        """CAN broke off: the pose is unknown; start again from the next fixes.
+
+        What was learned of the car and the receiver (offset, scale, gain, latency) is kept: the
+        car did not change while its bus was away.
+        """
+        if self.filter is not None:
+            self._learned = (self.filter.s[CALIBRATION].copy(), self.filter.P[np.ix_(CALIBRATION, CALIBRATION)].copy())
         self.filter, self.bank, self._spawned, self._first, self._pending = None, [], [], None, None
 
     def feed_speed(self, time: float, speed_mps: float) -> None:
@@ -484,11 +501,14 @@ class Estimator:
             # Two fixes' white noise across the chord (the bias cancels), and 3 deg for a car turning meanwhile.
             sigma = 3.0 * math.sqrt(2.0) * cfg.gps_white_sigma_m / chord + math.radians(3.0)
         P = initial_covariance(cfg, sigma)
-        # The fix says where the car was latency_s ago.
-        ahead = cfg.gps_latency_s * v
-        self.filter = DeadReckoner(self.model, cfg, initial_state(m.x_m + ahead * math.cos(heading),
-                                                                  m.y_m + ahead * math.sin(heading), heading),
-                                   P, m.time)
+        state = initial_state(m.x_m, m.y_m, heading, cfg.gps_latency_s)
+        if self._learned is not None:
+            state[CALIBRATION], P[np.ix_(CALIBRATION, CALIBRATION)] = self._learned
+        # The fix says where the car was a latency ago.
+        ahead = state[LAT] * v
+        state[X] += ahead * math.cos(heading)
+        state[Y] += ahead * math.sin(heading)
+        self.filter = DeadReckoner(self.model, cfg, state, P, m.time)
         self.filter.set_speed(t_speed or m.time, v)
         self.filter.set_steering(t_steer or m.time, delta)
         self.filter.time = m.time

@@ -17,6 +17,7 @@ from pathlib import Path
 from statistics import mean, median
 
 from canspoofd.engine import Engine
+from canspoofd.estimator import LAT
 from canspoofd.events import Event, GpsRestored, Position, SpoofingDetected
 from canspoofd.fixtures import list_fixtures
 from canspoofd.profile import VehicleProfile, load_profile
@@ -117,13 +118,25 @@ class Fallback:
     detector: str
     dropout_s: float
     errors_m: tuple[float, ...]  # one per start point
+    lag_s: float = 0.0  # how much later the receiver's track was read (its latency, for the estimator)
 
 
 def dropout_fallback(case: Case, method: str, detector: str, *, dropout_s: float = 30.0, every_s: float = 5.0,
                      warmup_s: float = 15.0) -> Fallback:
     """Cut ``dropout_s`` of fixes at every ``every_s`` from ``warmup_s`` on; compare the last
-    reconstructed position before GPS is back with the real fixes withheld at that time."""
+    reconstructed position before GPS is back with the real fixes withheld.
+
+    The only truth is the receiver's own track, which lags the car by its latency. The paper's
+    reconstruction is anchored on that track, so it is compared with it at the same time. The
+    estimator's says where the car is now, so it is compared with the track one latency later:
+    the latency its filter learned on the whole drive, undisturbed (``Fallback.lag_s``).
+    """
     fixes = case.drive.fixes
+    lag_s = 0.0
+    if detector != "paper":
+        _, clean, _ = evaluate_case(case, method, detector)
+        if clean.estimator is not None and clean.estimator.filter is not None:
+            lag_s = float(clean.estimator.filter.s[LAT])
     errors: list[float] = []
     start = fixes[0].time + warmup_s
     while start + dropout_s < fixes[-1].time - 1.0:
@@ -136,17 +149,18 @@ def dropout_fallback(case: Case, method: str, detector: str, *, dropout_s: float
             elif isinstance(event, GpsRestored):
                 break
         if last is not None and engine.frame is not None:
-            errors.append(_distance_to_track(engine, last, fixes))
+            errors.append(_distance_to_track(engine, last, fixes, lag_s))
         start += every_s
-    return Fallback(case.name, method, detector, dropout_s, tuple(errors))
+    return Fallback(case.name, method, detector, dropout_s, tuple(errors), lag_s)
 
 
-def _distance_to_track(engine: Engine, pos: Position, fixes: list[GpsFix]) -> float:
-    """Distance from a position to the real track, interpolated between its fixes at the same time."""
+def _distance_to_track(engine: Engine, pos: Position, fixes: list[GpsFix], lag_s: float = 0.0) -> float:
+    """Distance from a position to the real track, interpolated between its fixes ``lag_s`` later."""
     assert engine.frame is not None
-    i = max(1, min(bisect.bisect_left([f.time for f in fixes], pos.time), len(fixes) - 1))
+    when = pos.time + lag_s
+    i = max(1, min(bisect.bisect_left([f.time for f in fixes], when), len(fixes) - 1))
     a, b = fixes[i - 1], fixes[i]
-    w = (pos.time - a.time) / (b.time - a.time) if b.time > a.time else 0.0
+    w = (when - a.time) / (b.time - a.time) if b.time > a.time else 0.0
     ax, ay = engine.frame.to_xy(a.lat_deg, a.lon_deg)
     bx, by = engine.frame.to_xy(b.lat_deg, b.lon_deg)
     x, y = engine.frame.to_xy(pos.lat, pos.lon)
@@ -154,11 +168,12 @@ def _distance_to_track(engine: Engine, pos: Position, fixes: list[GpsFix]) -> fl
 
 
 def fallback_table(rows: list[Fallback]) -> str:
-    lines = ["| drive | method | detector | dropouts | mean error at the end | max |", "|---|---|---|---|---|---|"]
+    lines = ["| drive | method | detector | dropouts | track read later by | mean error at the end | max |",
+             "|---|---|---|---|---|---|---|"]
     for r in rows:
         if r.errors_m:
             lines.append(f"| {r.case} | {_method(r.method)} | {r.detector} | {len(r.errors_m)} x {r.dropout_s:g} s | "
-                         f"{mean(r.errors_m):.1f} m | {max(r.errors_m):.1f} m |")
+                         f"{r.lag_s:.2f} s | {mean(r.errors_m):.1f} m | {max(r.errors_m):.1f} m |")
     return "\n".join(lines)
 
 
