@@ -94,14 +94,15 @@ def test_attack_detected_live(vcan_link, daemon, playback, name, method, detecto
 
 # -- a clean drive with the link and the GPS port failing under it --------------------------------
 
-def test_clean_drive_survives_link_and_gps_faults(vcan_link, daemon, playback):
+@pytest.mark.parametrize("detector", ["paper", "consistency"])
+def test_clean_drive_survives_link_and_gps_faults(vcan_link, daemon, playback, detector):
     """clean_urban 10-80 s: link down 3 s, link deleted 3 s and re-added, GPS pty swapped; no alarm.
 
-    Method II under the paper's rule, whose one-fix rule is the stricter test of outages: fixes more
+    Method II. Under the paper's rule its one-fix rule is the stricter test of outages: fixes more
     than max_can_gap_s after the last frame go untested, and after can_timeout_s the track is
-    re-anchored. Under the default detector (consistency) this drive false-alarmed in the VM on the
-    speed test, 7 s after the link came back (NIS 97 against 28.4), which offline replay of the same
-    cuts does not: not yet explained (the closing note of issue 4), so it is not hidden in a bound.
+    re-anchored. Under consistency the estimator restarts after can_timeout_s and keeps what it
+    learned; here the played CAN lags the NMEA by a few hundred ms (TCG), which the filter's latency
+    state takes up (before it had one, this drive false-alarmed on the speed test after each outage).
     """
     t_test = time.monotonic()
     full = load_drive("clean_urban")
@@ -111,7 +112,7 @@ def test_clean_drive_survives_link_and_gps_faults(vcan_link, daemon, playback):
     gone, back = S + 40.0, S + 43.0          # ip link del / add + up
     swap = S + 55.0                          # GPS unplugged and plugged in again
 
-    d = daemon("--method", "regression", "--detector", "paper", watchdog_usec=WATCHDOG_USEC)
+    d = daemon("--method", "regression", "--detector", detector, watchdog_usec=WATCHDOG_USEC)
     pb = playback(drive)
     pb.start(until=down)
 
@@ -164,7 +165,7 @@ def test_clean_drive_survives_link_and_gps_faults(vcan_link, daemon, playback):
     sent_speed = pb.sent[ids["speed"]]
     sent_decoded = sent_speed + pb.sent[ids["steering"]]
     epochs = len(set(drive.sentence_times))
-    figure(f"clean_urban 10-80 s with faults: can_down errno {can_down.get('errno')} (down) / "
+    figure(f"clean_urban 10-80 s with faults ({detector}): can_down errno {can_down.get('errno')} (down) / "
            f"{can_gone.get('errno')} (del); can_up after {can_up.get('down_s')} s / {can_back.get('down_s')} s; "
            f"gps_up after {gps_up.get('down_s')} s")
     figure(f"  summary: frames {c.get('frames')} of {sent_decoded} decoded-ID frames sent, speed_samples "
