@@ -31,7 +31,7 @@ class Evidence:
 
 class Verdict(Enum):
     TRUSTED = "trusted"  # passed: may re-anchor the reconstruction
-    SUSPECT = "suspect"  # over the threshold, not yet enough in a row
+    SUSPECT = "suspect"  # over the threshold (or a gate), not yet enough in a row: held back
     DETECTED = "detected"  # this fix raised the alarm
     SPOOFED = "spoofed"  # alarm latched
     CLEARED = "cleared"  # this fix ended the alarm
