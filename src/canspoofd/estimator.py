@@ -2,9 +2,9 @@
 
 State (9): position x, y [m], heading theta [rad], steering-wheel offset
 error b [rad], speed scale k, curvature gain g, the receiver's slowly
-wandering position bias ex, ey [m], and its latency L [s]. Prediction is the model driven by CAN,
-one explicit Euler step per sample, as the paper's Method I (or Method II,
-whose curvature it uses instead):
+wandering position bias ex, ey [m], and its latency L [s]. Prediction is
+the model driven by CAN, one explicit Euler step per sample, as the paper's
+Method I (or Method II, whose curvature it uses instead):
 
     v = k v_can,  (a, c) = model.motion(delta - b)      a: along factor, c: curvature per metre
     x += v a cos(theta) dt,  y += v a sin(theta) dt,  theta += g v c dt
@@ -19,8 +19,9 @@ Q comes from the sensors, not from a tuned knob: the steering and speed
 sensors' noise and the error of holding a 3 Hz signal between samples (a
 change of curvature dc over a hold of T seconds leaves v T dc / 2 of heading
 unexplained), the model's error in turns (``yaw_model_rel`` of the yaw rate)
-and a slip term per metre. The prior on b, k and g is how wrong a shipped
-profile typically is. P therefore grows with distance and time since the
+and a slip term per metre; a speed held while CAN is late goes stale at a
+car's acceleration. The prior on b, k and g is how wrong a shipped profile
+typically is. P therefore grows with distance and time since the
 last trusted fix, and with calibration uncertainty.
 
 Updates: GPS position (with the receiver's bias), speed and course. The
