@@ -2,7 +2,7 @@ from canspoofd.detector import Evidence, PaperDetector, Verdict
 
 
 def ev(distance_m: float) -> Evidence:
-    return Evidence(time=0.0, distance_m=distance_m, horizon_m=0.0, can_speed_mps=10.0, predicted_heading_rad=0.0)
+    return Evidence(time=0.0, distance_m=distance_m)
 
 
 def test_paper_rule_needs_ten_in_a_row():

@@ -15,18 +15,10 @@ from enum import Enum
 
 @dataclass(frozen=True, slots=True)
 class Evidence:
-    """What one fix says, next to what CAN says at the same time."""
+    """What one fix says against the re-anchored reconstruction: all the paper's rule looks at."""
 
     time: float
     distance_m: float
-    horizon_m: float  # metres driven since the newest anchoring fix
-    can_speed_mps: float
-    predicted_heading_rad: float
-    gps_speed_mps: float | None = None
-    gps_course_deg: float | None = None
-    hdop: float | None = None
-    yaw_rate_rps: float = 0.0  # CAN's: how fast the heading turns under the fix
-    fix_interval_s: float = 0.0
 
 
 class Verdict(Enum):

@@ -229,12 +229,7 @@ class Engine:
                 events.append(self._gps_position(fix))
             return events
         distance = math.hypot(predicted.x_m - gps_x, predicted.y_m - gps_y)
-        verdict = self.detector.update(Evidence(  # type: ignore[arg-type]
-            time=fix.time, distance_m=distance,
-            horizon_m=self.integrator.odometer_m - self.reconstructor.anchor_odometer_m,
-            can_speed_mps=self.integrator.speed_mps or 0.0, predicted_heading_rad=predicted.heading_rad,
-            gps_speed_mps=fix.speed_mps, gps_course_deg=fix.course_deg, hdop=fix.hdop,
-            yaw_rate_rps=self._yaw_rate_rps(), fix_interval_s=min(interval_s, 1.0)))
+        verdict = self.detector.update(Evidence(fix.time, distance))  # type: ignore[arg-type]
         if verdict is Verdict.DETECTED:
             self.reconstructor.freeze(fix.time)
         elif verdict is Verdict.CLEARED:
@@ -350,13 +345,6 @@ class Engine:
         elif not passed and verdict is not None:
             self.learner.freeze(verdict.value)
         self.learner.feed_fix(fix, trusted=passed)
-
-    def _yaw_rate_rps(self) -> float:
-        """The model's heading rate now: one explicit step of one second from rest."""
-        if not self.integrator.ready:
-            return 0.0
-        return self.integrator.model.step(Pose(), self.integrator.speed_mps,  # type: ignore[arg-type]
-                                          self.integrator.steering_wheel_rad, 1.0).heading_rad  # type: ignore[arg-type]
 
     def _gps_position(self, fix: GpsFix) -> Position:
         return Position(time=fix.time, lat=fix.lat_deg, lon=fix.lon_deg, source="gps",

@@ -104,6 +104,7 @@ class DeadReckoner:
         self.steer_interval_s = 0.0
         self._speed_time: float | None = None
         self._steer_time: float | None = None
+        self._steer_sigma = math.radians(cfg.steering_sigma_deg)
         self._refresh_motion()
         self._reset_sensitivities()
 
@@ -237,7 +238,6 @@ class DeadReckoner:
         up, down = self.model.motion(d + _CURVE_H), self.model.motion(d - _CURVE_H)
         self._dcurv = (up[1] - down[1]) / (2 * _CURVE_H)
         self._dalong_db = (up[0] - down[0]) / (2 * _CURVE_H)
-        self._steer_sigma = math.radians(self.cfg.steering_sigma_deg)
 
     # -- what the state says ------------------------------------------------------------------
 
@@ -396,11 +396,6 @@ class Estimator:
         self._pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._inputs: tuple[float | None, float | None, float | None, float | None] = (None, None, None, None)
         self._learned: tuple[np.ndarray, np.ndarray] | None = None
-        self.updates = 0
-
-    @property
-    def ready(self) -> bool:
-        return self.filter is not None
 
     def reset(self) -> None:
         """CAN broke off: the pose is unknown; start again from the next fixes.
@@ -466,7 +461,6 @@ class Estimator:
             return
         self.filter.update(*self._pending)
         self._pending = None
-        self.updates += 1
         keep = [(run, born) for run, born in zip(self.bank, self._spawned) if time - born <= BANK_MAX_AGE_S]
         self.bank = [run for run, _ in keep]
         self._spawned = [born for _, born in keep]

@@ -77,8 +77,6 @@ class Reconstructor:
         self.config = config
         self.transform: RigidTransform | None = None
         self.frozen = False
-        # Odometer at the newest fix the transform rests on: dead reckoning runs open-loop from there.
-        self.anchor_odometer_m = 0.0
         self._trusted: deque[Epoch] = deque()
 
     def freeze(self, time: float) -> None:
@@ -111,7 +109,6 @@ class Reconstructor:
         src = np.array([(e.dr_x_m, e.dr_y_m) for e in window])
         dst = np.array([(e.gps_x_m, e.gps_y_m) for e in window])
         travel = window[-1].odometer_m - window[0].odometer_m
-        self.anchor_odometer_m = window[-1].odometer_m
         if travel >= cfg.min_align_travel_m and len(window) >= 3:
             self.transform = fit_rigid(src, dst)
         elif self.transform is not None:
