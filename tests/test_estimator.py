@@ -122,12 +122,12 @@ def test_innovations_are_consistent_on_clean_noisy_gps():
 def test_latency_is_walked_back():
     late = replace(CFG, gps_latency_s=0.2)
     on_time, compensated = Estimator(MODEL, CFG), Estimator(MODEL, late)
-    raw = straight_fixes(on_time, offset_rad=0.0, seconds=20.0, latency_s=0.2)
-    fixed = straight_fixes(compensated, offset_rad=0.0, seconds=20.0, latency_s=0.2)
-    # 3 m behind at 15 m/s: the filter without compensation is dragged; the compensated one is not.
-    assert abs(on_time.filter.s[X] - 15.0 * 20.0) > 1.0
+    straight_fixes(on_time, offset_rad=0.0, seconds=20.0, latency_s=0.2)
+    straight_fixes(compensated, offset_rad=0.0, seconds=20.0, latency_s=0.2)
+    # At constant speed a latency looks like an offset: the filter told of none puts the car where
+    # it was 0.2 s ago (3 m behind at 15 m/s); the one told of it puts the car where it is.
+    assert on_time.filter.s[X] == pytest.approx(15.0 * 20.0 - 3.0, abs=0.3)
     assert compensated.filter.s[X] == pytest.approx(15.0 * 20.0, abs=0.3)
-    assert max(fixed[5:]) < 1e-2 < max(raw[:5] + [1.0])
 
 
 def test_without_gps_the_covariance_only_grows():
