@@ -20,13 +20,15 @@ probability of ``P_FALSE`` per test and fix (canspoofd.estimator):
   up here.
 
 A test must fail on ``confirm`` (2) fixes in a row to raise the alarm: a
-real receiver's isolated outlier (the RAV4's u-blox speed has one) is not
-an attack, and a spoofer's effect persists. The first failing
-fix is ``SUSPECT``: it does not update the estimator and is not passed on. Latch, no snap-back: once an alarm is raised the estimator takes no fix,
-and GPS is trusted again only after ``clear_s`` seconds in which every test
+real receiver's isolated outlier (the RAV4's u-blox speed has one) is not an
+attack, and a spoofer's effect persists. The first failing fix is
+``SUSPECT``: it does not update the estimator and is not passed on.
+
+Latch, no snap-back: once an alarm is raised the estimator takes no fix, and
+GPS is trusted again only after ``clear_s`` seconds in which every test
 passes (the EKF2/EKF3 reset after a few seconds of rejections is how a slow
-spoofer takes over). The alert names the test furthest over its gate, and its
-statistic.
+spoofer takes over). The alert names the test furthest over its gate, and
+its statistic.
 """
 
 from __future__ import annotations
