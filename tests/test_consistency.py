@@ -11,12 +11,12 @@ from canspoofd.estimator import Assessment, Innovation
 def fix(t, *, position=None, speed=None, course=None, horizon=None, looks=1):
     """An assessment whose NIS values are drawn from their chi-square laws unless given."""
     rng = random.Random(int(t * 1000))
-    inn = {"position": Innovation(position if position is not None else rng.expovariate(0.5), 2, ()),
-           "speed": Innovation(speed if speed is not None else rng.gauss(0, 1) ** 2, 1, ()),
-           "course": Innovation(course if course is not None else rng.gauss(0, 1) ** 2, 1, ())}
+    inn = {"position": Innovation(position if position is not None else rng.expovariate(0.5), 2, (), 0.0),
+           "speed": Innovation(speed if speed is not None else rng.gauss(0, 1) ** 2, 1, (), 0.0),
+           "course": Innovation(course if course is not None else rng.gauss(0, 1) ** 2, 1, (), 0.0)}
     looks_by = {k: 1 for k in inn}
     if horizon is not None:
-        inn["horizon"] = Innovation(horizon, 2, ())
+        inn["horizon"] = Innovation(horizon, 2, (), 0.0)
         looks_by["horizon"] = looks
     return Assessment(t, 0.0, 0.0, 0.0, inn, looks_by)
 

@@ -270,3 +270,21 @@ def test_a_held_speed_goes_stale_while_can_is_late_under_consistency(demo_profil
     engine = make_engine(demo_profile, detector_name="consistency")
     assert not [e for e in run(engine, items) if isinstance(e, SpoofingDetected)]
     assert engine.counts["fixes_without_can"] <= 1  # 40.6-40.9 were tested (41.0 may come before CAN)
+
+
+def test_with_no_false_alarm_rate_every_fix_is_taken_and_reported(demo_profile):
+    """p_false = 0 (a drive known clean, for estimating noise): a 50 m jump updates the filter, no alarm."""
+    seen = []
+    engine = make_engine(demo_profile, detector_name="consistency", p_false=0.0,
+                         on_assessment=lambda a, verdict: seen.append((a, verdict)))
+    events = run(engine, straight_drive(demo_profile, jump_at=30.0))
+    assert not [e for e in events if isinstance(e, SpoofingDetected)]
+    assert len(seen) == engine.counts["fixes_tested"] > 250
+    assert {verdict.value for _, verdict in seen} == {"trusted"}
+    jumped = [a for a, _ in seen if a.time - T0 >= 30.0]
+    # The jump is seen (a NIS far over any gate), and then followed: the filter took it.
+    assert jumped[0].innovations["position"].nis > 1000.0
+    assert jumped[-1].innovations["position"].nis < 20.0
+    # The bank reports every run old enough, tested or not; "horizon" is the worst of the tested.
+    assert any(a.bank for a, _ in seen)
+    assert all(a.innovations["horizon"].nis <= max(i.nis for i in a.bank) for a, _ in seen if "horizon" in a.innovations)

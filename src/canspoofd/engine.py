@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 from canspoofd import __version__
 from canspoofd.decode import FrameDecoder
-from canspoofd.consistency import ConsistencyDetector
+from canspoofd.consistency import P_FALSE, ConsistencyDetector
 from canspoofd.detector import Evidence, PaperDetector, Verdict
 from canspoofd.errors import FrameRejected, NmeaRejected
 from canspoofd.estimator import Assessment, Estimator, Innovation, Measurement
@@ -48,6 +48,8 @@ BAD_INPUTS = ("can_wrong_dlc", "can_undecodable", "can_time_backwards", "can_mal
 
 # (source, reason, detail, count so far): the shell decides how to log it.
 RejectHook = Callable[[str, str, str, int], None]
+# Every fix the estimator tested, with its verdict: what the receiver's noise is estimated from.
+AssessmentHook = Callable[[Assessment, Verdict], None]
 
 
 def build_model(profile: VehicleProfile, method: str) -> KinematicModel | RegressionModel:
@@ -60,10 +62,11 @@ def build_model(profile: VehicleProfile, method: str) -> KinematicModel | Regres
 
 
 def build_detector(profile: VehicleProfile, method: str, detector: str = "paper", *,
-                   threshold_m: float | None = None,
-                   consecutive: int | None = None) -> PaperDetector | ConsistencyDetector:
+                   threshold_m: float | None = None, consecutive: int | None = None,
+                   p_false: float | None = None) -> PaperDetector | ConsistencyDetector:
     if detector == "consistency":
-        return ConsistencyDetector(spacing_s=profile.estimator.gps_noise_tau_s)
+        return ConsistencyDetector(p_false=P_FALSE if p_false is None else p_false,
+                                   spacing_s=profile.estimator.gps_noise_tau_s)
     if detector != "paper":
         raise ValueError(f"unknown detector {detector!r}: choose one of {', '.join(DETECTORS)}")
     cfg = profile.paper
@@ -112,7 +115,9 @@ class Engine:
     mode: str = "replay"
     threshold_m: float | None = None
     consecutive: int | None = None
+    p_false: float | None = None  # the consistency tests' false-alarm rate; 0 trusts every fix
     on_reject: RejectHook | None = None
+    on_assessment: AssessmentHook | None = None
     # Online calibration while GPS is trusted (live); what it learns takes effect at the next start.
     learner: OnlineCalibrator | None = None
     record_trace: bool = False
@@ -124,7 +129,8 @@ class Engine:
                                               speed_scale=self.profile.speed_scale,
                                               max_gap_s=self.profile.reconstruction.max_can_gap_s)
         self.detector = build_detector(self.profile, self.method, self.detector_name,
-                                       threshold_m=self.threshold_m, consecutive=self.consecutive)
+                                       threshold_m=self.threshold_m, consecutive=self.consecutive,
+                                       p_false=self.p_false)
         self.reconstructor = Reconstructor(self.profile.reconstruction)
         # The statistical detector tests against the EKF; the paper's against the re-anchored track.
         self.estimator = (Estimator(self.integrator.model, self.profile.estimator)  # type: ignore[arg-type]
@@ -254,6 +260,8 @@ class Engine:
             return [self._gps_position(fix)] if self.positions and not self.detector.latched else []
         self._add_clock_test(fix, assessment)
         verdict = self.detector.update(assessment)  # type: ignore[arg-type]
+        if self.on_assessment is not None:
+            self.on_assessment(assessment, verdict)
         if verdict.trusted:
             self.estimator.accept(fix.time)
             self._trust_clock()
@@ -309,7 +317,8 @@ class Engine:
         if self._clock_offset is None or self._clock_ref is None:
             return
         jump_s = self._clock_offset - self._clock_ref
-        assessment.innovations["clock"] = Innovation((jump_s / CLOCK_SIGMA_S) ** 2, 1, (jump_s,))
+        assessment.innovations["clock"] = Innovation((jump_s / CLOCK_SIGMA_S) ** 2, 1, (jump_s,),
+                                                     2.0 * math.log(CLOCK_SIGMA_S))
         assessment.looks["clock"] = 1
 
     def _trust_clock(self) -> None:

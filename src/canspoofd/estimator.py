@@ -68,11 +68,16 @@ class Motion(Protocol):
 
 @dataclass(frozen=True, slots=True)
 class Innovation:
-    """One test's residual against the filter: NIS and its degrees of freedom."""
+    """One test's residual against the filter: NIS, its degrees of freedom, and log det S.
+
+    The Gaussian log-likelihood of the residual is -(nis + log_det_s + dof log 2 pi) / 2: what
+    the receiver's noise is estimated by (canspoofd.receiver_noise).
+    """
 
     nis: float
     dof: int
     residual: tuple[float, ...]
+    log_det_s: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -331,6 +336,10 @@ def nis(residual: np.ndarray, S: np.ndarray) -> float:
     return float(residual @ np.linalg.solve(S, residual))
 
 
+def log_det(S: np.ndarray) -> float:
+    return float(np.linalg.slogdet(S)[1])
+
+
 def initial_covariance(cfg: EstimatorConfig, heading_sigma_rad: float) -> np.ndarray:
     P = np.zeros((N_STATES, N_STATES))
     P[X, X] = P[Y, Y] = cfg.gps_white_sigma_m ** 2 + cfg.gps_bias_sigma_m ** 2
@@ -374,6 +383,8 @@ class Assessment:
     heading_rad: float
     innovations: dict[str, Innovation]
     looks: dict[str, int]  # how many comparisons a test is the worst of (its gate is corrected)
+    # Every run old enough, tested or not: the noise figures are estimated from these too.
+    bank: tuple[Innovation, ...] = ()
 
 
 class Estimator:
@@ -427,33 +438,32 @@ class Estimator:
             return None
         f = self.filter
         r, H, R, S = f.position_innovation(m)
-        innovations = {"position": Innovation(nis(r, S), 2, tuple(r))}
+        innovations = {"position": Innovation(nis(r, S), 2, tuple(r), log_det(S))}
         rows, residuals, noise = [H], [r], [R]
         for name, res, h, var in f.motion_innovations(m):
             s_var = float(h @ f.P @ h) + var
-            innovations[name] = Innovation(res * res / s_var, 1, (res,))
+            innovations[name] = Innovation(res * res / s_var, 1, (res,), math.log(s_var))
             rows.append(h[None, :])
             residuals.append(np.array([res]))
             noise.append(np.array([[var]]))
-        worst, looks = None, 0
+        bank: list[Innovation] = []
+        tested: list[Innovation] = []
         for run, born in zip(self.bank, self._spawned):
             if m.time - born < BANK_MIN_AGE_S:
                 continue
             rr, _, _, ss = run.position_innovation(m)
-            if run.P[TH, TH] > BANK_MAX_HEADING_SIGMA_RAD ** 2:
-                continue
-            looks += 1
-            value = nis(rr, ss)
-            if worst is None or value > worst.nis:
-                worst = Innovation(value, 2, tuple(rr))
+            bank.append(Innovation(nis(rr, ss), 2, tuple(rr), log_det(ss)))
+            if run.P[TH, TH] <= BANK_MAX_HEADING_SIGMA_RAD ** 2:
+                tested.append(bank[-1])
         looks_by_test = {name: 1 for name in innovations}
-        if worst is not None:
-            innovations["horizon"] = worst
-            looks_by_test["horizon"] = looks
+        if tested:
+            innovations["horizon"] = max(tested, key=lambda inn: inn.nis)
+            looks_by_test["horizon"] = len(tested)
         # Fixes closer than the receiver's correlation time: each teaches only its share.
         share = max(1.0, self.cfg.gps_noise_tau_s / m.interval_s) if m.interval_s > 0.0 else 1.0
         self._pending = (np.concatenate(residuals), np.vstack(rows), _block_diag(noise) * share)
-        return Assessment(m.time, float(f.s[X]), float(f.s[Y]), float(f.s[TH]), innovations, looks_by_test)
+        return Assessment(m.time, float(f.s[X]), float(f.s[Y]), float(f.s[TH]), innovations, looks_by_test,
+                          tuple(bank))
 
     def accept(self, time: float) -> None:
         """The detector trusted the assessed fix: update, and anchor a new bank run when due."""
