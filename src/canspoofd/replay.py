@@ -11,7 +11,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from canspoofd.decode import FrameDecoder
 from canspoofd.engine import Engine
@@ -59,6 +59,11 @@ class Drive:
     fixes: list[GpsFix]
     frames: int
     rejected: dict[str, int]
+
+    def between(self, start: float, end: float) -> "Drive":
+        """The part of the drive from ``start`` to before ``end`` (for out-of-sample checks)."""
+        return replace(self, samples=[s for s in self.samples if start <= s.time < end],
+                       fixes=[f for f in self.fixes if start <= f.time < end])
 
 
 def load_drive(profile: VehicleProfile, can_log: str | Path, nmea_file: str | Path) -> Drive:
