@@ -32,7 +32,7 @@ def simulated(tmp_path_factory):
 def test_recovers_a_known_ratio_and_offset(simulated):
     profile, drive = simulated
     assert profile.steering_ratio == 12.4  # what the profile wrongly believes
-    result = calibrate(profile, drive)
+    result = calibrate(profile, drive, noise=False)
     assert result.steering_ratio == pytest.approx(TRUE_RATIO, abs=0.4)
     assert result.steering_offset_deg == pytest.approx(TRUE_OFFSET_DEG, abs=0.5)
     assert result.speed_scale == pytest.approx(1.0, abs=0.02)
@@ -51,7 +51,7 @@ def test_recovers_a_known_ratio_and_offset(simulated):
 def test_calibrated_profile_is_written_and_loads(simulated, tmp_path):
     profile, drive = simulated
     out = tmp_path / "cal.toml"
-    out.write_text(render_profile(calibrate(profile, drive).apply(profile), relative_to=tmp_path))
+    out.write_text(render_profile(calibrate(profile, drive, noise=False).apply(profile), relative_to=tmp_path))
     again = load_profile(out)
     assert again.steering_ratio == pytest.approx(TRUE_RATIO, abs=0.4) and len(again.regression_coeffs) == 4
 
@@ -92,3 +92,10 @@ def test_calibrates_the_real_ford(tmp_path):
     assert 11.0 <= result.steering_ratio <= 20.0
     assert result.after_kinematic.mean_m <= result.before_kinematic.mean_m
     assert math.isfinite(result.after_regression.mean_m) and result.after_regression.max_m < 30.0
+    # The noise figures are estimated on the calibrated car and written with it.
+    assert result.noise is not None and result.noise.identified
+    out = tmp_path / "ford.calibrated.toml"
+    out.write_text(render_profile(result.apply(profile), relative_to=tmp_path))
+    again = load_profile(out)
+    for name, value in result.noise.figures.items():
+        assert getattr(again.estimator, name) == value

@@ -67,12 +67,22 @@ def test_calibrate_refuses_a_short_drive(tmp_path):
     assert done.returncode == 2 and "drive too short" in done.stderr
 
 
+def test_noise_only_calibration_refuses_a_short_drive(tmp_path):
+    short = tmp_path / "short.nmea"
+    short.write_text("".join(line + "\n" for line in (FIXTURES / "clean_urban.nmea").read_text().splitlines()[:200]))
+    done = canspoofd("calibrate", "--noise-only", "--can", str(FIXTURES / "clean_urban.log"), "--gps", str(short),
+                     "--profile", str(PROFILES / "demo.toml"), "--out", str(tmp_path / "p.toml"))
+    assert done.returncode == 2 and "estimating the noise needs at least 30" in done.stderr
+    assert not (tmp_path / "p.toml").exists()
+
+
 def test_calibrate_writes_a_profile_that_loads(tmp_path):
     out = tmp_path / "sub" / "calibrated.toml"
     done = canspoofd("calibrate", "--can", str(FIXTURES / "clean_urban.log"), "--gps",
                      str(FIXTURES / "clean_urban.nmea"), "--profile", str(PROFILES / "demo.toml"), "--out", str(out))
     assert done.returncode == 0, done.stderr
     assert "steering ratio" in done.stdout and f"wrote {out}" in done.stdout
+    assert "noise figures" in done.stdout and "mean NIS" in done.stdout and "replays of the drive" in done.stderr
     from canspoofd.profile import load_profile
 
     profile = load_profile(out)

@@ -12,6 +12,8 @@
    minimise the mean reconstruction error of a replay of the drive; the
    offset is swept around its LS value the same way, and both are refined.
 4. The speed scale is the median of GPS over CAN distance on straight spans.
+5. On the calibrated car, the noise figures the consistency gates rest on are
+   estimated by maximum likelihood (canspoofd.noise_estimation).
 
 Only spans where the model holds are used: speed over 3 m/s, and a wheel
 angle within two turns of centre.
@@ -28,6 +30,7 @@ import numpy as np
 from canspoofd.engine import Engine
 from canspoofd.errors import CalibrationError
 from canspoofd.geo import LocalFrame
+from canspoofd.noise_estimation import NoiseEstimate, estimate_noise
 # One span definition for offline and online calibration; a turn is a radius under 200 m.
 from canspoofd.online_calibration import (CHORD_HALF_S, MIN_TURNING_S, SPAN_S, STRAIGHT_SPAN_RAD,
                                           TURN_CURVATURE_PER_M)
@@ -66,12 +69,14 @@ class CalibrationResult:
     after_kinematic: ErrorFigures
     after_regression: ErrorFigures
     sweep: tuple[tuple[tuple[float, float], float], ...]  # ((ratio, offset deg), mean error m)
+    noise: NoiseEstimate | None
 
     def apply(self, profile: VehicleProfile) -> VehicleProfile:
-        return replace(profile.with_calibration(steering_ratio=round(self.steering_ratio, 3),
-                                                steering_offset_deg=round(self.steering_offset_deg, 3),
-                                                regression_coeffs=self.regression_coeffs),
-                       speed_scale=round(self.speed_scale, 4))
+        car = replace(profile.with_calibration(steering_ratio=round(self.steering_ratio, 3),
+                                               steering_offset_deg=round(self.steering_offset_deg, 3),
+                                               regression_coeffs=self.regression_coeffs),
+                      speed_scale=round(self.speed_scale, 4))
+        return car if self.noise is None else self.noise.apply(car)
 
 
 class Spans:
@@ -146,8 +151,8 @@ def reconstruction_error(profile: VehicleProfile, drive: Drive, method: str = "k
     return ErrorFigures(stats.total_m / stats.n, stats.max_m, stats.n)
 
 
-def calibrate(profile: VehicleProfile, drive: Drive, *,
-              ratio_range: tuple[float, float] = PAPER_RATIO_RANGE) -> CalibrationResult:
+def calibrate(profile: VehicleProfile, drive: Drive, *, ratio_range: tuple[float, float] = PAPER_RATIO_RANGE,
+              noise: bool = True, progress: Callable[[int], None] = lambda evaluations: None) -> CalibrationResult:
     spans = Spans(drive)
     ok = spans.valid
     moving_s = float(np.sum(ok)) * spans.fix_period_s
@@ -214,4 +219,5 @@ def calibrate(profile: VehicleProfile, drive: Drive, *,
         after_kinematic=reconstruction_error(fitted, drive),
         after_regression=reconstruction_error(fitted, drive, "regression"),
         sweep=tuple(sorted(sweep.items())),
+        noise=estimate_noise(fitted, drive, progress=progress) if noise else None,
     )
