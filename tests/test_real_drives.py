@@ -19,6 +19,10 @@ def cases(tmp_path_factory):
 CLEAN = ["comma2k19_rav4_highway", "openxc_ford_dearborn", "openxc_ford_dearborn_calibrated_in_sample"]
 
 
+def shipped_ford_turns(cases):
+    return [c for c in cases.values() if c.attack == "turn" and c.group.startswith("openxc_ford_dearborn:")]
+
+
 @pytest.mark.parametrize("method", ["kinematic", "regression"])
 @pytest.mark.parametrize("name", CLEAN)
 def test_clean_real_drive_raises_no_alarm(cases, name, method):
@@ -38,9 +42,9 @@ def test_clean_real_drive_raises_no_alarm_under_consistency(cases, name, method)
 
 
 def test_consistency_sees_the_paper_attack_on_every_real_ford_turn_within_10_s(cases):
-    results = [evaluate_case(c, "kinematic", "consistency")[0] for c in cases.values() if c.attack == "turn"]
+    results = [evaluate_case(c, "kinematic", "consistency")[0] for c in shipped_ford_turns(cases)]
     assert len(results) == 5 and all(r.detected and r.false_alarms == 0 for r in results)
-    # Measured 4-8 s (README); the issue asks 5 s, not met on this trace. The paper: 15-18 s.
+    # Measured 4-7 s (README); the issue asks 5 s, not met on this trace. The paper: 15-18 s.
     assert max(r.detection_delay_s for r in results) <= 10.0
 
 
@@ -54,7 +58,7 @@ def test_rav4_fallback_after_30_s_dropouts_beats_the_paper_reconstruction(cases)
 
 @pytest.mark.parametrize("method", ["kinematic", "regression"])
 def test_paper_attack_on_every_real_ford_turn_is_detected(cases, method):
-    attacked = [c for c in cases.values() if c.attack == "turn"]
+    attacked = shipped_ford_turns(cases)
     assert len(attacked) == 5  # the Dearborn drive's turns, away from its first 20 s and last 30 s
     results = [evaluate_case(c, method)[0] for c in attacked]
     assert all(r.false_alarms == 0 for r in results)
@@ -69,3 +73,15 @@ def test_rav4_speeds_and_error(cases):
     assert 28 < min(speeds_kmh) < 31 and 71 < max(speeds_kmh) < 75
     result, _, _ = evaluate_case(cases["comma2k19_rav4_highway"], "kinematic")
     assert result.max_error_m < 5.0
+
+
+def test_each_ford_half_is_also_run_with_figures_estimated_on_the_other(cases):
+    """Out of sample: the shipped figures saw the whole drive, these saw only the other half."""
+    from canspoofd.noise_estimation import FIGURES
+
+    shipped = cases["openxc_ford_dearborn"]
+    for tested, other in (("first", "second"), ("second", "first")):
+        case = cases[f"openxc_ford_dearborn_{tested}_half_noise_from_{other}"]
+        assert 80 <= len(case.drive.fixes) <= len(shipped.drive.fixes) / 2 + 1
+        assert any(getattr(case.profile.estimator, k) != getattr(shipped.profile.estimator, k) for k in FIGURES)
+        assert case.profile.steering_ratio == shipped.profile.steering_ratio  # the car as shipped

@@ -41,6 +41,7 @@ class Case:
     attack_start: float | None = None
     source: str = "fixture"  # fixture | real
     group: str | None = None  # cases summarised as one row (the same attack at each turn of a drive)
+    dropouts: bool = False  # cut 30 s dropouts into it for the fallback table (the real drives as shipped)
 
 
 @dataclass(frozen=True, slots=True)

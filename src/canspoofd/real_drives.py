@@ -3,9 +3,12 @@
 - comma2k19 RAV4: real CAN frames and u-blox fixes, decoded with opendbc's DBC.
 - OpenXC Ford: decoded measurements, re-encoded onto the demo DBC first
   (`canspoofd encode-openxc`). Its wheelbase and ratio are unknown, so it is
-  evaluated twice: with the shipped profile, and calibrated on the same drive
-  (in-sample, as the paper fitted r = 12.4 on its own drives). Like the paper,
-  its real turns also carry the turn-the-other-way attack, one at a time.
+  evaluated with the shipped profile, and calibrated on the same drive
+  (in-sample, as the paper fitted r = 12.4 on its own drives). The shipped
+  profile's noise figures were estimated on this drive too, so each half is
+  also evaluated with the figures estimated on the other half: out of sample.
+  Like the paper, its real turns carry the turn-the-other-way attack, one at
+  a time.
 """
 
 from __future__ import annotations
@@ -18,9 +21,10 @@ from dataclasses import replace
 from canspoofd.attacks import find_turns, spoof_turn
 from canspoofd.calibration import calibrate
 from canspoofd.evaluation import Case
+from canspoofd.noise_estimation import FIGURES, estimate_noise, with_default_figures
 from canspoofd.openxc import encode, read_trace, write_encoded
-from canspoofd.profile import load_profile
-from canspoofd.replay import load_drive
+from canspoofd.profile import VehicleProfile, load_profile
+from canspoofd.replay import Drive, load_drive
 
 DEFAULT_SHARED_DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
 PROFILES = Path(__file__).resolve().parents[2] / "dbc"
@@ -34,26 +38,41 @@ def real_cases(shared: Path, work_dir: Path, *, log: Callable[[str], None] = lam
     if (rav4 / "can0.log").exists():
         profile = load_profile(PROFILES / "toyota_rav4_2018.toml")
         cases.append(Case("comma2k19_rav4_highway", profile,
-                          load_drive(profile, rav4 / "can0.log", rav4 / "gps.nmea"), source="real"))
+                          load_drive(profile, rav4 / "can0.log", rav4 / "gps.nmea"), source="real", dropouts=True))
     if (shared / FORD).exists():
         profile = load_profile(PROFILES / "ford_openxc.toml")
         can_log, nmea = encoded_ford(shared, work_dir)
         drive = load_drive(profile, can_log, nmea)
-        cases.append(Case("openxc_ford_dearborn", profile, drive, source="real"))
+        cases.append(Case("openxc_ford_dearborn", profile, drive, source="real", dropouts=True))
         fitted = calibrate(profile, drive).apply(profile)
         log(f"Ford calibrated on itself: ratio {fitted.steering_ratio}, offset {fitted.steering_offset_deg} deg, "
-            f"speed scale {fitted.speed_scale}")
+            f"speed scale {fitted.speed_scale}, " + ", ".join(f"{k} {getattr(fitted.estimator, k):g}" for k in FIGURES))
         cases.append(Case("openxc_ford_dearborn_calibrated_in_sample", fitted, drive, source="real"))
-        turns = find_turns(drive.fixes)
-        group = f"openxc_ford_dearborn: the paper's attack at each of its {len(turns)} real turns"
-        for turn in turns:
-            spoofed = replace(drive, fixes=spoof_turn(drive.fixes, turn))
-            offset_s = turn.start_time - drive.fixes[0].time
-            cases.append(Case(f"openxc_ford_dearborn_turn_at_{offset_s:.0f}s", profile, spoofed, "turn",
-                              turn.start_time, source="real + spoofed GPS", group=group))
+        cases += turn_attacks("openxc_ford_dearborn", profile, drive)
+        start, end = drive.fixes[0].time, drive.fixes[-1].time + 1.0
+        middle = (start + end) / 2.0
+        halves = {"first": drive.between(start, middle), "second": drive.between(middle, end)}
+        for tested, fitted_on in (("first", "second"), ("second", "first")):
+            start_from = with_default_figures(profile)  # not the shipped figures: they saw both halves
+            other = estimate_noise(start_from, halves[fitted_on]).apply(start_from)
+            log(f"Ford noise figures from its {fitted_on} half: " + ", ".join(
+                f"{k} {getattr(other.estimator, k):g}" for k in FIGURES))
+            name = f"openxc_ford_dearborn_{tested}_half_noise_from_{fitted_on}"
+            cases.append(Case(name, other, halves[tested], source="real"))
+            cases += turn_attacks(name, other, halves[tested], since=start)
     if not cases:
         log(f"real drives not found under {shared}: evaluating the fixtures only")
     return cases
+
+
+def turn_attacks(name: str, profile: VehicleProfile, drive: Drive, *, since: float | None = None) -> list[Case]:
+    """The paper's attack at each real turn of the drive, one case each (named by seconds from ``since``)."""
+    turns = find_turns(drive.fixes)
+    group = f"{name}: the paper's attack at each of its {len(turns)} real turns"
+    origin = drive.fixes[0].time if since is None else since
+    return [Case(f"{name}_turn_at_{turn.start_time - origin:.0f}s", profile,
+                 replace(drive, fixes=spoof_turn(drive.fixes, turn)), "turn", turn.start_time,
+                 source="real + spoofed GPS", group=group) for turn in turns]
 
 
 def encoded_ford(shared: Path, work_dir: Path) -> tuple[Path, Path]:

@@ -78,7 +78,7 @@ def evaluate_cases(cases: list[Case], plots: Path | None) -> tuple[list[Result],
                                start_time=case.drive.samples[0].time if case.drive.samples else None)
     fallbacks = []
     for case in cases:
-        if case.source == "real" and case.group is None and "calibrated" not in case.name:
+        if case.dropouts:
             print(f"{case.name}: 30 s dropouts", file=sys.stderr)
             fallbacks += [dropout_fallback(case, m, d) for m in METHODS for d in DETECTORS]
     return results, fallbacks
