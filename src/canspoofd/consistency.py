@@ -49,7 +49,7 @@ WINDOWED = ("position", "speed", "course")
 @lru_cache(maxsize=512)
 def chi2_gate(dof: int, p_false: float) -> float:
     """The chi-square(dof) quantile at 1 - p_false: exact for 1 and 2 dof, Wilson-Hilferty above."""
-    if p_false <= 0.0:  # nothing is ever rejected: a drive known to be clean (canspoofd.receiver_noise)
+    if p_false <= 0.0:  # nothing is ever rejected: a drive known to be clean (canspoofd.noise_estimation)
         return math.inf
     if dof == 2:
         return -2.0 * math.log(p_false)

@@ -71,7 +71,7 @@ class Innovation:
     """One test's residual against the filter: NIS, its degrees of freedom, and log det S.
 
     The Gaussian log-likelihood of the residual is -(nis + log_det_s + dof log 2 pi) / 2: what
-    the receiver's noise is estimated by (canspoofd.receiver_noise).
+    the noise figures are estimated by (canspoofd.noise_estimation).
     """
 
     nis: float
