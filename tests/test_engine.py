@@ -288,3 +288,26 @@ def test_with_no_false_alarm_rate_every_fix_is_taken_and_reported(demo_profile):
     # The bank reports every run old enough, tested or not; "horizon" is the worst of the tested.
     assert any(a.bank for a, _ in seen)
     assert all(a.innovations["horizon"].nis <= max(i.nis for i in a.bank) for a, _ in seen if "horizon" in a.innovations)
+
+
+@pytest.mark.parametrize("shift_s", [0.4, -0.4])
+def test_a_bus_back_with_other_timing_after_an_outage_is_no_false_alarm(demo_profile, shift_s):
+    """The vcan tier's fault drive, offline: CAN is gone 40-43 s and comes back 0.4 s later or
+    earlier against the receiver (in the VM the player restarts). Before the restart forgot how well
+    the latency was known, the speed test false-alarmed at 44.4 s (0.4 s later) and 44.0 s (earlier)."""
+    from dataclasses import replace
+
+    from canspoofd.replay import load_drive, replay_drive
+
+    from conftest import FIXTURES
+
+    drive = load_drive(demo_profile, FIXTURES / "clean_urban.log", FIXTURES / "clean_urban.nmea")
+    s0 = drive.fixes[0].time
+    kept = [replace(s, time=s.time + (shift_s if s.time >= s0 + 43.0 else 0.0))
+            for s in drive.samples if s0 + 10.0 <= s.time < s0 + 80.0 and not s0 + 40.0 <= s.time < s0 + 43.0]
+    shifted = replace(drive, samples=sorted(kept, key=lambda s: s.time),
+                      fixes=[f for f in drive.fixes if s0 + 10.0 <= f.time < s0 + 80.0])
+    engine = Engine(profile=demo_profile, method="regression", detector_name="consistency")
+    events = replay_drive(engine, shifted)
+    assert engine.counts["can_outages"] == 1
+    assert not [e for e in events if isinstance(e, SpoofingDetected)]

@@ -140,3 +140,21 @@ def test_without_gps_the_covariance_only_grows():
         est.feed_steering(t + i * 0.01, 0.0)
     est.filter.flush()
     assert np.trace(est.filter.P[:2, :2]) > before
+
+
+def test_a_restart_keeps_what_was_learned_but_not_how_well_the_latency_was_known():
+    """After a CAN outage the car is the same, but a re-created bus may stamp its frames differently."""
+    from canspoofd.estimator import CALIBRATION, LAT
+
+    est = Estimator(MODEL, CFG)
+    straight_fixes(est, offset_rad=math.radians(1.0), seconds=120.0)
+    learned, cov = est.filter.s[CALIBRATION].copy(), est.filter.P[np.ix_(CALIBRATION, CALIBRATION)].copy()
+    assert cov[CALIBRATION.index(LAT), CALIBRATION.index(LAT)] < 0.5 * CFG.gps_latency_sigma_s ** 2
+    est.reset()
+    values, kept = est._learned
+    assert np.array_equal(values, learned)
+    lat = CALIBRATION.index(LAT)
+    assert kept[lat, lat] == pytest.approx(CFG.gps_latency_sigma_s ** 2)
+    assert not kept[lat, :lat].any() and not kept[lat, lat + 1:].any()
+    others = [i for i in range(len(CALIBRATION)) if i != lat]
+    assert np.array_equal(kept[np.ix_(others, others)], cov[np.ix_(others, others)])

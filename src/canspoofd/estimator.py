@@ -411,11 +411,18 @@ class Estimator:
     def reset(self) -> None:
         """CAN broke off: the pose is unknown; start again from the next fixes.
 
-        What was learned of the car and the receiver (offset, scale, gain, latency) is kept: the
-        car did not change while its bus was away.
+        What was learned of the car (offset, scale, gain) is kept: the car did not change while
+        its bus was away. The latency is kept too, but as no better known than at the start: it is
+        the bus's timing against the receiver's, and a re-created bus (a new socket, a restarted
+        gateway or player) may stamp its frames differently.
         """
         if self.filter is not None:
-            self._learned = (self.filter.s[CALIBRATION].copy(), self.filter.P[np.ix_(CALIBRATION, CALIBRATION)].copy())
+            values = self.filter.s[CALIBRATION].copy()
+            cov = self.filter.P[np.ix_(CALIBRATION, CALIBRATION)].copy()
+            lat = CALIBRATION.index(LAT)
+            cov[lat, :] = cov[:, lat] = 0.0
+            cov[lat, lat] = self.cfg.gps_latency_sigma_s ** 2
+            self._learned = (values, cov)
         self.filter, self.bank, self._spawned, self._first, self._pending = None, [], [], None, None
 
     def feed_speed(self, time: float, speed_mps: float) -> None:
