@@ -12,6 +12,8 @@ from canspoofd.events import GpsLost, GpsRestored, Position, SpoofingDetected, S
 from canspoofd.geo import LocalFrame
 from canspoofd.nmea import format_fix
 
+from conftest import FIXTURES
+
 T0 = 1767225600.0
 LAT0, LON0 = 42.30, -83.23
 SPEED_MPS = 10.0
@@ -298,8 +300,6 @@ def test_a_bus_back_with_other_timing_after_an_outage_is_no_false_alarm(demo_pro
     from dataclasses import replace
 
     from canspoofd.replay import load_drive, replay_drive
-
-    from conftest import FIXTURES
 
     drive = load_drive(demo_profile, FIXTURES / "clean_urban.log", FIXTURES / "clean_urban.nmea")
     s0 = drive.fixes[0].time
