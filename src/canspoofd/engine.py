@@ -48,7 +48,7 @@ BAD_INPUTS = ("can_wrong_dlc", "can_undecodable", "can_time_backwards", "can_mal
 
 # (source, reason, detail, count so far): the shell decides how to log it.
 RejectHook = Callable[[str, str, str, int], None]
-# Every fix the estimator tested, with its verdict: what the receiver's noise is estimated from.
+# Every fix the estimator tested, with its verdict: what the noise figures are estimated from.
 AssessmentHook = Callable[[Assessment, Verdict], None]
 
 

@@ -17,9 +17,8 @@ The figures are found by coordinate ascent of log L in factor-2 steps, then sqrt
 2^(1/4). A figure the drive does not pin down (a straight highway says nothing of the error in
 turns; a figure at the floor of its range is only bounded) is kept at the profile's value: one
 where halving or doubling it costs less than ``IDENTIFIED_LR`` (chi-square(1) at 95 %, halved)
-per fix's worth of evidence. This is how the
-gates' covariances come from data, as the paper fitted r = 12.4 on its drives, rather than
-from trying figures until a test passes. The mean NIS at the estimate checks it: 2 when S
+per fix's worth of evidence. This is how the gates' covariances come from data, as the paper
+fitted r = 12.4 on its drives, rather than from trying figures until a test passes. The mean NIS at the estimate checks it: 2 when S
 describes the innovations.
 """
 
@@ -83,6 +82,12 @@ def _round(value: float) -> float:
     return float(f"{value:.3g}")
 
 
+def _scaled(values: dict[str, float], name: str, factor: float) -> dict[str, float]:
+    """``values`` with one figure scaled, held within its range."""
+    lo, hi = FIGURES[name]
+    return dict(values, **{name: min(max(values[name] * factor, lo), hi)})
+
+
 def one_per_correlation_time(drive: Drive, tau_s: float) -> Drive:
     """The fixes at least ``tau_s`` apart: closer ones share their noise."""
     kept: list[GpsFix] = []
@@ -130,10 +135,9 @@ def estimate_noise(profile: VehicleProfile, drive: Drive, method: str = "kinemat
             while moved:
                 moved = False
                 for name in free:
-                    lo, hi = FIGURES[name]
                     for factor in (step, 1.0 / step):
                         while True:  # one way while it pays
-                            trial = dict(best, **{name: min(max(best[name] * factor, lo), hi)})
+                            trial = _scaled(best, name, factor)
                             if (_round(trial[name]) == _round(best[name])
                                     or at(trial).log_likelihood <= at(best).log_likelihood + 1e-6):
                                 break
@@ -149,8 +153,7 @@ def estimate_noise(profile: VehicleProfile, drive: Drive, method: str = "kinemat
         """The likelihood falls off both ways within a factor of 2: an estimate, not only a bound."""
         here = at(best)
         per_fix = here.innovations / here.fixes
-        lo, hi = FIGURES[name]
-        sides = [at(dict(best, **{name: min(max(best[name] * f, lo), hi)})).log_likelihood for f in (2.0, 0.5)]
+        sides = [at(_scaled(best, name, f)).log_likelihood for f in (2.0, 0.5)]
         return min(here.log_likelihood - side for side in sides) / per_fix >= IDENTIFIED_LR
 
     free = tuple(figures)

@@ -52,8 +52,8 @@ def real_cases(shared: Path, work_dir: Path, *, log: Callable[[str], None] = lam
         start, end = drive.fixes[0].time, drive.fixes[-1].time + 1.0
         middle = (start + end) / 2.0
         halves = {"first": drive.between(start, middle), "second": drive.between(middle, end)}
+        start_from = with_default_figures(profile)  # not the shipped figures: they saw both halves
         for tested, fitted_on in (("first", "second"), ("second", "first")):
-            start_from = with_default_figures(profile)  # not the shipped figures: they saw both halves
             other = estimate_noise(start_from, halves[fitted_on]).apply(start_from)
             log(f"Ford noise figures from its {fitted_on} half: " + ", ".join(
                 f"{k} {getattr(other.estimator, k):g}" for k in FIGURES))
