@@ -73,7 +73,7 @@ class FrameDecoder:
             filters.append({"can_id": frame_id, "can_mask": mask, "extended": extended})
         return filters
 
-    def decode(self, frame_id: int, data: bytes, time: float) -> CanSample:
+    def decode(self, frame_id: int, data: bytes, time: float, *, is_extended: bool = False) -> CanSample:
         """One frame to one sample; raises FrameRejected with the counter to bump."""
         binding = self._by_id.get(frame_id)
         if binding is None:

@@ -151,7 +151,8 @@ class Engine:
         return [Started(time=time, vehicle=self.profile.name, method=self.method,
                         detector=self.detector_name, mode=self.mode, version=__version__)]
 
-    def feed_frame(self, frame_id: int, data: bytes, time: float, *, is_error_frame: bool = False) -> list[Event]:
+    def feed_frame(self, frame_id: int, data: bytes, time: float, *, is_error_frame: bool = False,
+                   is_extended: bool = False) -> list[Event]:
         self.counts["frames"] += 1
         if is_error_frame:
             self.reject("can", "error_frame", f"at {time:.3f}")
@@ -159,7 +160,7 @@ class Engine:
         if self.decoder is None:
             raise RuntimeError("this Engine was built without a FrameDecoder")
         try:
-            sample = self.decoder.decode(frame_id, data, time)
+            sample = self.decoder.decode(frame_id, data, time, is_extended=is_extended)
         except FrameRejected as exc:
             self.reject("can", exc.reason, str(exc))
             return []

@@ -40,12 +40,12 @@ def replay(engine: Engine, can_log: str | Path, nmea_file: str | Path, *,
             yield from engine.start(time)
         if isinstance(record, FrameRecord):
             yield from engine.feed_frame(record.frame_id, record.data, record.time,
-                                         is_error_frame=record.is_error_frame)
+                                         is_error_frame=record.is_error_frame, is_extended=record.is_extended)
         elif isinstance(record, SentenceRecord):
             yield from engine.feed_sentence(record.line)
         else:
             engine.counts["frames"] += 1
-            engine.reject("can", "malformed_line", f"line {record.line_no}: {record.text!r}")
+            engine.reject(record.source, record.reason, f"line {record.line_no}: {record.text!r}")
         if progress is not None and n % progress_every == 0:
             progress(time)
     yield engine.finish()
@@ -76,10 +76,11 @@ def load_drive(profile: VehicleProfile, can_log: str | Path, nmea_file: str | Pa
     for record in read_can_log(can_log):
         frames += 1
         if isinstance(record, BadLine):
-            rejected["can_malformed_line"] += 1
+            rejected[f"{record.source}_{record.reason}"] += 1
             continue
         try:
-            samples.append(decoder.decode(record.frame_id, record.data, record.time))
+            samples.append(decoder.decode(record.frame_id, record.data, record.time,
+                                          is_extended=record.is_extended))
         except FrameRejected as exc:
             rejected[f"can_{exc.reason}"] += 1
     fixes: list[GpsFix] = []

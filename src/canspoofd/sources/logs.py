@@ -26,6 +26,7 @@ class FrameRecord:
     frame_id: int
     data: bytes
     is_error_frame: bool = False
+    is_extended: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -36,6 +37,7 @@ class BadLine:
     source: str
     line_no: int
     text: str
+    reason: str = "malformed_line"  # the counter it goes to, after the source: can_malformed_line
 
 
 @dataclass(frozen=True, slots=True)
