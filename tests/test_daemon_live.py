@@ -115,6 +115,12 @@ class Pty:
         except (BlockingIOError, OSError):
             pass  # the daemon is between ports: a real receiver's bytes would be lost too
 
+    def write_bytes(self, data: bytes) -> None:
+        """All of ``data``, or an error: for tests that must know every byte was sent."""
+        view = memoryview(data)
+        while view:
+            view = view[os.write(self.master, view):]
+
     def close(self) -> None:
         for fd in (self.master, self.slave):
             try:

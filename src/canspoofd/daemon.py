@@ -1,11 +1,13 @@
 """The live daemon: the pure Engine wired to the CAN bus, the GPS port and the event sinks.
 
 Everything runs on one asyncio loop thread. The sources call back into the
-engine as input arrives (a CAN frame stamped with its own, kernel, timestamp;
-an NMEA line stamped with its receive time), and the events the engine
-returns go straight to the sinks, none of which can block. Wall-clock time is
-read here only for receive stamps, the start and summary times, the status
-line and the watchdog.
+engine as input arrives, and the events the engine returns go straight to the
+sinks, none of which can block. Every input is stamped on one ``ReceiveClock``
+(clock.py: monotonic, shifted once to read as UNIX seconds), and so are the
+start and summary times: a step of the system clock (NTP, an RTC set late)
+moves no stamp, where it used to read as a time push or a CAN clock going
+backwards. A CAN frame keeps the precision of its kernel stamp without its
+steps (``Daemon.can_stamp``).
 
 ``run_daemon(config, stop_event=...)`` is the whole daemon, in-process, so
 that tests drive it with a virtual CAN bus and a pty; ``commands/live.py``
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import signal
 import time
 from collections.abc import Iterable
@@ -25,6 +28,7 @@ from typing import Protocol
 
 import can
 
+from canspoofd.clock import Clock, ReceiveClock
 from canspoofd.decode import FrameDecoder
 from canspoofd.engine import DEFAULT_DETECTOR, Engine
 from canspoofd.events import Event, Position, Summary
@@ -41,6 +45,9 @@ from canspoofd.sources.can_bus import Backoff, BusFactory, CanSource, open_can_s
 from canspoofd.sources.nmea_source import GpsSource, open_gps_source
 
 DEFAULT_ALERT_SOCKET = Path("/run/canspoofd/alerts.sock")
+# How long ago the kernel may have stamped a frame we read only now: the loop drains the socket
+# within milliseconds, so more than this is a wall-clock step between its stamp and our read.
+MAX_FRAME_AGE_S = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -74,6 +81,9 @@ class DaemonConfig:
     client_queue_size: int = DEFAULT_QUEUE_SIZE
     # Tests inject failures here; None is python-can on iface / can_interface with kernel filters.
     can_bus_factory: BusFactory | None = None
+    # What receive stamps are read from (ReceiveClock over it); None is the system's clocks.
+    # Tests and the soak pass a clock whose wall() steps.
+    clock: Clock | None = None
 
 
 class Sink(Protocol):
@@ -87,6 +97,9 @@ class Daemon:
         self.log = get_logger("daemon").bind(logger="daemon")
         reject_log = get_logger("input").bind(logger="input")
         self.decoder = FrameDecoder(config.profile)
+        self.receive_clock = ReceiveClock(config.clock)
+        self._last_can_stamp = -math.inf
+        self.can_stamps_clamped = 0
         self._reject_log = RejectLogger(reject_log)
         self.rejections = 0
         self.learner: OnlineCalibrator | None = None
@@ -116,12 +129,35 @@ class Daemon:
 
     # -- input callbacks (loop thread) ----------------------------------------------------
 
+    def can_stamp(self, kernel_s: float | None) -> float:
+        """A frame's receive time: now on the receive clock, less how long ago the kernel stamped it.
+
+        ``stamp = now + clamp(kernel_s - wall, -MAX_FRAME_AGE_S, 0)``. The kernel stamps frames
+        on CLOCK_REALTIME, which steps; only its distance to the wall clock read now is used, so
+        frames read in one batch keep their spacing and a step moves a stamp by at most
+        MAX_FRAME_AGE_S. A stamp out of that range (a step between the kernel's stamp and our
+        read; python-can gives 0 when it has none) is counted in ``can_stamps_clamped``. No
+        frame is stamped before the one before it: the kernel queues them in receive order.
+        """
+        now = self.receive_clock.now()
+        stamp = now
+        if kernel_s and math.isfinite(kernel_s):
+            age_s = kernel_s - self.receive_clock.clock.wall()
+            bounded_s = min(max(age_s, -MAX_FRAME_AGE_S), 0.0)
+            if bounded_s != age_s:
+                self.can_stamps_clamped += 1
+            stamp = now + bounded_s
+        else:
+            self.can_stamps_clamped += 1
+        stamp = max(stamp, self._last_can_stamp)
+        self._last_can_stamp = stamp
+        return stamp
+
     def on_frame(self, msg: can.Message) -> None:
-        # The frame's own timestamp: kernel receive time on socketcan, UNIX seconds.
-        stamp = msg.timestamp or time.time()
+        stamp = self.can_stamp(msg.timestamp)
         try:
             events = self.engine.feed_frame(msg.arbitration_id, bytes(msg.data or b""), stamp,
-                                            is_error_frame=msg.is_error_frame)
+                                            is_error_frame=msg.is_error_frame, is_extended=msg.is_extended_id)
         except Exception as exc:  # a core bug on odd input must not end detection
             self._internal_error("can", exc)
             return
@@ -181,7 +217,8 @@ class Daemon:
             self.can = open_can_source(cfg.iface, cfg.can_interface, self.on_frame,
                                        filters=self.decoder.can_filters(), backoff=cfg.can_backoff,
                                        factory=cfg.can_bus_factory)
-            self.gps = open_gps_source(cfg.gps, cfg.gps_baud, self.on_line, backoff=cfg.gps_backoff)
+            self.gps = open_gps_source(cfg.gps, cfg.gps_baud, self.on_line, backoff=cfg.gps_backoff,
+                                       stamp=self.receive_clock.now)
             if cfg.log_events:
                 self.sinks.append(LogSink())
             if cfg.events_path is not None:
@@ -279,7 +316,7 @@ class Daemon:
             await asyncio.sleep(period_s)
 
     def _extra_counts(self) -> dict[str, int]:
-        extra = {"internal_errors": self.internal_errors}
+        extra = {"internal_errors": self.internal_errors, "can_stamps_clamped": self.can_stamps_clamped}
         if self.can is not None:
             extra.update(can_failures=self.can.failures, can_reconnects=self.can.reconnects)
         if self.gps is not None:
@@ -292,7 +329,7 @@ class Daemon:
         return extra
 
     def summary(self) -> Summary:
-        summary = self.engine.finish(time.time())
+        summary = self.engine.finish(self.receive_clock.now())
         return replace(summary, counts={**summary.counts, **self._extra_counts()})
 
     async def serve(self, stop_event: asyncio.Event, *, handle_signals: bool = False) -> Summary:
@@ -323,7 +360,7 @@ class Daemon:
         await self.open()
         assert self.can is not None and self.gps is not None
         self._started_monotonic = time.monotonic()
-        self.publish(self.engine.start(time.time()))
+        self.publish(self.engine.start(self.receive_clock.now()))
         self.notifier.ready(self.status())
         self.log.info("ready", iface=self.config.iface, gps=self.config.gps,
                       watchdog_s=self.notifier.watchdog_interval_s, notify=self.notifier.enabled)

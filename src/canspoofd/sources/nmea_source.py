@@ -9,9 +9,10 @@ that says plainly whether it got bytes, nothing yet (EAGAIN), end of file or an
 error. No thread is needed: a tty fd works with select/epoll, and the loop
 thread is the one that owns the engine.
 
-Each line is stamped with its receive time (``time.time()``, when the bytes
-were read) because that is the clock the CAN frames share; the receiver's UTC
-in the sentence is not used as the engine's time live.
+Each line is stamped with its receive time, when the bytes were read, by the
+stamp function the daemon passes in (``ReceiveClock.now``: the clock the CAN
+frames share, which a wall-clock step does not move; see clock.py); the
+receiver's UTC in the sentence is not used as the engine's time live.
 
 An unplug shows up as a read error (EIO; a pty whose master closed), an end of
 file, or the device file vanishing or being replaced (checked every second,
@@ -31,6 +32,7 @@ from pathlib import Path
 
 import serial
 
+from canspoofd.clock import ReceiveClock
 from canspoofd.errors import SourceError
 from canspoofd.log import get_logger
 from canspoofd.sources.can_bus import Backoff
@@ -38,6 +40,7 @@ from canspoofd.sources.logs import SentenceRecord, read_nmea_file
 
 LineHandler = Callable[[str, float], None]  # (line, receive time in UNIX seconds)
 Sleep = Callable[[float], Awaitable[None]]
+Stamp = Callable[[], float]  # the receive time now, in UNIX seconds (ReceiveClock.now)
 
 # An NMEA sentence is at most 82 characters; this much without a newline is
 # noise (a wrong baud rate) and is handed on as one line, to be rejected and counted.
@@ -89,10 +92,11 @@ class SerialNmeaSource:
     kind = "serial"
 
     def __init__(self, path: str, baud: int, on_line: LineHandler, *, backoff: Backoff = Backoff(),
-                 sleep: Sleep = asyncio.sleep, check_period_s: float = 1.0) -> None:
+                 sleep: Sleep = asyncio.sleep, check_period_s: float = 1.0, stamp: Stamp | None = None) -> None:
         self.path = path
         self.baud = baud
         self._on_line = on_line
+        self._stamp: Stamp = stamp or ReceiveClock().now
         self.backoff = backoff
         self._sleep = sleep
         self._check_period_s = check_period_s
@@ -181,10 +185,10 @@ class SerialNmeaSource:
         if not data:
             fail(EOFError("end of file on the serial port"))
             return
-        received = time.time()
+        received = self._stamp()
         # Lines read in one go share a stamp; a fix must still be later than the one before
         # (the engine drops it otherwise), so nudge it past the last stamp. Only within a
-        # second: a real clock step back is the engine's to reject, not ours to hide.
+        # second: the receive clock does not step, so anything more is a bug to see, not hide.
         if self._last_stamp - 1.0 < received <= self._last_stamp:
             received = self._last_stamp + 1e-6
         for line in self._splitter.feed(data):
@@ -231,10 +235,12 @@ class NmeaFileSource:
 
     kind = "file"
 
-    def __init__(self, path: str, on_line: LineHandler, *, sleep: Sleep = asyncio.sleep) -> None:
+    def __init__(self, path: str, on_line: LineHandler, *, sleep: Sleep = asyncio.sleep,
+                 stamp: Stamp | None = None) -> None:
         self.path = path
         self._on_line = on_line
         self._sleep = sleep
+        self._stamp: Stamp = stamp or ReceiveClock().now
         self._log = get_logger("gps").bind(logger="gps", file=path)
         self._records: list[SentenceRecord] | None = None
         self.state = "closed"  # closed | up | finished
@@ -263,7 +269,7 @@ class NmeaFileSource:
             self.lines += 1
             self.last_line_monotonic = time.monotonic()
             try:
-                self._on_line(record.line, time.time())
+                self._on_line(record.line, self._stamp())
             except Exception:
                 self._log.exception("gps_line_handler_failed")
         self.state = "finished"
@@ -277,16 +283,19 @@ class NmeaFileSource:
 GpsSource = SerialNmeaSource | NmeaFileSource
 
 
-def open_gps_source(path: str, baud: int, on_line: LineHandler, *, backoff: Backoff = Backoff()) -> GpsSource:
-    """A regular file is a recording to pace; anything else (a tty, a symlink to one) is a serial port."""
+def open_gps_source(path: str, baud: int, on_line: LineHandler, *, backoff: Backoff = Backoff(),
+                    stamp: Stamp | None = None) -> GpsSource:
+    """A regular file is a recording to pace; anything else (a tty, a symlink to one) is a serial port.
+
+    ``stamp`` gives each line its receive time (default: a ReceiveClock of its own)."""
     try:
         is_file = stat.S_ISREG(os.stat(path).st_mode)
     except OSError:
         is_file = False
     if is_file or (not Path(path).exists() and not path.startswith("/dev/")
                    and Path(path).suffix.lower() in (".nmea", ".txt", ".log")):
-        source: GpsSource = NmeaFileSource(path, on_line)
+        source: GpsSource = NmeaFileSource(path, on_line, stamp=stamp)
     else:
-        source = SerialNmeaSource(path, baud, on_line, backoff=backoff)
+        source = SerialNmeaSource(path, baud, on_line, backoff=backoff, stamp=stamp)
     source.open()
     return source
