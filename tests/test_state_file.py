@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections import Counter
 from dataclasses import replace
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from canspoofd import state_file
-from canspoofd.online_calibration import LearnedCalibration
+from canspoofd.online_calibration import CalibrationBounds, LearnedCalibration
 from canspoofd.state_file import (DEFAULT_STATE_DIRECTORY, STATE_FILE_NAME, apply_learned, load_state, save_state,
                                   state_directory)
 
@@ -90,3 +93,85 @@ def test_state_directory_is_honoured(tmp_path, demo_profile, monkeypatch):
     assert load_state(demo_profile).calibration == LEARNED
     assert state_directory(tmp_path) == tmp_path  # an explicit directory still wins
     assert not os.path.exists("/other")
+
+
+# -- hostile contents: the file outlives the run, and whoever can write it can put anything there --
+
+def _vehicle(profile) -> dict[str, str]:
+    return {"name": profile.name, "dbc_path": str(profile.dbc_path)}
+
+
+def _body(profile, **values) -> dict:
+    return {"schema": 1, "vehicle": _vehicle(profile), "steering_ratio": 12.0, "steering_offset_deg": 0.0,
+            "speed_scale": 1.0, "spans_used": 10, "updated_time": 1.0, **values}
+
+
+@pytest.mark.parametrize("text, status", [
+    ('{"schema": 1, "vehicle": VEHICLE, "steering_ratio": ' + "9" * 400 + ', "steering_offset_deg": 0, '
+     '"speed_scale": 1}', "corrupt"),  # float() of it: OverflowError
+    ('{"schema": 1, "vehicle": VEHICLE, "steering_ratio": 12, "steering_offset_deg": 0, "speed_scale": 1, '
+     '"updated_time": ' + "9" * 400 + '}', "loaded"),  # the time is only informative: dropped
+    ("[" * 100_000 + "]" * 100_000, "corrupt"),  # RecursionError in the parser
+    ('{"a": ' * 50_000 + "1" + "}" * 50_000, "corrupt"),
+    ('{"schema": 1, "vehicle": VEHICLE, "steering_ratio": 1e9, "steering_offset_deg": 0, "speed_scale": 1}',
+     "out_of_bounds"),  # was clamped to 2 x 12.4, applied, and false-alarmed a clean drive
+    ('{"schema": 1, "vehicle": VEHICLE, "steering_ratio": 12, "steering_offset_deg": -40, "speed_scale": 1}',
+     "out_of_bounds"),
+    ('{"schema": 1, "vehicle": VEHICLE, "steering_ratio": 12, "steering_offset_deg": 0, "speed_scale": 1.5}',
+     "out_of_bounds"),
+    ('{"schema": 1, "vehicle": VEHICLE, "steering_ratio": 12, "steering_offset_deg": 0, "speed_scale": 1e999}',
+     "corrupt"),  # json reads 1e999 as inf
+    ('{"schema": 1, "vehicle": VEHICLE, "steering_ratio": 12, "steering_offset_deg": NaN, "speed_scale": 1}',
+     "corrupt"),
+    (" " * (state_file.MAX_STATE_BYTES + 1), "corrupt"),  # not read whole
+])
+def test_hostile_contents_never_raise_and_never_leave_the_bounds(tmp_path, demo_profile, text, status):
+    (tmp_path / STATE_FILE_NAME).write_text(text.replace("VEHICLE", json.dumps(_vehicle(demo_profile))))
+    counts: Counter[str] = Counter()
+    loaded = load_state(demo_profile, tmp_path, counts=counts)
+    assert loaded.status == status and counts == Counter({f"state_{status}": 1})
+    assert (loaded.calibration is None) == (status != "loaded")
+    if loaded.calibration is not None:
+        assert loaded.calibration.updated_time is None
+
+
+def _assert_safe(loaded, profile) -> None:
+    if loaded.calibration is None:
+        assert loaded.status != "loaded"
+        return
+    assert loaded.status == "loaded"
+    assert CalibrationBounds.around(profile).outside(loaded.calibration) == []
+    assert loaded.calibration.spans_used >= 0
+    assert loaded.calibration.updated_time is None or math.isfinite(loaded.calibration.updated_time)
+
+
+JSON_VALUES = st.recursive(
+    st.none() | st.booleans() | st.integers(min_value=-10 ** 400, max_value=10 ** 400) | st.floats() | st.text(),
+    lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=8), children, max_size=4),
+    max_leaves=12)
+NUMBERS = (st.floats() | st.integers(min_value=-10 ** 400, max_value=10 ** 400)
+           | st.floats(min_value=0.0, max_value=40.0) | st.floats(min_value=0.85, max_value=1.15) | JSON_VALUES)
+FIELDS = ("steering_ratio", "steering_offset_deg", "speed_scale", "spans_used", "updated_time")
+HYPOTHESIS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+
+
+@HYPOTHESIS
+@given(data=st.binary(max_size=512))
+def test_arbitrary_bytes_never_raise(tmp_path, demo_profile, data):
+    (tmp_path / STATE_FILE_NAME).write_bytes(data)
+    _assert_safe(load_state(demo_profile, tmp_path), demo_profile)
+
+
+@HYPOTHESIS
+@given(body=JSON_VALUES)
+def test_arbitrary_json_never_raises(tmp_path, demo_profile, body):
+    (tmp_path / STATE_FILE_NAME).write_text(json.dumps(body))
+    _assert_safe(load_state(demo_profile, tmp_path), demo_profile)
+
+
+@HYPOTHESIS
+@given(values=st.fixed_dictionaries({}, optional={name: NUMBERS for name in FIELDS}))
+def test_arbitrary_values_in_a_well_formed_file_stay_in_bounds(tmp_path, demo_profile, values):
+    body = {k: v for k, v in _body(demo_profile).items() if k not in FIELDS} | values
+    (tmp_path / STATE_FILE_NAME).write_text(json.dumps(body))
+    _assert_safe(load_state(demo_profile, tmp_path), demo_profile)

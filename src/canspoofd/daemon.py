@@ -21,6 +21,7 @@ import logging
 import math
 import signal
 import time
+from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -103,10 +104,11 @@ class Daemon:
         self._reject_log = RejectLogger(reject_log)
         self.rejections = 0
         self.learner: OnlineCalibrator | None = None
+        self.state_counts: Counter[str] = Counter()  # state_<status> of the state file's load
         profile = config.profile
         if config.state_dir is not None:
             # What earlier runs learned drives this one; the learner's bounds stay around the configured car.
-            loaded = load_state(config.profile, config.state_dir)
+            loaded = load_state(config.profile, config.state_dir, counts=self.state_counts)
             profile = apply_learned(config.profile, loaded.calibration)
             self.learner = OnlineCalibrator(config.profile, prior=loaded.calibration)
         self._saved_spans = self.learner.current().spans_used if self.learner else 0
@@ -316,7 +318,8 @@ class Daemon:
             await asyncio.sleep(period_s)
 
     def _extra_counts(self) -> dict[str, int]:
-        extra = {"internal_errors": self.internal_errors, "can_stamps_clamped": self.can_stamps_clamped}
+        extra = {"internal_errors": self.internal_errors, "can_stamps_clamped": self.can_stamps_clamped,
+                 **self.state_counts}
         if self.can is not None:
             extra.update(can_failures=self.can.failures, can_reconnects=self.can.reconnects)
         if self.gps is not None:

@@ -87,6 +87,33 @@ class LearnedCalibration:
     updated_time: float | None  # timestamp of the last learned span; None: nothing learned
 
 
+@dataclass(frozen=True, slots=True)
+class CalibrationBounds:
+    """Where learning may take the configured car, each as (low, high), inclusive.
+
+    RATIO_BOUNDS x the profile's ratio, its offset +- OFFSET_BOUND_DEG, SCALE_BOUNDS x its
+    speed scale: the learner clamps its estimates to them, and a state file outside them was
+    not written by the learner for this profile."""
+
+    steering_ratio: tuple[float, float]
+    steering_offset_deg: tuple[float, float]
+    speed_scale: tuple[float, float]
+
+    @classmethod
+    def around(cls, profile: VehicleProfile) -> CalibrationBounds:
+        return cls((RATIO_BOUNDS[0] * profile.steering_ratio, RATIO_BOUNDS[1] * profile.steering_ratio),
+                   (profile.steering_offset_deg - OFFSET_BOUND_DEG, profile.steering_offset_deg + OFFSET_BOUND_DEG),
+                   (SCALE_BOUNDS[0] * profile.speed_scale, SCALE_BOUNDS[1] * profile.speed_scale))
+
+    def outside(self, calibration: LearnedCalibration) -> list[str]:
+        """The names of the values that are not finite or not within their bounds."""
+        values = {"steering_ratio": calibration.steering_ratio,
+                  "steering_offset_deg": calibration.steering_offset_deg,
+                  "speed_scale": calibration.speed_scale}
+        return [name for name, value in values.items()
+                if not (math.isfinite(value) and getattr(self, name)[0] <= value <= getattr(self, name)[1])]
+
+
 @dataclass(slots=True)
 class _FixRecord:
     time: float
@@ -110,10 +137,10 @@ class OnlineCalibrator:
         """``profile`` is the profile as configured (the bounds are relative to it); ``prior`` what a
         state file restored, reported until this run's own estimate is valid."""
         self.profile = profile
-        self._ratio_bounds = (RATIO_BOUNDS[0] * profile.steering_ratio, RATIO_BOUNDS[1] * profile.steering_ratio)
-        self._offset_bounds = (profile.steering_offset_deg - OFFSET_BOUND_DEG,
-                               profile.steering_offset_deg + OFFSET_BOUND_DEG)
-        self._scale_bounds = (SCALE_BOUNDS[0] * profile.speed_scale, SCALE_BOUNDS[1] * profile.speed_scale)
+        self.bounds = CalibrationBounds.around(profile)
+        self._ratio_bounds = self.bounds.steering_ratio
+        self._offset_bounds = self.bounds.steering_offset_deg
+        self._scale_bounds = self.bounds.speed_scale
         if prior is not None:
             prior = LearnedCalibration(self._clamp_ratio(prior.steering_ratio),
                                        self._clamp_offset(prior.steering_offset_deg),

@@ -6,6 +6,11 @@ atomic (a temporary file in the same directory, fsynced, then renamed over the
 old one), so a crash leaves the old file or the new one, never half of one.
 A missing, corrupt or foreign file (another vehicle's name or DBC, another
 schema) is never fatal: load returns None with the reason, logged as a warning.
+Whatever the file holds (it survives reboots, and anyone who could write it can
+put anything there) loading never raises, and a calibration it returns is
+finite and within the learner's bounds around the configured car
+(``CalibrationBounds``): a value outside them is refused (``out_of_bounds``),
+not clamped, since a clamped one can still sit at a bound the car is not at.
 """
 
 from __future__ import annotations
@@ -17,23 +22,28 @@ import tempfile
 from collections import Counter
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from canspoofd.log import get_logger
-from canspoofd.online_calibration import LearnedCalibration, OnlineCalibrator
+from canspoofd.online_calibration import CalibrationBounds, LearnedCalibration, OnlineCalibrator
 from canspoofd.profile import VehicleProfile
 
 DEFAULT_STATE_DIRECTORY = Path("/var/lib/canspoofd")
 STATE_FILE_NAME = "learned_calibration.json"
 SCHEMA = 1
+# What save_state writes is about 400 bytes; a file much larger is not ours, and is not read whole.
+MAX_STATE_BYTES = 64 * 1024
 
 _log = get_logger("canspoofd.state_file")
+
+# Each is counted as state_<status> when load_state is given counts.
+StateStatus = Literal["loaded", "missing", "unreadable", "corrupt", "schema", "other_vehicle", "out_of_bounds"]
 
 
 @dataclass(frozen=True, slots=True)
 class StateLoad:
     calibration: LearnedCalibration | None
-    status: str  # loaded, missing, unreadable, corrupt, schema, other_vehicle
+    status: StateStatus
     path: Path
 
 
@@ -95,11 +105,22 @@ def save_state(calibration: LearnedCalibration, profile: VehicleProfile,
     return path
 
 
+def _finite(value: Any) -> float | None:
+    """``value`` as a finite float, or None (not a number, a bool, or beyond a double: a 400-digit int)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    try:
+        number = float(value)
+    except OverflowError:
+        return None
+    return number if math.isfinite(number) else None
+
+
 def _number(body: dict[str, Any], key: str) -> float:
-    value = body[key]
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ValueError(f"{key} is not a finite number: {value!r}")
-    return float(value)
+    number = _finite(body[key])
+    if number is None:
+        raise ValueError(f"{key} is not a finite number: {str(body[key])[:40]!r}")
+    return number
 
 
 def load_state(profile: VehicleProfile, directory: str | Path | None = None, *,
@@ -107,7 +128,7 @@ def load_state(profile: VehicleProfile, directory: str | Path | None = None, *,
     """The learned calibration for this vehicle, or None and why (never raises)."""
     path = state_path(directory)
 
-    def fail(status: str, **detail: Any) -> StateLoad:
+    def fail(status: StateStatus, **detail: Any) -> StateLoad:
         if counts is not None:
             counts[f"state_{status}"] += 1
         if status == "missing":
@@ -117,11 +138,15 @@ def load_state(profile: VehicleProfile, directory: str | Path | None = None, *,
         return StateLoad(None, status, path)
 
     try:
-        text = path.read_text()
+        with path.open("rb") as handle:
+            raw = handle.read(MAX_STATE_BYTES + 1)
+        text = raw.decode()
     except FileNotFoundError:
         return fail("missing")
     except (OSError, UnicodeDecodeError) as exc:
         return fail("unreadable", error=str(exc))
+    if len(raw) > MAX_STATE_BYTES:
+        return fail("corrupt", error=f"larger than {MAX_STATE_BYTES} bytes")
     try:
         body = json.loads(text)
         if not isinstance(body, dict):
@@ -134,11 +159,16 @@ def load_state(profile: VehicleProfile, directory: str | Path | None = None, *,
         if not (ratio > 0 and scale > 0):
             raise ValueError("ratio and speed scale must be positive")
         spans = body.get("spans_used", 0)
-        updated = body.get("updated_time")
-        calibration = LearnedCalibration(ratio, offset, scale, int(spans) if isinstance(spans, int) else 0,
-                                         float(updated) if isinstance(updated, (int, float)) else None)
-    except (ValueError, KeyError, TypeError) as exc:  # json.JSONDecodeError is a ValueError
-        return fail("corrupt", error=str(exc))
+        calibration = LearnedCalibration(
+            ratio, offset, scale, spans if isinstance(spans, int) and not isinstance(spans, bool) and spans > 0 else 0,
+            _finite(body.get("updated_time")))
+    # json.JSONDecodeError is a ValueError; RecursionError: nesting deeper than the parser's stack.
+    except (ValueError, KeyError, TypeError, RecursionError) as exc:
+        return fail("corrupt", error=str(exc)[:200])
+    bounds = CalibrationBounds.around(profile)
+    if outside := bounds.outside(calibration):
+        return fail("out_of_bounds", values={k: getattr(calibration, k) for k in outside},
+                    bounds={k: getattr(bounds, k) for k in outside})
     if counts is not None:
         counts["state_loaded"] += 1
     _log.info("calibration_loaded", path=str(path), steering_ratio=ratio, steering_offset_deg=offset,
@@ -149,8 +179,8 @@ def load_state(profile: VehicleProfile, directory: str | Path | None = None, *,
 def apply_learned(profile: VehicleProfile, calibration: LearnedCalibration | None) -> VehicleProfile:
     """The profile with the learned ratio, offset and speed scale (unchanged for None).
 
-    ``profile`` must be the configured one: the values are held to the learner's bounds around it,
-    so a tampered state file cannot push the car's model further than learning could."""
+    ``profile`` must be the configured one: the values are held to the learner's bounds around it
+    (load_state has refused a file outside them already; this holds for any other caller)."""
     if calibration is None:
         return profile
     bounded = OnlineCalibrator(profile, prior=calibration).current()
