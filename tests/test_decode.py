@@ -1,4 +1,5 @@
 import math
+import struct
 
 import pytest
 
@@ -75,3 +76,95 @@ def test_real_rav4_log_decodes_to_plausible_speeds():
     assert 28 < min(kmh) < 31 and 71 < max(kmh) < 75
     # Highway: the wheel stays within a few degrees of centre.
     assert max(abs(math.degrees(s.steering_wheel_rad)) for s in wheel) < 10
+
+
+# Speed as IEEE 754 singles (the coarse value plus a fine part), steering as a scaled double in a
+# 29-bit message (0x80000000 marks the ID extended in DBC text), so hostile bytes reach NaN and inf.
+FLOAT_DBC = """VERSION ""
+
+NS_ :
+
+BS_:
+
+BU_: ECU
+
+BO_ 500 SPEED_F: 8 ECU
+ SG_ SPEED : 0|32@1- (1,0) [0|0] "km/h" ECU
+ SG_ FINE : 32|32@1- (1,0) [0|0] "km/h" ECU
+
+BO_ 2147484058 STEER_X: 8 ECU
+ SG_ ANGLE : 0|64@1- (10,0) [0|0] "deg" ECU
+
+SIG_VALTYPE_ 500 SPEED : 1;
+SIG_VALTYPE_ 500 FINE : 1;
+SIG_VALTYPE_ 2147484058 ANGLE : 2;
+"""
+
+
+@pytest.fixture
+def float_profile(tmp_path):
+    (tmp_path / "float.dbc").write_text(FLOAT_DBC)
+    (tmp_path / "float.toml").write_text("""
+[vehicle]
+name = "float car"
+wheelbase_m = 2.7
+steering_ratio = 12.4
+
+[can]
+dbc = "float.dbc"
+
+[can.speed]
+message = "SPEED_F"
+signal = "SPEED"
+add = ["FINE"]
+unit = "km/h"
+
+[can.steering]
+message = "STEER_X"
+signal = "ANGLE"
+unit = "deg"
+positive = "left"
+""")
+    return load_profile(tmp_path / "float.toml")
+
+
+@pytest.mark.parametrize("speed,fine", [(math.nan, 0.0), (math.inf, 0.0), (3e38, 3e38), (math.inf, -math.inf)])
+def test_non_finite_float_signals_are_undecodable(float_profile, speed, fine):
+    decoder = FrameDecoder(float_profile)
+    data = struct.pack("<ff", speed, fine)
+    if math.isfinite(speed + fine):  # two finite singles whose sum is finite: a sample
+        assert math.isfinite(decoder.decode(500, data, 1.0).speed_mps)
+        return
+    with pytest.raises(FrameRejected) as info:
+        decoder.decode(500, data, 1.0)
+    assert info.value.reason == "undecodable"
+
+
+def test_a_scaled_double_that_overflows_is_undecodable(float_profile):
+    decoder = FrameDecoder(float_profile)
+    assert decoder.decode(0x19A, struct.pack("<d", 9.0), 1.0, is_extended=True).steering_wheel_rad == \
+        pytest.approx(math.radians(90.0))
+    with pytest.raises(FrameRejected) as info:
+        decoder.decode(0x19A, struct.pack("<d", 1e308), 1.0, is_extended=True)  # times 10 is inf
+    assert info.value.reason == "undecodable"
+
+
+def test_a_frame_in_the_other_id_format_is_not_the_message(float_profile, demo_profile):
+    """Issue 9: an extended 0x000001F4 was decoded as the 11-bit speed message 0x1F4."""
+    frame_id, data = _frames(demo_profile, speed_mps=25.0)
+    with pytest.raises(FrameRejected) as info:
+        FrameDecoder(demo_profile).decode(frame_id, data, 1.0, is_extended=True)
+    assert info.value.reason == "unknown_id" and "29-bit" in str(info.value)
+    with pytest.raises(FrameRejected) as info:  # and the other way round: STEER_X is 29-bit only
+        FrameDecoder(float_profile).decode(0x19A, struct.pack("<d", 9.0), 1.0, is_extended=False)
+    assert info.value.reason == "unknown_id"
+    assert FrameDecoder(float_profile).can_filters()[1] == {"can_id": 0x19A, "can_mask": 0x1FFFFFFF,
+                                                            "extended": True}
+
+
+@pytest.mark.parametrize("time", [math.nan, math.inf, -math.inf])
+def test_a_non_finite_stamp_is_time_invalid(demo_profile, time):
+    frame_id, data = _frames(demo_profile, speed_mps=25.0)
+    with pytest.raises(FrameRejected) as info:
+        FrameDecoder(demo_profile).decode(frame_id, data, time)
+    assert info.value.reason == "time_invalid"

@@ -6,6 +6,7 @@ to the left. Calibration (offset, speed scale) is the estimator's business.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,13 +42,17 @@ class _Binding:
 
 
 class FrameDecoder:
-    """Decodes exactly the two messages a profile names; everything else is 'unknown_id'."""
+    """Decodes exactly the two messages a profile names; everything else is 'unknown_id'.
+
+    A message is its ID *and* its ID format: an 11-bit 0x1F4 and a 29-bit 0x000001F4 are different
+    frames on the bus (ISO 11898-1), so a frame whose format is not its message's is 'unknown_id'.
+    """
 
     def __init__(self, profile: VehicleProfile) -> None:
         self._db = load_dbc(profile.dbc_path, strict=profile.dbc_strict)
         bindings = [self._bind(profile.speed, is_speed=True, where="can.speed"),
                     self._bind(profile.steering, is_speed=False, where="can.steering")]
-        self._by_id = {b.frame_id: b for b in bindings}
+        self._by_id = {(b.frame_id, b.message.is_extended_frame): b for b in bindings}
         if len(self._by_id) == 1:
             raise DbcError("speed and steering use the same message; canspoofd needs one message each")
 
@@ -67,17 +72,24 @@ class FrameDecoder:
     def can_filters(self) -> list[dict[str, int | bool]]:
         """Kernel receive filters for exactly the profile's messages."""
         filters: list[dict[str, int | bool]] = []
-        for frame_id, binding in self._by_id.items():
+        for (frame_id, _), binding in self._by_id.items():
             extended = binding.message.is_extended_frame
             mask = 0x1FFFFFFF if extended else 0x7FF
             filters.append({"can_id": frame_id, "can_mask": mask, "extended": extended})
         return filters
 
     def decode(self, frame_id: int, data: bytes, time: float, *, is_extended: bool = False) -> CanSample:
-        """One frame to one sample; raises FrameRejected with the counter to bump."""
-        binding = self._by_id.get(frame_id)
+        """One frame to one sample; raises FrameRejected with the counter to bump.
+
+        Only finite samples come out: a float signal (IEEE 754 in the DBC) can carry NaN or inf,
+        and any signal can overflow once scaled, and both are 'undecodable'. A non-finite ``time``
+        is 'time_invalid', the readers' reason for the same fault.
+        """
+        if not math.isfinite(time):
+            raise FrameRejected("time_invalid", f"frame 0x{frame_id:X} stamped {time!r}")
+        binding = self._by_id.get((frame_id, is_extended))
         if binding is None:
-            raise FrameRejected("unknown_id", f"0x{frame_id:X}")
+            raise FrameRejected("unknown_id", f"0x{frame_id:X} ({'29' if is_extended else '11'}-bit)")
         if len(data) < binding.message.length:
             raise FrameRejected("wrong_dlc", f"{binding.message.name} has {len(data)} bytes, "
                                 f"needs {binding.message.length}")
@@ -89,12 +101,15 @@ class FrameDecoder:
         raw = 0.0
         for name in binding.signals:
             value = values.get(name)
-            if not isinstance(value, (int, float)):
+            if not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise FrameRejected("undecodable", f"{binding.message.name}.{name} = {value!r}")
             raw += float(value)
+        si = raw * binding.scale
+        if not math.isfinite(si):
+            raise FrameRejected("undecodable", f"{binding.message.name} = {si!r} after scaling")
         if binding.is_speed:
-            return SpeedSample(time=time, speed_mps=raw * binding.scale)
-        return SteeringSample(time=time, steering_wheel_rad=raw * binding.scale)
+            return SpeedSample(time=time, speed_mps=si)
+        return SteeringSample(time=time, steering_wheel_rad=si)
 
 
 def encode_speed_and_steering(db: cantools.database.Database, profile: VehicleProfile, *,
