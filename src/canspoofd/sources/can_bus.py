@@ -22,6 +22,12 @@ sysfs every 0.25 s (a file read: cheap, and allowed where netlink is not), and
 the moment it goes from down or absent to up the re-open is tried at once: the
 backoff spaces out failing attempts and their log lines, but must not leave the
 detector blind for seconds after the bus is back.
+
+Error frames (SocketCAN delivers them once the socket's error filter asks, as
+python-can's does) say how the controller itself is doing: its
+fault-confinement state (ISO 11898-1: error-active, warning, error-passive,
+bus-off) is kept as ``bus_state`` and each change logged once
+(``can_bus_state``). The state only informs; frames keep flowing either way.
 """
 
 from __future__ import annotations
@@ -30,8 +36,10 @@ import asyncio
 import errno
 import threading
 import time
+from collections import Counter
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +59,55 @@ IFF_UP = 0x1
 # flooded bus cannot starve the GPS reader, the socket clients or the watchdog.
 DRAIN_BATCH = 256
 PROBE_PERIOD_S = 0.25
+
+# linux/can/error.h: the error class is in the error frame's ID, the controller's detail in data[1].
+CAN_ERR_CRTL = 0x004
+CAN_ERR_BUSOFF = 0x040
+CAN_ERR_RESTARTED = 0x100
+CAN_ERR_CRTL_RX_WARNING = 0x04
+CAN_ERR_CRTL_TX_WARNING = 0x08
+CAN_ERR_CRTL_RX_PASSIVE = 0x10
+CAN_ERR_CRTL_TX_PASSIVE = 0x20
+CAN_ERR_CRTL_ACTIVE = 0x40
+
+
+class BusState(StrEnum):
+    """The controller's fault-confinement state (ISO 11898-1), as SocketCAN's error frames report it.
+
+    Warning: an error counter reached 96; error-passive: 128 (the node may no longer signal
+    errors actively); bus-off: the transmit counter passed 255 and the node left the bus until
+    it is restarted (``ip link set ... type can restart-ms``).
+    """
+
+    ERROR_ACTIVE = "error-active"
+    WARNING = "warning"
+    ERROR_PASSIVE = "error-passive"
+    BUS_OFF = "bus-off"
+
+
+def bus_state_of(msg: can.Message) -> tuple[BusState, str] | None:
+    """The state an error frame reports and why (the error class), or None if it reports none.
+
+    Protocol, ACK or overflow errors say nothing about the state; bus-off outranks a restart
+    and passive outranks warning when one frame carries both.
+    """
+    if not msg.is_error_frame:
+        return None
+    cls = msg.arbitration_id
+    if cls & CAN_ERR_BUSOFF:
+        return BusState.BUS_OFF, "busoff"
+    if cls & CAN_ERR_RESTARTED:
+        return BusState.ERROR_ACTIVE, "restarted"
+    if not cls & CAN_ERR_CRTL or len(msg.data) < 2:
+        return None
+    detail = msg.data[1]
+    if detail & (CAN_ERR_CRTL_RX_PASSIVE | CAN_ERR_CRTL_TX_PASSIVE):
+        return BusState.ERROR_PASSIVE, "controller"
+    if detail & (CAN_ERR_CRTL_RX_WARNING | CAN_ERR_CRTL_TX_WARNING):
+        return BusState.WARNING, "controller"
+    if detail & CAN_ERR_CRTL_ACTIVE:
+        return BusState.ERROR_ACTIVE, "controller"
+    return None
 
 
 @dataclass(frozen=True, slots=True)
@@ -142,6 +199,9 @@ class CanSource:
         self.state = "closed"  # closed | up | down
         self.frames = 0
         self.error_frames = 0
+        # A controller comes up error-active when its link is brought up; error frames say otherwise.
+        self.bus_state = BusState.ERROR_ACTIVE
+        self.bus_state_changes: Counter[BusState] = Counter()  # entries into each state
         self.failures = 0
         self.reconnects = 0
         self.last_frame_monotonic: float | None = None
@@ -232,10 +292,21 @@ class CanSource:
             self._attempt = 0  # frames flow again: the next outage starts from the short delay
         if msg.is_error_frame:
             self.error_frames += 1
+            reported = bus_state_of(msg)
+            if reported is not None:
+                self._set_bus_state(*reported)
         try:
             self._on_frame(msg)
         except Exception:  # a handler bug is not a bus failure; keep reading
             self._log.exception("can_frame_handler_failed")
+
+    def _set_bus_state(self, state: BusState, cause: str) -> None:
+        if state is self.bus_state:
+            return  # a controller repeats its state on every error: log the change only
+        log = self._log.info if state is BusState.ERROR_ACTIVE else self._log.warning
+        log("can_bus_state", old=self.bus_state.value, new=state.value, cause=cause)
+        self.bus_state = state
+        self.bus_state_changes[state] += 1
 
     async def _teardown(self) -> None:
         bus, self.bus = self.bus, None
@@ -270,6 +341,8 @@ class CanSource:
             self.bus = bus
             self.state = "up"
             self.reconnects += 1
+            # Bringing the link back up restarts its controller, and no error frame will say so.
+            self._set_bus_state(BusState.ERROR_ACTIVE, "reopened")
             self._log.warning("can_up", attempts=self._attempt,
                               down_s=round(time.monotonic() - down_since, 3))
             return
