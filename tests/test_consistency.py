@@ -73,3 +73,27 @@ def test_latched_until_thirty_seconds_of_consistency():
     verdicts = [(0.2 * k, det.update(fix(0.2 * k, position=100.0 if k == 100 else None))) for k in range(2, 400)]
     cleared = [t for t, v in verdicts if v is Verdict.CLEARED]
     assert len(cleared) == 1 and 20.0 + 30.0 <= cleared[0] <= 20.0 + 10.0 + 30.0 + 0.2 and not det.latched
+
+
+@pytest.mark.parametrize("rate_hz", [1.0, 2.0, 5.0, 10.0, 20.0])
+def test_the_window_catches_a_small_persistent_bias_at_any_fix_rate(rate_hz):
+    """The window takes one sample a second; the fixes between neither fail it nor clear it."""
+    det = ConsistencyDetector(spacing_s=1.0, window_s=10.0)
+    verdicts = []
+    for k in range(int(60 * rate_hz)):
+        verdicts.append(det.update(fix(k / rate_hz, position=12.0)))
+        if verdicts[-1] is Verdict.DETECTED:
+            break
+    assert verdicts[-1] is Verdict.DETECTED and det.test == "position_window"
+    # Ten samples of NIS 12 cross chi-square(20)'s gate at the 5th-8th second, whatever the rate.
+    assert len(verdicts) / rate_hz < 12.0
+
+
+def test_a_window_failure_between_samples_is_not_confirmed_by_an_unrelated_one():
+    det = ConsistencyDetector(spacing_s=1.0, window_s=10.0, confirm=2)
+    for k in range(50):
+        det.update(fix(k * 0.2))
+    det.reset_windows()
+    # One failing position fix, then clean ones: a single outlier stays an outlier.
+    assert det.update(fix(10.0, position=80.0)) is Verdict.SUSPECT
+    assert all(det.update(fix(10.0 + 0.2 * k)) is Verdict.TRUSTED for k in range(1, 20))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from canspoofd.decode import FrameDecoder, encode_speed_and_steering, load_dbc
@@ -19,7 +20,8 @@ LAT0, LON0 = 42.30, -83.23
 SPEED_MPS = 10.0
 
 
-def straight_drive(profile, *, seconds=60.0, jump_at=None, jump_m=50.0, gps_gap=None, gps_rate=5.0):
+def straight_drive(profile, *, seconds=60.0, jump_at=None, jump_m=50.0, gps_gap=None, gps_rate=5.0,
+                   hdop=0.9):
     """East at 10 m/s: CAN speed 50 Hz, steering 100 Hz, RMC+GGA at gps_rate; optional jump or gap."""
     db = load_dbc(profile.dbc_path)
     frame = LocalFrame(LAT0, LON0)
@@ -36,7 +38,7 @@ def straight_drive(profile, *, seconds=60.0, jump_at=None, jump_m=50.0, gps_gap=
         x = SPEED_MPS * (t - T0) + 0.4 * math.sin(k * 1.7)  # a little deterministic receiver noise
         y = 0.4 * math.cos(k * 2.3) + (jump_m if jump_at is not None and t - T0 >= jump_at else 0.0)
         lat, lon = frame.to_latlon(x, y)
-        for line in format_fix(t, lat, lon, speed_mps=SPEED_MPS, course_deg=90.0):
+        for line in format_fix(t, lat, lon, speed_mps=SPEED_MPS, course_deg=90.0, hdop=hdop):
             items.append((t, 1, line))
     items.sort(key=lambda item: (item[0], item[1]))
     return items
@@ -125,6 +127,7 @@ def test_bad_input_is_counted_never_fatal(demo_profile):
     assert counts["bad_inputs"] == 4  # unknown ids and no-fix epochs are not "bad"
     assert ("can", "time_backwards") in reasons and ("nmea", "no_fix") in reasons
     assert counts["fixes"] == 100
+    assert engine.unaccounted() == {"frames": 0, "samples": 0, "sentences": 0, "fixes": 0}
 
 
 def test_same_input_same_output(demo_profile):
@@ -230,13 +233,25 @@ def test_a_time_push_fires_the_clock_test(demo_profile):
     assert alarms[0].statistic == pytest.approx((2.0 / 0.25) ** 2, rel=0.05) and alarms[0].gate < alarms[0].statistic
 
 
-def test_a_fix_the_receiver_calls_poor_neither_teaches_nor_accuses(demo_profile):
+def test_a_fix_the_receiver_calls_poor_teaches_nothing_but_is_still_tested(demo_profile):
+    """Satellites and quality are the spoofer's to write: flagging every spoofed fix poor hides nothing."""
     engine = make_engine(demo_profile, detector_name="consistency", mode="live")
     events = run_live(engine, live_drive(demo_profile, degraded_after=40.0, jump_at=40.0))
-    assert not [e for e in events if isinstance(e, SpoofingDetected)]
+    alarms = [e for e in events if isinstance(e, SpoofingDetected)]
+    assert len(alarms) == 1 and alarms[0].time - T0 < 41.0
     # Every fix from 40 s on but the first, which still carries the last good epoch's GGA
-    # (a fix is its RMC with the latest GGA before it): that one is tested, jumped, and held back as suspect.
+    # (a fix is its RMC with the latest GGA before it).
     assert engine.counts["fixes_receiver_degraded"] == engine.counts["fixes"] - 201
+    assert not engine.gps_usable
+
+
+def test_a_fix_the_receiver_calls_poor_does_not_teach_the_filter(demo_profile):
+    engine = make_engine(demo_profile, detector_name="consistency", mode="live")
+    events = run_live(engine, live_drive(demo_profile, degraded_after=20.0))
+    assert not [e for e in events if isinstance(e, SpoofingDetected)]
+    assert engine.counts["fixes_receiver_degraded"] == engine.counts["fixes"] - 101
+    # Nothing since 20 s updated the filter: its position variance only grew from there.
+    assert engine.estimator.filter.P[0, 0] > 10 * demo_profile.estimator.gps_white_sigma_m ** 2
     assert not engine.gps_usable
 
 
@@ -311,3 +326,90 @@ def test_a_bus_back_with_other_timing_after_an_outage_is_no_false_alarm(demo_pro
     events = replay_drive(engine, shifted)
     assert engine.counts["can_outages"] == 1
     assert not [e for e in events if isinstance(e, SpoofingDetected)]
+
+
+# -- hostile input: what the receiver says is the spoofer's to write ---------------------------
+
+def _alarms(events):
+    return [e for e in events if isinstance(e, SpoofingDetected)]
+
+
+@pytest.mark.parametrize("field", ["lat_deg", "speed_mps", "course_deg", "hdop", "utc_time"])
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+def test_a_non_finite_fix_is_refused_at_the_door_and_detection_goes_on(demo_profile, field, value):
+    from dataclasses import replace
+
+    from canspoofd.nmea import NmeaParser
+
+    engine = make_engine(demo_profile, detector_name="consistency")
+    parser = NmeaParser()
+    events = list(engine.start(T0))
+    for t, kind, payload in straight_drive(demo_profile, jump_at=40.0, jump_m=111.0):
+        if kind == 0:
+            events += engine.feed_frame(payload[0], payload[1], t)
+            continue
+        fix = parser.feed(payload)
+        if fix is not None:
+            if abs(fix.time - (T0 + 30.0)) < 1e-6:
+                fix = replace(fix, **{field: value})
+            events += engine.feed_fix(fix)
+    summary = engine.finish()
+    assert summary.counts["gps_non_finite"] == 1 and summary.counts["bad_inputs"] == 1
+    assert [round(a.time - T0, 1) for a in _alarms(events)] == [40.2]
+    assert np.isfinite(engine.estimator.filter.s).all() and np.isfinite(engine.estimator.filter.P).all()
+    assert "NaN" not in summary.to_json() and "Infinity" not in summary.to_json()
+
+
+def test_a_non_finite_can_sample_is_refused(demo_profile):
+    from canspoofd.samples import SpeedSample, SteeringSample
+
+    engine = make_engine(demo_profile)
+    engine.feed_sample(SpeedSample(T0, 10.0))
+    assert engine.feed_sample(SpeedSample(T0 + 0.1, math.nan)) == []
+    assert engine.feed_sample(SteeringSample(math.inf, 0.0)) == []
+    assert engine.counts["can_non_finite"] == 2 and engine.integrator.time == T0
+    assert engine.unaccounted()["samples"] == 0
+
+
+@pytest.mark.parametrize(("hdop", "jump_m"), [(20.0, 30.0), (50.0, 111.0), (99.0, 30.0)])
+def test_a_reported_hdop_does_not_widen_the_gate(demo_profile, hdop, jump_m):
+    """A receiver's (spoofer's) HDOP may make a fix teach less; it cannot hide a jump."""
+    items = straight_drive(demo_profile, jump_at=40.0, jump_m=jump_m, hdop=hdop)
+    alarms = _alarms(run(make_engine(demo_profile, detector_name="consistency"), items))
+    assert alarms and alarms[0].time - T0 == pytest.approx(40.2, abs=1e-6)
+
+
+def test_a_clean_drive_with_a_poor_hdop_is_no_false_alarm(demo_profile):
+    items = straight_drive(demo_profile, hdop=8.0)
+    assert not _alarms(run(make_engine(demo_profile, detector_name="consistency"), items))
+
+
+@pytest.mark.parametrize("detector", ["paper", "consistency"])
+def test_one_fix_dated_a_day_ahead_costs_one_fix_not_the_drive(demo_profile, detector):
+    from canspoofd.nmea import format_sentence
+
+    items = straight_drive(demo_profile, jump_at=40.0)
+    at = next(i for i, item in enumerate(items) if item[1] == 1 and item[0] >= T0 + 30.0)
+    rmc = items[at][2]
+    body = rmc[1:rmc.index("*")].split(",")
+    body[9] = "020126"  # the epoch's time of day, a day later
+    items.insert(at, (items[at][0], 1, format_sentence(",".join(body))))
+    engine = make_engine(demo_profile, detector_name=detector)
+    events = run(engine, items)
+    counts = events[-1].counts
+    assert counts["gps_time_implausible"] == 1 and counts.get("gps_time_backwards", 0) == 0
+    assert _alarms(events) and 40.0 <= _alarms(events)[0].time - T0 < 43.0
+    assert engine.unaccounted() == {"frames": 0, "samples": 0, "sentences": 0, "fixes": 0}
+
+
+@pytest.mark.parametrize("push_s", [86400.0, 10 * 86400.0, -86400.0])
+def test_a_live_time_push_of_a_day_is_seen_at_once_and_breaks_nothing(demo_profile, push_s):
+    engine = make_engine(demo_profile, detector_name="consistency", mode="live")
+    rejects = []
+    engine.on_reject = lambda src, reason, detail, n: rejects.append((src, reason))
+    events = run_live(engine, live_drive(demo_profile, push_at=40.0, push_s=push_s))
+    alarms = _alarms(events)
+    assert len(alarms) == 1 and alarms[0].test == "clock"
+    assert alarms[0].time - T0 == pytest.approx(40.25, abs=1e-6)
+    assert not rejects
+    assert np.isfinite(engine.estimator.filter.s).all()

@@ -15,7 +15,8 @@ probability of ``P_FALSE`` per test and fix (canspoofd.estimator):
   push), where both clocks are known (live);
 - the windowed tests (``position_window``, ``speed_window``,
   ``course_window``): the sum of the last ``window_s`` seconds of one test's
-  NIS, chi-square with the summed degrees of freedom. A consistent filter's
+  NIS but its largest, chi-square with the summed degrees of freedom (less
+  the largest's: a lone outlier is the single-fix test's to judge). A consistent filter's
   innovations are white (one per receiver correlation time), so a slow drift well under the single-fix gate adds
   up here.
 
@@ -92,16 +93,24 @@ class ConsistencyDetector:
                 hist.append((a.time, inn.nis, inn.dof))
                 while hist and hist[0][0] <= a.time - self.window_s:
                     hist.popleft()
-                if len(hist) >= 2:
-                    dof = sum(d for _, _, d in hist)
-                    out[f"{name}_window"] = (sum(v for _, v, _ in hist), chi2_gate(dof, self.p_false))
+                if len(hist) >= 3:
+                    # Leave the largest sample out: one outlier is the single-fix test's to judge
+                    # (and to confirm or not), and would otherwise fail the window for window_s.
+                    worst = max(range(len(hist)), key=lambda i: hist[i][1])
+                    dof = sum(d for _, _, d in hist) - hist[worst][2]
+                    out[f"{name}_window"] = (sum(v for _, v, _ in hist) - hist[worst][1],
+                                             chi2_gate(dof, self.p_false))
         return out
 
     def update(self, a: Assessment) -> Verdict:
         stats = self.last = self.statistics(a)
         over = {k for k, (value, gate) in stats.items() if value > gate}
-        self._failing = {k: self._failing.get(k, 0) + 1 for k in over}
-        confirmed = [k for k, n in self._failing.items() if n >= self.confirm]
+        # "In a row" counts the fixes a test had a statistic on: a window takes one sample per
+        # correlation time, so the fixes between (at 2-20 Hz) neither fail nor clear it.
+        before = self._failing
+        self._failing = {k: n for k, n in before.items() if k not in stats}
+        self._failing.update({k: before.get(k, 0) + 1 for k in over})
+        confirmed = [k for k in over if self._failing[k] >= self.confirm]
         failed = bool(confirmed) if not self.latched else bool(over)
         if failed:
             name = max(confirmed or over, key=lambda k: stats[k][0] / stats[k][1])
@@ -120,9 +129,11 @@ class ConsistencyDetector:
         if a.time - self._consistent_since >= self.clear_s:
             self.latched = False
             self._history.clear()
+            self._failing.clear()
             return Verdict.CLEARED
         return Verdict.SPOOFED
 
     def reset_windows(self) -> None:
         """The estimator started again: old innovations belong to another filter."""
         self._history.clear()
+        self._failing.clear()

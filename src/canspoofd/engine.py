@@ -42,9 +42,16 @@ MIN_SATELLITES = 4
 # may schedule the reader late by as much again. The gate (5.3 sigma) is then a 1.3 s clock jump.
 CLOCK_SIGMA_S = 0.25
 CLOCK_REF_GAIN = 0.05
-# Inputs that are wrong, as opposed to merely ignored (other IDs, no-fix epochs, bus error frames).
-BAD_INPUTS = ("can_wrong_dlc", "can_undecodable", "can_time_backwards", "can_malformed_line",
-              "nmea_bad_checksum", "nmea_parse_error", "gps_time_backwards")
+# Rejections that are not wrong input, merely input of no use (other IDs, no-fix epochs, bus
+# error frames): every other rejection is a bad input.
+NOT_BAD = frozenset({"can_unknown_id", "can_error_frame", "nmea_no_fix", "nmea_empty"})
+# A fix this far ahead of every input before it has a time no other input vouches for (a receiver
+# dated a day ahead, a spoofer's clock). A real pause of both logs costs one fix; a push of less
+# is tested against the car like any fix.
+MAX_FIX_LEAD_S = 10.0
+# A live fix's epoch is before its receive time, by the serial line and the scheduler: never
+# after it, nor longer before than this. The clock test sees any larger jump of the receiver's UTC.
+MAX_EPOCH_LAG_S = 2.0
 
 # (source, reason, detail, count so far): the shell decides how to log it.
 RejectHook = Callable[[str, str, str, int], None]
@@ -144,6 +151,10 @@ class Engine:
         self._clock_ref: float | None = None  # receiver UTC - receive time, over trusted fixes
         self._clock_offset: float | None = None
         self._last_position_time = -math.inf
+        self._latest_input = -math.inf  # the latest time any accepted input carried
+        # Each input's one outcome, by stage, so that unaccounted() can prove none went uncounted.
+        self._ledger: Counter[str] = Counter()
+        self._rejected_keys: set[str] = set()
 
     # -- inputs ---------------------------------------------------------------------------
 
@@ -155,19 +166,39 @@ class Engine:
                    is_extended: bool = False) -> list[Event]:
         self.counts["frames"] += 1
         if is_error_frame:
-            self.reject("can", "error_frame", f"at {time:.3f}")
+            self._reject_input("frame", "can", "error_frame", f"at {time:.3f}")
             return []
         if self.decoder is None:
             raise RuntimeError("this Engine was built without a FrameDecoder")
         try:
             sample = self.decoder.decode(frame_id, data, time, is_extended=is_extended)
         except FrameRejected as exc:
-            self.reject("can", exc.reason, str(exc))
+            self._reject_input("frame", "can", exc.reason, str(exc))
             return []
+        self._ledger["frame_decoded"] += 1
         return self.feed_sample(sample)
 
+    def feed_bad_line(self, source: str, reason: str, detail: str) -> None:
+        """A log line its reader could not make an input of: one frame or sentence, rejected."""
+        if source == "can":
+            self.counts["frames"] += 1
+            self._reject_input("frame", source, reason, detail)
+        else:
+            self.counts["nmea_sentences"] += 1
+            self._reject_input("sentence", source, reason, detail)
+
     def feed_sample(self, sample: CanSample) -> list[Event]:
+        self._ledger["sample_in"] += 1
+        value = sample.speed_mps if isinstance(sample, SpeedSample) else sample.steering_wheel_rad
+        if not (math.isfinite(sample.time) and math.isfinite(value)):
+            self._reject_input("sample", "can", "non_finite", repr(sample))
+            return []
+        if self.integrator.time is not None and sample.time < self.integrator.time:
+            self._reject_input("sample", "can", "time_backwards",
+                               f"{sample.time:.6f} < {self.integrator.time:.6f}")
+            return []
         self.counts["speed_samples" if isinstance(sample, SpeedSample) else "steering_samples"] += 1
+        self._latest_input = max(self._latest_input, sample.time)
         silent_s = sample.time - self.integrator.time if self.integrator.time is not None else 0.0
         if silent_s > self.profile.reconstruction.can_timeout_s and not self.detector.latched:
             # Nobody knows how the car moved meanwhile; while latched, the frozen anchor is all we have.
@@ -177,9 +208,7 @@ class Engine:
                 self.estimator.reset()
                 self.detector.reset_windows()  # type: ignore[union-attr]
         outcome = self.integrator.feed(sample)
-        if outcome is StepOutcome.BACKWARDS:
-            self.reject("can", "time_backwards", f"{sample.time:.6f} < {self.integrator.time:.6f}")
-            return []
+        assert outcome is not StepOutcome.BACKWARDS  # refused above, before anything saw the sample
         if outcome is StepOutcome.GAP:
             self.counts["can_gaps"] += 1
         if self.estimator is not None:
@@ -197,14 +226,27 @@ class Engine:
         try:
             fix = self.parser.feed(line, received=time)
         except NmeaRejected as exc:
-            self.reject("nmea", exc.reason, f"{exc} in {line.strip()[:80]!r}")
+            self._reject_input("sentence", "nmea", exc.reason, f"{exc} in {line.strip()[:80]!r}")
             return []
-        return [] if fix is None else self.feed_fix(fix)
+        if fix is None:
+            self._ledger["sentence_consumed"] += 1
+            return []
+        self._ledger["sentence_fix"] += 1
+        return self.feed_fix(fix)
 
     def feed_fix(self, fix: GpsFix) -> list[Event]:
-        if self.last_fix is not None and fix.time <= self.last_fix.time:
-            self.reject("gps", "time_backwards", f"{fix.time:.3f} <= {self.last_fix.time:.3f}")
+        self._ledger["fix_in"] += 1
+        if not _fix_is_finite(fix):
+            self._reject_input("fix", "gps", "non_finite", repr(fix))
             return []
+        if self.last_fix is not None and fix.time <= self.last_fix.time:
+            self._reject_input("fix", "gps", "time_backwards", f"{fix.time:.3f} <= {self.last_fix.time:.3f}")
+            return []
+        if self._latest_input > -math.inf and fix.time - self._latest_input > MAX_FIX_LEAD_S:
+            self._reject_input("fix", "gps", "time_implausible",
+                               f"{fix.time:.3f} is {fix.time - self._latest_input:.0f} s after every input before it")
+            return []
+        self._latest_input = max(self._latest_input, fix.time)
         interval_s = fix.time - self.last_fix.time if self.last_fix is not None else 0.0
         self.counts["fixes"] += 1
         events: list[Event] = []
@@ -247,13 +289,16 @@ class Engine:
 
     def _test_against_estimator(self, fix: GpsFix, gps_x: float, gps_y: float, interval_s: float) -> list[Event]:
         assert self.estimator is not None
-        if not self._receiver_vouches(fix):
-            # The receiver says this fix is poor: it neither teaches nor accuses.
+        # The receiver saying a fix is poor (quality, satellites) narrows trust: such a fix never
+        # teaches. It cannot widen the gates: the spoofer writes those fields, so it is still tested.
+        vouched = self._receiver_vouches(fix)
+        if not vouched:
             self.counts["fixes_receiver_degraded"] += 1
-            self.last_fix_suspect = True
-            return []
         assessment = self.estimator.assess(Measurement(self._epoch_time(fix), gps_x, gps_y, fix.speed_mps,
                                                        fix.course_deg, fix.hdop, interval_s))
+        if assessment is None and not vouched:
+            self.last_fix_suspect = True
+            return []
         if assessment is None:  # the filter is still starting
             self.counts["fixes_untested"] += 1
             self.last_fix_suspect = False
@@ -263,16 +308,21 @@ class Engine:
         verdict = self.detector.update(assessment)  # type: ignore[arg-type]
         if self.on_assessment is not None:
             self.on_assessment(assessment, verdict)
-        if verdict.trusted:
+        if verdict.trusted and vouched:
             self.estimator.accept(fix.time)
             self._trust_clock()
         else:
             self.estimator.reject()
         return self._conclude(fix, verdict, Pose(assessment.x_m, assessment.y_m, assessment.heading_rad),
-                              gps_x, gps_y)
+                              gps_x, gps_y, vouched=vouched)
 
-    def _conclude(self, fix: GpsFix, verdict: Verdict, predicted: Pose, gps_x: float, gps_y: float) -> list[Event]:
-        """What a tested fix leaves behind, for either detector: counts, trace, alert, learning, position."""
+    def _conclude(self, fix: GpsFix, verdict: Verdict, predicted: Pose, gps_x: float, gps_y: float, *,
+                  vouched: bool = True) -> list[Event]:
+        """What a tested fix leaves behind, for either detector: counts, trace, alert, learning, position.
+
+        A fix its receiver does not vouch for is tested like any other, but teaches nothing and is
+        not one to steer by: its epoch's position is the reconstruction.
+        """
         distance = math.hypot(predicted.x_m - gps_x, predicted.y_m - gps_y)
         self.counts["fixes_tested"] += 1
         if verdict is Verdict.TRUSTED:  # the error of the backup against GPS that passed
@@ -281,11 +331,14 @@ class Engine:
             self.trace.append(TracePoint(fix.time, gps_x, gps_y, predicted.x_m, predicted.y_m, distance,
                                          verdict.value))
         events = self._alert(verdict, fix, predicted, distance)
-        self.last_fix_suspect = verdict is Verdict.SUSPECT
-        self._learn(fix, verdict)
-        if self.positions and verdict.trusted:
+        self.last_fix_suspect = verdict is Verdict.SUSPECT or not vouched
+        if vouched:
+            self._learn(fix, verdict)
+        elif self.learner is not None:
+            self.learner.feed_fix(fix, trusted=False)
+        if self.positions and verdict.trusted and vouched:
             events.append(self._gps_position(fix))
-        elif self.positions and verdict is Verdict.SUSPECT:
+        elif self.positions and (verdict is Verdict.SUSPECT or (verdict.trusted and not vouched)):
             # Not yet an alarm, but not a fix to steer by: this epoch's position is the reconstruction.
             events.append(self._reconstructed_position(fix.time, predicted))
         return events
@@ -307,7 +360,8 @@ class Engine:
         self._clock_offset = fix.utc_time - fix.time
         if self._clock_ref is None:
             self._clock_ref = self._clock_offset
-        return fix.utc_time - self._clock_ref
+        # A receiver's UTC pushed or pulled (by a spoofer, by a day) moves the epoch only this far.
+        return min(max(fix.utc_time - self._clock_ref, fix.time - MAX_EPOCH_LAG_S), fix.time)
 
     def _add_clock_test(self, fix: GpsFix, assessment: Assessment) -> None:
         """The offset between the receiver's UTC and the receive time must hold still.
@@ -331,8 +385,26 @@ class Engine:
         end = time if time is not None else max(self.integrator.time or 0.0,
                                                 self.last_fix.time if self.last_fix else 0.0)
         counts = dict(sorted(self.counts.items()))
-        counts["bad_inputs"] = sum(self.counts[k] for k in BAD_INPUTS)
+        counts["bad_inputs"] = self.bad_inputs
         return Summary(time=end, counts=counts, reconstruction_error_m=self.errors.as_dict())
+
+    @property
+    def bad_inputs(self) -> int:
+        return sum(self._ledger[f"rejected_{key}"] for key in self._rejected_keys if key not in NOT_BAD)
+
+    def unaccounted(self) -> dict[str, int]:
+        """Inputs with no outcome, by stage; all zero when every input was counted exactly once.
+
+        A frame is decoded or rejected; a sample is taken or rejected; a sentence is a fix, consumed
+        (the parser's other sentence types) or rejected; a fix is counted in ``fixes`` or rejected.
+        """
+        led = self._ledger
+        taken = self.counts["speed_samples"] + self.counts["steering_samples"]
+        return {"frames": self.counts["frames"] - led["frame_decoded"] - led["frame_rejected"],
+                "samples": led["sample_in"] - taken - led["sample_rejected"],
+                "sentences": (self.counts["nmea_sentences"] - led["sentence_fix"] - led["sentence_consumed"]
+                              - led["sentence_rejected"]),
+                "fixes": led["fix_in"] - self.counts["fixes"] - led["fix_rejected"]}
 
     # -- state ----------------------------------------------------------------------------
 
@@ -407,8 +479,22 @@ class Engine:
         self.counts["spoofing_cleared"] += 1
         return [SpoofingCleared(**common)]
 
+    def _reject_input(self, stage: str, source: str, reason: str, detail: str) -> None:
+        """An input's outcome is this rejection: counted once, under its stage for the books."""
+        self._ledger[f"{stage}_rejected"] += 1
+        self.reject(source, reason, detail)
+
     def reject(self, source: str, reason: str, detail: str) -> None:
+        """Count (and hand to the shell) a rejection; the shell's own, such as internal errors, too."""
         key = f"{source}_{reason}"
         self.counts[key] += 1
+        self._ledger[f"rejected_{key}"] += 1
+        self._rejected_keys.add(key)
         if self.on_reject is not None:
             self.on_reject(source, reason, detail, self.counts[key])
+
+
+def _fix_is_finite(fix: GpsFix) -> bool:
+    """Nothing non-finite enters the core: the parsers refuse it, and this holds the door for any caller."""
+    values = (fix.time, fix.lat_deg, fix.lon_deg, fix.speed_mps, fix.course_deg, fix.hdop, fix.utc_time)
+    return all(v is None or math.isfinite(v) for v in values)

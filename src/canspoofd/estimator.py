@@ -279,7 +279,9 @@ class DeadReckoner:
         H[0, LAT], H[1, LAT] = -v * c, -v * sn
         if s[K]:
             H[0, K], H[1, K] = -lat * v / s[K] * c, -lat * v / s[K] * sn
-        sigma = cfg.gps_white_sigma_m * max(m.hdop or 1.0, 1.0)
+        # The profile's figure, whatever the receiver reports: an HDOP is the spoofer's to write, and
+        # may narrow trust (``teaching_noise``) but never widen a gate.
+        sigma = cfg.gps_white_sigma_m
         R = np.eye(2) * sigma * sigma
         # A speed held since its last sample: the car may have sped up or braked meanwhile.
         along = 0.5 * cfg.accel_sigma_mps2 * self._speed_age(m.time) ** 2
@@ -330,6 +332,14 @@ class DeadReckoner:
         I_KH = np.eye(N_STATES) - Kg @ H
         self.P = I_KH @ self.P @ I_KH.T + Kg @ R @ Kg.T
         self._refresh_motion()
+
+
+def teaching_noise(cfg: EstimatorConfig, hdop: float | None) -> np.ndarray:
+    """What a reported HDOP over 1 adds to R for the update only: a poor fix moves the filter less.
+
+    R_update = (sigma * max(HDOP, 1))^2 I, against the test's sigma^2 I."""
+    factor = max(hdop or 1.0, 1.0) if hdop is not None and math.isfinite(hdop) else 1.0
+    return np.eye(2) * cfg.gps_white_sigma_m ** 2 * (factor * factor - 1.0)
 
 
 def nis(residual: np.ndarray, S: np.ndarray) -> float:
@@ -443,10 +453,12 @@ class Estimator:
         if self.filter is None:
             self._try_start(m)
             return None
+        if not all(math.isfinite(v) for v in (m.time, m.x_m, m.y_m, m.interval_s)):
+            raise ValueError(f"non-finite measurement {m}: the engine refuses such fixes")
         f = self.filter
         r, H, R, S = f.position_innovation(m)
         innovations = {"position": Innovation(nis(r, S), 2, tuple(r), log_det(S))}
-        rows, residuals, noise = [H], [r], [R]
+        rows, residuals, noise = [H], [r], [R + teaching_noise(self.cfg, m.hdop)]
         for name, res, h, var in f.motion_innovations(m):
             s_var = float(h @ f.P @ h) + var
             innovations[name] = Innovation(res * res / s_var, 1, (res,), math.log(s_var))

@@ -7,6 +7,7 @@ Each event serialises to one JSON object with an ``event`` key naming its kind.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field
 from typing import Any, ClassVar
 
@@ -27,7 +28,8 @@ class Event:
         return {"event": self.kind, **_rounded(body)}
 
     def to_json(self) -> str:
-        return json.dumps(self.to_dict(), separators=(",", ":"), sort_keys=False)
+        # Strict JSON: a non-finite number (which no input should ever produce) is null, never NaN.
+        return json.dumps(self.to_dict(), separators=(",", ":"), sort_keys=False, allow_nan=False)
 
 
 @dataclass(frozen=True, slots=True)
@@ -96,9 +98,9 @@ ALERT_KINDS = frozenset({SpoofingDetected.kind, SpoofingCleared.kind, GpsLost.ki
 
 
 def _rounded(value: Any) -> Any:
-    """Round floats so that output is stable across platforms (1e-9 deg ~ 0.1 mm)."""
+    """Round floats so that output is stable across platforms (1e-9 deg ~ 0.1 mm); non-finite is null."""
     if isinstance(value, float):
-        return round(value, 9)
+        return round(value, 9) if math.isfinite(value) else None
     if isinstance(value, dict):
         return {k: _rounded(v) for k, v in value.items()}
     if isinstance(value, list):
