@@ -413,3 +413,31 @@ def test_a_live_time_push_of_a_day_is_seen_at_once_and_breaks_nothing(demo_profi
     assert alarms[0].time - T0 == pytest.approx(40.25, abs=1e-6)
     assert not rejects
     assert np.isfinite(engine.estimator.filter.s).all()
+
+
+def test_a_hostile_fix_does_not_poison_what_the_car_learns(demo_profile):
+    """The learner's figures after a drive with a NaN and an infinite fix equal those without them."""
+    from dataclasses import replace
+
+    from canspoofd.nmea import NmeaParser
+    from canspoofd.online_calibration import OnlineCalibrator
+
+    def learned(poison):
+        learner = OnlineCalibrator(demo_profile)
+        engine = make_engine(demo_profile, detector_name="consistency", learner=learner)
+        parser = NmeaParser()
+        for t, kind, payload in straight_drive(demo_profile, seconds=60.0):
+            if kind == 0:
+                engine.feed_frame(payload[0], payload[1], t)
+            elif (fix := parser.feed(payload)) is not None:
+                if poison and abs(fix.time - (T0 + 20.0)) < 1e-6:
+                    engine.feed_fix(replace(fix, course_deg=math.nan, speed_mps=math.inf))
+                    continue
+                engine.feed_fix(fix)
+        return learner.current()
+
+    clean, poisoned = learned(False), learned(True)
+    assert poisoned.spans_used > 100
+    assert poisoned.steering_ratio == pytest.approx(clean.steering_ratio, rel=1e-3)
+    assert poisoned.speed_scale == pytest.approx(clean.speed_scale, rel=1e-3)
+    assert poisoned.steering_offset_deg == pytest.approx(clean.steering_offset_deg, abs=0.01)
