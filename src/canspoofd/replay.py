@@ -44,8 +44,7 @@ def replay(engine: Engine, can_log: str | Path, nmea_file: str | Path, *,
         elif isinstance(record, SentenceRecord):
             yield from engine.feed_sentence(record.line)
         else:
-            engine.counts["frames"] += 1
-            engine.reject(record.source, record.reason, f"line {record.line_no}: {record.text!r}")
+            engine.feed_bad_line(record.source, record.reason, f"line {record.line_no}: {record.text!r}")
         if progress is not None and n % progress_every == 0:
             progress(time)
     yield engine.finish()
