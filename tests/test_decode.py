@@ -101,10 +101,7 @@ SIG_VALTYPE_ 2147484058 ANGLE : 2;
 """
 
 
-@pytest.fixture
-def float_profile(tmp_path):
-    (tmp_path / "float.dbc").write_text(FLOAT_DBC)
-    (tmp_path / "float.toml").write_text("""
+FLOAT_PROFILE = """
 [vehicle]
 name = "float car"
 wheelbase_m = 2.7
@@ -124,8 +121,19 @@ message = "STEER_X"
 signal = "ANGLE"
 unit = "deg"
 positive = "left"
-""")
-    return load_profile(tmp_path / "float.toml")
+"""
+
+
+def write_float_profile(directory):
+    """The float car's DBC and profile, written to ``directory``; its profile loaded."""
+    (directory / "float.dbc").write_text(FLOAT_DBC)
+    (directory / "float.toml").write_text(FLOAT_PROFILE)
+    return load_profile(directory / "float.toml")
+
+
+@pytest.fixture
+def float_profile(tmp_path):
+    return write_float_profile(tmp_path)
 
 
 @pytest.mark.parametrize("speed,fine", [(math.nan, 0.0), (math.inf, 0.0), (3e38, 3e38), (math.inf, -math.inf)])
