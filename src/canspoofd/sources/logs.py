@@ -9,14 +9,16 @@ from __future__ import annotations
 import datetime as dt
 import math
 import re
+from collections import deque
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import TextIO
 
 import can
 
-from canspoofd.errors import SourceError
-from canspoofd.nmea import utc_seconds
+from canspoofd.errors import NmeaRejected, SourceError
+from canspoofd.nmea import DayClock, TimeOfDay, parse_ddmmyy, parse_time_of_day, parse_zda_date
 
 # linux/can.h: the flag bit of an error frame's ID, and the 11- and 29-bit ID masks.
 CAN_ERR_FLAG = 0x20000000
@@ -175,54 +177,169 @@ def _numbered_messages(messages: Iterable[can.Message]) -> Iterator[_Numbered]:
         yield n, f"{msg.arbitration_id:X}#{data.hex().upper()}", record
 
 
-_TIME_FIELD = re.compile(r"^\$..(RMC|GGA|GLL|ZDA|GNS),(\d{6}(?:\.\d+)?),")
-_RMC_DATE = re.compile(r"^\$..RMC,[^,]*,[^,]*,[^,]*,[^,]*,[^,]*,[^,]*,[^,]*,[^,]*,(\d{6}),")
+# An NMEA line's ordering time more than this from the running time must be confirmed by the next
+# line that tells the two apart: five epochs of a 1 Hz receiver, while a receiver's consecutive
+# timed lines are at most one epoch apart outside an outage (which the lines after it confirm).
+MAX_UNCONFIRMED_NMEA_JUMP_S = 5.0
+# How many timed lines after a jump may be read to decide it. After an RMC with a new date, the
+# GGA of its epoch cannot tell (it has no date); the next RMC or ZDA can, one epoch on.
+NMEA_LOOKAHEAD_TIMED_LINES = 8
+# How many lines (timed or not) may wait behind an undecided jump: a bound on the memory one line costs.
+NMEA_LOOKAHEAD_LINES = 256
+
+_TIME_FIELD = re.compile(r"^\$..(RMC|GGA|GLL|ZDA|GNS),([^,*]*)")
+_RMC_DATE = re.compile(r"^\$..RMC,[^,]*,[^,]*,[^,]*,[^,]*,[^,]*,[^,]*,[^,]*,[^,]*,([^,*]*)")
+_ZDA_DATE = re.compile(r"^\$..ZDA,[^,]*,([0-9]{2}),([0-9]{2}),([0-9]{4})[,*]")
 
 
-def read_nmea_file(path: str | Path) -> list[SentenceRecord]:
-    """NMEA lines stamped with the receiver's own UTC, for merging with a CAN log.
+@dataclass(frozen=True, slots=True)
+class _Stamp:
+    """What one line says of the time: its time of day and, for RMC and ZDA, its date."""
 
-    NMEA carries only the time of day in most sentences and the date in RMC, so
-    each line takes the date of the nearest RMC; a line without a time field
-    takes the time of the line before it. Lines are returned in file order.
+    tod: TimeOfDay
+    date: dt.date | None
+
+    def utc(self, clock: DayClock) -> float | None:
+        """The line's UNIX time on ``clock``, which it advances."""
+        return clock.dated(self.date, self.tod) if self.date is not None else clock.undated(self.tod)
+
+
+def read_nmea_file(path: str | Path) -> Iterator[SentenceRecord]:
+    """NMEA lines stamped with the receiver's own UTC, for merging with a CAN log; streamed.
+
+    NMEA carries only the time of day in most sentences and the date in RMC and
+    ZDA, so each line takes the date of the last dated line (lines before the
+    first take the first's), rolled over at midnight (``DayClock``); a line
+    without a time field takes the time of the line before it. Lines are
+    yielded in file order, one record per non-empty line, text unchanged.
+
+    The time only orders the merge, which needs each stream sorted, so one
+    hostile line must not move the rest: a time more than
+    MAX_UNCONFIRMED_NMEA_JUMP_S from the running time is honoured only when the
+    first later line that tells the two apart (within NMEA_LOOKAHEAD_TIMED_LINES
+    timed lines) agrees with it rather than with the running time; otherwise
+    the line keeps the running time and its date is not taken. The parser still
+    reads the line's own time; the engine judges it against the CAN clock.
+
+    The file is opened here (SourceError if it cannot be), read as it is consumed.
     """
     path = Path(path)
     try:
-        lines = path.read_text(errors="replace").splitlines()
+        handle = path.open("r", errors="replace")
     except FileNotFoundError:
         raise SourceError(f"NMEA file {path} does not exist") from None
     except OSError as exc:
         raise SourceError(f"cannot read NMEA file {path}: {exc.strerror}") from None
-    date = next((d for d in (_rmc_date(line) for line in lines) if d), None)
-    records: list[SentenceRecord] = []
-    last_time = 0.0
-    last_tod: float | None = None
-    for line in lines:
-        if not line.strip():
-            continue
-        date = _rmc_date(line) or date
-        match = _TIME_FIELD.match(line.strip())
-        if match and date is not None:
-            try:
-                hh, mm, ss = int(match.group(2)[:2]), int(match.group(2)[2:4]), float(match.group(2)[4:])
-                tod = hh * 3600 + mm * 60 + ss
-                if last_tod is not None and tod < last_tod - 43200:
-                    date += dt.timedelta(days=1)  # midnight rollover before the next RMC says so
-                last_tod = tod
-                whole = int(ss)
-                last_time = utc_seconds(date, dt.time(hh, mm, whole, int(round((ss - whole) * 1e6)) % 1000000))
-            except ValueError:
-                pass  # the parser will reject this line; keep the previous time for ordering
-        records.append(SentenceRecord(last_time, line))
-    return records
-
-
-def _rmc_date(line: str) -> dt.date | None:
-    match = _RMC_DATE.match(line.strip())
-    if not match:
-        return None
-    d = match.group(1)
     try:
-        return dt.date(2000 + int(d[4:6]), int(d[2:4]), int(d[0:2]))
-    except ValueError:
+        start = _first_agreed_time(handle)
+        handle.seek(0)
+    except OSError as exc:
+        handle.close()
+        raise SourceError(f"cannot read NMEA file {path}: {exc.strerror}") from None
+    return _ordered(handle, start)
+
+
+def _stamp(text: str) -> _Stamp | None:
+    match = _TIME_FIELD.match(text)
+    if match is None:
         return None
+    try:
+        tod = parse_time_of_day(match.group(2))
+    except NmeaRejected:
+        return None  # the parser will reject this line; it keeps the previous time for ordering
+    return _Stamp(tod, _line_date(text))
+
+
+def _line_date(text: str) -> dt.date | None:
+    """The date an RMC or ZDA line carries, None for any other line or an unreadable date."""
+    if (match := _RMC_DATE.match(text)) is not None:
+        try:
+            return parse_ddmmyy(match.group(1))
+        except NmeaRejected:
+            return None
+    if (match := _ZDA_DATE.match(text)) is not None:
+        try:
+            return parse_zda_date(match.group(1), match.group(2), match.group(3))
+        except NmeaRejected:
+            return None
+    return None
+
+
+def _first_agreed_time(lines: Iterable[str]) -> tuple[DayClock, float] | None:
+    """The clock and time at the first dated line the next dated line agrees with (else the first).
+
+    So that one hostile first RMC does not date the lines before it, nor start the running time.
+    """
+    first: tuple[DayClock, float] | None = None
+    previous: tuple[DayClock, float] | None = None
+    for line in lines:
+        stamp = _stamp(line.strip())
+        if stamp is None or stamp.date is None:
+            continue
+        clock = DayClock()
+        current = (clock, stamp.utc(clock))
+        if previous is not None and abs(current[1] - previous[1]) <= MAX_UNCONFIRMED_NMEA_JUMP_S:
+            return previous
+        first = first or current
+        previous = current
+    return first
+
+
+def _ordered(handle: TextIO, start: tuple[DayClock, float] | None) -> Iterator[SentenceRecord]:
+    with handle:
+        clock, running = start if start is not None else (DayClock(), None)
+        entries = ((text, _stamp(text)) for text in (line.strip() for line in handle) if text)
+        ahead: deque[tuple[str, _Stamp | None]] = deque()
+        # Lines before the first accepted time wait for it: the start time is a later line's.
+        held: list[str] | None = []
+        while True:
+            if not ahead:
+                entry = next(entries, None)
+                if entry is None:
+                    break
+                ahead.append(entry)
+            text, stamp = ahead.popleft()
+            trial = replace(clock)
+            utc = stamp.utc(trial) if stamp is not None else None
+            accepted = utc is not None and (running is None or abs(utc - running) <= MAX_UNCONFIRMED_NMEA_JUMP_S
+                                            or _confirmed(utc, trial, clock, running, ahead, entries))
+            if accepted:
+                clock, running = trial, utc
+            if held is not None and not accepted and len(held) < NMEA_LOOKAHEAD_LINES:
+                held.append(text)
+                continue
+            if held is not None:
+                yield from (SentenceRecord(running if running is not None else 0.0, line) for line in held)
+                held = None
+            yield SentenceRecord(running if running is not None else 0.0, text)
+        yield from (SentenceRecord(running if running is not None else 0.0, line) for line in held or ())
+
+
+def _confirmed(jump_utc: float, after: DayClock, before: DayClock, running: float,
+               ahead: deque[tuple[str, _Stamp | None]], entries: Iterator[tuple[str, _Stamp | None]]) -> bool:
+    """Whether the first later line that tells the jump from the running time apart agrees with the jump.
+
+    Each later line is read on both clocks: a GGA after an RMC with a new date says the same on
+    both (it has no date) and decides nothing. Lines read ahead stay in ``ahead`` for the caller.
+    """
+    timed = 0
+    index = 0
+    while timed < NMEA_LOOKAHEAD_TIMED_LINES:
+        if index == len(ahead):
+            entry = next(entries, None) if len(ahead) < NMEA_LOOKAHEAD_LINES else None
+            if entry is None:
+                return False
+            ahead.append(entry)
+        _, stamp = ahead[index]
+        index += 1
+        if stamp is None:
+            continue
+        timed += 1
+        with_jump, without = stamp.utc(replace(after)), stamp.utc(replace(before))
+        agrees = with_jump is not None and abs(with_jump - jump_utc) <= MAX_UNCONFIRMED_NMEA_JUMP_S
+        disagrees = without is not None and abs(without - running) <= MAX_UNCONFIRMED_NMEA_JUMP_S
+        if agrees != disagrees:
+            return agrees
+        if not agrees:
+            return False  # a third time: neither the jump nor the running time is confirmed
+    return False

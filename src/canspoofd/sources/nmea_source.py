@@ -27,7 +27,7 @@ import errno
 import os
 import stat
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Iterator
 from pathlib import Path
 
 import serial
@@ -242,7 +242,7 @@ class NmeaFileSource:
         self._sleep = sleep
         self._stamp: Stamp = stamp or ReceiveClock().now
         self._log = get_logger("gps").bind(logger="gps", file=path)
-        self._records: list[SentenceRecord] | None = None
+        self._records: Iterator[SentenceRecord] | None = None
         self.state = "closed"  # closed | up | finished
         self.lines = 0
         self.failures = 0
@@ -250,9 +250,9 @@ class NmeaFileSource:
         self.last_line_monotonic: float | None = None
 
     def open(self) -> None:
-        self._records = read_nmea_file(self.path)  # SourceError if unreadable
+        self._records = read_nmea_file(self.path)  # SourceError if unreadable; read as it is played
         self.state = "up"
-        self._log.info("gps_file_open", lines=len(self._records))
+        self._log.info("gps_file_open")
 
     async def run(self) -> None:
         assert self._records is not None, "open() first"
