@@ -277,11 +277,11 @@ def test_the_bus_state_follows_error_frames_and_frames_keep_flowing():
         got.append(msg)
         states.append(source.bus_state)
 
+    source = CanSource(lambda: can.Bus(channel=channel, interface="virtual"), handler, name=channel,
+                       thread_poll_s=0.02)
+
     async def main() -> None:
-        nonlocal source
         with capture_logs() as logs:
-            source = CanSource(lambda: can.Bus(channel=channel, interface="virtual"), handler, name=channel,
-                               thread_poll_s=0.02)
             source.open()
             task = asyncio.create_task(source.run())
             sender = can.Bus(channel=channel, interface="virtual")
@@ -300,7 +300,6 @@ def test_the_bus_state_follows_error_frames_and_frames_keep_flowing():
                            ("error-passive", "bus-off", "busoff", "warning"),
                            ("bus-off", "error-active", "restarted", "info")]
 
-    source: CanSource
     asyncio.run(asyncio.wait_for(main(), 10))
     assert [m.arbitration_id for m in got] == [m.arbitration_id for m in sent]
     A, W, P, O = BusState.ERROR_ACTIVE, BusState.WARNING, BusState.ERROR_PASSIVE, BusState.BUS_OFF

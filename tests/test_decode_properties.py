@@ -47,7 +47,7 @@ _payloads = st.one_of(st.binary(max_size=10).map(lambda b: b.hex().upper()), st.
 _candump_lines = st.builds("({}) {} {}#{}{}".format, _stamps, st.sampled_from(["vcan0", "can0", ""]), _ids, _payloads,
                            st.sampled_from(["", " R", " T", " X"]))
 # Anything a text file can hold on one line (no line breaks, nothing UTF-8 cannot write).
-_any_line = st.text(st.characters(blacklist_categories=("Cs",), blacklist_characters="\r\n"), max_size=60)
+_any_line = st.text(st.characters(exclude_categories=["Cs"], exclude_characters="\r\n"), max_size=60)
 _lines = st.lists(st.one_of(_candump_lines, _any_line), max_size=25)
 
 

@@ -98,6 +98,8 @@ class FrameDecoder:
                                             decode_choices=False, scaling=True)
         except Exception as exc:  # cantools raises DecodeError and friends
             raise FrameRejected("undecodable", f"{binding.message.name}: {exc}") from None
+        if not isinstance(values, dict):  # a container message decodes to its parts, not to signals
+            raise FrameRejected("undecodable", f"{binding.message.name} is a container message")
         raw = 0.0
         for name in binding.signals:
             value = values.get(name)
