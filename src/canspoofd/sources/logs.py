@@ -66,7 +66,7 @@ _CANDUMP = re.compile(r"^\((-?\d+(?:\.\d+)?)\)\s+(\S+)\s+([0-9A-Fa-f]{3}|[0-9A-F
                       r"(?:\s+[RT])?$")
 
 # A record before its clock is checked: (line number, text for a BadLine, record).
-_Numbered = tuple[int, str, "FrameRecord | BadLine"]
+_Numbered = tuple[int, str, FrameRecord | BadLine]
 
 
 def read_candump(path: Path) -> Iterator[FrameRecord | BadLine]:
@@ -79,8 +79,14 @@ def read_candump(path: Path) -> Iterator[FrameRecord | BadLine]:
     except OSError as exc:
         raise SourceError(f"cannot open CAN log {path}: {exc.strerror}") from None
     with handle:
-        yield from _checked_clock((line_no, line.strip()[:80], _parse_candump(line.strip(), line_no))
-                                  for line_no, line in enumerate(handle, 1) if line.strip())
+        yield from _checked_clock(_numbered_lines(handle))
+
+
+def _numbered_lines(lines: Iterable[str]) -> Iterator[_Numbered]:
+    for line_no, line in enumerate(lines, 1):
+        text = line.strip()
+        if text:
+            yield line_no, text[:80], _parse_candump(text, line_no)
 
 
 def _parse_candump(text: str, line_no: int) -> FrameRecord | BadLine:
