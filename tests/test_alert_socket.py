@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
+import resource
 import socket
+import stat
 
 import pytest
 
 from canspoofd.errors import SourceError
 from canspoofd.events import GpsLost, Position
-from canspoofd.sinks.alert_socket import AlertSocketServer
+from canspoofd.sinks.alert_socket import AlertSocketServer, descriptor_budget
 
 from conftest import wait_for
 
@@ -85,3 +88,42 @@ def test_not_a_socket_is_refused(tmp_path):
             await AlertSocketServer(path).start()
 
     asyncio.run(main())
+
+
+def test_clients_over_the_cap_are_refused_and_counted(tmp_path):
+    path = tmp_path / "run" / "alerts.sock"
+
+    async def main() -> None:
+        server = AlertSocketServer(path, max_clients=2)
+        await server.start()
+        try:
+            served = [await asyncio.open_unix_connection(str(path)) for _ in range(2)]
+            await wait_for(lambda: server.clients == 2)
+            refused = [await asyncio.open_unix_connection(str(path)) for _ in range(3)]
+            for reader, _ in refused:  # closed at once: end of file, nothing sent
+                assert await asyncio.wait_for(reader.read(), 5) == b""
+            assert server.refused == 3 and server.clients == 2
+            # A served client that leaves makes room for the next one.
+            served[0][1].close()
+            await wait_for(lambda: server.clients == 1)
+            reader, writer = await asyncio.open_unix_connection(str(path))
+            await wait_for(lambda: server.clients == 2)
+            server.publish(GpsLost(time=1.0, last_fix_time=0.0))
+            assert json.loads(await asyncio.wait_for(reader.readline(), 5))["event"] == "gps_lost"
+            assert server.refused == 3
+            for _, w in (*served, *refused, (reader, writer)):
+                w.close()
+        finally:
+            await server.close()
+
+    asyncio.run(asyncio.wait_for(main(), 20))
+    # GPS positions are personal data: the directory we create is not world-readable.
+    assert stat.S_IMODE(os.stat(path.parent).st_mode) & 0o007 == 0
+
+
+def test_descriptor_budget_leaves_the_reserve():
+    budget = descriptor_budget(reserve=16)
+    soft, _ = resource.getrlimit(resource.RLIMIT_NOFILE)
+    assert budget.open_now >= 3  # stdin, stdout, stderr at least
+    if soft != resource.RLIM_INFINITY:
+        assert budget.room == max(0, soft - budget.open_now - 16)

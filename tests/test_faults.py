@@ -13,6 +13,13 @@ stamp is the one a real-time run would have given.
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import io
+import json
+import logging
+import os
+import resource
+import sys
 import time
 import uuid
 from collections.abc import Callable
@@ -21,11 +28,13 @@ from pathlib import Path
 
 import can
 import pytest
+import structlog
 
-from canspoofd.daemon import Daemon, DaemonConfig
+from canspoofd.daemon import Daemon, DaemonConfig, route_library_logs
 from canspoofd.decode import FrameDecoder
 from canspoofd.events import Event, Summary
 from canspoofd.fixtures import find_fixture
+from canspoofd.log import configure
 from canspoofd.profile import load_profile
 from canspoofd.sdnotify import SdNotifier
 from canspoofd.sources.logs import FrameRecord, read_can_log, read_nmea_file
@@ -75,7 +84,7 @@ def load_epochs(name: str, frame_ids: set[int], until_s: float | None = None) ->
     """The drive as NMEA epochs, each with the CAN frames (of ``frame_ids``) recorded up to it."""
     fixture = find_fixture(name)
     frames = [r for r in read_can_log(fixture.can_log) if isinstance(r, FrameRecord) and r.frame_id in frame_ids]
-    sentences = read_nmea_file(fixture.nmea)
+    sentences = list(read_nmea_file(fixture.nmea))
     start_s = sentences[0].time
     epochs: list[Epoch] = []
     next_frame = 0
@@ -148,8 +157,9 @@ async def start_daemon(config: DaemonConfig) -> tuple[Daemon, asyncio.Event, asy
     return daemon, stop, run, collector
 
 
-def frame_ids(config: DaemonConfig) -> set[int]:
-    return {int(f["can_id"]) for f in FrameDecoder(config.profile).can_filters()}
+def demo_frame_ids() -> set[int]:
+    """The IDs the daemon's bus filters let through: only these are worth sending."""
+    return {int(f["can_id"]) for f in FrameDecoder(load_profile(DEMO)).can_filters()}
 
 
 # -- 1. the system clock steps mid-drive ----------------------------------------------------------
@@ -161,10 +171,9 @@ def test_wall_clock_steps_raise_no_alarm_and_drop_nothing(tmp_path):
     """NTP steps of +1, +2.5, +5, -0.5, -2 and -5 s during a clean drive: no alarm, no bad input."""
     pty = Pty()
     (tmp_path / "gps").symlink_to(pty.name)
-    epochs_start = load_epochs("clean_urban", {0}, until_s=0.0)[0].time_s
-    clock = SteppingClock(epochs_start)
+    epochs = load_epochs("clean_urban", demo_frame_ids(), until_s=110.0)
+    clock = SteppingClock(epochs[0].time_s)
     config = fixture_config(tmp_path, clock)
-    epochs = load_epochs("clean_urban", frame_ids(config), until_s=110.0)
     steps = dict(WALL_STEPS_S)
 
     def step(drive_s: float) -> None:
@@ -192,3 +201,119 @@ def test_wall_clock_steps_raise_no_alarm_and_drop_nothing(tmp_path):
     assert counts["fixes_tested"] > 450, counts
     # The steps fell between the kernel's stamps and the daemon's reads, and were seen there.
     assert counts["can_stamps_clamped"] > 0, counts
+
+
+# -- 3. more alert clients than descriptors ------------------------------------------------------
+
+# Run as a separate process: its sockets must not count against the daemon's descriptor limit.
+IDLE_CLIENTS = """
+import resource, socket, sys
+soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+resource.setrlimit(resource.RLIMIT_NOFILE, (min(hard, 4096), hard))
+sys.stdin.readline()  # go
+held = []
+for _ in range(int(sys.argv[2])):
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.connect(sys.argv[1])  # blocking: a full backlog waits for the daemon (non-blocking gets EAGAIN)
+    held.append(s)
+print(len(held), flush=True)
+sys.stdin.readline()  # done
+"""
+
+
+@contextlib.contextmanager
+def descriptor_limit(soft: int):
+    before = resource.getrlimit(resource.RLIMIT_NOFILE)
+    resource.setrlimit(resource.RLIMIT_NOFILE, (soft, before[1]))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_NOFILE, before)
+
+
+def json_log(stream: io.StringIO) -> list[dict]:
+    return [json.loads(line) for line in stream.getvalue().splitlines() if line.startswith("{")]
+
+
+def test_more_alert_clients_than_descriptors_still_detects(tmp_path):
+    """A low RLIMIT_NOFILE and more idle clients than it allows: the attack is still detected, the
+    state file still saved, and the refusals are a few counted JSON lines, not a flood."""
+    pty = Pty()
+    (tmp_path / "gps").symlink_to(pty.name)
+    epochs = load_epochs("attack_jump", demo_frame_ids(), until_s=62.0)
+    clock = SteppingClock(epochs[0].time_s)
+    config = fixture_config(tmp_path, clock, alert_socket=tmp_path / "alerts.sock",
+                            events_path=tmp_path / "events.jsonl", state_dir=tmp_path / "state")
+    logs = io.StringIO()
+    configure(json=True, stream=logs)
+
+    async def main() -> tuple[Summary, int, Daemon]:
+        warm_up = await asyncio.create_subprocess_exec(sys.executable, "-c", IDLE_CLIENTS, str(config.alert_socket),
+                                                       "0", stdin=asyncio.subprocess.DEVNULL,
+                                                       stdout=asyncio.subprocess.DEVNULL)
+        await warm_up.wait()  # the subprocess machinery's own descriptors, opened before the limit
+        open_now = len(os.listdir("/proc/self/fd"))
+        limit = open_now + 40
+        with descriptor_limit(limit):
+            daemon, stop, run, collector = await start_daemon(config)
+            cap = daemon.alerts.max_clients  # type: ignore[union-attr]
+            assert 0 < cap < 40
+            clients = await asyncio.create_subprocess_exec(
+                sys.executable, "-c", IDLE_CLIENTS, str(config.alert_socket), str(limit + 60),
+                stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE)
+            assert clients.stdin is not None and clients.stdout is not None
+            clients.stdin.write(b"go\n")
+            connected = int(await asyncio.wait_for(clients.stdout.readline(), 20))
+            sender = can.Bus(channel=config.iface, interface="virtual", preserve_timestamps=True)
+            try:
+                await FixturePlayer(daemon, clock, sender, pty).play(epochs)
+                await wait_for(lambda: "spoofing_detected" in collector.kinds(), 5, "the jump detected")
+            finally:
+                stop.set()
+                sender.shutdown()
+                summary = await asyncio.wait_for(run, 10)
+                clients.stdin.write(b"done\n")
+                await clients.wait()
+        return summary, connected, daemon
+
+    try:
+        summary, connected, daemon = asyncio.run(asyncio.wait_for(main(), 60))
+    finally:
+        structlog.reset_defaults()
+        pty.close()
+    counts = summary.counts
+    cap = daemon.alerts.max_clients  # type: ignore[union-attr]
+    assert counts["spoofing_detected"] == 1
+    assert connected > 40 + cap
+    assert counts["alert_clients_refused"] == connected - cap and counts["alert_accept_failed"] == 0, counts
+    records = json_log(logs)
+    budget = [r for r in records if r["event"] == "descriptor_budget"]
+    assert budget and budget[0]["max_alert_clients"] == cap and budget[0]["level"] == "warning"
+    refusals = [r for r in records if r["event"] == "alert_client_refused"]
+    assert 3 <= len(refusals) <= 6 and refusals[-1]["refused"] <= counts["alert_clients_refused"]
+    assert not [r for r in records if "resource" in str(r.get("message", ""))]
+    assert (tmp_path / "state" / "learned_calibration.json").exists()
+    assert not [r for r in records if r["event"] in ("calibration_save_failed", "sink_failed")]
+
+
+def test_library_logs_are_counted_json_not_a_flood():
+    """asyncio's (and any library's) stdlib logging comes out as structlog JSON, rate-limited per message."""
+    logs = io.StringIO()
+    configure(json=True, stream=logs)
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    try:
+        route_library_logs()
+        route_library_logs()  # idempotent: one handler
+        for n in range(10_000):
+            logging.getLogger("asyncio").error("socket.accept() out of system resource\nsocket: <fd=%d>", n,
+                                               exc_info=OSError(24, "Too many open files"))
+        logging.getLogger("can.interfaces.socketcan").warning("bus error")
+    finally:
+        root.handlers[:], root.level = handlers, level
+        structlog.reset_defaults()
+    records = json_log(logs)
+    flood = [r for r in records if r["library"] == "asyncio"]
+    assert [r["count"] for r in flood] == [1, 2, 3, 10, 100, 1000, 10_000]
+    assert flood[0]["level"] == "error" and "Too many open files" in flood[0]["error"]
+    assert [r["library"] for r in records if r["library"] != "asyncio"] == ["can.interfaces.socketcan"]

@@ -33,10 +33,10 @@ from canspoofd.clock import Clock, ReceiveClock
 from canspoofd.decode import FrameDecoder
 from canspoofd.engine import DEFAULT_DETECTOR, Engine
 from canspoofd.events import Event, Position, Summary
-from canspoofd.log import RejectLogger, get_logger
+from canspoofd.log import RejectLogger, get_logger, worth_logging
 from canspoofd.profile import VehicleProfile
 from canspoofd.sdnotify import SdNotifier
-from canspoofd.sinks.alert_socket import DEFAULT_QUEUE_SIZE, AlertSocketServer
+from canspoofd.sinks.alert_socket import DEFAULT_MAX_CLIENTS, DEFAULT_QUEUE_SIZE, AlertSocketServer, descriptor_budget
 from canspoofd.sinks.jsonl_file import JsonLinesFile
 from canspoofd.sinks.log_sink import LogSink
 from canspoofd.online_calibration import OnlineCalibrator
@@ -49,6 +49,10 @@ DEFAULT_ALERT_SOCKET = Path("/run/canspoofd/alerts.sock")
 # How long ago the kernel may have stamped a frame we read only now: the loop drains the socket
 # within milliseconds, so more than this is a wall-clock step between its stamp and our read.
 MAX_FRAME_AGE_S = 1.0
+# Descriptors kept free of alert clients: a state-file save (the temporary file and its
+# directory), an events-file reopen, a CAN or GPS re-open, the accept of a client to refuse,
+# and what libraries open meanwhile.
+FD_RESERVE = 16
 
 
 @dataclass(frozen=True, slots=True)
@@ -80,6 +84,7 @@ class DaemonConfig:
     # bus means the car's data is gone, and a restart is the cure systemd offers.
     watchdog_input_s: float = 5.0
     client_queue_size: int = DEFAULT_QUEUE_SIZE
+    max_alert_clients: int = DEFAULT_MAX_CLIENTS  # fewer if RLIMIT_NOFILE leaves less room (logged)
     # Tests inject failures here; None is python-can on iface / can_interface with kernel filters.
     can_bus_factory: BusFactory | None = None
     # What receive stamps are read from (ReceiveClock over it); None is the system's clocks.
@@ -227,7 +232,8 @@ class Daemon:
                 self.events_file = JsonLinesFile(cfg.events_path)
                 self.sinks.append(self.events_file)
             if cfg.alert_socket is not None:
-                self.alerts = AlertSocketServer(cfg.alert_socket, queue_size=cfg.client_queue_size)
+                self.alerts = AlertSocketServer(cfg.alert_socket, queue_size=cfg.client_queue_size,
+                                                max_clients=self._alert_client_cap())
                 await self.alerts.start()
                 self.sinks.append(self.alerts)
             if cfg.nmea_out is not None:
@@ -236,6 +242,16 @@ class Daemon:
         except BaseException:
             await self._close_all()
             raise
+
+    def _alert_client_cap(self) -> int:
+        """The configured cap, or what RLIMIT_NOFILE leaves once FD_RESERVE is kept for our own files."""
+        budget = descriptor_budget(FD_RESERVE)
+        wanted = self.config.max_alert_clients
+        cap = wanted if budget.room is None else min(wanted, budget.room)
+        log = self.log.warning if cap < wanted else self.log.info
+        log("descriptor_budget", nofile_soft=budget.nofile_soft, open_fds=budget.open_now, reserve=budget.reserve,
+            max_alert_clients=cap, requested=wanted)
+        return cap
 
     async def _close_all(self) -> None:
         for closer in (self.can, self.gps):
@@ -326,7 +342,8 @@ class Daemon:
             extra.update(gps_lines=self.gps.lines, gps_failures=self.gps.failures,
                          gps_reconnects=self.gps.reconnects)
         if self.alerts is not None:
-            extra.update(alert_clients_total=self.alerts.connected_total, alert_events_dropped=self.alerts.dropped)
+            extra.update(alert_clients_total=self.alerts.connected_total, alert_events_dropped=self.alerts.dropped,
+                         alert_clients_refused=self.alerts.refused, alert_accept_failed=self.alerts.accept_failed)
         if self.nmea_out is not None:
             extra.update(nmea_out_written=self.nmea_out.written, nmea_out_dropped=self.nmea_out.dropped)
         return extra
@@ -411,25 +428,38 @@ class Daemon:
 
 
 class _ToStructlog(logging.Handler):
-    """python-can reports through stdlib logging; route it into the JSON log so journald gets one format."""
+    """Libraries (python-can, asyncio, pyserial) report through stdlib logging; route it into the
+    JSON log so journald gets one format. Each (logger, message) is counted, and logged when
+    ``worth_logging`` says, so a library repeating itself cannot flood the journal."""
 
     def __init__(self) -> None:
         super().__init__(level=logging.WARNING)
-        self._log = get_logger("python-can").bind(logger="python-can")
+        self._log = get_logger("library").bind(logger="library")
+        self.counts: Counter[tuple[str, str]] = Counter()
 
     def emit(self, record: logging.LogRecord) -> None:
         try:
-            self._log.warning("library_log", library=record.name, level_name=record.levelname,
-                              message=record.getMessage())
+            key = (record.name, str(record.msg).split("\n", 1)[0])  # asyncio appends context lines
+            self.counts[key] += 1
+            if not worth_logging(self.counts[key]):
+                return
+            fields: dict[str, object] = {"library": record.name, "level_name": record.levelname,
+                                         "message": record.getMessage(), "count": self.counts[key]}
+            if record.exc_info and record.exc_info[1] is not None:
+                fields["error"] = repr(record.exc_info[1])
+            method = self._log.error if record.levelno >= logging.ERROR else self._log.warning
+            method("library_log", **fields)
         except Exception:
             self.handleError(record)
 
 
 def route_library_logs() -> None:
-    logger = logging.getLogger("can")
-    if not any(isinstance(h, _ToStructlog) for h in logger.handlers):
-        logger.addHandler(_ToStructlog())
-    logger.propagate = False
+    """Every stdlib logger's warnings and errors, asyncio's included, as counted structlog JSON."""
+    root = logging.getLogger()
+    if not any(isinstance(h, _ToStructlog) for h in root.handlers):
+        root.addHandler(_ToStructlog())
+    if root.level > logging.WARNING or root.level == logging.NOTSET:
+        root.setLevel(logging.WARNING)
 
 
 async def run_daemon(config: DaemonConfig, *, stop_event: asyncio.Event | None = None,

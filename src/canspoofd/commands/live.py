@@ -13,6 +13,7 @@ from canspoofd.daemon import DEFAULT_ALERT_SOCKET, DaemonConfig, route_library_l
 from canspoofd.errors import CanspoofdError, SourceError
 from canspoofd.log import configure, get_logger
 from canspoofd.profile import DEFAULT_PROFILE_PATH, load_profile
+from canspoofd.sinks.alert_socket import DEFAULT_MAX_CLIENTS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -25,6 +26,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--alert-socket", default=str(DEFAULT_ALERT_SOCKET),
                        help=f"Unix socket streaming events as JSON lines (default {DEFAULT_ALERT_SOCKET}; "
                             "'none' to disable)")
+    group.add_argument("--max-alert-clients", type=int, default=DEFAULT_MAX_CLIENTS, metavar="N",
+                       help=f"alert-socket clients served at once (default {DEFAULT_MAX_CLIENTS}); more are "
+                            "refused and counted, and fewer if the descriptor limit (LimitNOFILE=) leaves "
+                            "less room")
     group.add_argument("--events", default=None, metavar="PATH",
                        help="also append events as JSON lines to this file")
     group.add_argument("--nmea-out", default=None, metavar="PATH",
@@ -45,11 +50,14 @@ def config_from_args(args: argparse.Namespace) -> DaemonConfig:
                           "or a subcommand (canspoofd --help)")
     if args.gps_baud <= 0:
         raise SourceError(f"--gps-baud must be positive, got {args.gps_baud}")
+    if args.max_alert_clients <= 0:
+        raise SourceError(f"--max-alert-clients must be positive, got {args.max_alert_clients} "
+                          "(--alert-socket none turns the socket off)")
     profile = load_profile(args.profile)
     socket = None if args.alert_socket.lower() in ("", "none", "off") else Path(args.alert_socket)
     nmea_out = None if (args.nmea_out or "none").lower() in ("", "none", "off") else Path(args.nmea_out)
     return DaemonConfig(profile=profile, iface=args.iface, gps=args.gps, can_interface=args.can_interface,
-                        gps_baud=args.gps_baud, alert_socket=socket,
+                        gps_baud=args.gps_baud, alert_socket=socket, max_alert_clients=args.max_alert_clients,
                         events_path=Path(args.events) if args.events else None,
                         method=args.method, detector=args.detector, threshold_m=args.threshold_m,
                         consecutive=args.consecutive, positions=args.positions,

@@ -1,6 +1,6 @@
 """The alert socket: a Unix stream socket that fans the JSON-lines event stream out to local clients.
 
-Any number of clients may connect (`socat - UNIX-CONNECT:/run/canspoofd/alerts.sock`)
+Up to ``max_clients`` clients may connect (`socat - UNIX-CONNECT:/run/canspoofd/alerts.sock`)
 and each receives the running daemon's ``started`` event first (so it knows
 what it is listening to, whenever it joined), then every event published
 after it connected. Detection never
@@ -8,6 +8,16 @@ waits for a client: ``publish`` only puts the line on each client's bounded
 queue, and a per-client task writes it out. When a client's queue is full (it
 stopped reading) the line is dropped for that client alone, counted and
 logged. A client that hangs up or errors is disconnected and forgotten.
+
+Connections are accepted one at a time by our own loop over ``sock_accept``
+rather than asyncio's server. Each client holds a descriptor, and the daemon
+needs descriptors of its own (the bus, the GPS port, the events file, the state
+file); asyncio's server accepts whatever is queued, and when descriptors run
+out it logs ``socket.accept() out of system resource`` up to a hundred times
+per loop turn, on stderr. Here a client over the cap is accepted and closed
+at once (``refused``), an accept that fails (for want of descriptors or memory)
+is counted (``accept_failed``) and retried after ``ACCEPT_RETRY_S``, and both
+are logged as JSON at a rate ``worth_logging`` keeps readable.
 """
 
 from __future__ import annotations
@@ -15,8 +25,10 @@ from __future__ import annotations
 import asyncio
 import errno
 import os
+import resource
 import socket
 import stat
+from dataclasses import dataclass
 from pathlib import Path
 
 from canspoofd.errors import SourceError
@@ -24,9 +36,38 @@ from canspoofd.events import Event, Started
 from canspoofd.log import get_logger, worth_logging
 
 DEFAULT_QUEUE_SIZE = 256
+# Enough for every local consumer (a logger, a UI, gpsd's helpers); each one costs a descriptor.
+DEFAULT_MAX_CLIENTS = 64
 # Owner and group may connect; GPS positions are personal data, so not everyone.
 SOCKET_MODE = 0o660
+PARENT_MODE = 0o750
 CLOSE_TIMEOUT_S = 1.0
+BACKLOG = 16
+# As asyncio's own server waits after EMFILE (asyncio.constants.ACCEPT_RETRY_DELAY).
+ACCEPT_RETRY_S = 1.0
+
+
+@dataclass(frozen=True, slots=True)
+class DescriptorBudget:
+    """What RLIMIT_NOFILE leaves for clients: ``room = soft limit - open now - reserve``."""
+
+    nofile_soft: int | None  # None: unlimited
+    open_now: int
+    reserve: int
+
+    @property
+    def room(self) -> int | None:
+        return None if self.nofile_soft is None else max(0, self.nofile_soft - self.open_now - self.reserve)
+
+
+def descriptor_budget(reserve: int) -> DescriptorBudget:
+    """The process's descriptor limit and use now (from /proc/self/fd; 0 where there is none)."""
+    soft, _hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    try:
+        open_now = len(os.listdir("/proc/self/fd")) - 1  # less the one listdir itself held
+    except OSError:
+        open_now = 0
+    return DescriptorBudget(None if soft == resource.RLIM_INFINITY else soft, open_now, reserve)
 
 
 class _Client:
@@ -64,11 +105,14 @@ class _Client:
 
 
 class AlertSocketServer:
-    def __init__(self, path: Path, *, queue_size: int = DEFAULT_QUEUE_SIZE) -> None:
+    def __init__(self, path: Path, *, queue_size: int = DEFAULT_QUEUE_SIZE,
+                 max_clients: int = DEFAULT_MAX_CLIENTS) -> None:
         self.path = path
         self.queue_size = queue_size
+        self.max_clients = max_clients
         self.log = get_logger("alerts").bind(logger="alerts", socket=str(path))
-        self._server: asyncio.AbstractServer | None = None
+        self._listener: socket.socket | None = None
+        self._acceptor: asyncio.Task[None] | None = None
         self._clients: dict[int, _Client] = {}
         self._tasks: set[asyncio.Task[None]] = set()
         self._handlers: set[asyncio.Task[None]] = set()
@@ -76,6 +120,8 @@ class AlertSocketServer:
         self._started: bytes | None = None
         self.connected_total = 0
         self.dropped = 0
+        self.refused = 0  # over max_clients: closed at once
+        self.accept_failed = 0  # out of descriptors or memory
 
     @property
     def clients(self) -> int:
@@ -83,19 +129,56 @@ class AlertSocketServer:
 
     async def start(self) -> None:
         self._prepare_path()
+        listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         try:
-            self._server = await asyncio.start_unix_server(self._on_connect, path=str(self.path))
+            listener.bind(str(self.path))
+            listener.listen(BACKLOG)
+            listener.setblocking(False)
+            os.chmod(self.path, SOCKET_MODE)
+            self._inode = os.stat(self.path).st_ino
         except OSError as exc:
+            listener.close()
             raise SourceError(f"cannot listen on alert socket {self.path}: {exc.strerror or exc}: pass "
                               "--alert-socket PATH (a writable directory, path under 108 bytes)") from None
-        os.chmod(self.path, SOCKET_MODE)
-        self._inode = os.stat(self.path).st_ino
-        self.log.info("alert_socket_listening")
+        self._listener = listener
+        self._acceptor = asyncio.create_task(self._accept_loop(listener), name="alert socket accept")
+        self.log.info("alert_socket_listening", max_clients=self.max_clients)
+
+    async def _accept_loop(self, listener: socket.socket) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            try:
+                conn, _ = await loop.sock_accept(listener)
+            except OSError as exc:  # EMFILE and the like; whatever it is, the listener must live on
+                self.accept_failed += 1
+                if worth_logging(self.accept_failed):
+                    self.log.error("alert_accept_failed", error=exc.strerror or str(exc), count=self.accept_failed,
+                                   retry_s=ACCEPT_RETRY_S, clients=len(self._handlers))
+                await asyncio.sleep(ACCEPT_RETRY_S)
+                continue
+            if len(self._handlers) >= self.max_clients:
+                conn.close()  # before anything else: this descriptor is what the cap protects
+                self.refused += 1
+                if worth_logging(self.refused):
+                    self.log.warning("alert_client_refused", refused=self.refused, max_clients=self.max_clients)
+                continue
+            handler = asyncio.create_task(self._serve(conn), name="alert client")
+            self._handlers.add(handler)
+            handler.add_done_callback(self._handlers.discard)
+
+    async def _serve(self, conn: socket.socket) -> None:
+        try:
+            reader, writer = await asyncio.open_unix_connection(sock=conn)
+        except OSError:
+            conn.close()
+            return
+        await self._on_connect(reader, writer)
 
     def _prepare_path(self) -> None:
         parent = self.path.parent
         try:
-            parent.mkdir(parents=True, exist_ok=True)
+            # Created by us, only owner and group may look inside (systemd: RuntimeDirectoryMode=).
+            parent.mkdir(mode=PARENT_MODE, parents=True, exist_ok=True)
         except OSError as exc:
             raise SourceError(f"cannot create {parent} for the alert socket: {exc.strerror}: pass "
                               "--alert-socket PATH in a writable directory (systemd: RuntimeDirectory=canspoofd)") from None
@@ -118,9 +201,6 @@ class AlertSocketServer:
         if self._started is not None:
             client.offer(self._started)
         self.log.info("alert_client_connected", client=client.number, clients=len(self._clients))
-        handler = asyncio.current_task()
-        if handler is not None:
-            self._handlers.add(handler)
         pump = asyncio.create_task(client.pump())
         hangup = asyncio.create_task(client.watch_hangup())
         self._tasks.update((pump, hangup))
@@ -142,8 +222,6 @@ class AlertSocketServer:
                 await asyncio.wait_for(writer.wait_closed(), CLOSE_TIMEOUT_S)
             except (OSError, asyncio.TimeoutError):
                 writer.transport.abort()
-            if handler is not None:
-                self._handlers.discard(handler)
             self.log.info("alert_client_disconnected", client=client.number, reason=reason,
                           sent=client.sent, dropped=client.dropped, clients=len(self._clients))
 
@@ -165,8 +243,13 @@ class AlertSocketServer:
             pass
 
     async def close(self) -> None:
-        if self._server is not None:
-            self._server.close()
+        if self._acceptor is not None:
+            self._acceptor.cancel()
+            await asyncio.gather(self._acceptor, return_exceptions=True)
+            self._acceptor = None
+        if self._listener is not None:
+            self._listener.close()
+            self._listener = None
         for task in list(self._tasks):
             task.cancel()
         # Let each connection handler finish its own clean-up (close, log) before the loop
@@ -176,9 +259,6 @@ class AlertSocketServer:
         for client in list(self._clients.values()):
             client.writer.transport.abort()
         self._clients.clear()
-        if self._server is not None:
-            await self._server.wait_closed()
-            self._server = None
         try:
             if self._inode is not None and os.stat(self.path).st_ino == self._inode:
                 self.path.unlink()  # only our own socket: a successor may already have bound the path
