@@ -25,6 +25,7 @@ from __future__ import annotations
 import asyncio
 import errno
 import os
+import re
 import stat
 import time
 from collections.abc import Awaitable, Callable, Iterator
@@ -42,8 +43,8 @@ LineHandler = Callable[[str, float], None]  # (line, receive time in UNIX second
 Sleep = Callable[[float], Awaitable[None]]
 Stamp = Callable[[], float]  # the receive time now, in UNIX seconds (ReceiveClock.now)
 
-# An NMEA sentence is at most 82 characters; this much without a newline is
-# noise (a wrong baud rate) and is handed on as one line, to be rejected and counted.
+# An NMEA sentence is at most 82 characters; this much without a newline is noise (a wrong
+# baud rate, a binary packet), counted by the splitter; a sentence begun at its end is kept.
 MAX_LINE_BYTES = 1024
 READ_CHUNK = 4096
 # A file's recorded pause longer than this is replayed as this long: a gap in a
@@ -52,26 +53,66 @@ MAX_FILE_GAP_S = 10.0
 
 
 class _LineSplitter:
+    """Bytes from the port to NMEA lines; whatever is not a sentence is counted as noise.
+
+    A sentence starts at '$' (or '!', encapsulation) and ends at CR LF (NMEA 0183
+    section 5.3), and is printable ASCII. Receivers put binary protocols on the
+    same port (u-blox UBX: 0xB5 0x62, class, id, length, payload, checksum),
+    whose bytes may hold '\n' and '$'; so a line is taken from its last start
+    delimiter, and what comes before it, a line without one, or one that is not
+    printable is noise. ``noise_bytes`` counts every byte that is neither in a
+    line handed on nor its line end, ``noise_lines`` the lines and overflows
+    that held any.
+    """
+
     def __init__(self) -> None:
         self._buffer = bytearray()
+        self.noise_bytes = 0
+        self.noise_lines = 0
 
     def feed(self, data: bytes) -> list[str]:
         self._buffer += data
         lines: list[str] = []
-        while True:
-            end = self._buffer.find(b"\n")
-            if end < 0:
-                break
+        while (end := self._buffer.find(b"\n")) >= 0:
             raw = bytes(self._buffer[:end])
             del self._buffer[:end + 1]
-            lines.append(raw.decode("ascii", errors="replace").strip("\r\0 "))
+            if (line := self._sentence(raw)) is not None:
+                lines.append(line)
         if len(self._buffer) > MAX_LINE_BYTES:
-            lines.append(bytes(self._buffer).decode("ascii", errors="replace"))
-            self._buffer.clear()
-        return [line for line in lines if line]
+            # No line end this long: keep a sentence that may have begun, drop the rest as noise.
+            start = _last_start(self._buffer)
+            cut = start if start >= 0 and len(self._buffer) - start <= MAX_LINE_BYTES else len(self._buffer)
+            self._noise(cut)
+            del self._buffer[:cut]
+        return lines
+
+    def _sentence(self, raw: bytes) -> str | None:
+        """The sentence ending a line (``raw``, without its LF), or None."""
+        text = raw.rstrip(b"\r\0 ")
+        if not text:
+            return None  # a blank line
+        start = _last_start(text)
+        if start < 0 or not _PRINTABLE.fullmatch(text, start):
+            self._noise(len(raw) + 1)  # the LF too: it was the noise's byte, not a sentence's end
+            return None
+        self._noise(start)
+        return text[start:].decode("ascii")
+
+    def _noise(self, count: int) -> None:
+        if count:
+            self.noise_bytes += count
+            self.noise_lines += 1
 
     def reset(self) -> None:
         self._buffer.clear()  # a half line from before an unplug would corrupt the next sentence
+
+
+_PRINTABLE = re.compile(rb"[\x20-\x7e]+")
+
+
+def _last_start(data: bytes | bytearray) -> int:
+    """Where the last sentence start delimiter is, -1 if none."""
+    return max(data.rfind(b"$"), data.rfind(b"!"))
 
 
 def open_error(path: str, exc: BaseException) -> SourceError:
