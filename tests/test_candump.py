@@ -16,7 +16,8 @@ from canspoofd.decode import FrameDecoder, encode_speed_and_steering, load_dbc
 from canspoofd.engine import Engine
 from canspoofd.events import Summary
 from canspoofd.replay import replay
-from canspoofd.sources.logs import MAX_UNCONFIRMED_JUMP_S, BadLine, FrameRecord, read_can_log, read_candump
+from canspoofd.sources.logs import (CAN_LOOKAHEAD_LINES, MAX_UNCONFIRMED_JUMP_S, BadLine, FrameRecord, read_can_log,
+                                    read_candump)
 
 START = 1767225600.0  # 2026-01-01T00:00:00Z
 
@@ -114,6 +115,18 @@ def test_a_jump_is_judged_by_the_next_frame_not_the_next_line(tmp_path):
     assert [(r.line_no, r.reason) for r in records if isinstance(r, BadLine)] == [
         (3, "malformed_line"), (4, "time_jump"), (5, "malformed_line")]
     assert [r.line_no for r in records if isinstance(r, BadLine)] == [3, 4, 5]  # file order kept
+
+
+def test_a_jump_waits_behind_a_bounded_number_of_bad_lines(tmp_path):
+    """A jump followed by endless garbage is decided after CAN_LOOKAHEAD_LINES lines, not held in memory."""
+    garbage = ["garbage"] * (CAN_LOOKAHEAD_LINES + 10)
+    lines = _steady(2) + [f"({START + 100:.6f}) vcan0 123#11"] + garbage + _steady(2, START + 100.01)
+    records = iter(read_candump(_write(tmp_path / "x.log", lines)))
+    first = [next(records) for _ in range(3 + CAN_LOOKAHEAD_LINES)]  # decided before the frames after it
+    assert isinstance(first[2], BadLine) and first[2].reason == "time_jump"
+    assert all(r.time == pytest.approx(START + 0.01) for r in first[3:])
+    rest = list(records)
+    assert len(rest) == 12 and all(isinstance(r, FrameRecord) for r in rest[-2:])
 
 
 def test_an_absurd_first_or_last_stamp_costs_one_line(tmp_path):

@@ -29,6 +29,9 @@ CAN_EFF_MASK = 0x1FFFFFFF
 # a gap or an outage, which one line alone must not cause. A forged stamp below it costs at most this
 # long of frames (dropped as can_time_backwards); a real gap of any length is honoured.
 MAX_UNCONFIRMED_JUMP_S = 0.5
+# How many bad lines may wait behind an undecided jump before it is decided unconfirmed: a bound on
+# the memory one line costs (a jump followed by a gigabyte of garbage).
+CAN_LOOKAHEAD_LINES = 256
 
 
 @dataclass(frozen=True, slots=True)
@@ -114,45 +117,48 @@ def _checked_clock(records: Iterable[_Numbered]) -> Iterator[FrameRecord | BadLi
     there). A frame more than MAX_UNCONFIRMED_JUMP_S after the running time waits for the next
     frame: if that one is not earlier than the jump's own stamp minus the bound, the jump is real
     (a logger restart, a quiet bus) and is honoured, otherwise it is ``time_jump`` and the running
-    time stays. The first frame is judged the same way against the second. A stamp before the
-    running time is passed on for the engine to drop, and the running time stays: one
-    ``can_time_backwards``. A BadLine takes the running time (None before any frame), so that a
-    merge by time places it beside its neighbours.
+    time stays. The first frame is judged the same way against the second. A jump that no frame
+    follows (the end of the log, or CAN_LOOKAHEAD_LINES bad lines) is unconfirmed, except the first
+    frame, which nothing contradicts. A stamp before the running time is passed on for the engine
+    to drop, and the running time stays: one ``can_time_backwards``. A BadLine takes the running
+    time (None before any frame), so that a merge by time places it beside its neighbours.
     """
     running: float | None = None
     pending: tuple[int, str, FrameRecord] | None = None  # a jump, waiting for the next frame
-    held: list[BadLine] = []  # lines after the pending jump
+    held: list[BadLine] = []  # lines after the pending jump, in file order
+
+    def settle(confirmed: bool) -> Iterator[FrameRecord | BadLine]:
+        nonlocal running, pending, held
+        assert pending is not None
+        jump_line, jump_text, jump = pending
+        if confirmed:
+            running = jump.time
+            yield jump
+        else:
+            yield BadLine(running, "can", jump_line, jump_text, "time_jump")
+        yield from (replace(bad, time=running) for bad in held)
+        pending, held = None, []
+
     for line_no, text, record in records:
         if isinstance(record, FrameRecord) and not (math.isfinite(record.time) and record.time >= 0.0):
             record = BadLine(None, "can", line_no, text, "time_invalid")
         if isinstance(record, BadLine):
             if pending is None:
                 yield replace(record, time=running)
-            else:
-                held.append(record)
+                continue
+            held.append(record)
+            if len(held) >= CAN_LOOKAHEAD_LINES:
+                yield from settle(confirmed=running is None)
             continue
         if pending is not None:
-            jump_line, jump_text, jump = pending
-            if record.time > jump.time - MAX_UNCONFIRMED_JUMP_S:
-                running = jump.time
-                yield jump
-            else:
-                yield BadLine(running, "can", jump_line, jump_text, "time_jump")
-            yield from (replace(bad, time=running) for bad in held)
-            pending, held = None, []
+            yield from settle(confirmed=record.time > pending[2].time - MAX_UNCONFIRMED_JUMP_S)
         if running is None or record.time - running > MAX_UNCONFIRMED_JUMP_S:
             pending = (line_no, text, record)
             continue
         running = max(running, record.time)
         yield record
     if pending is not None:
-        jump_line, jump_text, jump = pending
-        if running is None:  # the only frame: nothing contradicts it
-            running = jump.time
-            yield jump
-        else:
-            yield BadLine(running, "can", jump_line, jump_text, "time_jump")
-        yield from (replace(bad, time=running) for bad in held)
+        yield from settle(confirmed=running is None)
 
 
 def read_can_log(path: str | Path) -> Iterator[FrameRecord | BadLine]:
