@@ -185,3 +185,18 @@ def test_python_can_logs_say_standard_or_extended_and_get_the_same_time_checks(t
     frames = [r for r in records if isinstance(r, FrameRecord)]
     assert [(r.time, r.is_extended, r.data) for r in frames] == [
         (10.0, False, b"\0"), (10.01, True, b"\1"), (10.02, False, b"\3"), (10.03, False, b"\5")]
+
+
+def test_a_can_fd_frame_in_a_python_can_log_is_malformed_as_in_candump(tmp_path):
+    """A 64-byte FD frame on the speed ID is not the classic speed message, in either reader."""
+    path = tmp_path / "x.asc"
+    with can.ASCWriter(str(path)) as writer:
+        writer.on_message_received(can.Message(timestamp=1.0, arbitration_id=0x1F4, is_extended_id=False,
+                                               is_fd=True, data=bytes(64)))
+        writer.on_message_received(can.Message(timestamp=1.01, arbitration_id=0x1F4, is_extended_id=False,
+                                               data=bytes(8)))
+    records = list(read_can_log(path))
+    assert isinstance(records[0], BadLine) and records[0].reason == "malformed_line" and records[0].line_no == 1
+    assert isinstance(records[1], FrameRecord) and records[1].data == bytes(8) and not records[1].is_extended
+    candump = list(read_candump(_write(tmp_path / "x.log", ["(1.000000) vcan0 1F4##0" + "00" * 64])))
+    assert isinstance(candump[0], BadLine) and candump[0].reason == "malformed_line"

@@ -182,11 +182,16 @@ def _read_python_can(path: Path) -> Iterator[FrameRecord | BadLine]:
 
 
 def _numbered_messages(messages: Iterable[can.Message]) -> Iterator[_Numbered]:
+    """Classic CAN frames as records; a CAN FD frame is malformed here, as in the candump reader."""
     for n, msg in enumerate(messages, 1):
         data = bytes(msg.data or b"")
+        text = f"{msg.arbitration_id:X}#{data.hex().upper()}"[:80]
+        if msg.is_fd or len(data) > 8:
+            yield n, text, BadLine(None, "can", n, text)
+            continue
         record = FrameRecord(float(msg.timestamp), msg.arbitration_id, data, msg.is_error_frame,
                              is_extended=msg.is_extended_id and not msg.is_error_frame)
-        yield n, f"{msg.arbitration_id:X}#{data.hex().upper()}", record
+        yield n, text, record
 
 
 # An NMEA line's ordering time more than this from the running time must be confirmed by the next
