@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import errno
 import json
+import shutil
+import subprocess
 from dataclasses import replace
 
 import pytest
@@ -78,3 +81,50 @@ def test_a_hostile_state_file_is_refused_counted_and_not_saved_back(demo_profile
     assert daemon.summary().counts[status] == 1
     daemon.save_learned()  # nothing learned this run: the refused file is not rewritten either
     assert state_path(tmp_path).read_text() == text
+
+
+@pytest.fixture
+def tiny_tmpfs(tmp_path):
+    """A 16 KiB tmpfs: a disk that really fills up (needs mount rights: root, or a user namespace)."""
+    mountpoint = tmp_path / "tiny"
+    mountpoint.mkdir()
+    if shutil.which("mount") is None:
+        pytest.skip("no mount(8) here to make a small tmpfs")
+    result = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=16k", "tmpfs", str(mountpoint)],
+                            capture_output=True, text=True)
+    if result.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here: {result.stderr.strip() or result.returncode}")
+    try:
+        yield mountpoint
+    finally:
+        subprocess.run(["umount", str(mountpoint)], check=True)
+
+
+def _fill(directory) -> None:
+    with open(directory / "filler", "wb", buffering=0) as out:
+        try:
+            while True:
+                out.write(b"\0" * 4096)
+        except OSError as exc:
+            assert exc.errno == errno.ENOSPC
+
+
+def test_a_full_state_disk_is_counted_logged_sparingly_and_retried(demo_profile, tiny_tmpfs, capsys):
+    daemon = _daemon(demo_profile, tiny_tmpfs)
+    for t, kind, payload in straight_drive(demo_profile, seconds=20.0):
+        if kind == 0:
+            daemon.engine.feed_frame(payload[0], payload[1], t)
+        else:
+            daemon.engine.feed_sentence(payload)
+    _fill(tiny_tmpfs)
+    capsys.readouterr()
+    for _ in range(12):
+        daemon.save_learned()  # must not raise; each period tries again
+    assert daemon.summary().counts["calibration_save_failed"] == 12
+    logged = capsys.readouterr()
+    assert (logged.out + logged.err).count("calibration_save_failed") == 4  # the 1st, 2nd, 3rd and 10th
+    assert sorted(p.name for p in tiny_tmpfs.iterdir()) == ["filler"]  # no temporary file left behind
+    (tiny_tmpfs / "filler").unlink()  # space again: the next period saves
+    daemon.save_learned()
+    assert state_path(tiny_tmpfs).exists()
+    assert "calibration_save_resumed" in "".join(capsys.readouterr())

@@ -14,11 +14,13 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
 import io
 import json
 import logging
 import os
 import resource
+import signal
 import sys
 import time
 import uuid
@@ -317,3 +319,70 @@ def test_library_logs_are_counted_json_not_a_flood():
     assert [r["count"] for r in flood] == [1, 2, 3, 10, 100, 1000, 10_000]
     assert flood[0]["level"] == "error" and "Too many open files" in flood[0]["error"]
     assert [r["library"] for r in records if r["library"] != "asyncio"] == ["can.interfaces.socketcan"]
+
+
+# -- 4. the events file is rotated ---------------------------------------------------------------
+
+def test_sighup_reopens_the_events_file_after_a_rotation(tmp_path):
+    """logrotate renames the file, then `systemctl kill -s HUP`: what follows goes to a new file."""
+    pty = Pty()
+    events = tmp_path / "events.jsonl"
+    config = DaemonConfig(profile=load_profile(DEMO), iface=f"hup-{uuid.uuid4().hex[:8]}", gps=pty.name,
+                          can_interface="virtual", alert_socket=None, log_events=False, events_path=events)
+    previous = signal.getsignal(signal.SIGHUP)
+
+    async def main() -> None:
+        daemon = Daemon(config, SdNotifier(None))
+        stop = asyncio.Event()
+        run = asyncio.create_task(daemon.serve(stop, handle_signals=True))
+        await wait_for(lambda: events.exists() and events.read_text() or run.done(), 10, "started written")
+        events.rename(tmp_path / "events.jsonl.1")
+        os.kill(os.getpid(), signal.SIGHUP)
+        await wait_for(lambda: events.exists() or run.done(), 5, "a new events file")
+        assert not run.done(), run
+        stop.set()
+        await asyncio.wait_for(run, 10)
+
+    try:
+        asyncio.run(asyncio.wait_for(main(), 20))
+    finally:
+        pty.close()
+    assert [json.loads(x)["event"] for x in (tmp_path / "events.jsonl.1").read_text().splitlines()] == ["started"]
+    assert [json.loads(x)["event"] for x in events.read_text().splitlines()] == ["summary"]
+    assert signal.getsignal(signal.SIGHUP) == previous  # put back, as SIGTERM's is
+
+
+# -- 5. a full disk ------------------------------------------------------------------------------
+
+def test_events_on_a_full_disk_are_counted_and_detection_goes_on(tmp_path):
+    """/dev/full fails every write with ENOSPC: the jump is still detected, each lost event counted."""
+    pty = Pty()
+    (tmp_path / "gps").symlink_to(pty.name)
+    epochs = load_epochs("attack_jump", demo_frame_ids(), until_s=62.0)
+    clock = SteppingClock(epochs[0].time_s)
+    config = fixture_config(tmp_path, clock, events_path=Path("/dev/full"))
+    logs = io.StringIO()
+    configure(json=True, stream=logs)
+
+    async def main() -> tuple[Summary, Collector]:
+        daemon, stop, run, collector = await start_daemon(config)
+        sender = can.Bus(channel=config.iface, interface="virtual", preserve_timestamps=True)
+        try:
+            await FixturePlayer(daemon, clock, sender, pty).play(epochs)
+            await wait_for(lambda: "spoofing_detected" in collector.kinds(), 5, "the jump detected")
+        finally:
+            stop.set()
+            sender.shutdown()
+        return await asyncio.wait_for(run, 10), collector
+
+    try:
+        summary, collector = asyncio.run(asyncio.wait_for(main(), 60))
+    finally:
+        structlog.reset_defaults()
+        pty.close()
+    assert summary.counts["spoofing_detected"] == 1
+    # started and spoofing_detected were lost before the summary counted them; the summary after.
+    assert summary.counts["events_write_failed"] == 2 and summary.counts["events_written"] == 0
+    failures = [r for r in json_log(logs) if r["event"] == "events_write_failed"]
+    assert [r["events_lost"] for r in failures] == [1, 2, 3]
+    assert failures[0]["error"] == os.strerror(errno.ENOSPC)

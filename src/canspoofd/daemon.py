@@ -131,6 +131,8 @@ class Daemon:
         # even though the engine has not latched.
         self.sinks: list[Sink] = []  # the JSON-event sinks
         self.internal_errors = 0
+        self.calibration_save_failed = 0
+        self._save_failing = False
         self._started_monotonic = time.monotonic()
         self._watchdog_fed = True
 
@@ -300,7 +302,11 @@ class Daemon:
                 self.log.info("status", status=text, **self._extra_counts())
 
     def save_learned(self) -> None:
-        """Persist what was learned since the last save; a full or read-only disk is logged, never fatal."""
+        """Persist what was learned since the last save.
+
+        A full or read-only disk is counted (``calibration_save_failed``) and logged at the rate
+        ``worth_logging`` gives, never fatal; what was learned stays unsaved, so the next period
+        (and the stop) tries again."""
         if self.learner is None or self.config.state_dir is None:
             return
         learned = self.learner.current()
@@ -308,9 +314,23 @@ class Daemon:
             return
         try:
             save_state(learned, self.config.profile, self.config.state_dir)
-            self._saved_spans = learned.spans_used
         except OSError as exc:
-            self.log.error("calibration_save_failed", error=str(exc), state_dir=str(self.config.state_dir))
+            self.calibration_save_failed += 1
+            self._save_failing = True
+            if worth_logging(self.calibration_save_failed):
+                self.log.error("calibration_save_failed", error=exc.strerror or str(exc),
+                               count=self.calibration_save_failed, state_dir=str(self.config.state_dir),
+                               retry_s=self.config.state_save_period_s)
+            return
+        if self._save_failing:
+            self._save_failing = False
+            self.log.warning("calibration_save_resumed", failures=self.calibration_save_failed)
+        self._saved_spans = learned.spans_used
+
+    def reopen_files(self) -> None:
+        """SIGHUP: after logrotate has moved the events file away, carry on in a new one."""
+        if self.events_file is not None:
+            self.events_file.reopen()
 
     async def state_loop(self) -> None:
         while True:
@@ -346,6 +366,11 @@ class Daemon:
                          alert_clients_refused=self.alerts.refused, alert_accept_failed=self.alerts.accept_failed)
         if self.nmea_out is not None:
             extra.update(nmea_out_written=self.nmea_out.written, nmea_out_dropped=self.nmea_out.dropped)
+        if self.events_file is not None:
+            extra.update(events_written=self.events_file.written, events_write_failed=self.events_file.write_failed,
+                         events_reopen_failed=self.events_file.reopen_failed)
+        if self.learner is not None:
+            extra.update(calibration_save_failed=self.calibration_save_failed)
         return extra
 
     def summary(self) -> Summary:
@@ -353,17 +378,21 @@ class Daemon:
         return replace(summary, counts={**summary.counts, **self._extra_counts()})
 
     async def serve(self, stop_event: asyncio.Event, *, handle_signals: bool = False) -> Summary:
-        """run() with SIGTERM/SIGINT setting ``stop_event``; the notifier is closed afterwards."""
+        """run() with SIGTERM/SIGINT setting ``stop_event`` and SIGHUP reopening the events file;
+        the notifier is closed afterwards."""
         loop = asyncio.get_running_loop()
         installed: list[int] = []
 
         def on_signal(signum: int) -> None:
             self.log.info("signal_received", signal=signal.Signals(signum).name)
-            stop_event.set()
+            if signum == signal.SIGHUP:
+                self.reopen_files()
+            else:
+                stop_event.set()
 
         try:
             if handle_signals:
-                for signum in (signal.SIGTERM, signal.SIGINT):
+                for signum in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
                     loop.add_signal_handler(signum, on_signal, signum)
                     installed.append(signum)
             return await self.run(stop_event)
