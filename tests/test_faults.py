@@ -21,6 +21,7 @@ import logging
 import os
 import resource
 import signal
+import struct
 import sys
 import time
 import uuid
@@ -104,7 +105,9 @@ def load_epochs(name: str, frame_ids: set[int], until_s: float | None = None) ->
     return epochs
 
 
-Step = Callable[[float], None]  # called with the drive's seconds since start, before each epoch's lines
+# Called with the drive's seconds since start after each epoch's frames, before its lines; may
+# return more frames to put on the bus (error frames), counted as sent.
+OnEpoch = Callable[[float], "list[can.Message] | None"]
 
 
 class FixturePlayer:
@@ -115,7 +118,7 @@ class FixturePlayer:
         self.frames_sent = 0
         self.sentences_sent = 0
 
-    async def play(self, epochs: list[Epoch], *, on_epoch: Step = lambda _s: None,
+    async def play(self, epochs: list[Epoch], *, on_epoch: OnEpoch = lambda _s: None,
                    encode: Callable[[list[str]], bytes] = lambda lines: "".join(f"{x}\r\n" for x in lines).encode()
                    ) -> None:
         daemon, clock = self.daemon, self.clock
@@ -127,9 +130,11 @@ class FixturePlayer:
                 self.sender.send(can.Message(arbitration_id=frame.frame_id, data=frame.data, is_extended_id=False,
                                              timestamp=frame.time + clock.wall_step_s))
             # A step now falls between the kernel's stamp of these frames and the daemon's read.
-            on_epoch(epoch.time_s - start_s)
+            extra = on_epoch(epoch.time_s - start_s) or []
+            for message in extra:
+                self.sender.send(message)
             self.pty.write_bytes(encode(epoch.lines))
-            self.frames_sent += len(epoch.frames)
+            self.frames_sent += len(epoch.frames) + len(extra)
             self.sentences_sent += len(epoch.lines)
             assert daemon.can is not None
             frames, sentences = self.frames_sent, self.sentences_sent
@@ -181,6 +186,7 @@ def test_wall_clock_steps_raise_no_alarm_and_drop_nothing(tmp_path):
     def step(drive_s: float) -> None:
         for at_s in [t for t in steps if t <= drive_s]:
             clock.wall_step_s += steps.pop(at_s)
+        return None
 
     async def main() -> Summary:
         daemon, stop, run, _ = await start_daemon(config)
@@ -386,3 +392,111 @@ def test_events_on_a_full_disk_are_counted_and_detection_goes_on(tmp_path):
     failures = [r for r in json_log(logs) if r["event"] == "events_write_failed"]
     assert [r["events_lost"] for r in failures] == [1, 2, 3]
     assert failures[0]["error"] == os.strerror(errno.ENOSPC)
+
+
+# -- 6. binary on the GPS port, and a CAN controller in trouble ---------------------------------
+
+def ubx_packet(msg_class: int, msg_id: int, payload: bytes) -> bytes:
+    """A u-blox UBX frame: sync 0xB5 0x62, class, id, length (LE), payload, 8-bit Fletcher checksum
+    over class to payload (u-blox 8 / M8 protocol specification, UBX-13003221, section 32.4)."""
+    body = bytes([msg_class, msg_id]) + struct.pack("<H", len(payload)) + payload
+    ck_a = ck_b = 0
+    for byte in body:
+        ck_a = (ck_a + byte) & 0xFF
+        ck_b = (ck_b + ck_a) & 0xFF
+    return b"\xb5\x62" + body + bytes([ck_a, ck_b])
+
+
+# A NAV-PVT-sized packet whose payload holds LF and '$' (bytes 0x0A and 0x24), as real ones do.
+UBX_NAV_PVT = ubx_packet(0x01, 0x07, bytes(range(92)))
+
+
+def with_ubx(lines: list[str]) -> bytes:
+    """The receiver in NMEA + UBX mode: a binary packet after every sentence."""
+    return b"".join(f"{line}\r\n".encode() + UBX_NAV_PVT for line in lines)
+
+
+def test_ubx_between_sentences_costs_no_sentence_and_the_attack_is_detected(tmp_path):
+    pty = Pty()
+    (tmp_path / "gps").symlink_to(pty.name)
+    epochs = load_epochs("attack_jump", demo_frame_ids(), until_s=62.0)
+    clock = SteppingClock(epochs[0].time_s)
+    config = fixture_config(tmp_path, clock)
+
+    async def main() -> tuple[Summary, Collector]:
+        daemon, stop, run, collector = await start_daemon(config)
+        sender = can.Bus(channel=config.iface, interface="virtual", preserve_timestamps=True)
+        try:
+            await FixturePlayer(daemon, clock, sender, pty).play(epochs, encode=with_ubx)
+            await wait_for(lambda: "spoofing_detected" in collector.kinds(), 5, "the jump detected")
+        finally:
+            stop.set()
+            sender.shutdown()
+        return await asyncio.wait_for(run, 10), collector
+
+    try:
+        summary, collector = asyncio.run(asyncio.wait_for(main(), 60))
+    finally:
+        pty.close()
+    counts = summary.counts
+    sentences = sum(len(e.lines) for e in epochs)
+    assert counts["spoofing_detected"] == 1
+    assert counts["nmea_sentences"] == sentences and counts["bad_inputs"] == 0, counts
+    # Every packet is noise, but the tail of the last one, still waiting for a line end.
+    assert 0 <= sentences * len(UBX_NAV_PVT) - counts["gps_noise_bytes"] < len(UBX_NAV_PVT), counts
+    assert counts["gps_noise_lines"] >= sentences
+
+
+def can_error_frame(error_class: int, controller: int = 0) -> can.Message:
+    """What SocketCAN delivers (linux/can/error.h): the class in the ID, the controller's detail in data[1]."""
+    return can.Message(is_error_frame=True, arbitration_id=error_class, is_extended_id=False,
+                       data=bytes([0, controller, 0, 0, 0, 0, 0, 0]))
+
+
+CAN_ERR_CRTL, CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, CAN_ERR_CRTL_TX_PASSIVE = 0x004, 0x040, 0x100, 0x20
+
+
+def test_error_passive_and_bus_off_mid_drive_are_reported_and_detection_goes_on(tmp_path):
+    pty = Pty()
+    (tmp_path / "gps").symlink_to(pty.name)
+    epochs = load_epochs("attack_jump", demo_frame_ids(), until_s=62.0)
+    clock = SteppingClock(epochs[0].time_s)
+    # No ID filter on the daemon's virtual bus: on SocketCAN the ID filters do not apply to error
+    # frames (CAN_RAW_ERR_FILTER does), but python-can's software filter for virtual would drop them.
+    channel = f"faults-{uuid.uuid4().hex[:8]}"
+    config = fixture_config(tmp_path, clock, iface=channel,
+                            can_bus_factory=lambda: can.Bus(channel=channel, interface="virtual"))
+    faults = {20.0: [can_error_frame(CAN_ERR_CRTL, CAN_ERR_CRTL_TX_PASSIVE)] * 3,
+              30.0: [can_error_frame(CAN_ERR_BUSOFF)], 40.0: [can_error_frame(CAN_ERR_RESTARTED)]}
+    statuses: dict[float, str] = {}
+    holder: dict[str, Daemon] = {}
+
+    def inject(drive_s: float) -> list[can.Message]:
+        due = [t for t in faults if t <= drive_s]
+        for at_s in (20.0, 30.0, 40.0):
+            if at_s + 1.0 <= drive_s and at_s not in statuses:
+                statuses[at_s] = holder["daemon"].status()
+        return [message for t in due for message in faults.pop(t)]
+
+    async def main() -> tuple[Summary, Collector]:
+        daemon, stop, run, collector = await start_daemon(config)
+        holder["daemon"] = daemon
+        sender = can.Bus(channel=channel, interface="virtual", preserve_timestamps=True)
+        try:
+            await FixturePlayer(daemon, clock, sender, pty).play(epochs, on_epoch=inject)
+            await wait_for(lambda: "spoofing_detected" in collector.kinds(), 5, "the jump detected")
+        finally:
+            stop.set()
+            sender.shutdown()
+        return await asyncio.wait_for(run, 10), collector
+
+    try:
+        summary, collector = asyncio.run(asyncio.wait_for(main(), 60))
+    finally:
+        pty.close()
+    counts = summary.counts
+    assert "can up error-passive" in statuses[20.0] and "can up bus-off" in statuses[30.0], statuses
+    assert "can up error-active" in statuses[40.0], statuses
+    assert counts["can_entered_error_passive"] == 1 and counts["can_entered_bus_off"] == 1, counts
+    assert counts["can_entered_error_active"] == 1 and counts["can_error_frame"] == 5, counts
+    assert counts["spoofing_detected"] == 1 and counts["bad_inputs"] == 0, counts

@@ -43,7 +43,7 @@ from canspoofd.online_calibration import OnlineCalibrator
 from canspoofd.sinks.nmea_out import NmeaOut
 from canspoofd.state_file import apply_learned, load_state, save_state
 from canspoofd.sources.can_bus import Backoff, BusFactory, CanSource, open_can_source
-from canspoofd.sources.nmea_source import GpsSource, open_gps_source
+from canspoofd.sources.nmea_source import GpsSource, SerialNmeaSource, open_gps_source
 
 DEFAULT_ALERT_SOCKET = Path("/run/canspoofd/alerts.sock")
 # How long ago the kernel may have stamped a frame we read only now: the loop drains the socket
@@ -278,8 +278,10 @@ class Daemon:
         else:
             gps = "GPS trusted" if engine.gps_trusted else "GPS SPOOFED"
         counts = engine.counts
+        # The controller's fault-confinement state: error-passive or bus-off is worth a glance.
+        can_state = f"{self.can.state} {self.can.bus_state.value}" if self.can else "-"
         parts = [gps, f"{counts['fixes']} fixes", f"{counts['frames']} frames",
-                 f"can {self.can.state if self.can else '-'}", f"gps port {self.gps.state if self.gps else '-'}"]
+                 f"can {can_state}", f"gps port {self.gps.state if self.gps else '-'}"]
         if self.alerts is not None:
             parts.append(f"{self.alerts.clients} alert clients")
         return ", ".join(parts)
@@ -358,9 +360,14 @@ class Daemon:
                  **self.state_counts}
         if self.can is not None:
             extra.update(can_failures=self.can.failures, can_reconnects=self.can.reconnects)
+            # Entries into each bus state (can_entered_error_passive, can_entered_bus_off, ...).
+            extra.update({f"can_entered_{state.value.replace('-', '_')}": n
+                          for state, n in self.can.bus_state_changes.items()})
         if self.gps is not None:
             extra.update(gps_lines=self.gps.lines, gps_failures=self.gps.failures,
                          gps_reconnects=self.gps.reconnects)
+            if isinstance(self.gps, SerialNmeaSource):
+                extra.update(gps_noise_bytes=self.gps.noise_bytes, gps_noise_lines=self.gps.noise_lines)
         if self.alerts is not None:
             extra.update(alert_clients_total=self.alerts.connected_total, alert_events_dropped=self.alerts.dropped,
                          alert_clients_refused=self.alerts.refused, alert_accept_failed=self.alerts.accept_failed)

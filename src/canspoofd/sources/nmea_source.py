@@ -153,6 +153,15 @@ class SerialNmeaSource:
         self.last_line_monotonic: float | None = None
         self._last_stamp = 0.0
 
+    @property
+    def noise_bytes(self) -> int:
+        """Bytes on the port that were no sentence (a binary protocol, a wrong baud rate)."""
+        return self._splitter.noise_bytes
+
+    @property
+    def noise_lines(self) -> int:
+        return self._splitter.noise_lines
+
     def open(self) -> None:
         """The first open: a failure is a one-line SourceError and the daemon does not start."""
         try:
