@@ -107,3 +107,30 @@ def test_a_leap_second_line_is_ordered_between_its_neighbours(tmp_path):
              [("235959.80", "311216"), ("235960.00", "311216"), ("235960.80", "311216"), ("000000.00", "010117")]]
     times = _times(tmp_path / "leap.nmea", lines)
     assert times == sorted(set(times)) and times[-1] == 1483228800.0
+
+
+def test_one_rmc_a_day_ahead_costs_a_replay_one_fix_not_the_drive(tmp_path):
+    from canspoofd.decode import FrameDecoder
+    from canspoofd.engine import Engine
+    from canspoofd.events import SpoofingDetected
+    from canspoofd.fixtures import find_fixture
+    from canspoofd.profile import load_profile
+    from canspoofd.replay import replay
+
+    from conftest import FIXTURES
+
+    fixture = find_fixture("attack_jump", FIXTURES)
+    lines = fixture.nmea.read_text().splitlines()
+    at = next(n for n, line in enumerate(lines) if n > 400 and line.startswith("$GPRMC"))  # before the attack
+    lines[at] = _redate(lines[at], "020126")
+    hostile = tmp_path / "hostile.nmea"
+    hostile.write_text("\n".join(lines) + "\n")
+    profile = load_profile(fixture.profile_path)
+    engine = Engine(profile=profile, decoder=FrameDecoder(profile), method="kinematic", detector_name="consistency")
+    events = list(replay(engine, fixture.can_log, hostile))
+    counts = events[-1].counts
+    rmc_lines = sum(line.startswith("$GPRMC") for line in lines)
+    assert counts["gps_time_implausible"] == 1 and counts.get("gps_time_backwards", 0) == 0
+    assert counts["fixes"] == rmc_lines - 1
+    alarms = [e for e in events if isinstance(e, SpoofingDetected)]
+    assert alarms and 0.0 <= alarms[0].time - fixture.attack_start <= 3.0
