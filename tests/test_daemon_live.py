@@ -347,6 +347,8 @@ def run_cli(*args: str, **kwargs) -> subprocess.CompletedProcess:
      "profile /nonexistent/profile.toml does not exist"),
     (["--iface", "x", "--gps", "/nonexistent/ttyUSB9", "--profile", str(DEMO), "--can-interface", "virtual",
       "--alert-socket", "none"], "GPS port /nonexistent/ttyUSB9 does not exist"),
+    (["--iface", "x", "--gps", "/dev/null", "--profile", str(DEMO), "--max-alert-clients", "0"],
+     "--max-alert-clients must be positive"),
 ])
 def test_startup_errors_are_one_line(args, expected):
     result = run_cli(*args)

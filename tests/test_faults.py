@@ -40,6 +40,7 @@ from canspoofd.fixtures import find_fixture
 from canspoofd.log import configure
 from canspoofd.profile import load_profile
 from canspoofd.sdnotify import SdNotifier
+from canspoofd.sinks.alert_socket import AlertSocketServer
 from canspoofd.sources.logs import FrameRecord, read_can_log, read_nmea_file
 
 from conftest import wait_for
@@ -302,6 +303,39 @@ def test_more_alert_clients_than_descriptors_still_detects(tmp_path):
     assert not [r for r in records if "resource" in str(r.get("message", ""))]
     assert (tmp_path / "state" / "learned_calibration.json").exists()
     assert not [r for r in records if r["event"] in ("calibration_save_failed", "sink_failed")]
+
+
+def test_an_accept_without_descriptors_is_counted_and_retried(tmp_path):
+    """No descriptor left for the accept itself: counted, logged once, retried a second later."""
+    path = tmp_path / "alerts.sock"
+    logs = io.StringIO()
+    configure(json=True, stream=logs)
+
+    async def main() -> AlertSocketServer:
+        server = AlertSocketServer(path)
+        await server.start()
+        client = await asyncio.create_subprocess_exec(sys.executable, "-c", IDLE_CLIENTS, str(path), "1",
+                                                      stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE)
+        assert client.stdin is not None and client.stdout is not None
+        try:
+            with descriptor_limit(len(os.listdir("/proc/self/fd")) - 1):  # not one to spare
+                client.stdin.write(b"go\n")
+                await wait_for(lambda: server.accept_failed >= 1, 10, "a failed accept")
+            await wait_for(lambda: server.clients == 1, 5, "the retry")
+            assert int(await asyncio.wait_for(client.stdout.readline(), 5)) == 1
+        finally:
+            client.stdin.write(b"done\n")
+            await client.wait()
+            await server.close()
+        return server
+
+    try:
+        server = asyncio.run(asyncio.wait_for(main(), 30))
+    finally:
+        structlog.reset_defaults()
+    failures = [r for r in json_log(logs) if r["event"] == "alert_accept_failed"]
+    assert server.accept_failed == len(failures) == 1  # one failure, then one retry a second later
+    assert failures[0]["error"] == os.strerror(errno.EMFILE) and failures[0]["level"] == "error"
 
 
 def test_library_logs_are_counted_json_not_a_flood():
