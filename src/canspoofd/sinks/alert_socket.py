@@ -121,7 +121,7 @@ class AlertSocketServer:
         self.connected_total = 0
         self.dropped = 0
         self.refused = 0  # over max_clients: closed at once
-        self.accept_failed = 0  # out of descriptors or memory
+        self.accept_failed = 0  # accept() errors: out of descriptors (EMFILE, ENFILE) or memory, mostly
 
     @property
     def clients(self) -> int:
@@ -142,7 +142,13 @@ class AlertSocketServer:
                               "--alert-socket PATH (a writable directory, path under 108 bytes)") from None
         self._listener = listener
         self._acceptor = asyncio.create_task(self._accept_loop(listener), name="alert socket accept")
+        self._acceptor.add_done_callback(self._acceptor_done)
         self.log.info("alert_socket_listening", max_clients=self.max_clients)
+
+    def _acceptor_done(self, task: asyncio.Task[None]) -> None:
+        # Nobody awaits the accept loop until close(): an end other than cancellation must be seen.
+        if not task.cancelled() and task.exception() is not None:
+            self.log.error("alert_socket_accept_stopped", error=repr(task.exception()))
 
     async def _accept_loop(self, listener: socket.socket) -> None:
         loop = asyncio.get_running_loop()
