@@ -358,12 +358,14 @@ def test_startup_errors_are_one_line(args, expected):
 
 
 def test_process_sigterm_exit_zero(tmp_path):
-    """The real entry point: READY over $NOTIFY_SOCKET, SIGTERM, summary on stdout, status 0."""
+    """The real entry point: READY over $NOTIFY_SOCKET, SIGHUP after a rotation of --events, SIGTERM,
+    summary on stdout, status 0."""
     pty = Pty()
     notify = NotifySocket(tmp_path / "notify.sock")
+    events = tmp_path / "events.jsonl"
     env = {**os.environ, "NOTIFY_SOCKET": str(notify.path), "WATCHDOG_USEC": "1000000"}
     proc = subprocess.Popen([str(CANSPOOFD), "--iface", "vcan-test", "--can-interface", "virtual",
-                             "--gps", pty.name, "--profile", str(DEMO),
+                             "--gps", pty.name, "--profile", str(DEMO), "--events", str(events),
                              "--alert-socket", str(tmp_path / "alerts.sock")],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
@@ -374,6 +376,12 @@ def test_process_sigterm_exit_zero(tmp_path):
             time.sleep(0.02)
         while not notify.seen("WATCHDOG=1"):  # fed during the start-up grace period
             assert time.monotonic() < deadline, "no WATCHDOG=1"
+            time.sleep(0.02)
+        events.rename(tmp_path / "events.jsonl.1")  # what logrotate does, then `systemctl reload`
+        proc.send_signal(signal.SIGHUP)
+        while not events.exists():
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, "no new events file after SIGHUP"
             time.sleep(0.02)
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=15)
@@ -386,6 +394,9 @@ def test_process_sigterm_exit_zero(tmp_path):
     kinds = [r["event"] for r in records if r.get("logger") == "events"]
     assert kinds == ["started", "summary"]
     assert any(r["event"] == "signal_received" and r["signal"] == "SIGTERM" for r in records)
+    assert any(r["event"] == "events_reopened" for r in records)
+    assert [json.loads(x)["event"] for x in (tmp_path / "events.jsonl.1").read_text().splitlines()] == ["started"]
+    assert [json.loads(x)["event"] for x in events.read_text().splitlines()] == ["summary"]
     assert notify.seen("STOPPING=1")
     notify.close()
 
