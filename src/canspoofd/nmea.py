@@ -168,6 +168,9 @@ class DayClock:
     date: dt.date | None = None
     last_tod_s: float | None = None
 
+    def copy(self) -> DayClock:
+        return DayClock(self.date, self.last_tod_s)
+
     def dated(self, date: dt.date, tod: TimeOfDay) -> float:
         self.date, self.last_tod_s = date, tod.seconds
         return utc_seconds(date, tod)

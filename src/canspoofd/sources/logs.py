@@ -294,7 +294,7 @@ def _first_agreed_time(lines: Iterable[str]) -> tuple[DayClock, float] | None:
         if stamp is None or stamp.date is None:
             continue
         clock = DayClock()
-        current = (clock, stamp.utc(clock))
+        current = (clock, clock.dated(stamp.date, stamp.tod))
         if previous is not None and abs(current[1] - previous[1]) <= MAX_UNCONFIRMED_NMEA_JUMP_S:
             return previous
         first = first or current
@@ -316,12 +316,14 @@ def _ordered(handle: TextIO, start: tuple[DayClock, float] | None) -> Iterator[S
                     break
                 ahead.append(entry)
             text, stamp = ahead.popleft()
-            trial = replace(clock)
-            utc = stamp.utc(trial) if stamp is not None else None
-            accepted = utc is not None and (running is None or abs(utc - running) <= MAX_UNCONFIRMED_NMEA_JUMP_S
-                                            or _confirmed(utc, trial, clock, running, ahead, entries))
-            if accepted:
-                clock, running = trial, utc
+            accepted = False
+            if stamp is not None:
+                trial = clock.copy()
+                utc = stamp.utc(trial)
+                accepted = utc is not None and (running is None or abs(utc - running) <= MAX_UNCONFIRMED_NMEA_JUMP_S
+                                                or _confirmed(utc, trial, clock, running, ahead, entries))
+                if accepted:
+                    clock, running = trial, utc
             if held is not None and not accepted and len(held) < NMEA_LOOKAHEAD_LINES:
                 held.append(text)
                 continue
@@ -352,7 +354,7 @@ def _confirmed(jump_utc: float, after: DayClock, before: DayClock, running: floa
         if stamp is None:
             continue
         timed += 1
-        with_jump, without = stamp.utc(replace(after)), stamp.utc(replace(before))
+        with_jump, without = stamp.utc(after.copy()), stamp.utc(before.copy())
         agrees = with_jump is not None and abs(with_jump - jump_utc) <= MAX_UNCONFIRMED_NMEA_JUMP_S
         disagrees = without is not None and abs(without - running) <= MAX_UNCONFIRMED_NMEA_JUMP_S
         if agrees != disagrees:
