@@ -19,6 +19,7 @@ import io
 import json
 import logging
 import os
+import re
 import resource
 import signal
 import struct
@@ -529,8 +530,10 @@ def test_error_passive_and_bus_off_mid_drive_are_reported_and_detection_goes_on(
     finally:
         pty.close()
     counts = summary.counts
-    assert "can up error-passive" in statuses[20.0] and "can up bus-off" in statuses[30.0], statuses
-    assert "can up error-active" in statuses[40.0], statuses
+    assert "can bus error-passive" in statuses[20.0] and "can bus bus-off" in statuses[30.0], statuses
+    assert "can bus error-active" in statuses[40.0], statuses
+    # The vcan tier reads the status line with this pattern (tests/vcan/daemon_harness.py).
+    assert re.search(r"(\d+) fixes, (\d+) frames, can (\w+), gps port (\w+)", statuses[30.0]), statuses
     assert counts["can_entered_error_passive"] == 1 and counts["can_entered_bus_off"] == 1, counts
     assert counts["can_entered_error_active"] == 1 and counts["can_error_frame"] == 5, counts
     assert counts["spoofing_detected"] == 1 and counts["bad_inputs"] == 0, counts

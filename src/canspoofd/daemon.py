@@ -278,10 +278,11 @@ class Daemon:
         else:
             gps = "GPS trusted" if engine.gps_trusted else "GPS SPOOFED"
         counts = engine.counts
-        # The controller's fault-confinement state: error-passive or bus-off is worth a glance.
-        can_state = f"{self.can.state} {self.can.bus_state.value}" if self.can else "-"
         parts = [gps, f"{counts['fixes']} fixes", f"{counts['frames']} frames",
-                 f"can {can_state}", f"gps port {self.gps.state if self.gps else '-'}"]
+                 f"can {self.can.state if self.can else '-'}", f"gps port {self.gps.state if self.gps else '-'}"]
+        if self.can is not None:
+            # The controller's fault-confinement state: error-passive or bus-off is worth a glance.
+            parts.append(f"can bus {self.can.bus_state.value}")
         if self.alerts is not None:
             parts.append(f"{self.alerts.clients} alert clients")
         return ", ".join(parts)
