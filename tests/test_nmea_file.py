@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from canspoofd.nmea import NmeaParser, format_fix, format_sentence
 from canspoofd.sources.logs import MAX_UNCONFIRMED_NMEA_JUMP_S, read_nmea_file
@@ -134,3 +137,20 @@ def test_one_rmc_a_day_ahead_costs_a_replay_one_fix_not_the_drive(tmp_path):
     assert counts["fixes"] == rmc_lines - 1
     alarms = [e for e in events if isinstance(e, SpoofingDetected)]
     assert alarms and 0.0 <= alarms[0].time - fixture.attack_start <= 3.0
+
+
+_LINE_BREAKS = "\r\n\x0b\x0c\x1c\x1d\x1e\x85\u2028\u2029"  # what a text file or str.splitlines breaks at
+_LINE = st.one_of(st.text(st.characters(exclude_categories=("Cs",), exclude_characters=_LINE_BREAKS), max_size=90),
+                  st.sampled_from(_drive(MIDNIGHT - 1.0, 2.0)),
+                  st.builds(_redate, st.sampled_from(_drive(MIDNIGHT, 1.0)[::2]),
+                            st.sampled_from(["010127", "020127", "311299", "000000", "321326", "nan", ""])))
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(lines=st.lists(_LINE, max_size=40))
+def test_any_file_gives_one_finite_record_per_line_in_order(tmp_path, lines):
+    path = tmp_path / "any.nmea"
+    path.write_text("\n".join(lines) + "\n")
+    records = list(read_nmea_file(path))
+    assert [r.line for r in records] == [line.strip() for line in lines if line.strip()]
+    assert all(math.isfinite(r.time) for r in records)
