@@ -409,8 +409,8 @@ class Daemon:
             self.notifier.status(f"failed: {exc}")
             raise
         finally:
-            for signum in installed:
-                loop.remove_signal_handler(signum)
+            for installed_signum in installed:
+                loop.remove_signal_handler(installed_signum)
             self.notifier.close()
 
     async def run(self, stop_event: asyncio.Event) -> Summary:
@@ -430,7 +430,7 @@ class Daemon:
         stopper = asyncio.create_task(stop_event.wait(), name="stop")
         failure: BaseException | None = None
         try:
-            pending = set(tasks)
+            pending: set[asyncio.Task[object]] = set(tasks)
             while True:
                 done, pending = await asyncio.wait({stopper, *pending}, return_when=asyncio.FIRST_COMPLETED)
                 pending.discard(stopper)
