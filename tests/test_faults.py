@@ -112,6 +112,11 @@ def load_epochs(name: str, frame_ids: set[int], until_s: float | None = None) ->
 OnEpoch = Callable[[float], "list[can.Message] | None"]
 
 
+def as_received(lines: list[str]) -> bytes:
+    """Sentences as a receiver sends them: each ended by CR LF."""
+    return "".join(f"{line}\r\n" for line in lines).encode()
+
+
 class FixturePlayer:
     """Plays epochs into a running daemon, one at a time, each taken whole before the clock moves."""
 
@@ -121,8 +126,8 @@ class FixturePlayer:
         self.sentences_sent = 0
 
     async def play(self, epochs: list[Epoch], *, on_epoch: OnEpoch = lambda _s: None,
-                   encode: Callable[[list[str]], bytes] = lambda lines: "".join(f"{x}\r\n" for x in lines).encode()
-                   ) -> None:
+                   encode: Callable[[list[str]], bytes] | None = None) -> None:
+        encode = encode or as_received
         daemon, clock = self.daemon, self.clock
         start_s = epochs[0].time_s
         for epoch in epochs:
