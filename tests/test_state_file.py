@@ -175,3 +175,15 @@ def test_arbitrary_values_in_a_well_formed_file_stay_in_bounds(tmp_path, demo_pr
     body = {k: v for k, v in _body(demo_profile).items() if k not in FIELDS} | values
     (tmp_path / STATE_FILE_NAME).write_text(json.dumps(body))
     _assert_safe(load_state(demo_profile, tmp_path), demo_profile)
+
+
+@pytest.mark.parametrize("kind", ["fifo", "directory", "device"])
+def test_a_state_path_that_is_no_regular_file_is_unreadable_not_a_hang(tmp_path, demo_profile, kind):
+    path = tmp_path / STATE_FILE_NAME
+    if kind == "fifo":
+        os.mkfifo(path)  # open() for reading would wait for a writer forever
+    elif kind == "directory":
+        path.mkdir()
+    else:
+        path.symlink_to("/dev/zero")  # endless
+    assert load_state(demo_profile, tmp_path).status == "unreadable"

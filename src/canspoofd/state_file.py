@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import stat
 import tempfile
 from collections import Counter
 from dataclasses import dataclass, replace
@@ -123,6 +124,23 @@ def _number(body: dict[str, Any], key: str) -> float:
     return number
 
 
+def _read_regular(path: Path, limit: int) -> bytes:
+    """Up to ``limit`` bytes of a regular file. Opened non-blocking and checked before reading:
+    a FIFO there would block the start for good, a device (/dev/zero) would never end."""
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise OSError(f"{path} is not a regular file")
+        chunks: list[bytes] = []
+        size = 0
+        while size < limit and (chunk := os.read(fd, limit - size)):
+            chunks.append(chunk)
+            size += len(chunk)
+        return b"".join(chunks)
+    finally:
+        os.close(fd)
+
+
 def load_state(profile: VehicleProfile, directory: str | Path | None = None, *,
                counts: Counter[str] | None = None) -> StateLoad:
     """The learned calibration for this vehicle, or None and why (never raises)."""
@@ -138,8 +156,7 @@ def load_state(profile: VehicleProfile, directory: str | Path | None = None, *,
         return StateLoad(None, status, path)
 
     try:
-        with path.open("rb") as handle:
-            raw = handle.read(MAX_STATE_BYTES + 1)
+        raw = _read_regular(path, MAX_STATE_BYTES + 1)
         text = raw.decode()
     except FileNotFoundError:
         return fail("missing")
