@@ -36,12 +36,14 @@ import structlog
 
 from canspoofd.daemon import Daemon, DaemonConfig, route_library_logs
 from canspoofd.decode import FrameDecoder
-from canspoofd.events import Event, Summary
+from canspoofd.errors import SourceError
+from canspoofd.events import Event, GpsLost, Summary
 from canspoofd.fixtures import find_fixture
 from canspoofd.log import configure
 from canspoofd.profile import load_profile
 from canspoofd.sdnotify import SdNotifier
 from canspoofd.sinks.alert_socket import AlertSocketServer
+from canspoofd.sinks.jsonl_file import JsonLinesFile
 from canspoofd.sources.logs import FrameRecord, read_can_log, read_nmea_file
 
 from conftest import wait_for
@@ -542,3 +544,27 @@ def test_error_passive_and_bus_off_mid_drive_are_reported_and_detection_goes_on(
     assert counts["can_entered_error_passive"] == 1 and counts["can_entered_bus_off"] == 1, counts
     assert counts["can_entered_error_active"] == 1 and counts["can_error_frame"] == 5, counts
     assert counts["spoofing_detected"] == 1 and counts["bad_inputs"] == 0, counts
+
+
+def test_an_events_fifo_whose_reader_stalls_loses_events_not_time(tmp_path):
+    """--events on a FIFO: no reader fails the start at once; a reader that stops reading costs
+    counted events once the pipe is full, and never blocks the loop."""
+    fifo = tmp_path / "events"
+    os.mkfifo(fifo)
+    with pytest.raises(SourceError, match="cannot open events file"):
+        JsonLinesFile(fifo)  # no reader: ENXIO, where a blocking open would hang the start
+    reader = os.open(fifo, os.O_RDONLY | os.O_NONBLOCK)
+    try:
+        sink = JsonLinesFile(fifo)
+        for n in range(3000):  # ~60 bytes each: more than a 64 KiB pipe holds
+            sink.publish(GpsLost(time=float(n), last_fix_time=0.0))
+        assert sink.written > 0 and sink.write_failed > 0 and sink.written + sink.write_failed == 3000
+        received = b""
+        with contextlib.suppress(BlockingIOError):  # until the pipe is empty
+            while chunk := os.read(reader, 65536):
+                received += chunk
+        lines = received.decode().splitlines()
+        assert len(lines) == sink.written and all(json.loads(x)["event"] == "gps_lost" for x in lines)
+        sink.close()
+    finally:
+        os.close(reader)

@@ -37,8 +37,10 @@ class JsonLinesFile:
                               "--events PATH (under systemd: /var/lib/canspoofd/, the StateDirectory)") from None
 
     def _open(self) -> int:
-        # Append: a restart by systemd must not erase the alerts of the previous run.
-        return os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC, FILE_MODE)
+        # Append: a restart by systemd must not erase the alerts of the previous run. Non-blocking,
+        # which a regular file ignores: a FIFO with no reader fails the open (ENXIO) instead of
+        # hanging it, and one whose reader stalls loses events (EAGAIN, counted), never detection.
+        return os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC | os.O_NONBLOCK, FILE_MODE)
 
     def publish(self, event: Event) -> None:
         line = (event.to_json() + "\n").encode()
