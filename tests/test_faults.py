@@ -568,3 +568,23 @@ def test_an_events_fifo_whose_reader_stalls_loses_events_not_time(tmp_path):
         sink.close()
     finally:
         os.close(reader)
+
+
+def test_a_sink_that_always_fails_is_counted_and_logged_sparingly(tmp_path):
+    class Broken:
+        def publish(self, event: Event) -> None:
+            raise RuntimeError("a sink bug")
+
+    logs = io.StringIO()
+    configure(json=True, stream=logs)
+    try:
+        daemon = Daemon(fixture_config(tmp_path, SteppingClock(0.0)), SdNotifier(None))
+        healthy = Collector()
+        daemon.sinks.extend([Broken(), healthy])
+        daemon.publish([GpsLost(time=float(n), last_fix_time=0.0) for n in range(1000)])
+    finally:
+        structlog.reset_defaults()
+    assert len(healthy.events) == 1000  # the one after it still gets everything
+    assert daemon.summary().counts["sink_failures"] == 1000
+    failures = [r for r in json_log(logs) if r["event"] == "sink_failed"]
+    assert [r["count"] for r in failures] == [1, 2, 3, 10, 100, 1000] and "a sink bug" in failures[0]["exception"]

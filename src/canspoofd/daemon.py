@@ -131,6 +131,7 @@ class Daemon:
         # even though the engine has not latched.
         self.sinks: list[Sink] = []  # the JSON-event sinks
         self.internal_errors = 0
+        self.sink_failures: Counter[str] = Counter()  # per sink class: a broken sink must not flood the log
         self.calibration_save_failed = 0
         self._save_failing = False
         self._started_monotonic = time.monotonic()
@@ -185,7 +186,7 @@ class Daemon:
             try:
                 self.nmea_out.forward(line)  # written only while trusted
             except Exception:
-                self.log.exception("sink_failed", sink="NmeaOut")
+                self._sink_failed("NmeaOut")
         self.publish(events)
 
     def _on_reject(self, source: str, reason: str, detail: str, count: int) -> None:
@@ -199,8 +200,14 @@ class Daemon:
     def _internal_error(self, source: str, exc: Exception) -> None:
         self.internal_errors += 1
         self.engine.reject(source, "internal_error", repr(exc))
-        if self.internal_errors <= 3:
+        if worth_logging(self.internal_errors):
             self.log.exception("engine_failed_on_input", source=source)
+
+    def _sink_failed(self, sink: str) -> None:
+        """Called from an ``except``: counted (``sink_failures``), the traceback logged at worth_logging's rate."""
+        self.sink_failures[sink] += 1
+        if worth_logging(self.sink_failures[sink]):
+            self.log.exception("sink_failed", sink=sink, count=self.sink_failures[sink])
 
     def publish(self, events: Iterable[Event]) -> None:
         for event in events:
@@ -208,14 +215,14 @@ class Daemon:
                 try:
                     self.nmea_out.publish(event)
                 except Exception:
-                    self.log.exception("sink_failed", sink="NmeaOut")
+                    self._sink_failed("NmeaOut")
             if isinstance(event, Position) and not self.config.positions:
                 continue  # the engine makes them for --nmea-out; JSON consumers did not ask
             for sink in self.sinks:
                 try:
                     sink.publish(event)
                 except Exception:  # one broken sink must not silence the others
-                    self.log.exception("sink_failed", sink=type(sink).__name__)
+                    self._sink_failed(type(sink).__name__)
 
     # -- lifecycle ------------------------------------------------------------------------
 
@@ -358,7 +365,7 @@ class Daemon:
 
     def _extra_counts(self) -> dict[str, int]:
         extra = {"internal_errors": self.internal_errors, "can_stamps_clamped": self.can_stamps_clamped,
-                 **self.state_counts}
+                 "sink_failures": sum(self.sink_failures.values()), **self.state_counts}
         if self.can is not None:
             extra.update(can_failures=self.can.failures, can_reconnects=self.can.reconnects)
             # Entries into each bus state (can_entered_error_passive, can_entered_bus_off, ...).

@@ -10,13 +10,16 @@ import structlog
 
 
 def configure(*, json: bool, stream: TextIO | None = None, level: int = logging.INFO) -> None:
-    renderer: structlog.types.Processor = (structlog.processors.JSONRenderer() if json
-                                           else structlog.dev.ConsoleRenderer(colors=False))
+    # JSON: a traceback as the "exception" string (the renderer alone writes "exc_info": true and
+    # loses it); the console renderer formats exc_info itself.
+    renderers: list[structlog.types.Processor] = (
+        [structlog.processors.format_exc_info, structlog.processors.JSONRenderer()] if json
+        else [structlog.dev.ConsoleRenderer(colors=False)])
     structlog.configure(
         processors=[
             structlog.processors.add_log_level,
             structlog.processors.TimeStamper(fmt="iso", utc=True),
-            renderer,
+            *renderers,
         ],
         wrapper_class=structlog.make_filtering_bound_logger(level),
         logger_factory=structlog.PrintLoggerFactory(file=stream or sys.stderr),
