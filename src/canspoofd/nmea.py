@@ -44,11 +44,12 @@ ROLLOVER_S = SECONDS_PER_DAY / 2
 # 23:59:59.xxx a receiver can write with three decimals, before the next day's 00:00:00, order kept.
 LEAP_SQUEEZE_S = 1e-4
 
-_DECIMAL = re.compile(r"^[0-9]+(?:\.[0-9]*)?$|^\.[0-9]+$")
-_TOD = re.compile(r"^([0-9]{2})([0-9]{2})([0-9]{2})(?:\.([0-9]*))?$")
-_DDMMYY = re.compile(r"^([0-9]{2})([0-9]{2})([0-9]{2})$")
-_LAT = re.compile(r"^([0-9]{2})([0-9]{2}(?:\.[0-9]*)?)$")
-_LON = re.compile(r"^([0-9]{3})([0-9]{2}(?:\.[0-9]*)?)$")
+# Matched whole (fullmatch): '$' would also let a trailing newline through.
+_DECIMAL = re.compile(r"[0-9]+(?:\.[0-9]*)?|\.[0-9]+")
+_TOD = re.compile(r"([0-9]{2})([0-9]{2})([0-9]{2})(?:\.([0-9]*))?")
+_DDMMYY = re.compile(r"([0-9]{2})([0-9]{2})([0-9]{2})")
+_LAT = re.compile(r"([0-9]{2})([0-9]{2}(?:\.[0-9]*)?)")
+_LON = re.compile(r"([0-9]{3})([0-9]{2}(?:\.[0-9]*)?)")
 
 
 @dataclass(frozen=True, slots=True)
@@ -83,7 +84,7 @@ def _require(ok: bool, reason: str, detail: str) -> None:
 
 def parse_time_of_day(text: str) -> TimeOfDay:
     """``hhmmss[.sss]``; 23:59:60 is the leap second (the only second 60 UTC has)."""
-    match = _TOD.match(text)
+    match = _TOD.fullmatch(text)
     _require(match is not None, "parse_error", f"time {text!r}")
     assert match is not None
     hh, mm, ss = int(match.group(1)), int(match.group(2)), int(match.group(3))
@@ -95,7 +96,7 @@ def parse_time_of_day(text: str) -> TimeOfDay:
 
 def parse_ddmmyy(text: str) -> dt.date:
     """RMC's ``ddmmyy``; the century is 2000 (NMEA 0183 receivers write two digits)."""
-    match = _DDMMYY.match(text)
+    match = _DDMMYY.fullmatch(text)
     _require(match is not None, "parse_error", f"date {text!r}")
     assert match is not None
     try:
@@ -118,7 +119,7 @@ def parse_zda_date(day: str, month: str, year: str) -> dt.date:
 
 def _number(text: str, name: str, low: float, high: float, *, low_open: bool = False) -> float:
     """A plain decimal field within [low, high]; nan, inf and exponents are out of range."""
-    if not _DECIMAL.match(text):
+    if not _DECIMAL.fullmatch(text):
         try:
             float(text)
         except ValueError:
@@ -143,7 +144,7 @@ def _integer(text: str, name: str, high: int) -> int:
 def _coordinate(text: str, hemisphere: str, is_lat: bool) -> float:
     """``ddmm.mmmm`` / ``dddmm.mmmm`` and N/S or E/W to signed degrees (deg + min / 60)."""
     name, positive, negative, limit = ("lat", "N", "S", 90.0) if is_lat else ("lon", "E", "W", 180.0)
-    match = (_LAT if is_lat else _LON).match(text)
+    match = (_LAT if is_lat else _LON).fullmatch(text)
     _require(match is not None, "parse_error", f"{name} {text!r}")
     assert match is not None
     degrees, minutes = int(match.group(1)), float(match.group(2))
