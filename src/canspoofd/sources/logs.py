@@ -356,8 +356,8 @@ def _confirmed(jump_utc: float, after: DayClock, before: DayClock, running: floa
         timed += 1
         with_jump, without = stamp.utc(after.copy()), stamp.utc(before.copy())
         agrees = with_jump is not None and abs(with_jump - jump_utc) <= MAX_UNCONFIRMED_NMEA_JUMP_S
-        disagrees = without is not None and abs(without - running) <= MAX_UNCONFIRMED_NMEA_JUMP_S
-        if agrees != disagrees:
+        stays = without is not None and abs(without - running) <= MAX_UNCONFIRMED_NMEA_JUMP_S
+        if agrees != stays:
             return agrees
         if not agrees:
             return False  # a third time: neither the jump nor the running time is confirmed
