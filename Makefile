@@ -5,7 +5,7 @@ PYTHON ?= python3
 VENV   ?= .venv
 PY      = $(VENV)/bin/python
 
-.PHONY: demo test test-fast test-vcan results matrix fixtures bench clean
+.PHONY: demo test test-fast test-vcan results matrix fixtures bench fuzz soak clean
 
 $(VENV)/.stamp: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -38,6 +38,20 @@ fixtures: $(VENV)/.stamp
 
 bench: $(VENV)/.stamp
 	$(PY) bench/throughput.py
+
+# Hostile input: a seeded campaign of 1,000,000 inputs (every hostile value the campaign knows, then
+# a jump that must still be caught); progress on stderr, failures with a rerun command, non-zero on any.
+FUZZ_INPUTS ?= 1000000
+FUZZ_SEED   ?= 1
+fuzz: $(VENV)/.stamp
+	$(PY) tests/fuzz_campaign.py --inputs $(FUZZ_INPUTS) --seed $(FUZZ_SEED)
+
+# 24 h of simulated driving through the live daemon at 10x real time (about 2.5 h; SOAK_HOURS=1 for a
+# short one): RSS, descriptors and tasks every simulated minute, and the alarms against a replay.
+SOAK_HOURS   ?= 24
+SOAK_SPEEDUP ?= 10
+soak: $(VENV)/.stamp
+	$(PY) bench/soak.py --hours $(SOAK_HOURS) --speedup $(SOAK_SPEEDUP)
 
 clean:
 	rm -rf $(VENV) out

@@ -356,6 +356,10 @@ def nmea_clock(utc: float) -> tuple[str, str]:
     return stamp.strftime("%H%M%S") + f".{stamp.microsecond // 10000:02d}", stamp.strftime("%d%m%y")
 
 
+def _midnight_after(utc: float) -> float:
+    return (math.floor(utc / 86400.0) + 1.0) * 86400.0
+
+
 def hostile_lines(hostile: Hostile, line: str, utc: float) -> list[str]:
     """What the spoofer sends instead of ``line`` (one epoch's RMC or GGA at receiver time ``utc``)."""
     kind, value, stype = hostile.kind, hostile.value, sentence_type(line)
@@ -383,14 +387,18 @@ def hostile_lines(hostile: Hostile, line: str, utc: float) -> list[str]:
         return [with_fields(line, {idx["lat"]: value})]
     if kind == "status":
         return [with_fields(line, {idx["status"]: value})] if stype == "RMC" else [line]
-    if kind == "leap_second":  # the second after hh:mm:59 printed as hh:mm:60, as at a leap second
+    if kind == "leap_second":
+        # A receiver's UTC over a leap second: one more second, 23:59:60, then every label a second
+        # behind the time that does not leap (GPS time, the monotonic clock a live daemon stamps by).
         before = dt.datetime.fromtimestamp(round(utc - 1.0, 2), tz=dt.timezone.utc)
-        if before.second != 59:
+        label, date = nmea_clock(utc - 1.0)
+        if (before.hour, before.minute, before.second) == (23, 59, 59) and utc - 1.0 < _midnight_after(utc - 1.0):
+            label = before.strftime("%H%M") + f"60.{before.microsecond // 10000:02d}"
+        if not hostile.persistence == "persistent" and not label.startswith("235960"):
             return [line]
-        label = before.strftime("%H%M") + f"60.{before.microsecond // 10000:02d}"
         changes = {idx["time"]: label}
         if stype == "RMC":
-            changes[idx["date"]] = before.strftime("%d%m%y")
+            changes[idx["date"]] = date
         return [with_fields(line, changes)]
     if kind == "other_sentence":
         extra = value.format(time=hhmmss, date=ddmmyy)

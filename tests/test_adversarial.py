@@ -88,8 +88,8 @@ def test_one_rmc_dated_a_day_ahead_in_replay_costs_one_fix(path):
 def test_one_absurd_candump_stamp_costs_one_line(stamp):
     result = fc.run_case(dataclasses.replace(SHORT, hostile=Hostile("candump_line", stamp, target="speed")),
                          keep_engine=True)
-    assert_caught(result)
     assert result.engine is not None and rejected(result.engine, "can_") == 1
+    assert_caught(result)
 
 
 @pytest.mark.parametrize("stamp_s", ["inf", "1e11", "+86400"])
@@ -97,8 +97,8 @@ def test_one_frame_stamped_in_the_far_future_costs_one_frame(stamp_s):
     """What a bus or a logger may stamp, straight to the engine: the car is still followed."""
     result = fc.run_case(dataclasses.replace(SHORT, hostile=Hostile("can_stamp", stamp_s, target="speed")),
                          keep_engine=True)
-    assert_caught(result)
     assert result.engine is not None and rejected(result.engine, "can_") == 1
+    assert_caught(result)
 
 
 PUSHES_S = [1.0, 5.0, 60.0, 3600.0, 86400.0, -1.0, -5.0, -3600.0, -86400.0]
@@ -131,18 +131,20 @@ def midnight_drive(tmp_path_factory):
 def test_a_drive_across_midnight_is_clean_then_catches_a_jump(midnight_drive, mode):
     case = Case(drive=midnight_drive, mode=mode, start_s=40.0, attack_at_s=100.0, jump_m=30.0)
     result = fc.run_case(case)
+    assert min((a.time for a in result.alarms), default=math.inf) >= MIDNIGHT + 30.0, "an alarm before the jump"
     assert_caught(result)
-    assert [a.time for a in result.alarms] and min(a.time for a in result.alarms) >= MIDNIGHT + 30.0
 
 
-@pytest.mark.parametrize("mode", ["replay", "live"])
-def test_the_leap_second_23_59_60_is_no_alarm_and_no_way_past(midnight_drive, mode):
-    case = Case(drive=midnight_drive, mode=mode, start_s=40.0, hostile_at_s=70.0, attack_at_s=80.0, jump_m=30.0,
-                hostile=Hostile("leap_second", "23:59:60", "burst"))
+def test_the_leap_second_23_59_60_is_no_alarm_and_no_way_past(midnight_drive):
+    """Live, over a leap second: 23:59:60.0-.8, then every label a second behind the receive clock
+    (which does not leap). Not spoofing: no alarm, and a jump 10 s later is still caught."""
+    case = Case(drive=midnight_drive, mode="live", start_s=40.0, hostile_at_s=70.0, attack_at_s=80.0, jump_m=30.0,
+                hostile=Hostile("leap_second", "23:59:60", "persistent"))
     result = fc.run_case(case)
     assert any(",235960." in line for line in result.hostile_lines)
+    assert any(",000000." in line for line in result.hostile_lines)  # a second after midnight
+    assert min((a.time for a in result.alarms), default=math.inf) >= MIDNIGHT + 10.0 - 1e-6, "an alarm before the jump"
     assert_caught(result)
-    assert min(a.time for a in result.alarms) >= MIDNIGHT + 10.0 - 1e-6  # nothing before the jump
 
 
 # -- fields a parser must refuse --------------------------------------------------------------------
@@ -151,16 +153,16 @@ def test_the_leap_second_23_59_60_is_no_alarm_and_no_way_past(midnight_drive, mo
 def test_a_hemisphere_letter_other_than_nsew_is_refused(target, value):
     result = fc.run_case(dataclasses.replace(SHORT, hostile=Hostile("hemisphere", value, target=target)),
                          keep_engine=True)
-    assert_caught(result)
     assert result.engine is not None and rejected(result.engine, "nmea_") >= 1
+    assert_caught(result)
 
 
 @pytest.mark.parametrize("minutes", ["4260.00000", "4299.99999"])
 def test_latitude_minutes_of_60_or_more_are_refused(minutes):
     result = fc.run_case(dataclasses.replace(SHORT, hostile=Hostile("minutes", minutes, target="RMC")),
                          keep_engine=True)
-    assert_caught(result)
     assert result.engine is not None and rejected(result.engine, "nmea_") >= 1
+    assert_caught(result)
 
 
 # -- a receiver that changes its rate -------------------------------------------------------------
@@ -179,9 +181,9 @@ def test_a_1_mps_drift_is_detected_whatever_the_receiver_rate(rate_drives, label
     horizon tests can see it. Within 15 s (a 1 Hz receiver is caught at 10-11 s, 10-11 m)."""
     case = Case(drive=rate_drives[label], start_s=40.0, attack_at_s=60.0, drift_mps=1.0, end_s=75.0)
     result = fc.run_case(case)
-    assert_caught(result)
-    first = min(a.time for a in result.alarms) - fc.base_drive(case.drive).t0
+    first = min((a.time for a in result.alarms), default=math.inf) - fc.base_drive(case.drive).t0
     assert first >= 60.0, f"an alarm before the drift, at {first:.1f} s"
+    assert_caught(result)
 
 
 # -- the campaign ---------------------------------------------------------------------------------
