@@ -23,7 +23,7 @@ from canspoofd.events import (Event, GpsLost, GpsRestored, LatLon, Position, Spo
 from canspoofd.geo import LocalFrame, heading_to_course_deg
 from canspoofd.integrator import StepOutcome, StreamingIntegrator
 from canspoofd.kinematics import KinematicModel, Pose
-from canspoofd.nmea import NmeaParser
+from canspoofd.nmea import MAX_UNCONFIRMED_TIME_JUMP_S, NmeaParser, is_leap_second, unsqueezed_leap_second
 from canspoofd.online_calibration import OnlineCalibrator
 from canspoofd.profile import VehicleProfile
 from canspoofd.reconstruction import Epoch, Reconstructor
@@ -46,9 +46,9 @@ CLOCK_REF_GAIN = 0.05
 # error frames): every other rejection is a bad input.
 NOT_BAD = frozenset({"can_unknown_id", "can_error_frame", "nmea_no_fix", "nmea_empty"})
 # A fix this far ahead of every input before it has a time no other input vouches for (a receiver
-# dated a day ahead, a spoofer's clock). A real pause of both logs costs one fix; a push of less
-# is tested against the car like any fix.
-MAX_FIX_LEAD_S = 10.0
+# dated a day ahead, a spoofer's clock): the NMEA reader's own bound on an unconfirmed jump. A real
+# pause of both logs costs one fix; a push of less is tested against the car like any fix.
+MAX_FIX_LEAD_S = MAX_UNCONFIRMED_TIME_JUMP_S
 # A live fix's epoch is before its receive time, by the serial line and the scheduler: never
 # after it, nor longer before than this. The clock test sees any larger jump of the receiver's UTC.
 MAX_EPOCH_LAG_S = 2.0
@@ -150,8 +150,10 @@ class Engine:
         self.last_fix_suspect = False  # over the threshold, not (yet) an alarm
         self._clock_ref: float | None = None  # receiver UTC - receive time, over trusted fixes
         self._clock_offset: float | None = None
+        self._leap_second = False  # the last fix was labelled 23:59:60
         self._last_position_time = -math.inf
         self._latest_input = -math.inf  # the latest time any accepted input carried
+        self._held: CanSample | None = None  # a sample far ahead, until the next one confirms it
         # Each input's one outcome, by stage, so that unaccounted() can prove none went uncounted.
         self._ledger: Counter[str] = Counter()
         self._rejected_keys: set[str] = set()
@@ -188,11 +190,25 @@ class Engine:
             self._reject_input("sentence", source, reason, detail)
 
     def feed_sample(self, sample: CanSample) -> list[Event]:
+        """One decoded sample. A step ahead of every input by more than one CAN gap waits for the
+        next sample to confirm it (a bus back after a pause), else it is one ``can_time_jump``."""
         self._ledger["sample_in"] += 1
         value = sample.speed_mps if isinstance(sample, SpeedSample) else sample.steering_wheel_rad
         if not (math.isfinite(sample.time) and math.isfinite(value)):
             self._reject_input("sample", "can", "non_finite", repr(sample))
             return []
+        lead_s = self.profile.reconstruction.max_can_gap_s
+        held, self._held = self._held, None
+        if held is not None:
+            if sample.time >= held.time - lead_s:
+                return self._take_sample(held) + self._take_sample(sample)
+            self._reject_input("sample", "can", "time_jump", f"{held.time:.6f}, then {sample.time:.6f}")
+        if self._latest_input > -math.inf and sample.time - self._latest_input > lead_s:
+            self._held = sample
+            return []
+        return self._take_sample(sample)
+
+    def _take_sample(self, sample: CanSample) -> list[Event]:
         if self.integrator.time is not None and sample.time < self.integrator.time:
             self._reject_input("sample", "can", "time_backwards",
                                f"{sample.time:.6f} < {self.integrator.time:.6f}")
@@ -357,11 +373,22 @@ class Engine:
         if fix.utc_time is None or fix.utc_time == fix.time:
             self._clock_offset = None
             return fix.time
-        self._clock_offset = fix.utc_time - fix.time
+        utc = fix.utc_time
+        if is_leap_second(utc):
+            # 23:59:60 on the receive clock, which does not leap: a second past 23:59:59.
+            self._leap_second = True
+            utc = unsqueezed_leap_second(utc)
+        elif self._leap_second:
+            # From here the receiver's labels run a second behind the receive clock: the reference
+            # takes the second at once (only a 23:59:60 label earns it).
+            self._leap_second = False
+            if self._clock_ref is not None:
+                self._clock_ref -= 1.0
+        self._clock_offset = utc - fix.time
         if self._clock_ref is None:
             self._clock_ref = self._clock_offset
         # A receiver's UTC pushed or pulled (by a spoofer, by a day) moves the epoch only this far.
-        return min(max(fix.utc_time - self._clock_ref, fix.time - MAX_EPOCH_LAG_S), fix.time)
+        return min(max(utc - self._clock_ref, fix.time - MAX_EPOCH_LAG_S), fix.time)
 
     def _add_clock_test(self, fix: GpsFix, assessment: Assessment) -> None:
         """The offset between the receiver's UTC and the receive time must hold still.
@@ -382,9 +409,14 @@ class Engine:
         self._clock_offset = None
 
     def finish(self, time: float | None = None) -> Summary:
+        if self._held is not None:  # nothing came to confirm it
+            self._reject_input("sample", "can", "time_jump", f"{self._held.time:.6f}, last of the drive")
+            self._held = None
         end = time if time is not None else max(self.integrator.time or 0.0,
                                                 self.last_fix.time if self.last_fix else 0.0)
-        counts = dict(sorted(self.counts.items()))
+        # The sentences the parser took without a fix (GGA, GSA, GSV ...), by type: counted, not silent.
+        consumed = {f"nmea_consumed_{kind}": n for kind, n in self.parser.consumed.items()}
+        counts = dict(sorted({**self.counts, **consumed}.items()))
         counts["bad_inputs"] = self.bad_inputs
         return Summary(time=end, counts=counts, reconstruction_error_m=self.errors.as_dict())
 
@@ -401,7 +433,7 @@ class Engine:
         led = self._ledger
         taken = self.counts["speed_samples"] + self.counts["steering_samples"]
         return {"frames": self.counts["frames"] - led["frame_decoded"] - led["frame_rejected"],
-                "samples": led["sample_in"] - taken - led["sample_rejected"],
+                "samples": led["sample_in"] - taken - led["sample_rejected"] - (self._held is not None),
                 "sentences": (self.counts["nmea_sentences"] - led["sentence_fix"] - led["sentence_consumed"]
                               - led["sentence_rejected"]),
                 "fixes": led["fix_in"] - self.counts["fixes"] - led["fix_rejected"]}

@@ -43,6 +43,21 @@ ROLLOVER_S = SECONDS_PER_DAY / 2
 # UNIX time has no leap second: 23:59:60.f goes into the last LEAP_SQUEEZE_S of 23:59:59, after any
 # 23:59:59.xxx a receiver can write with three decimals, before the next day's 00:00:00, order kept.
 LEAP_SQUEEZE_S = 1e-4
+# A receiver's time this far from the running time is not taken on its word: five epochs of a 1 Hz
+# receiver, while consecutive epochs are at most one apart outside an outage. The file reader waits
+# for the next line to confirm such a jump; the engine refuses a fix this far ahead of every input.
+MAX_UNCONFIRMED_TIME_JUMP_S = 5.0
+
+
+def is_leap_second(utc: float) -> bool:
+    """Whether a UNIX time is a 23:59:60 label, as ``TimeOfDay`` squeezes it."""
+    return utc % SECONDS_PER_DAY >= SECONDS_PER_DAY - LEAP_SQUEEZE_S
+
+
+def unsqueezed_leap_second(utc: float) -> float:
+    """A 23:59:60.f label on a clock that does not leap: the next day's 00:00:00 + f."""
+    into = (utc % SECONDS_PER_DAY - (SECONDS_PER_DAY - LEAP_SQUEEZE_S)) / LEAP_SQUEEZE_S
+    return utc - utc % SECONDS_PER_DAY + SECONDS_PER_DAY + into
 
 # Matched whole (fullmatch): '$' would also let a trailing newline through.
 _DECIMAL = re.compile(r"[0-9]+(?:\.[0-9]*)?|\.[0-9]+")

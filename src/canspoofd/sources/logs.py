@@ -18,7 +18,8 @@ from typing import TextIO
 import can
 
 from canspoofd.errors import NmeaRejected, SourceError
-from canspoofd.nmea import DayClock, TimeOfDay, parse_ddmmyy, parse_time_of_day, parse_zda_date
+from canspoofd.nmea import (MAX_UNCONFIRMED_TIME_JUMP_S, DayClock, TimeOfDay, parse_ddmmyy, parse_time_of_day,
+                            parse_zda_date)
 
 # linux/can.h: the flag bit of an error frame's ID, and the 11- and 29-bit ID masks.
 CAN_ERR_FLAG = 0x20000000
@@ -195,9 +196,8 @@ def _numbered_messages(messages: Iterable[can.Message]) -> Iterator[_Numbered]:
 
 
 # An NMEA line's ordering time more than this from the running time must be confirmed by the next
-# line that tells the two apart: five epochs of a 1 Hz receiver, while a receiver's consecutive
-# timed lines are at most one epoch apart outside an outage (which the lines after it confirm).
-MAX_UNCONFIRMED_NMEA_JUMP_S = 5.0
+# line that tells the two apart (an outage's end is confirmed by the lines after it).
+MAX_UNCONFIRMED_NMEA_JUMP_S = MAX_UNCONFIRMED_TIME_JUMP_S
 # How many timed lines after a jump may be read to decide it. After an RMC with a new date, the
 # GGA of its epoch cannot tell (it has no date); the next RMC or ZDA can, one epoch on.
 NMEA_LOOKAHEAD_TIMED_LINES = 8
