@@ -46,6 +46,13 @@ import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import can
+
+    from canspoofd.daemon import Daemon
+    from canspoofd.decode import FrameDecoder
 
 REPO = Path(__file__).resolve().parents[1]
 PROFILE = REPO / "dbc" / "demo.toml"
@@ -58,6 +65,9 @@ SAMPLE_EVERY_S = 60.0  # simulated seconds between resource samples
 WARM_UP_S = 600.0  # samples before this are the start-up, not growth
 RSS_GROWTH_LIMIT_KB = 2048
 ALARM_TIME_TOLERANCE_S = 0.2  # live alarms are stamped LATENCY_S after the replayed ones
+# A live engine clears about a second before or after a replaying one: its fix times are receive
+# stamps and its epochs come from the receiver's UTC less the learned offset.
+CLEAR_TIME_TOLERANCE_S = 2.0
 
 
 class DriveClock:
@@ -157,7 +167,7 @@ def _epochs(path: Path) -> Iterator[tuple[float, list[str]]]:
 
 
 class Feeder:
-    def __init__(self, daemon, clock: DriveClock, sender, pty_master: int, speedup: float,
+    def __init__(self, daemon: Daemon, clock: DriveClock, sender: can.BusABC, pty_master: int, speedup: float,
                  result: SoakResult) -> None:
         self.daemon, self.clock, self.sender, self.master = daemon, clock, sender, pty_master
         self.speedup, self.result = speedup, result
@@ -223,7 +233,7 @@ class Feeder:
         await self._taken("frames", frames0 + self.frames_sent)
 
 
-def _filter_ids(decoder) -> frozenset[int]:
+def _filter_ids(decoder: FrameDecoder) -> frozenset[int]:
     """The IDs the daemon's bus filters pass (the demo car's messages are all 11-bit)."""
     return frozenset(int(f["can_id"]) for f in decoder.can_filters())
 
@@ -252,8 +262,8 @@ def offline_worker() -> int:
     return 0
 
 
-def _alarm(event: dict) -> tuple[str, float, str]:
-    return event["event"], float(event["time"]), str(event.get("test", ""))
+def _alarm(event: dict[str, object]) -> tuple[str, float, str]:
+    return str(event["event"]), float(event["time"]), str(event.get("test", ""))  # type: ignore[arg-type]
 
 
 # -- the soak -----------------------------------------------------------------------------------
@@ -337,13 +347,17 @@ async def soak(hours: float, speedup: float, seed: int, workdir: Path) -> SoakRe
     return result
 
 
-def _simulate(trip: Trip, workdir: Path) -> subprocess.Popen:
+def _simulate(trip: Trip, workdir: Path) -> subprocess.Popen[bytes]:
     return subprocess.Popen(trip.simulate_args(workdir / f"trip{trip.index:03d}"), stdout=subprocess.DEVNULL)
 
 
 def same_alarms(live: list[tuple[str, float, str]], offline: list[tuple[str, float, str]]) -> bool:
-    return len(live) == len(offline) and all(
-        a[0] == b[0] and abs(a[1] - b[1]) <= ALARM_TIME_TOLERANCE_S for a, b in zip(live, offline))
+    """The same detections (kind, test, time within ALARM_TIME_TOLERANCE_S) and clears."""
+    def close(a: tuple[str, float, str], b: tuple[str, float, str]) -> bool:
+        tolerance = ALARM_TIME_TOLERANCE_S if a[0] == "spoofing_detected" else CLEAR_TIME_TOLERANCE_S
+        return a[0] == b[0] and a[2] == b[2] and abs(a[1] - b[1]) <= tolerance
+
+    return len(live) == len(offline) and all(close(a, b) for a, b in zip(live, offline))
 
 
 def report(result: SoakResult, *, max_rss_mb: float, speedup: float) -> list[str]:
@@ -364,7 +378,7 @@ def report(result: SoakResult, *, max_rss_mb: float, speedup: float) -> list[str
     print(f"  alarms: live {len(result.live_alarms)}, offline replay {len(result.offline_alarms)}")
     for live, offline in zip(result.live_alarms, result.offline_alarms):
         print(f"    live {live[0]:18} {live[1] - START_TIME:10.2f} s {live[2]:15} | offline {offline[0]:18} "
-              f"{offline[1] - START_TIME:10.2f} s {offline[2]}")
+              f"{offline[1] - START_TIME:10.2f} s {offline[2]:15} | {live[1] - offline[1]:+6.2f} s")
     for extra in result.live_alarms[len(result.offline_alarms):]:
         print(f"    live only: {extra}")
     for extra in result.offline_alarms[len(result.live_alarms):]:
@@ -398,12 +412,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--speedup", type=float, default=10.0, help="times faster than real time (default 10)")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--max-rss-mb", type=float, default=60.0)
+    parser.add_argument("--samples", type=Path, help="write every minute's sample here (CSV)")
     parser.add_argument("--offline-worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.offline_worker:
         return offline_worker()
     with tempfile.TemporaryDirectory(prefix="canspoofd-soak-") as tmp:
         result = asyncio.run(soak(args.hours, args.speedup, args.seed, Path(tmp)))
+    if args.samples is not None:
+        args.samples.write_text("sim_s,rss_kb,rss_anon_kb,fds,tasks\n" + "".join(
+            f"{s.sim_s:.0f},{s.rss_kb},{s.anon_kb},{s.fds},{s.tasks}\n" for s in result.samples))
     failures = report(result, max_rss_mb=args.max_rss_mb, speedup=args.speedup)
     for failure in failures:
         print(f"FAIL: {failure}")

@@ -45,7 +45,7 @@ from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, get_args
+from typing import Literal, TextIO, get_args
 
 import numpy as np
 
@@ -118,7 +118,7 @@ CAN_STAMPS = ("inf", "1e11", "+86400", "-86400", "+5", "-0.5", "+1e-9", "0")
 CANDUMP_LINES = ("(99999999999.0) vcan0 {id}#{data}", "(" + "9" * 400 + ") vcan0 {id}#{data}",
                  "({t:.6f}) vcan0 {id}#00", "({t:.6f}) vcan0 {id}##0112233", "garbage", "({t:.6f}) vcan0 {id}#R",
                  "(0.000000) vcan0 {id}#{data}", "({t:.6f}) vcan0 1FFFFFFF#{data}", "({t:.6f})  vcan0 {id}#{data}",
-                 "({big}) vcan0 {id}#{data}")
+                 "({big}) vcan0 {id}#{data}", "({t5:.6f}) vcan0 {id}#{data}", "({t_back:.6f}) vcan0 {id}#{data}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -519,8 +519,8 @@ def _hostile_frame(h: Hostile, record: FrameRecord, base: BaseDrive) -> tuple[li
         return [dataclasses.replace(record, time=t)], None
     if h.kind == "candump_line":
         data = record.data.hex().upper()
-        line = h.value.format(id=f"{record.frame_id:03X}", data=data, t=record.time,
-                              big=f"{record.time:.6f}" + "0" * 390)
+        line = h.value.format(id=f"{record.frame_id:03X}", data=data, t=record.time, t5=record.time + 5.0,
+                              t_back=record.time - 5.0, big=f"{record.time:.6f}" + "0" * 390)
         return [], line
     # can_frame: the value names the payload
     rng = random.Random(f"{h.value}:{record.time}")
@@ -824,7 +824,7 @@ def run_campaign(seed: int, max_inputs: int, *, progress: Callable[[CampaignRepo
     return report
 
 
-def print_report(report: CampaignReport, *, out=sys.stdout, shrink_failures: bool = True) -> None:
+def print_report(report: CampaignReport, *, out: TextIO = sys.stdout, shrink_failures: bool = True) -> None:
     print(f"fuzz campaign seed {report.seed}: {report.inputs} inputs, {report.cases} cases, "
           f"{report.failures} failures, {report.elapsed_s:.1f} s", file=out)
     if not report.unaccounted_checked:

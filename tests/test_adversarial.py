@@ -42,14 +42,22 @@ def rejected(engine, prefix: str) -> int:
                if key.startswith(prefix) and key not in NOT_REJECTIONS)
 
 
+def assert_one_rejected(result: fc.CaseResult, prefix: str, *, at_least: bool = False) -> None:
+    assert result.engine is not None
+    n = rejected(result.engine, prefix)
+    counts = {k: v for k, v in result.engine.counts.items() if k.startswith(prefix)}
+    assert (n >= 1 if at_least else n == 1), f"{n} {prefix}* inputs rejected, not one: {counts}"
+
+
 def run(case: Case, **hostile: str) -> fc.CaseResult:
     return fc.run_case(dataclasses.replace(case, hostile=Hostile(**hostile)) if hostile else case)
 
 
 # -- non-finite numbers ---------------------------------------------------------------------------
 
-def test_a_nan_course_at_60_s_leaves_the_111_m_jump_at_120_s_detected():
-    assert_caught(run(REPRO, kind="rmc_field", target="course", value="nan"))
+@pytest.mark.parametrize("detector", ["consistency", "paper"])
+def test_a_nan_course_at_60_s_leaves_the_111_m_jump_at_120_s_detected(detector):
+    assert_caught(run(dataclasses.replace(REPRO, detector=detector), kind="rmc_field", target="course", value="nan"))
 
 
 @pytest.mark.parametrize("kind,target,value", [
@@ -88,7 +96,7 @@ def test_one_rmc_dated_a_day_ahead_in_replay_costs_one_fix(path):
 def test_one_absurd_candump_stamp_costs_one_line(stamp):
     result = fc.run_case(dataclasses.replace(SHORT, hostile=Hostile("candump_line", stamp, target="speed")),
                          keep_engine=True)
-    assert result.engine is not None and rejected(result.engine, "can_") == 1
+    assert_one_rejected(result, "can_")
     assert_caught(result)
 
 
@@ -97,7 +105,7 @@ def test_one_frame_stamped_in_the_far_future_costs_one_frame(stamp_s):
     """What a bus or a logger may stamp, straight to the engine: the car is still followed."""
     result = fc.run_case(dataclasses.replace(SHORT, hostile=Hostile("can_stamp", stamp_s, target="speed")),
                          keep_engine=True)
-    assert result.engine is not None and rejected(result.engine, "can_") == 1
+    assert_one_rejected(result, "can_")
     assert_caught(result)
 
 
@@ -153,7 +161,7 @@ def test_the_leap_second_23_59_60_is_no_alarm_and_no_way_past(midnight_drive):
 def test_a_hemisphere_letter_other_than_nsew_is_refused(target, value):
     result = fc.run_case(dataclasses.replace(SHORT, hostile=Hostile("hemisphere", value, target=target)),
                          keep_engine=True)
-    assert result.engine is not None and rejected(result.engine, "nmea_") >= 1
+    assert_one_rejected(result, "nmea_", at_least=True)
     assert_caught(result)
 
 
@@ -161,7 +169,7 @@ def test_a_hemisphere_letter_other_than_nsew_is_refused(target, value):
 def test_latitude_minutes_of_60_or_more_are_refused(minutes):
     result = fc.run_case(dataclasses.replace(SHORT, hostile=Hostile("minutes", minutes, target="RMC")),
                          keep_engine=True)
-    assert result.engine is not None and rejected(result.engine, "nmea_") >= 1
+    assert_one_rejected(result, "nmea_", at_least=True)
     assert_caught(result)
 
 
