@@ -72,6 +72,7 @@ HostileKind = Literal[
     "rmc_field", "gga_field", "time_shift", "rmc_date", "time_field", "hemisphere", "minutes",
     "status", "raw_line", "other_sentence", "leap_second", "can_frame", "can_stamp", "candump_line"]
 HOSTILE_KINDS: tuple[HostileKind, ...] = get_args(HostileKind)
+TIME_KINDS = frozenset({"time_shift", "rmc_date", "time_field", "leap_second"})
 
 BURST_EPOCHS = 5
 LIVE_LATENCY_S = 0.05  # receive stamp = the receiver's epoch + this, as a 9600-baud line arrives
@@ -454,11 +455,14 @@ def case_inputs(case: Case) -> tuple[list[_Input], list[str]]:
     inputs: list[_Input] = []
     hostile_out: list[str] = []
     hostile_epochs: set[float] = set()
+    can_hits = 0
     for _, kind, record in _merged(base.frames, base.sentences, start, stop):
         if kind == 0:
             assert isinstance(record, FrameRecord)
             frames = [record]
-            if h is not None and h.kind in ("can_frame", "can_stamp", "candump_line") and _hits(h, record.time, hostile_at, record, base):
+            if (h is not None and h.kind in ("can_frame", "can_stamp", "candump_line")
+                    and _hits(h, record.time, hostile_at, record, base, can_hits)):
+                can_hits += 1
                 frames, extra = _hostile_frame(h, record, base)
                 if extra is not None:
                     hostile_out.append(extra)
@@ -498,17 +502,14 @@ def _targets(h: Hostile, line: str) -> bool:
     return stype in ("RMC", "GGA")
 
 
-def _hits(h: Hostile, t: float, hostile_at: float, record: FrameRecord, base: BaseDrive) -> bool:
-    """CAN hostility hits frames of the speed or steering message from hostile_at on."""
-    if t < hostile_at or record.frame_id not in (base.speed_id, base.steering_id):
-        return False
+def _hits(h: Hostile, t: float, hostile_at: float, record: FrameRecord, base: BaseDrive, hit_so_far: int) -> bool:
+    """CAN hostility hits the speed (or steering) message's frames from hostile_at on: the first one
+    (once), the first BURST_EPOCHS (burst) or every one (persistent)."""
     wanted = base.speed_id if h.target != "steering" else base.steering_id
-    if record.frame_id != wanted:
+    if t < hostile_at or record.frame_id != wanted:
         return False
-    if h.persistence == "persistent":
-        return True
-    n = BURST_EPOCHS if h.persistence == "burst" else 1
-    return t < hostile_at + n * 0.02 + 1e-6  # the first frames of that message (50 Hz)
+    limit = {"once": 1, "burst": BURST_EPOCHS}.get(h.persistence)
+    return limit is None or hit_so_far < limit
 
 
 def _hostile_frame(h: Hostile, record: FrameRecord, base: BaseDrive) -> tuple[list[FrameRecord], str | None]:
@@ -540,6 +541,10 @@ def _describe_frame(f: FrameRecord) -> str:
 def run_case(case: Case, *, keep_engine: bool = False) -> CaseResult:
     if case.hostile is not None and case.hostile.kind == "candump_line":
         case = dataclasses.replace(case, mode="replay", path="files")
+    if case.hostile is not None and case.hostile.kind in TIME_KINDS and case.mode == "replay":
+        # Replay orders the inputs by their own stamps: a line the receiver dated elsewhere is read
+        # at that time, which only the real readers and merge reproduce.
+        case = dataclasses.replace(case, path="files")
     result = CaseResult(case)
     inputs, result.hostile_lines = case_inputs(case)
     engine = warm_engine(case.drive, case.detector, case.mode, case.start_s)
@@ -744,6 +749,8 @@ def random_case(rng: random.Random, hostile: Hostile) -> Case:
     path: CasePath = "files" if mode == "replay" and rng.random() < 0.25 else "engine"
     if hostile.kind == "candump_line":  # a log line: only the candump reader, in replay, reads one
         mode, path = "replay", "files"
+    if hostile.kind in TIME_KINDS and mode == "replay":
+        path = "files"
     start = rng.choice(START_TIMES_S)
     hostile_at = start + rng.uniform(1.0, 4.0)
     attack_at = hostile_at + rng.uniform(2.0, 6.0)
