@@ -180,16 +180,19 @@ def rate_drives(tmp_path_factory):
     directory = tmp_path_factory.mktemp("rates")
     return {label: fc.simulated_drive(f"rate_{label}", directory, rates_hz=rates, switch_s=7.0, duration_s=100.0,
                                       seed=1)
-            for label, rates in (("5", (5.0,)), ("10", (10.0,)), ("1-10", (1.0, 10.0)))}
+            for label, rates in (("1", (1.0,)), ("5", (5.0,)), ("10", (10.0,)), ("1-10", (1.0, 10.0)))}
 
 
-@pytest.mark.parametrize("label", ["5", "10", "1-10"])
+@pytest.mark.parametrize("label", ["1", "5", "10", "1-10"])
 def test_a_1_mps_drift_is_detected_whatever_the_receiver_rate(rate_drives, label):
-    """The position creeps north at 1 m/s while speed and course stay true: only the windowed and
-    horizon tests can see it. Within 15 s (a 1 Hz receiver is caught at 10-11 s, 10-11 m)."""
-    case = Case(drive=rate_drives[label], start_s=40.0, attack_at_s=60.0, drift_mps=1.0, end_s=75.0)
+    """The position creeps north at 1 m/s while speed and course stay true: the windowed tests'
+    job. At e4d0b8b a 1 Hz receiver was caught by position_window 10 s in (10 m), one switching
+    1/10 Hz every 7 s at 12 s; at 5 and 10 Hz the windows never fired and the horizon test caught
+    it at 13.5-13.8 s. More fixes must not make the windows slower: 12.5 s at every rate."""
+    case = Case(drive=rate_drives[label], start_s=40.0, attack_at_s=60.0, drift_mps=1.0, end_s=72.5)
     result = fc.run_case(case)
-    first = min((a.time for a in result.alarms), default=math.inf) - fc.base_drive(case.drive).t0
+    t0 = fc.base_drive(case.drive).t0
+    first = min((a.time for a in result.alarms), default=math.inf) - t0
     assert first >= 60.0, f"an alarm before the drift, at {first:.1f} s"
     assert_caught(result)
 
