@@ -357,10 +357,6 @@ def nmea_clock(utc: float) -> tuple[str, str]:
     return stamp.strftime("%H%M%S") + f".{stamp.microsecond // 10000:02d}", stamp.strftime("%d%m%y")
 
 
-def _midnight_after(utc: float) -> float:
-    return (math.floor(utc / 86400.0) + 1.0) * 86400.0
-
-
 def hostile_lines(hostile: Hostile, line: str, utc: float) -> list[str]:
     """What the spoofer sends instead of ``line`` (one epoch's RMC or GGA at receiver time ``utc``)."""
     kind, value, stype = hostile.kind, hostile.value, sentence_type(line)
@@ -393,10 +389,10 @@ def hostile_lines(hostile: Hostile, line: str, utc: float) -> list[str]:
         # behind the time that does not leap (GPS time, the monotonic clock a live daemon stamps by).
         before = dt.datetime.fromtimestamp(round(utc - 1.0, 2), tz=dt.timezone.utc)
         label, date = nmea_clock(utc - 1.0)
-        if (before.hour, before.minute, before.second) == (23, 59, 59) and utc - 1.0 < _midnight_after(utc - 1.0):
+        if (before.hour, before.minute, before.second) == (23, 59, 59):
             label = before.strftime("%H%M") + f"60.{before.microsecond // 10000:02d}"
-        if not hostile.persistence == "persistent" and not label.startswith("235960"):
-            return [line]
+        if hostile.persistence != "persistent" and not label.startswith("235960"):
+            return [line]  # once or burst: only the leap second's own labels
         changes = {idx["time"]: label}
         if stype == "RMC":
             changes[idx["date"]] = date
