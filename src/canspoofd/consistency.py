@@ -15,8 +15,8 @@ probability of ``P_FALSE`` per test and fix (canspoofd.estimator):
   push), where both clocks are known (live);
 - the windowed tests (``position_window``, ``speed_window``,
   ``course_window``): the sum of the last ``window_s`` seconds of one test's
-  NIS but its largest, chi-square with the summed degrees of freedom (less
-  the largest's: a lone outlier is the single-fix test's to judge). A consistent filter's
+  NIS, each sample at most its single-fix gate (a lone outlier is the
+  single-fix test's to judge), chi-square with the summed degrees of freedom. A consistent filter's
   innovations are white (one per receiver correlation time), so a slow drift well under the single-fix gate adds
   up here.
 
@@ -93,13 +93,13 @@ class ConsistencyDetector:
                 hist.append((a.time, inn.nis, inn.dof))
                 while hist and hist[0][0] <= a.time - self.window_s:
                     hist.popleft()
-                if len(hist) >= 3:
-                    # Leave the largest sample out: one outlier is the single-fix test's to judge
-                    # (and to confirm or not), and would otherwise fail the window for window_s.
-                    worst = max(range(len(hist)), key=lambda i: hist[i][1])
-                    dof = sum(d for _, _, d in hist) - hist[worst][2]
-                    out[f"{name}_window"] = (sum(v for _, v, _ in hist) - hist[worst][1],
-                                             chi2_gate(dof, self.p_false))
+                if len(hist) >= 2:
+                    # Each sample counts at most its single-fix gate: what is over it is the single-fix
+                    # test's to judge (and to confirm, or not), and would otherwise fail the window
+                    # for window_s on its own. A drift's samples are all under it.
+                    dof = sum(d for _, _, d in hist)
+                    total = sum(min(v, chi2_gate(d, self.p_false)) for _, v, d in hist)
+                    out[f"{name}_window"] = (total, chi2_gate(dof, self.p_false))
         return out
 
     def update(self, a: Assessment) -> Verdict:

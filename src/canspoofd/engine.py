@@ -44,7 +44,7 @@ CLOCK_SIGMA_S = 0.25
 CLOCK_REF_GAIN = 0.05
 # Rejections that are not wrong input, merely input of no use (other IDs, no-fix epochs, bus
 # error frames): every other rejection is a bad input.
-NOT_BAD = frozenset({"can_unknown_id", "can_error_frame", "nmea_no_fix", "nmea_empty"})
+NOT_BAD = frozenset({"can_unknown_id", "can_error_frame", "nmea_no_fix", "nmea_empty", "nmea_no_date"})
 # A fix this far ahead of every input before it has a time no other input vouches for (a receiver
 # dated a day ahead, a spoofer's clock): the NMEA reader's own bound on an unconfirmed jump. A real
 # pause of both logs costs one fix; a push of less is tested against the car like any fix.
