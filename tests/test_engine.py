@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from canspoofd.decode import FrameDecoder, encode_speed_and_steering, load_dbc
-from canspoofd.engine import Engine
+from canspoofd.engine import CLOCK_STEP_SAMPLES, Engine
 from canspoofd.events import GpsLost, GpsRestored, Position, SpoofingDetected, Started, Summary
 from canspoofd.geo import LocalFrame
 from canspoofd.nmea import format_fix
@@ -441,3 +441,26 @@ def test_a_hostile_fix_does_not_poison_what_the_car_learns(demo_profile):
     assert poisoned.steering_ratio == pytest.approx(clean.steering_ratio, rel=1e-3)
     assert poisoned.speed_scale == pytest.approx(clean.speed_scale, rel=1e-3)
     assert poisoned.steering_offset_deg == pytest.approx(clean.steering_offset_deg, abs=0.01)
+
+
+@pytest.mark.parametrize("ahead_s", [1e11 - T0, 86400.0, 5.0])
+def test_forged_can_stamps_that_confirm_each_other_cost_a_quarter_second_not_the_drive(demo_profile, ahead_s):
+    """Two frames stamped far ahead confirm each other; the bus that goes on behind them wins back."""
+    items = straight_drive(demo_profile, jump_at=40.0)
+    at = next(i for i, item in enumerate(items) if item[0] >= T0 + 20.0)
+    items[at:at] = [(T0 + 20.0 + ahead_s, 0, items[at][2]), (T0 + 20.0 + ahead_s + 0.01, 0, items[at][2])]
+    engine = make_engine(demo_profile, detector_name="consistency")
+    events = list(engine.start(T0))
+    for t, kind, payload in items:
+        events += engine.feed_frame(payload[0], payload[1], t) if kind == 0 else engine.feed_sentence(payload)
+    counts = engine.finish().counts
+    assert counts["can_clock_steps"] == 1 and counts["can_time_backwards"] == CLOCK_STEP_SAMPLES - 1
+    assert _alarms(events) and 40.0 <= _alarms(events)[0].time - T0 < 43.0
+    assert engine.unaccounted() == {"frames": 0, "samples": 0, "sentences": 0, "fixes": 0}
+
+
+def test_a_lone_frame_from_the_past_is_one_time_backwards(demo_profile):
+    items = straight_drive(demo_profile, seconds=30.0)
+    items.insert(len(items) // 2, (T0 + 1.0, 0, items[0][2]))
+    events = run(make_engine(demo_profile, detector_name="consistency"), items)
+    assert events[-1].counts["can_time_backwards"] == 1 and "can_clock_steps" not in events[-1].counts

@@ -45,13 +45,16 @@ CLOCK_REF_GAIN = 0.05
 # Rejections that are not wrong input, merely input of no use (other IDs, no-fix epochs, bus
 # error frames): every other rejection is a bad input.
 NOT_BAD = frozenset({"can_unknown_id", "can_error_frame", "nmea_no_fix", "nmea_empty", "nmea_no_date"})
-# A fix this far ahead of every input before it has a time no other input vouches for (a receiver
-# dated a day ahead, a spoofer's clock): the NMEA reader's own bound on an unconfirmed jump. A real
-# pause of both logs costs one fix; a push of less is tested against the car like any fix.
+# A fix this far from the latest input has a time no other input vouches for (a receiver dated a
+# day ahead, a spoofer's clock, a bus clock gone elsewhere): the NMEA reader's own bound on an
+# unconfirmed jump. A real pause of both logs costs one fix; a push of less is tested like any fix.
 MAX_FIX_LEAD_S = MAX_UNCONFIRMED_TIME_JUMP_S
 # A live fix's epoch is before its receive time, by the serial line and the scheduler: never
 # after it, nor longer before than this. The clock test sees any larger jump of the receiver's UTC.
 MAX_EPOCH_LAG_S = 2.0
+# Samples in a row, each in order, behind the bus's clock that make it the bus's clock: a quarter of a
+# second of one 100 Hz signal, and more than a forger's few lines (each alone is time_backwards).
+CLOCK_STEP_SAMPLES = 25
 
 # (source, reason, detail, count so far): the shell decides how to log it.
 RejectHook = Callable[[str, str, str, int], None]
@@ -132,9 +135,7 @@ class Engine:
     trace: list[TracePoint] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        self.integrator = StreamingIntegrator(build_model(self.profile, self.method),
-                                              speed_scale=self.profile.speed_scale,
-                                              max_gap_s=self.profile.reconstruction.max_can_gap_s)
+        self.integrator = self._new_integrator()
         self.detector = build_detector(self.profile, self.method, self.detector_name,
                                        threshold_m=self.threshold_m, consecutive=self.consecutive,
                                        p_false=self.p_false)
@@ -154,6 +155,7 @@ class Engine:
         self._last_position_time = -math.inf
         self._latest_input = -math.inf  # the latest time any accepted input carried
         self._held: CanSample | None = None  # a sample far ahead, until the next one confirms it
+        self._behind_run, self._behind_last = 0, -math.inf  # samples in a row behind the bus's clock
         # Each input's one outcome, by stage, so that unaccounted() can prove none went uncounted.
         self._ledger: Counter[str] = Counter()
         self._rejected_keys: set[str] = set()
@@ -210,19 +212,23 @@ class Engine:
 
     def _take_sample(self, sample: CanSample) -> list[Event]:
         if self.integrator.time is not None and sample.time < self.integrator.time:
-            self._reject_input("sample", "can", "time_backwards",
-                               f"{sample.time:.6f} < {self.integrator.time:.6f}")
-            return []
+            if not self._behind_for_good(sample):
+                self._reject_input("sample", "can", "time_backwards",
+                                   f"{sample.time:.6f} < {self.integrator.time:.6f}")
+                return []
+            # The bus has gone on, in order, behind the clock it had: that clock was the wrong one
+            # (forged or stepped log stamps that confirmed each other). Start again on this one.
+            self.counts["can_clock_steps"] += 1
+            self._restart_pose()
+            self._latest_input = sample.time
+        self._behind_run = 0
         self.counts["speed_samples" if isinstance(sample, SpeedSample) else "steering_samples"] += 1
         self._latest_input = max(self._latest_input, sample.time)
         silent_s = sample.time - self.integrator.time if self.integrator.time is not None else 0.0
         if silent_s > self.profile.reconstruction.can_timeout_s and not self.detector.latched:
             # Nobody knows how the car moved meanwhile; while latched, the frozen anchor is all we have.
             self.counts["can_outages"] += 1
-            self.reconstructor.reset()
-            if self.estimator is not None:
-                self.estimator.reset()
-                self.detector.reset_windows()  # type: ignore[union-attr]
+            self._restart_pose(keep_integrator=True)
         outcome = self.integrator.feed(sample)
         assert outcome is not StepOutcome.BACKWARDS  # refused above, before anything saw the sample
         if outcome is StepOutcome.GAP:
@@ -235,6 +241,31 @@ class Engine:
         if self.learner is not None:
             self.learner.feed_sample(sample)
         return self._on_clock(sample.time)
+
+    def _behind_for_good(self, sample: CanSample) -> bool:
+        """Whether this sample ends a run of ``CLOCK_STEP_SAMPLES`` behind the bus's clock, each
+        following the one before within one CAN gap: the bus itself, not one stray stamp."""
+        gap_s = self.profile.reconstruction.max_can_gap_s
+        if self._behind_run and self._behind_last <= sample.time <= self._behind_last + gap_s:
+            self._behind_run += 1
+        else:
+            self._behind_run = 1
+        self._behind_last = sample.time
+        return self._behind_run >= CLOCK_STEP_SAMPLES
+
+    def _restart_pose(self, *, keep_integrator: bool = False) -> None:
+        """Nobody knows how the car moved meanwhile: the reconstruction and the filter start again."""
+        if not keep_integrator:
+            self.integrator = self._new_integrator()
+        self._behind_run = 0
+        self.reconstructor.reset()
+        if self.estimator is not None:
+            self.estimator.reset()
+            self.detector.reset_windows()  # type: ignore[union-attr]
+
+    def _new_integrator(self) -> StreamingIntegrator:
+        return StreamingIntegrator(build_model(self.profile, self.method), speed_scale=self.profile.speed_scale,
+                                   max_gap_s=self.profile.reconstruction.max_can_gap_s)
 
     def feed_sentence(self, line: str, time: float | None = None) -> list[Event]:
         """One NMEA line; ``time`` is its receive time live (None: use the receiver's UTC)."""
@@ -258,9 +289,9 @@ class Engine:
         if self.last_fix is not None and fix.time <= self.last_fix.time:
             self._reject_input("fix", "gps", "time_backwards", f"{fix.time:.3f} <= {self.last_fix.time:.3f}")
             return []
-        if self._latest_input > -math.inf and fix.time - self._latest_input > MAX_FIX_LEAD_S:
+        if self._latest_input > -math.inf and abs(fix.time - self._latest_input) > MAX_FIX_LEAD_S:
             self._reject_input("fix", "gps", "time_implausible",
-                               f"{fix.time:.3f} is {fix.time - self._latest_input:.0f} s after every input before it")
+                               f"{fix.time:.3f} is {fix.time - self._latest_input:.0f} s from the latest input")
             return []
         self._latest_input = max(self._latest_input, fix.time)
         interval_s = fix.time - self.last_fix.time if self.last_fix is not None else 0.0
