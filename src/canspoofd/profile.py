@@ -6,6 +6,7 @@ the profile are relative to the profile file.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
 from dataclasses import dataclass, field, replace
@@ -163,6 +164,8 @@ def load_profile(path: str | Path) -> VehicleProfile:
                            f"(examples in dbc/) or install one at {DEFAULT_PROFILE_PATH}") from None
     except OSError as exc:
         raise ProfileError(f"cannot read profile {path}: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ProfileError(f"profile {path} is not UTF-8 text: {exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ProfileError(f"profile {path} is not valid TOML: {exc}") from None
     return parse_profile(raw, base_dir=path.parent, source=path)
@@ -173,9 +176,10 @@ def parse_profile(raw: dict[str, Any], *, base_dir: Path, source: Path | None = 
     vehicle = _table(raw, "vehicle", where)
     can = _table(raw, "can", where)
     dbc = _get(can, "dbc", str, f"{where}: [can]")
-    rec_raw = raw.get("reconstruction", {})
-    paper_raw = raw.get("detector", {}).get("paper", {})
-    regression = raw.get("regression", {})
+    rec_raw = _optional_table(raw, "reconstruction", where)
+    paper_raw = _optional_table(_optional_table(raw, "detector", where), "paper", f"{where}: [detector]")
+    regression = _optional_table(raw, "regression", where)
+    estimator_raw = _optional_table(raw, "estimator", where)
     try:
         profile = VehicleProfile(
             name=_get(vehicle, "name", str, f"{where}: [vehicle]"),
@@ -194,12 +198,32 @@ def parse_profile(raw: dict[str, Any], *, base_dir: Path, source: Path | None = 
             reconstruction=Reconstruction(**{k: float(v) for k, v in rec_raw.items()}),
             paper=PaperDetectorConfig(**paper_raw),
             estimator=EstimatorConfig(**{k: (v if isinstance(v, str) else float(v))
-                                         for k, v in raw.get("estimator", {}).items()}),
+                                         for k, v in estimator_raw.items()}),
             source_path=source,
         )
-    except (TypeError, ValueError) as exc:  # an unknown key or bad value in [reconstruction], [estimator], ...
+    except (TypeError, ValueError, OverflowError) as exc:  # an unknown key or bad value in [estimator] ...
         raise ProfileError(f"{where}: {exc}") from None
+    _require_finite(profile, where)
     return profile
+
+
+def _optional_table(raw: dict[str, Any], key: str, where: str) -> dict[str, Any]:
+    value = raw.get(key, {})
+    if not isinstance(value, dict):
+        raise ProfileError(f"{where}: [{key}] must be a table, got {value!r}")
+    return value
+
+
+def _require_finite(value: Any, where: str, path: str = "") -> None:
+    """TOML has nan and inf: no figure of a profile may be either (the core takes only finite input)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ProfileError(f"{where}: {path} must be a finite number, got {value}")
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        for f in dataclasses.fields(value):
+            _require_finite(getattr(value, f.name), where, f"{path}.{f.name}" if path else f.name)
+    elif isinstance(value, tuple):
+        for i, item in enumerate(value):
+            _require_finite(item, where, f"{path}[{i}]")
 
 
 def _table(raw: dict[str, Any], key: str, where: str) -> dict[str, Any]:
