@@ -12,6 +12,8 @@ from hypothesis import strategies as st
 from canspoofd.nmea import NmeaParser, format_fix, format_sentence
 from canspoofd.sources.logs import MAX_UNCONFIRMED_NMEA_JUMP_S, read_nmea_file
 
+from conftest import FIXTURES
+
 MIDNIGHT = 1798761600.0  # 2027-01-01T00:00:00Z
 
 
@@ -119,8 +121,6 @@ def test_one_rmc_a_day_ahead_costs_a_replay_one_fix_not_the_drive(tmp_path):
     from canspoofd.fixtures import find_fixture
     from canspoofd.profile import load_profile
     from canspoofd.replay import replay
-
-    from conftest import FIXTURES
 
     fixture = find_fixture("attack_jump", FIXTURES)
     lines = fixture.nmea.read_text().splitlines()
