@@ -159,7 +159,7 @@ def load_drive(name: str) -> Drive:
             if line.startswith("("):
                 times.append(float(line[1:line.index(")")]))
                 lines.append(line)
-    records = read_nmea_file(FIXTURES / f"{name}.nmea")
+    records = list(read_nmea_file(FIXTURES / f"{name}.nmea"))  # a stream: read it once
     return Drive(name, meta, times, lines, [r.time for r in records], [r.line for r in records])
 
 
