@@ -453,6 +453,30 @@ def ubx_packet(msg_class: int, msg_id: int, payload: bytes) -> bytes:
 UBX_NAV_PVT = ubx_packet(0x01, 0x07, bytes(range(92)))
 
 
+def play_until_detected(config: DaemonConfig, clock: SteppingClock, pty: Pty, epochs: list[Epoch], channel: str, *,
+                        started: Callable[[Daemon], object] | None = None, on_epoch: OnEpoch = lambda _s: None,
+                        encode: Callable[[list[str]], bytes] | None = None) -> Summary:
+    """An attack fixture through the daemon (CAN on a virtual bus, NMEA on the pty) until it is detected."""
+
+    async def main() -> Summary:
+        daemon, stop, run, collector = await start_daemon(config)
+        if started is not None:
+            started(daemon)
+        sender = can.Bus(channel=channel, interface="virtual", preserve_timestamps=True)
+        try:
+            await FixturePlayer(daemon, clock, sender, pty).play(epochs, on_epoch=on_epoch, encode=encode)
+            await wait_for(lambda: "spoofing_detected" in collector.kinds(), 5, "the jump detected")
+        finally:
+            stop.set()
+            sender.shutdown()
+        return await asyncio.wait_for(run, 10)
+
+    try:
+        return asyncio.run(asyncio.wait_for(main(), 60))
+    finally:
+        pty.close()
+
+
 def with_ubx(lines: list[str]) -> bytes:
     """The receiver in NMEA + UBX mode: a binary packet after every sentence."""
     return b"".join(f"{line}\r\n".encode() + UBX_NAV_PVT for line in lines)
@@ -464,22 +488,7 @@ def test_ubx_between_sentences_costs_no_sentence_and_the_attack_is_detected(tmp_
     epochs = load_epochs("attack_jump", demo_frame_ids(), until_s=62.0)
     clock = SteppingClock(epochs[0].time_s)
     config = fixture_config(tmp_path, clock)
-
-    async def main() -> tuple[Summary, Collector]:
-        daemon, stop, run, collector = await start_daemon(config)
-        sender = can.Bus(channel=config.iface, interface="virtual", preserve_timestamps=True)
-        try:
-            await FixturePlayer(daemon, clock, sender, pty).play(epochs, encode=with_ubx)
-            await wait_for(lambda: "spoofing_detected" in collector.kinds(), 5, "the jump detected")
-        finally:
-            stop.set()
-            sender.shutdown()
-        return await asyncio.wait_for(run, 10), collector
-
-    try:
-        summary, collector = asyncio.run(asyncio.wait_for(main(), 60))
-    finally:
-        pty.close()
+    summary = play_until_detected(config, clock, pty, epochs, config.iface, encode=with_ubx)
     counts = summary.counts
     sentences = sum(len(e.lines) for e in epochs)
     assert counts["spoofing_detected"] == 1
@@ -520,22 +529,8 @@ def test_error_passive_and_bus_off_mid_drive_are_reported_and_detection_goes_on(
                 statuses[at_s] = holder["daemon"].status()
         return [message for t in due for message in faults.pop(t)]
 
-    async def main() -> tuple[Summary, Collector]:
-        daemon, stop, run, collector = await start_daemon(config)
-        holder["daemon"] = daemon
-        sender = can.Bus(channel=channel, interface="virtual", preserve_timestamps=True)
-        try:
-            await FixturePlayer(daemon, clock, sender, pty).play(epochs, on_epoch=inject)
-            await wait_for(lambda: "spoofing_detected" in collector.kinds(), 5, "the jump detected")
-        finally:
-            stop.set()
-            sender.shutdown()
-        return await asyncio.wait_for(run, 10), collector
-
-    try:
-        summary, collector = asyncio.run(asyncio.wait_for(main(), 60))
-    finally:
-        pty.close()
+    summary = play_until_detected(config, clock, pty, epochs, channel, on_epoch=inject,
+                                  started=lambda daemon: holder.update(daemon=daemon))
     counts = summary.counts
     assert "can bus error-passive" in statuses[20.0] and "can bus bus-off" in statuses[30.0], statuses
     assert "can bus error-active" in statuses[40.0], statuses
