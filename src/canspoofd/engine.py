@@ -453,7 +453,7 @@ class Engine:
 
     @property
     def bad_inputs(self) -> int:
-        return sum(self._ledger[f"rejected_{key}"] for key in self._rejected_keys if key not in NOT_BAD)
+        return sum(self.counts[key] for key in self._rejected_keys if key not in NOT_BAD)
 
     def unaccounted(self) -> dict[str, int]:
         """Inputs with no outcome, by stage; all zero when every input was counted exactly once.
@@ -551,7 +551,6 @@ class Engine:
         """Count (and hand to the shell) a rejection; the shell's own, such as internal errors, too."""
         key = f"{source}_{reason}"
         self.counts[key] += 1
-        self._ledger[f"rejected_{key}"] += 1
         self._rejected_keys.add(key)
         if self.on_reject is not None:
             self.on_reject(source, reason, detail, self.counts[key])

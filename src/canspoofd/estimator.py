@@ -338,7 +338,7 @@ def teaching_noise(cfg: EstimatorConfig, hdop: float | None) -> np.ndarray:
     """What a reported HDOP over 1 adds to R for the update only: a poor fix moves the filter less.
 
     R_update = (sigma * max(HDOP, 1))^2 I, against the test's sigma^2 I."""
-    factor = max(hdop or 1.0, 1.0) if hdop is not None and math.isfinite(hdop) else 1.0
+    factor = 1.0 if hdop is None else max(hdop, 1.0)  # finite: the engine refuses any other
     return np.eye(2) * cfg.gps_white_sigma_m ** 2 * (factor * factor - 1.0)
 
 
