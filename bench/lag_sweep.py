@@ -13,10 +13,10 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from canspoofd.engine import METHODS
-from canspoofd.evaluation import evaluate_case, fixture_cases
-from canspoofd.fixtures import DEFAULT_DIR
-from canspoofd.real_drives import DEFAULT_SHARED_DATA, real_cases
+from canspoofd.core.engine import METHODS
+from canspoofd.data import DEFAULT_DIR
+from canspoofd.evaluation.real_drives import DEFAULT_SHARED_DATA, real_cases
+from canspoofd.evaluation.scoring import evaluate_case, fixture_cases
 
 SETTINGS = [(2.0, 4.0), (3.0, 6.0), (4.0, 6.0), (6.0, 10.0), (8.0, 10.0)]
 
@@ -25,7 +25,9 @@ def main() -> int:
     out = Path("out/lag_sweep")
     cases = [c for c in real_cases(DEFAULT_SHARED_DATA, out) if c.attack == "none"]
     cases += fixture_cases(DEFAULT_DIR)
-    print("| lag s | window s | drive | method | mean m | max m | false alarms | detection delay s |")
+    print(
+        "| lag s | window s | drive | method | mean m | max m | false alarms | detection delay s |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for lag, window in SETTINGS:
         for case in cases:
@@ -33,9 +35,15 @@ def main() -> int:
             tuned = replace(case, profile=replace(case.profile, reconstruction=rec))
             for method in METHODS:
                 r, _, _ = evaluate_case(tuned, method)
-                delay = "—" if r.detected is None else (f"{r.detection_delay_s:.1f}" if r.detected else "missed")
-                print(f"| {lag:g} | {window:g} | {case.name} | {method} | {r.mean_error_m:.2f} | "
-                      f"{r.max_error_m:.1f} | {r.false_alarms} | {delay} |")
+                delay = (
+                    "—"
+                    if r.detected is None
+                    else (f"{r.detection_delay_s:.1f}" if r.detected else "missed")
+                )
+                print(
+                    f"| {lag:g} | {window:g} | {case.name} | {method} | {r.mean_error_m:.2f} | "
+                    f"{r.max_error_m:.1f} | {r.false_alarms} | {delay} |"
+                )
         sys.stdout.flush()
     return 0
 

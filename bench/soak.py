@@ -4,7 +4,7 @@ A day of driving is a string of trips (``canspoofd simulate``, one seed each,
 urban and highway in turn, a GPS jump in every other trip), each followed by
 the car parked for ``PARK_S`` (no CAN, no NMEA). Each trip is simulated in a
 child process into a candump log and an NMEA file, then streamed into an
-in-process ``canspoofd.daemon.Daemon`` through its real sources: CAN frames
+in-process ``canspoofd.live.daemon.Daemon`` through its real sources: CAN frames
 on a python-can virtual bus (``DaemonConfig.can_bus_factory``), NMEA lines
 written to a pty that the daemon opens as its GPS port, events to a JSON-lines
 file and the alert socket, learning to a state directory.
@@ -17,7 +17,7 @@ the speed reached). A clock tied to real time instead would turn every stall
 of a shared machine, multiplied by the speedup, into a late receive stamp,
 which the clock test rightly reads as a time push. So the daemon sees the same
 stamps however loaded the machine is, and its alarms must equal those of an
-offline replay (``canspoofd.replay.replay``, one Engine over every trip, in a
+offline replay (``canspoofd.offline.replay.replay``, one Engine over every trip, in a
 child process) of the same files.
 
 Every simulated minute it samples the process's RSS (/proc/self/status),
@@ -50,8 +50,8 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     import can
 
-    from canspoofd.daemon import Daemon
-    from canspoofd.decode import FrameDecoder
+    from canspoofd.core.decode import FrameDecoder
+    from canspoofd.live.daemon import Daemon
 
 REPO = Path(__file__).resolve().parents[1]
 PROFILE = REPO / "dbc" / "demo.toml"
@@ -70,7 +70,7 @@ CLEAR_TIME_TOLERANCE_S = 2.0
 
 
 class DriveClock:
-    """``canspoofd.clock.Clock`` reading the drive's time, set by the feeder: monotonic() == wall()."""
+    """``canspoofd.sources.clock.Clock`` reading the drive's time, set by the feeder: monotonic() == wall()."""
 
     def __init__(self, start_s: float) -> None:
         self.now_s = start_s
@@ -91,12 +91,33 @@ class Trip:
     attack_start_s: float | None  # a 50 m jump for 60 s from here, or none
 
     def simulate_args(self, prefix: Path) -> list[str]:
-        args = [str(CANSPOOFD), "simulate", "--out", str(prefix), "--profile", str(PROFILE),
-                "--scenario", self.scenario, "--duration", f"{TRIP_S:g}", "--seed", str(self.seed),
-                "--start-time", repr(self.start_time)]
+        args = [
+            str(CANSPOOFD),
+            "simulate",
+            "--out",
+            str(prefix),
+            "--profile",
+            str(PROFILE),
+            "--scenario",
+            self.scenario,
+            "--duration",
+            f"{TRIP_S:g}",
+            "--seed",
+            str(self.seed),
+            "--start-time",
+            repr(self.start_time),
+        ]
         if self.attack_start_s is not None:
-            args += ["--attack", "jump", "--attack-start", repr(self.attack_start_s), "--attack-duration", "60",
-                     "--jump-m", "50"]
+            args += [
+                "--attack",
+                "jump",
+                "--attack-start",
+                repr(self.attack_start_s),
+                "--attack-duration",
+                "60",
+                "--jump-m",
+                "50",
+            ]
         return args
 
 
@@ -104,7 +125,9 @@ def trips(hours: float, seed: int) -> Iterator[Trip]:
     n = max(1, round(hours * 3600.0 / (TRIP_S + PARK_S)))
     for k in range(n):
         attack = 300.0 + (k * 211.0) % 600.0 if k % 2 == 1 else None
-        yield Trip(k, START_TIME + k * (TRIP_S + PARK_S), seed + k, ("urban", "highway")[k % 2], attack)
+        yield Trip(
+            k, START_TIME + k * (TRIP_S + PARK_S), seed + k, ("urban", "highway")[k % 2], attack
+        )
 
 
 @dataclass(slots=True)
@@ -122,8 +145,13 @@ def _status_kb(field_name: str) -> int:
 
 
 def sample(sim_s: float) -> Sample:
-    return Sample(sim_s, _status_kb("VmRSS"), _status_kb("RssAnon"), len(os.listdir("/proc/self/fd")),
-                  len(asyncio.all_tasks()))
+    return Sample(
+        sim_s,
+        _status_kb("VmRSS"),
+        _status_kb("RssAnon"),
+        len(os.listdir("/proc/self/fd")),
+        len(asyncio.all_tasks()),
+    )
 
 
 @dataclass(slots=True)
@@ -138,6 +166,7 @@ class SoakResult:
 
 
 # -- the feeder ---------------------------------------------------------------------------------
+
 
 def _frames(path: Path, wanted: frozenset[int]) -> Iterator[tuple[float, int, bytes]]:
     """(time, id, data) of the candump lines whose ID the daemon's filters pass."""
@@ -166,8 +195,15 @@ def _epochs(path: Path) -> Iterator[tuple[float, list[str]]]:
 
 
 class Feeder:
-    def __init__(self, daemon: Daemon, clock: DriveClock, sender: can.BusABC, pty_master: int, speedup: float,
-                 result: SoakResult) -> None:
+    def __init__(
+        self,
+        daemon: Daemon,
+        clock: DriveClock,
+        sender: can.BusABC,
+        pty_master: int,
+        speedup: float,
+        result: SoakResult,
+    ) -> None:
         self.daemon, self.clock, self.sender, self.master = daemon, clock, sender, pty_master
         self.speedup, self.result = speedup, result
         self.frames_sent = 0
@@ -190,10 +226,13 @@ class Feeder:
             self._next_progress = time.monotonic() + 10.0
             s = self.result.samples[-1] if self.result.samples else None
             elapsed = time.monotonic() - self._real0
-            print(f"  sim {(self.clock.now_s - START_TIME) / 3600.0:6.3f} h  real {elapsed:7.1f} s  "
-                  f"x{(self.clock.now_s - self._sim0) / max(elapsed, 1e-9):5.1f}  "
-                  f"rss {s.rss_kb / 1024 if s else 0:5.1f} MB  fds {s.fds if s else 0}  tasks {s.tasks if s else 0}",
-                  file=sys.stderr, flush=True)
+            print(
+                f"  sim {(self.clock.now_s - START_TIME) / 3600.0:6.3f} h  real {elapsed:7.1f} s  "
+                f"x{(self.clock.now_s - self._sim0) / max(elapsed, 1e-9):5.1f}  "
+                f"rss {s.rss_kb / 1024 if s else 0:5.1f} MB  fds {s.fds if s else 0}  tasks {s.tasks if s else 0}",
+                file=sys.stderr,
+                flush=True,
+            )
 
     async def _taken(self, what: str, target: int) -> None:
         """Wait until the daemon's engine has counted ``target`` of ``what`` (frames, sentences)."""
@@ -216,7 +255,11 @@ class Feeder:
             await self._advance(received)
             while pending is not None and pending[0] <= received:
                 t, frame_id, data = pending
-                self.sender.send(can.Message(timestamp=t, arbitration_id=frame_id, data=data, is_extended_id=False))
+                self.sender.send(
+                    can.Message(
+                        timestamp=t, arbitration_id=frame_id, data=data, is_extended_id=False
+                    )
+                )
                 self.frames_sent += 1
                 pending = next(frames, None)
             await self._taken("frames", frames0 + self.frames_sent)
@@ -226,7 +269,9 @@ class Feeder:
         while pending is not None:
             await self._advance(pending[0])
             t, frame_id, data = pending
-            self.sender.send(can.Message(timestamp=t, arbitration_id=frame_id, data=data, is_extended_id=False))
+            self.sender.send(
+                can.Message(timestamp=t, arbitration_id=frame_id, data=data, is_extended_id=False)
+            )
             self.frames_sent += 1
             pending = next(frames, None)
         await self._taken("frames", frames0 + self.frames_sent)
@@ -239,13 +284,14 @@ def _filter_ids(decoder: FrameDecoder) -> frozenset[int]:
 
 # -- the offline replay (a child process) --------------------------------------------------------
 
+
 def offline_worker() -> int:
     """Read trip prefixes on stdin, replay each into one Engine, print its alarms as JSON lines."""
-    from canspoofd.decode import FrameDecoder
-    from canspoofd.engine import DEFAULT_DETECTOR, Engine
-    from canspoofd.events import SpoofingCleared, SpoofingDetected
-    from canspoofd.profile import load_profile
-    from canspoofd.replay import replay
+    from canspoofd.core.decode import FrameDecoder
+    from canspoofd.core.engine import DEFAULT_DETECTOR, Engine
+    from canspoofd.model.events import SpoofingCleared, SpoofingDetected
+    from canspoofd.model.profile import load_profile
+    from canspoofd.offline.replay import replay
 
     profile = load_profile(PROFILE)
     engine = Engine(profile=profile, decoder=FrameDecoder(profile), detector_name=DEFAULT_DETECTOR)
@@ -267,12 +313,13 @@ def _alarm(event: dict[str, object]) -> tuple[str, float, str]:
 
 # -- the soak -----------------------------------------------------------------------------------
 
+
 async def soak(hours: float, speedup: float, seed: int, workdir: Path) -> SoakResult:
     import can
 
-    from canspoofd.daemon import Daemon, DaemonConfig
-    from canspoofd.profile import load_profile
-    from canspoofd.sdnotify import SdNotifier
+    from canspoofd.live.daemon import Daemon, DaemonConfig
+    from canspoofd.live.sdnotify import SdNotifier
+    from canspoofd.model.profile import load_profile
     from canspoofd.sources.can_bus import Backoff
 
     result = SoakResult()
@@ -287,10 +334,20 @@ async def soak(hours: float, speedup: float, seed: int, workdir: Path) -> SoakRe
     def bus_factory() -> can.BusABC:
         return can.Bus(channel=channel, interface="virtual")
 
-    config = DaemonConfig(profile=profile, iface=channel, gps=str(gps_link), can_interface="virtual",
-                          alert_socket=workdir / "alerts.sock", events_path=workdir / "events.jsonl",
-                          state_dir=workdir / "state", log_events=False, can_backoff=Backoff(0.05, 0.2),
-                          gps_backoff=Backoff(0.05, 0.2), can_bus_factory=bus_factory, clock=clock)
+    config = DaemonConfig(
+        profile=profile,
+        iface=channel,
+        gps=str(gps_link),
+        can_interface="virtual",
+        alert_socket=workdir / "alerts.sock",
+        events_path=workdir / "events.jsonl",
+        state_dir=workdir / "state",
+        log_events=False,
+        can_backoff=Backoff(0.05, 0.2),
+        gps_backoff=Backoff(0.05, 0.2),
+        can_bus_factory=bus_factory,
+        clock=clock,
+    )
     daemon = Daemon(config, SdNotifier(None))
     stop = asyncio.Event()
     serving = asyncio.create_task(daemon.serve(stop))
@@ -301,8 +358,12 @@ async def soak(hours: float, speedup: float, seed: int, workdir: Path) -> SoakRe
             raise RuntimeError("the daemon did not come up")
         await asyncio.sleep(0.01)
     sender = can.Bus(channel=channel, interface="virtual", preserve_timestamps=True)
-    worker = subprocess.Popen([sys.executable, __file__, "--offline-worker"], stdin=subprocess.PIPE,
-                              stdout=subprocess.PIPE, text=True)
+    worker = subprocess.Popen(
+        [sys.executable, __file__, "--offline-worker"],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     assert worker.stdin is not None and worker.stdout is not None
     worker_lines: list[str] = []
     drain = threading.Thread(target=lambda: worker_lines.extend(worker.stdout), daemon=True)  # type: ignore[arg-type]
@@ -317,7 +378,9 @@ async def soak(hours: float, speedup: float, seed: int, workdir: Path) -> SoakRe
                 raise RuntimeError(f"canspoofd simulate failed for trip {trip.index}")
             if k + 1 < len(plan):  # the next trip is simulated while this one is driven
                 simulating = _simulate(plan[k + 1], workdir)
-            await feeder.trip(prefix.with_name(prefix.name + ".log"), prefix.with_name(prefix.name + ".nmea"))
+            await feeder.trip(
+                prefix.with_name(prefix.name + ".log"), prefix.with_name(prefix.name + ".nmea")
+            )
             worker.stdin.write(f"{prefix}\n")
             worker.stdin.flush()
             await feeder._advance(trip.start_time + TRIP_S + PARK_S - 1.0)  # parked
@@ -347,13 +410,18 @@ async def soak(hours: float, speedup: float, seed: int, workdir: Path) -> SoakRe
 
 
 def _simulate(trip: Trip, workdir: Path) -> subprocess.Popen[bytes]:
-    return subprocess.Popen(trip.simulate_args(workdir / f"trip{trip.index:03d}"), stdout=subprocess.DEVNULL)
+    return subprocess.Popen(
+        trip.simulate_args(workdir / f"trip{trip.index:03d}"), stdout=subprocess.DEVNULL
+    )
 
 
 def same_alarms(live: list[tuple[str, float, str]], offline: list[tuple[str, float, str]]) -> bool:
     """The same detections (kind, test, time within ALARM_TIME_TOLERANCE_S) and clears."""
+
     def close(a: tuple[str, float, str], b: tuple[str, float, str]) -> bool:
-        tolerance = ALARM_TIME_TOLERANCE_S if a[0] == "spoofing_detected" else CLEAR_TIME_TOLERANCE_S
+        tolerance = (
+            ALARM_TIME_TOLERANCE_S if a[0] == "spoofing_detected" else CLEAR_TIME_TOLERANCE_S
+        )
         return a[0] == b[0] and a[2] == b[2] and abs(a[1] - b[1]) <= tolerance
 
     return len(live) == len(offline) and all(close(a, b) for a, b in zip(live, offline))
@@ -365,39 +433,68 @@ def report(result: SoakResult, *, max_rss_mb: float, speedup: float) -> list[str
     samples = result.samples
     steady = [s for s in samples if s.sim_s >= samples[0].sim_s + WARM_UP_S] or samples
     rss = [s.rss_kb for s in samples]
-    print(f"soak: {result.sim_s / 3600.0:.2f} h simulated in {result.real_s:.0f} s real "
-          f"(x{result.sim_s / max(result.real_s, 1e-9):.1f}, asked x{speedup:g}), {result.inputs} inputs, "
-          f"{len(samples)} samples")
-    print(f"  RSS: start {rss[0] / 1024:.1f} MB, after warm-up {steady[0].rss_kb / 1024:.1f} MB, "
-          f"max {max(rss) / 1024:.1f} MB, end {rss[-1] / 1024:.1f} MB (anonymous: {steady[0].anon_kb / 1024:.1f} "
-          f"-> {samples[-1].anon_kb / 1024:.1f} MB)")
-    print(f"  descriptors: {min(s.fds for s in samples)}..{max(s.fds for s in samples)} "
-          f"(steady {min(s.fds for s in steady)}..{max(s.fds for s in steady)}); asyncio tasks: "
-          f"{min(s.tasks for s in samples)}..{max(s.tasks for s in samples)}")
+    print(
+        f"soak: {result.sim_s / 3600.0:.2f} h simulated in {result.real_s:.0f} s real "
+        f"(x{result.sim_s / max(result.real_s, 1e-9):.1f}, asked x{speedup:g}), {result.inputs} inputs, "
+        f"{len(samples)} samples"
+    )
+    print(
+        f"  RSS: start {rss[0] / 1024:.1f} MB, after warm-up {steady[0].rss_kb / 1024:.1f} MB, "
+        f"max {max(rss) / 1024:.1f} MB, end {rss[-1] / 1024:.1f} MB (anonymous: {steady[0].anon_kb / 1024:.1f} "
+        f"-> {samples[-1].anon_kb / 1024:.1f} MB)"
+    )
+    print(
+        f"  descriptors: {min(s.fds for s in samples)}..{max(s.fds for s in samples)} "
+        f"(steady {min(s.fds for s in steady)}..{max(s.fds for s in steady)}); asyncio tasks: "
+        f"{min(s.tasks for s in samples)}..{max(s.tasks for s in samples)}"
+    )
     print(f"  alarms: live {len(result.live_alarms)}, offline replay {len(result.offline_alarms)}")
     for live, offline in zip(result.live_alarms, result.offline_alarms):
-        print(f"    live {live[0]:18} {live[1] - START_TIME:10.2f} s {live[2]:15} | offline {offline[0]:18} "
-              f"{offline[1] - START_TIME:10.2f} s {offline[2]:15} | {live[1] - offline[1]:+6.2f} s")
-    for extra in result.live_alarms[len(result.offline_alarms):]:
+        print(
+            f"    live {live[0]:18} {live[1] - START_TIME:10.2f} s {live[2]:15} | offline {offline[0]:18} "
+            f"{offline[1] - START_TIME:10.2f} s {offline[2]:15} | {live[1] - offline[1]:+6.2f} s"
+        )
+    for extra in result.live_alarms[len(result.offline_alarms) :]:
         print(f"    live only: {extra}")
-    for extra in result.offline_alarms[len(result.live_alarms):]:
+    for extra in result.offline_alarms[len(result.live_alarms) :]:
         print(f"    offline only: {extra}")
-    interesting = {k: v for k, v in result.summary_counts.items()
-                   if k in ("fixes", "fixes_tested", "frames", "nmea_sentences", "bad_inputs", "internal_errors",
-                            "can_stamps_clamped", "gps_lost", "can_outages", "alerts")}
+    interesting = {
+        k: v
+        for k, v in result.summary_counts.items()
+        if k
+        in (
+            "fixes",
+            "fixes_tested",
+            "frames",
+            "nmea_sentences",
+            "bad_inputs",
+            "internal_errors",
+            "can_stamps_clamped",
+            "gps_lost",
+            "can_outages",
+            "alerts",
+        )
+    }
     print(f"  daemon summary: {interesting}")
     if max(rss) > max_rss_mb * 1024:
         failures.append(f"RSS {max(rss) / 1024:.1f} MB over {max_rss_mb:g} MB")
     if steady[-1].rss_kb - steady[0].rss_kb > RSS_GROWTH_LIMIT_KB:
-        failures.append(f"RSS grew {(steady[-1].rss_kb - steady[0].rss_kb) / 1024:.1f} MB after warm-up")
+        failures.append(
+            f"RSS grew {(steady[-1].rss_kb - steady[0].rss_kb) / 1024:.1f} MB after warm-up"
+        )
     # The harness's own children (the simulator, the replay worker) hold a pipe or two at times:
     # growth is the last third never going back down to the first third's level.
     third = max(1, len(steady) // 3)
     for name in ("fds", "tasks"):
-        first, last = [getattr(s, name) for s in steady[:third]], [getattr(s, name) for s in steady[-third:]]
+        first, last = (
+            [getattr(s, name) for s in steady[:third]],
+            [getattr(s, name) for s in steady[-third:]],
+        )
         if min(last) > max(first):
-            failures.append(f"{'descriptors' if name == 'fds' else 'asyncio tasks'} grew "
-                            f"({min(first)}..{max(first)} -> {min(last)}..{max(last)})")
+            failures.append(
+                f"{'descriptors' if name == 'fds' else 'asyncio tasks'} grew "
+                f"({min(first)}..{max(first)} -> {min(last)}..{max(last)})"
+            )
     if not same_alarms(result.live_alarms, result.offline_alarms):
         failures.append("the daemon's alarms differ from the offline replay's")
     if not result.live_alarms:
@@ -407,8 +504,12 @@ def report(result: SoakResult, *, max_rss_mb: float, speedup: float) -> list[str
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--hours", type=float, default=24.0, help="simulated hours of driving (default 24)")
-    parser.add_argument("--speedup", type=float, default=10.0, help="times faster than real time (default 10)")
+    parser.add_argument(
+        "--hours", type=float, default=24.0, help="simulated hours of driving (default 24)"
+    )
+    parser.add_argument(
+        "--speedup", type=float, default=10.0, help="times faster than real time (default 10)"
+    )
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--max-rss-mb", type=float, default=60.0)
     parser.add_argument("--samples", type=Path, help="write every minute's sample here (CSV)")
@@ -419,8 +520,12 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="canspoofd-soak-") as tmp:
         result = asyncio.run(soak(args.hours, args.speedup, args.seed, Path(tmp)))
     if args.samples is not None:
-        args.samples.write_text("sim_s,rss_kb,rss_anon_kb,fds,tasks\n" + "".join(
-            f"{s.sim_s:.0f},{s.rss_kb},{s.anon_kb},{s.fds},{s.tasks}\n" for s in result.samples))
+        args.samples.write_text(
+            "sim_s,rss_kb,rss_anon_kb,fds,tasks\n"
+            + "".join(
+                f"{s.sim_s:.0f},{s.rss_kb},{s.anon_kb},{s.fds},{s.tasks}\n" for s in result.samples
+            )
+        )
     failures = report(result, max_rss_mb=args.max_rss_mb, speedup=args.speedup)
     for failure in failures:
         print(f"FAIL: {failure}")

@@ -12,10 +12,10 @@ import sys
 import time
 from pathlib import Path
 
-from canspoofd.decode import FrameDecoder
-from canspoofd.engine import DETECTORS, METHODS, Engine
-from canspoofd.profile import load_profile
-from canspoofd.replay import replay
+from canspoofd.core.decode import FrameDecoder
+from canspoofd.core.engine import DETECTORS, METHODS, Engine
+from canspoofd.model.profile import load_profile
+from canspoofd.offline.replay import replay
 from canspoofd.sources.logs import read_can_log
 
 REPO = Path(__file__).resolve().parents[1]
@@ -35,9 +35,16 @@ def main(argv: list[str]) -> int:
     if len(argv) == 3:
         can_log, nmea, profile_path = (Path(a) for a in argv)
     elif (RAV4 / "can0.log").exists():
-        can_log, nmea, profile_path = RAV4 / "can0.log", RAV4 / "gps.nmea", REPO / "dbc" / "toyota_rav4_2018.toml"
+        can_log, nmea, profile_path = (
+            RAV4 / "can0.log",
+            RAV4 / "gps.nmea",
+            REPO / "dbc" / "toyota_rav4_2018.toml",
+        )
     else:
-        can_log, nmea = REPO / "vcan_fixtures" / "clean_urban.log", REPO / "vcan_fixtures" / "clean_urban.nmea"
+        can_log, nmea = (
+            REPO / "vcan_fixtures" / "clean_urban.log",
+            REPO / "vcan_fixtures" / "clean_urban.nmea",
+        )
         profile_path = REPO / "dbc" / "demo.toml"
     profile = load_profile(profile_path)
     frames = sum(1 for _ in read_can_log(can_log))
@@ -47,7 +54,9 @@ def main(argv: list[str]) -> int:
             pass
 
     def full(method: str, detector: str) -> None:
-        engine = Engine(profile=profile, decoder=FrameDecoder(profile), method=method, detector_name=detector)
+        engine = Engine(
+            profile=profile, decoder=FrameDecoder(profile), method=method, detector_name=detector
+        )
         for _ in replay(engine, can_log, nmea):
             pass
 
@@ -57,8 +66,10 @@ def main(argv: list[str]) -> int:
     for detector in DETECTORS:
         for method in METHODS:
             t_full = best_of(3, lambda: full(method, detector))
-            print(f"full replay, {method:10s} {detector:11s} {frames / t_full:10.0f} frames/s  "
-                  f"({t_full / t_parse:.2f}x the parse time)")
+            print(
+                f"full replay, {method:10s} {detector:11s} {frames / t_full:10.0f} frames/s  "
+                f"({t_full / t_parse:.2f}x the parse time)"
+            )
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak RSS:              {rss_mb:10.1f} MB")
     return 0

@@ -24,7 +24,7 @@ def require_shared_data() -> None:
 
 @pytest.fixture
 def demo_profile():
-    from canspoofd.profile import load_profile
+    from canspoofd.model.profile import load_profile
 
     return load_profile(PROFILES / "demo.toml")
 

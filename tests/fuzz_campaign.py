@@ -14,11 +14,11 @@ every input it checks the invariants:
 - ``invalid_json``: every event, and the summary, is strict JSON (no NaN/Infinity);
 - ``attack_missed``: the detector is latched 3 s after the jump began.
 
-Sentences are written with real checksums (``canspoofd.nmea.format_sentence``),
+Sentences are written with real checksums (``canspoofd.core.nmea.format_sentence``),
 so the hostile content reaches the parser. A case runs on one of two paths:
 ``engine`` feeds the records directly (replay stamps, or live receive stamps
 with ``mode="live"``); ``files`` writes the case as a candump log and an NMEA
-file and replays them with ``canspoofd.replay.replay`` through the real readers.
+file and replays them with ``canspoofd.offline.replay.replay`` through the real readers.
 
 ``make fuzz`` runs ``python tests/fuzz_campaign.py --inputs 1000000``;
 ``tests/test_adversarial.py`` runs a seeded slice and the named cases.
@@ -49,12 +49,12 @@ from typing import Literal, TextIO, get_args
 
 import numpy as np
 
-from canspoofd.decode import FrameDecoder
-from canspoofd.engine import Engine
-from canspoofd.events import Event, SpoofingDetected
-from canspoofd.nmea import format_sentence
-from canspoofd.profile import VehicleProfile, load_profile
-from canspoofd.replay import replay
+from canspoofd.core.decode import FrameDecoder
+from canspoofd.core.engine import Engine
+from canspoofd.core.nmea import format_sentence
+from canspoofd.model.events import Event, SpoofingDetected
+from canspoofd.model.profile import VehicleProfile, load_profile
+from canspoofd.offline.replay import replay
 from canspoofd.sources.logs import FrameRecord, SentenceRecord, read_can_log, read_nmea_file
 
 REPO = Path(__file__).resolve().parents[1]
@@ -69,8 +69,21 @@ DetectorName = Literal["consistency", "paper"]
 # once: one epoch; burst: BURST_EPOCHS epochs; persistent: every epoch to the end, the attack's too.
 Persistence = Literal["once", "burst", "persistent"]
 HostileKind = Literal[
-    "rmc_field", "gga_field", "time_shift", "rmc_date", "time_field", "hemisphere", "minutes",
-    "status", "raw_line", "other_sentence", "leap_second", "can_frame", "can_stamp", "candump_line"]
+    "rmc_field",
+    "gga_field",
+    "time_shift",
+    "rmc_date",
+    "time_field",
+    "hemisphere",
+    "minutes",
+    "status",
+    "raw_line",
+    "other_sentence",
+    "leap_second",
+    "can_frame",
+    "can_stamp",
+    "candump_line",
+]
 HOSTILE_KINDS: tuple[HostileKind, ...] = get_args(HostileKind)
 TIME_KINDS = frozenset({"time_shift", "rmc_date", "time_field", "leap_second"})
 
@@ -83,43 +96,179 @@ CHECK_EVERY_FRAMES = 25  # the state checks run after every sentence and every t
 
 # RMC fields (after splitting the body on commas): 1 time, 2 status, 3 lat, 4 N/S, 5 lon, 6 E/W,
 # 7 speed (knots), 8 course, 9 date, 10-11 magnetic variation, 12 mode.
-RMC_FIELDS = {"time": 1, "status": 2, "lat": 3, "ns": 4, "lon": 5, "ew": 6, "speed": 7, "course": 8,
-              "date": 9, "mode": 12}
+RMC_FIELDS = {
+    "time": 1,
+    "status": 2,
+    "lat": 3,
+    "ns": 4,
+    "lon": 5,
+    "ew": 6,
+    "speed": 7,
+    "course": 8,
+    "date": 9,
+    "mode": 12,
+}
 # GGA: 1 time, 2 lat, 3 N/S, 4 lon, 5 E/W, 6 quality, 7 satellites, 8 HDOP, 9 altitude.
-GGA_FIELDS = {"time": 1, "lat": 2, "ns": 3, "lon": 4, "ew": 5, "quality": 6, "satellites": 7, "hdop": 8,
-              "altitude": 9}
+GGA_FIELDS = {
+    "time": 1,
+    "lat": 2,
+    "ns": 3,
+    "lon": 4,
+    "ew": 5,
+    "quality": 6,
+    "satellites": 7,
+    "hdop": 8,
+    "altitude": 9,
+}
 
-FLOATS = ("nan", "NaN", "-nan", "inf", "-inf", "Infinity", "1e999", "-1e999", "1e200", "-1e200", "1e-999",
-          "-1", "-0", "0", "360.5", "720", "99999999", "1_0", "\u0663", "0x10", "+5", "", "1e308", "5e-324")
+FLOATS = (
+    "nan",
+    "NaN",
+    "-nan",
+    "inf",
+    "-inf",
+    "Infinity",
+    "1e999",
+    "-1e999",
+    "1e200",
+    "-1e200",
+    "1e-999",
+    "-1",
+    "-0",
+    "0",
+    "360.5",
+    "720",
+    "99999999",
+    "1_0",
+    "\u0663",
+    "0x10",
+    "+5",
+    "",
+    "1e308",
+    "5e-324",
+)
 FIELD_VALUES: dict[str, tuple[str, ...]] = {
-    "speed": FLOATS, "course": FLOATS,
-    "hdop": ("nan", "inf", "-inf", "1e200", "1e999", "20", "50", "99.9", "0", "-1", "0.0", "1e-300", ""),
+    "speed": FLOATS,
+    "course": FLOATS,
+    "hdop": (
+        "nan",
+        "inf",
+        "-inf",
+        "1e200",
+        "1e999",
+        "20",
+        "50",
+        "99.9",
+        "0",
+        "-1",
+        "0.0",
+        "1e-300",
+        "",
+    ),
     "satellites": ("0", "1", "3", "-1", "99", "1000000000", "nan", "4.5", "", "00", "1e3"),
     "quality": ("0", "2", "3", "6", "7", "8", "9", "-1", "nan", "", "16"),
-    "altitude": FLOATS, "mode": ("N", "E", "D", "", "X", "M", "S"),
+    "altitude": FLOATS,
+    "mode": ("N", "E", "D", "", "X", "M", "S"),
 }
-TIME_SHIFTS_S = (1.0, 2.0, 5.0, 30.0, 60.0, 600.0, 3600.0, 43200.0, 86400.0,
-                 -0.2, -1.0, -2.0, -5.0, -60.0, -3600.0, -86400.0)
-DATES = ("+1d", "-1d", "+365d", "320126", "000000", "311326", "", "01012a", "290225", "010100", "311299")
-TIME_FIELDS = ("235960.00", "235960", "246000.00", "126099.00", "nan", "", "12", "000000.00", "1e5",
-               "-00001.00", "999999.99", "00000a.00")
+TIME_SHIFTS_S = (
+    1.0,
+    2.0,
+    5.0,
+    30.0,
+    60.0,
+    600.0,
+    3600.0,
+    43200.0,
+    86400.0,
+    -0.2,
+    -1.0,
+    -2.0,
+    -5.0,
+    -60.0,
+    -3600.0,
+    -86400.0,
+)
+DATES = (
+    "+1d",
+    "-1d",
+    "+365d",
+    "320126",
+    "000000",
+    "311326",
+    "",
+    "01012a",
+    "290225",
+    "010100",
+    "311299",
+)
+TIME_FIELDS = (
+    "235960.00",
+    "235960",
+    "246000.00",
+    "126099.00",
+    "nan",
+    "",
+    "12",
+    "000000.00",
+    "1e5",
+    "-00001.00",
+    "999999.99",
+    "00000a.00",
+)
 HEMISPHERES = ("X", "n", "s", "", "NS", "Q", "0", "E", "W", "N", "S")
-LAT_MINUTES = ("4260.00000", "4299.99999", "42-1.00000", "9100.00000", "4218.0e5", "nan", "42inf",
-               "4218.00038e300", "-4218.00038", "424218.00038")
+LAT_MINUTES = (
+    "4260.00000",
+    "4299.99999",
+    "42-1.00000",
+    "9100.00000",
+    "4218.0e5",
+    "nan",
+    "42inf",
+    "4218.00038e300",
+    "-4218.00038",
+    "424218.00038",
+)
 STATUSES = ("V", "a", "X", "", "AA")
 OTHER_SENTENCES = (
-    "GNRMC,{time},A,4218.00000,N,08313.80000,W,0.0,0.0,{date},,,A", "GPGSV,3,1,11,01,40,083,46",
-    "GPVTG,054.7,T,034.4,M,005.5,N,010.2,K", "GPZDA,{time},01,01,2026,00,00", "GPGLL,4218.0,N,08313.8,W,{time},A",
-    "GPGSA,A,3,04,05,,09,12,,,24,,,,,2.5,1.3,2.1", "GPTXT,01,01,02,ANTENNA OPEN", "PUBX,00,{time},4218.0,N",
-    "GPRMC", "GPGGA,,,,,,,,,,,,,,", "GPRMC,{time},A,,,,,,,{date},,,A",
+    "GNRMC,{time},A,4218.00000,N,08313.80000,W,0.0,0.0,{date},,,A",
+    "GPGSV,3,1,11,01,40,083,46",
+    "GPVTG,054.7,T,034.4,M,005.5,N,010.2,K",
+    "GPZDA,{time},01,01,2026,00,00",
+    "GPGLL,4218.0,N,08313.8,W,{time},A",
+    "GPGSA,A,3,04,05,,09,12,,,24,,,,,2.5,1.3,2.1",
+    "GPTXT,01,01,02,ANTENNA OPEN",
+    "PUBX,00,{time},4218.0,N",
+    "GPRMC",
+    "GPGGA,,,,,,,,,,,,,,",
+    "GPRMC,{time},A,,,,,,,{date},,,A",
 )
-RAW_LINES = ("$GPRMC,garbage*00", "not nmea at all", "$" * 300, "\x00" * 40, "$GPRMC,,,*", "*FF", "$$GPRMC*00",
-             "$GPGGA," + "9" * 2000, "\ufffd\ufffd\ufffd", "$GPRMC,{time},A,4218.00000,N*ZZ")
+RAW_LINES = (
+    "$GPRMC,garbage*00",
+    "not nmea at all",
+    "$" * 300,
+    "\x00" * 40,
+    "$GPRMC,,,*",
+    "*FF",
+    "$$GPRMC*00",
+    "$GPGGA," + "9" * 2000,
+    "\ufffd\ufffd\ufffd",
+    "$GPRMC,{time},A,4218.00000,N*ZZ",
+)
 CAN_STAMPS = ("inf", "1e11", "+86400", "-86400", "+5", "-0.5", "+1e-9", "0")
-CANDUMP_LINES = ("(99999999999.0) vcan0 {id}#{data}", "(" + "9" * 400 + ") vcan0 {id}#{data}",
-                 "({t:.6f}) vcan0 {id}#00", "({t:.6f}) vcan0 {id}##0112233", "garbage", "({t:.6f}) vcan0 {id}#R",
-                 "(0.000000) vcan0 {id}#{data}", "({t:.6f}) vcan0 1FFFFFFF#{data}", "({t:.6f})  vcan0 {id}#{data}",
-                 "({big}) vcan0 {id}#{data}", "({t5:.6f}) vcan0 {id}#{data}", "({t_back:.6f}) vcan0 {id}#{data}")
+CANDUMP_LINES = (
+    "(99999999999.0) vcan0 {id}#{data}",
+    "(" + "9" * 400 + ") vcan0 {id}#{data}",
+    "({t:.6f}) vcan0 {id}#00",
+    "({t:.6f}) vcan0 {id}##0112233",
+    "garbage",
+    "({t:.6f}) vcan0 {id}#R",
+    "(0.000000) vcan0 {id}#{data}",
+    "({t:.6f}) vcan0 1FFFFFFF#{data}",
+    "({t:.6f})  vcan0 {id}#{data}",
+    "({big}) vcan0 {id}#{data}",
+    "({t5:.6f}) vcan0 {id}#{data}",
+    "({t_back:.6f}) vcan0 {id}#{data}",
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -131,7 +280,11 @@ class Hostile:
 
     def describe(self) -> str:
         where = f" {self.target}" if self.target else ""
-        value = self.value if len(self.value) <= 60 else self.value[:40] + f"...({len(self.value)} chars)"
+        value = (
+            self.value
+            if len(self.value) <= 60
+            else self.value[:40] + f"...({len(self.value)} chars)"
+        )
         return f"{self.kind}{where}={value!r} ({self.persistence})"
 
 
@@ -146,7 +299,9 @@ class Case:
     attack_at_s: float = 66.0
     jump_m: float = 111.0
     hostile: Hostile | None = None
-    drift_mps: float = 0.0  # nonzero: from attack_at the position drifts north this fast, instead of the jump
+    drift_mps: float = (
+        0.0  # nonzero: from attack_at the position drifts north this fast, instead of the jump
+    )
     end_s: float | None = None  # None: DETECT_WITHIN_S after the attack
 
     @property
@@ -157,7 +312,7 @@ class Case:
         return json.dumps(dataclasses.asdict(self), separators=(",", ":"))
 
     @classmethod
-    def from_json(cls, text: str) -> "Case":
+    def from_json(cls, text: str) -> Case:
         raw = json.loads(text)
         hostile = Hostile(**raw.pop("hostile")) if raw.get("hostile") else None
         raw.pop("hostile", None)
@@ -187,7 +342,9 @@ class CaseResult:
 
     def add(self, invariant: Invariant, detail: str) -> None:
         if not self.failed(invariant):  # the first occurrence is the one to read
-            self.failures.append(Failure(invariant, self.case, detail, tuple(self.hostile_lines[:3])))
+            self.failures.append(
+                Failure(invariant, self.case, detail, tuple(self.hostile_lines[:3]))
+            )
 
     @property
     def alarms(self) -> list[SpoofingDetected]:
@@ -195,6 +352,7 @@ class CaseResult:
 
 
 # -- the base drive -------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True, slots=True)
 class BaseDrive:
@@ -224,7 +382,11 @@ def register_drive(name: str, prefix: Path) -> str:
 @functools.cache
 def base_drive(name: str) -> BaseDrive:
     prefix = _PREFIXES.get(name, FIXTURES / name)
-    frames = tuple(r for r in read_can_log(prefix.with_name(prefix.name + ".log")) if isinstance(r, FrameRecord))
+    frames = tuple(
+        r
+        for r in read_can_log(prefix.with_name(prefix.name + ".log"))
+        if isinstance(r, FrameRecord)
+    )
     sentences = tuple(read_nmea_file(prefix.with_name(prefix.name + ".nmea")))
     decoder = FrameDecoder(demo_profile())
     ids = [f.frame_id for f in frames[:200]]
@@ -233,37 +395,54 @@ def base_drive(name: str) -> BaseDrive:
     return BaseDrive(name, sentences[0].time, frames, sentences, speed_id, steering_id)
 
 
-def simulated_drive(name: str, directory: Path, *, rates_hz: tuple[float, ...] = (5.0,), switch_s: float = 20.0,
-                    **config: object) -> str:
-    """A clean drive from ``canspoofd.simulate``, written under ``directory`` and registered as ``name``.
+def simulated_drive(
+    name: str,
+    directory: Path,
+    *,
+    rates_hz: tuple[float, ...] = (5.0,),
+    switch_s: float = 20.0,
+    **config: object,
+) -> str:
+    """A clean drive from ``canspoofd.sim.simulate``, written under ``directory`` and registered as ``name``.
 
     With several rates the receiver switches between them every ``switch_s`` seconds: the same
     car (a seed gives one route and one drive whatever the rate), each span's epochs from the
     drive simulated at that span's rate.
     """
-    from canspoofd.simulate import SimConfig, simulate, write_drive
+    from canspoofd.sim.simulate import SimConfig, simulate, write_drive
 
     prefixes = []
     for rate in rates_hz:
         cfg = SimConfig(gps_rate_hz=rate, **config)  # type: ignore[arg-type]
         prefix = directory / f"{name}_{rate:g}hz"
-        write_drive(simulate(cfg, demo_profile()), prefix, command=["fuzz_campaign"], profile_path=str(PROFILE_PATH))
+        write_drive(
+            simulate(cfg, demo_profile()),
+            prefix,
+            command=["fuzz_campaign"],
+            profile_path=str(PROFILE_PATH),
+        )
         prefixes.append(prefix)
     if len(prefixes) == 1:
         return register_drive(name, prefixes[0])
     start = SimConfig(**config).start_time  # type: ignore[arg-type]
     spans = [read_nmea_file(p.with_name(p.name + ".nmea")) for p in prefixes]
     # In time order; an epoch's RMC and GGA share a time and keep their order in the file.
-    chosen = sorted((r.time, n, r.line) for i, records in enumerate(spans) for n, r in enumerate(records)
-                    if int((r.time - start) // switch_s) % len(spans) == i)
+    chosen = sorted(
+        (r.time, n, r.line)
+        for i, records in enumerate(spans)
+        for n, r in enumerate(records)
+        if int((r.time - start) // switch_s) % len(spans) == i
+    )
     prefix = directory / name
     prefix.with_name(name + ".nmea").write_text("\n".join(line for _, _, line in chosen) + "\n")
-    prefix.with_name(name + ".log").write_bytes(prefixes[0].with_name(prefixes[0].name + ".log").read_bytes())
+    prefix.with_name(name + ".log").write_bytes(
+        prefixes[0].with_name(prefixes[0].name + ".log").read_bytes()
+    )
     return register_drive(name, prefix)
 
 
 def _decodes_as(decoder: FrameDecoder, frame_id: int, kind: str) -> bool:
-    from canspoofd.samples import SpeedSample, SteeringSample
+    from canspoofd.model.samples import SpeedSample, SteeringSample
 
     try:
         sample = decoder.decode(frame_id, bytes(8), 0.0)
@@ -289,7 +468,9 @@ def _warm(drive: str, detector: DetectorName, mode: Mode, start_s: float) -> Eng
     for _, kind, record in _merged(base.frames, base.sentences, base.t0 - 1.0, base.t0 + start_s):
         if kind == 0:
             assert isinstance(record, FrameRecord)
-            engine.feed_frame(record.frame_id, record.data, record.time, is_extended=record.is_extended)
+            engine.feed_frame(
+                record.frame_id, record.data, record.time, is_extended=record.is_extended
+            )
         else:
             assert isinstance(record, SentenceRecord)
             engine.feed_sentence(record.line, receive_stamp(record.time, mode))
@@ -301,15 +482,22 @@ def warm_engine(drive: str, detector: DetectorName, mode: Mode, start_s: float) 
     return copy.deepcopy(_warm(drive, detector, mode, start_s))
 
 
-def _merged(frames: tuple[FrameRecord, ...], sentences: tuple[SentenceRecord, ...], start: float, stop: float
-            ) -> Iterator[tuple[float, int, FrameRecord | SentenceRecord]]:
+def _merged(
+    frames: tuple[FrameRecord, ...],
+    sentences: tuple[SentenceRecord, ...],
+    start: float,
+    stop: float,
+) -> Iterator[tuple[float, int, FrameRecord | SentenceRecord]]:
     """Records with start <= time < stop, CAN before NMEA at equal times (replay's rule)."""
-    return heapq.merge(((r.time, 0, r) for r in frames if start <= r.time < stop),
-                       ((r.time, 1, r) for r in sentences if start <= r.time < stop),
-                       key=lambda item: (item[0], item[1]))
+    return heapq.merge(
+        ((r.time, 0, r) for r in frames if start <= r.time < stop),
+        ((r.time, 1, r) for r in sentences if start <= r.time < stop),
+        key=lambda item: (item[0], item[1]),
+    )
 
 
 # -- sentences --------------------------------------------------------------------------------------
+
 
 def fields_of(line: str) -> list[str]:
     body = line.strip()
@@ -345,15 +533,19 @@ def shifted_north(line: str, jump_m: float) -> str:
         return line
     sign = -1.0 if parts[index + 1] == "S" else 1.0
     degrees = math.floor(value / 100.0)
-    lat_deg = sign * (degrees + (value - 100.0 * degrees) / 60.0) + jump_m / METRES_PER_LAT_MINUTE / 60.0
+    lat_deg = (
+        sign * (degrees + (value - 100.0 * degrees) / 60.0) + jump_m / METRES_PER_LAT_MINUTE / 60.0
+    )
     hemi, lat_deg = ("N", lat_deg) if lat_deg >= 0 else ("S", -lat_deg)
     degrees = int(lat_deg)
-    return with_fields(line, {index: f"{degrees:02d}{(lat_deg - degrees) * 60.0:08.5f}", index + 1: hemi})
+    return with_fields(
+        line, {index: f"{degrees:02d}{(lat_deg - degrees) * 60.0:08.5f}", index + 1: hemi}
+    )
 
 
 def nmea_clock(utc: float) -> tuple[str, str]:
     """(hhmmss.ss, ddmmyy) of a UNIX time, as a receiver prints them."""
-    stamp = dt.datetime.fromtimestamp(round(utc, 2), tz=dt.timezone.utc)
+    stamp = dt.datetime.fromtimestamp(round(utc, 2), tz=dt.UTC)
     return stamp.strftime("%H%M%S") + f".{stamp.microsecond // 10000:02d}", stamp.strftime("%d%m%y")
 
 
@@ -363,7 +555,9 @@ def hostile_lines(hostile: Hostile, line: str, utc: float) -> list[str]:
     idx = RMC_FIELDS if stype == "RMC" else GGA_FIELDS
     hhmmss, ddmmyy = nmea_clock(utc)
     if kind in ("rmc_field", "gga_field"):
-        return [with_fields(line, {idx[hostile.target]: value})] if hostile.target in idx else [line]
+        return (
+            [with_fields(line, {idx[hostile.target]: value})] if hostile.target in idx else [line]
+        )
     if kind == "time_shift":
         new_time, new_date = nmea_clock(utc + float(value))
         changes = {idx["time"]: new_time}
@@ -387,7 +581,7 @@ def hostile_lines(hostile: Hostile, line: str, utc: float) -> list[str]:
     if kind == "leap_second":
         # A receiver's UTC over a leap second: one more second, 23:59:60, then every label a second
         # behind the time that does not leap (GPS time, the monotonic clock a live daemon stamps by).
-        before = dt.datetime.fromtimestamp(round(utc - 1.0, 2), tz=dt.timezone.utc)
+        before = dt.datetime.fromtimestamp(round(utc - 1.0, 2), tz=dt.UTC)
         label, date = nmea_clock(utc - 1.0)
         if (before.hour, before.minute, before.second) == (23, 59, 59):
             label = before.strftime("%H%M") + f"60.{before.microsecond // 10000:02d}"
@@ -407,6 +601,7 @@ def hostile_lines(hostile: Hostile, line: str, utc: float) -> list[str]:
 
 # -- one case ---------------------------------------------------------------------------------------
 
+
 def _strict_json(text: str) -> object:
     def refuse(constant: str) -> object:
         raise ValueError(f"non-JSON constant {constant}")
@@ -418,13 +613,16 @@ def _finite_state(engine: Engine) -> str | None:
     estimator = engine.estimator
     if estimator is None:
         return None
-    runs = ([("filter", estimator.filter)] if estimator.filter is not None else []) + \
-        [(f"bank[{i}]", run) for i, run in enumerate(estimator.bank)]
+    runs = ([("filter", estimator.filter)] if estimator.filter is not None else []) + [
+        (f"bank[{i}]", run) for i, run in enumerate(estimator.bank)
+    ]
     for name, run in runs:
         for attr in ("s", "P"):
             value = getattr(run, attr)
             if not np.isfinite(value).all():
-                return f"estimator.{name}.{attr} is not finite: {np.array2string(value, threshold=12)}"
+                return (
+                    f"estimator.{name}.{attr} is not finite: {np.array2string(value, threshold=12)}"
+                )
     return None
 
 
@@ -456,8 +654,11 @@ def case_inputs(case: Case) -> tuple[list[_Input], list[str]]:
         if kind == 0:
             assert isinstance(record, FrameRecord)
             frames = [record]
-            if (h is not None and h.kind in ("can_frame", "can_stamp", "candump_line")
-                    and _hits(h, record.time, hostile_at, record, base, can_hits)):
+            if (
+                h is not None
+                and h.kind in ("can_frame", "can_stamp", "candump_line")
+                and _hits(h, record.time, hostile_at, record, base, can_hits)
+            ):
                 can_hits += 1
                 frames, extra = _hostile_frame(h, record, base)
                 if extra is not None:
@@ -473,15 +674,24 @@ def case_inputs(case: Case) -> tuple[list[_Input], list[str]]:
             offset_m = case.drift_mps * (record.time - attack_at) if case.drift_mps else case.jump_m
             line = shifted_north(line, offset_m)
         lines = [line]
-        if h is not None and h.kind not in ("can_frame", "can_stamp", "candump_line") and record.time >= hostile_at:
-            in_window = (h.persistence == "persistent" or record.time in hostile_epochs
-                         or len(hostile_epochs) < (BURST_EPOCHS if h.persistence == "burst" else 1))
+        if (
+            h is not None
+            and h.kind not in ("can_frame", "can_stamp", "candump_line")
+            and record.time >= hostile_at
+        ):
+            in_window = (
+                h.persistence == "persistent"
+                or record.time in hostile_epochs
+                or len(hostile_epochs) < (BURST_EPOCHS if h.persistence == "burst" else 1)
+            )
             if in_window and _targets(h, line):
                 hostile_epochs.add(record.time)
                 lines = hostile_lines(h, line, record.time)
                 hostile_out.extend(lines)
-        inputs.extend(_Input(record.time, "sentence", line=x, stamp=receive_stamp(record.time, case.mode))
-                      for x in lines)
+        inputs.extend(
+            _Input(record.time, "sentence", line=x, stamp=receive_stamp(record.time, case.mode))
+            for x in lines
+        )
     return inputs, hostile_out
 
 
@@ -498,7 +708,9 @@ def _targets(h: Hostile, line: str) -> bool:
     return stype in ("RMC", "GGA")
 
 
-def _hits(h: Hostile, t: float, hostile_at: float, record: FrameRecord, base: BaseDrive, hit_so_far: int) -> bool:
+def _hits(
+    h: Hostile, t: float, hostile_at: float, record: FrameRecord, base: BaseDrive, hit_so_far: int
+) -> bool:
     """CAN hostility hits the speed (or steering) message's frames from hostile_at on: the first one
     (once), the first BURST_EPOCHS (burst) or every one (persistent)."""
     wanted = base.speed_id if h.target != "steering" else base.steering_id
@@ -508,7 +720,9 @@ def _hits(h: Hostile, t: float, hostile_at: float, record: FrameRecord, base: Ba
     return limit is None or hit_so_far < limit
 
 
-def _hostile_frame(h: Hostile, record: FrameRecord, base: BaseDrive) -> tuple[list[FrameRecord], str | None]:
+def _hostile_frame(
+    h: Hostile, record: FrameRecord, base: BaseDrive
+) -> tuple[list[FrameRecord], str | None]:
     """The frames to feed instead of ``record``, or a candump line for the files path."""
     if h.kind == "can_stamp":
         v = h.value
@@ -516,17 +730,33 @@ def _hostile_frame(h: Hostile, record: FrameRecord, base: BaseDrive) -> tuple[li
         return [dataclasses.replace(record, time=t)], None
     if h.kind == "candump_line":
         data = record.data.hex().upper()
-        line = h.value.format(id=f"{record.frame_id:03X}", data=data, t=record.time, t5=record.time + 5.0,
-                              t_back=record.time - 5.0, big=f"{record.time:.6f}" + "0" * 390)
+        line = h.value.format(
+            id=f"{record.frame_id:03X}",
+            data=data,
+            t=record.time,
+            t5=record.time + 5.0,
+            t_back=record.time - 5.0,
+            big=f"{record.time:.6f}" + "0" * 390,
+        )
         return [], line
     # can_frame: the value names the payload
     rng = random.Random(f"{h.value}:{record.time}")
-    payloads = {"ff": b"\xff" * 8, "zero": bytes(8), "random": bytes(rng.randrange(256) for _ in range(8)),
-                "short": record.data[:3], "empty": b"", "long": record.data * 8, "extended": record.data,
-                "error": record.data}
+    payloads = {
+        "ff": b"\xff" * 8,
+        "zero": bytes(8),
+        "random": bytes(rng.randrange(256) for _ in range(8)),
+        "short": record.data[:3],
+        "empty": b"",
+        "long": record.data * 8,
+        "extended": record.data,
+        "error": record.data,
+    }
     data = payloads.get(h.value, record.data)
-    return [dataclasses.replace(record, data=data, is_extended=h.value == "extended",
-                                is_error_frame=h.value == "error")], None
+    return [
+        dataclasses.replace(
+            record, data=data, is_extended=h.value == "extended", is_error_frame=h.value == "error"
+        )
+    ], None
 
 
 def _describe_frame(f: FrameRecord) -> str:
@@ -557,10 +787,13 @@ def _feed(engine: Engine, item: _Input) -> list[Event]:
     if item.kind == "frame":
         f = item.frame
         assert f is not None
-        return engine.feed_frame(f.frame_id, f.data, f.time, is_error_frame=f.is_error_frame,
-                                 is_extended=f.is_extended)
+        return engine.feed_frame(
+            f.frame_id, f.data, f.time, is_error_frame=f.is_error_frame, is_extended=f.is_extended
+        )
     if item.kind == "candump":
-        raise ValueError("a candump line is read with its log (path='files'): the reader keeps state")
+        raise ValueError(
+            "a candump line is read with its log (path='files'): the reader keeps state"
+        )
     return engine.feed_sentence(item.line, item.stamp)
 
 
@@ -607,7 +840,10 @@ def _run_engine(case: Case, engine: Engine, inputs: list[_Input], result: CaseRe
             events = _feed(engine, item)
         except Exception as exc:
             shown = item.line or (_describe_frame(item.frame) if item.frame else "")
-            result.add("exception", f"{type(exc).__name__}: {exc} on {shown!r}\n{traceback.format_exc(limit=-3)}")
+            result.add(
+                "exception",
+                f"{type(exc).__name__}: {exc} on {shown!r}\n{traceback.format_exc(limit=-3)}",
+            )
             continue
         _check_events(events, result)
         watch.after(item.kind, f"after input {n} ({item.kind} at {item.drive_time:.3f})")
@@ -625,8 +861,10 @@ def _run_files(case: Case, engine: Engine, inputs: list[_Input], result: CaseRes
                 assert f is not None
                 can_id = f.frame_id | (0x20000000 if f.is_error_frame else 0)
                 stamp = f"{f.time:.6f}" if math.isfinite(f.time) else "9" * 400
-                can_lines.append(f"({stamp}) vcan0 {can_id:0{8 if f.is_extended or can_id > 0x7FF else 3}X}"
-                                 f"#{f.data.hex().upper()}")
+                can_lines.append(
+                    f"({stamp}) vcan0 {can_id:0{8 if f.is_extended or can_id > 0x7FF else 3}X}"
+                    f"#{f.data.hex().upper()}"
+                )
             elif item.kind == "candump":
                 can_lines.append(item.line)
             else:
@@ -643,10 +881,15 @@ def _run_files(case: Case, engine: Engine, inputs: list[_Input], result: CaseRes
             watch.after(kind, f"after the record at {time_s:.3f}")
 
         try:
-            for event in replay(engine, can_path, nmea_path, progress=after_record, progress_every=1):
+            for event in replay(
+                engine, can_path, nmea_path, progress=after_record, progress_every=1
+            ):
                 _check_events([event], result)
         except Exception as exc:
-            result.add("exception", f"replay: {type(exc).__name__}: {exc}\n{traceback.format_exc(limit=-3)}")
+            result.add(
+                "exception",
+                f"replay: {type(exc).__name__}: {exc}\n{traceback.format_exc(limit=-3)}",
+            )
     return watch
 
 
@@ -676,20 +919,37 @@ def _final_checks(engine: Engine, result: CaseResult, watch: _Watch) -> None:
     # the jump must leave the jumped fixes accepted, and accused.
     accepted = engine.counts["fixes"] - watch.fixes_before_attack
     hostile = result.case.hostile
-    refused_for_their_lie = accepted == 0 and hostile is not None and hostile.persistence == "persistent"
+    refused_for_their_lie = (
+        accepted == 0 and hostile is not None and hostile.persistence == "persistent"
+    )
     if not engine.detector.latched and not refused_for_their_lie:
         case = result.case
         alarms = [f"{a.time:.2f}/{a.test}" for a in result.alarms]
-        attack = f"a {case.drift_mps:g} m/s drift" if case.drift_mps else f"a {case.jump_m:.0f} m jump"
-        result.add("attack_missed", f"{attack} at {case.attack_at_s:.1f} s not latched "
-                                    f"{case.stop_s - case.attack_at_s:g} s later, {accepted} jumped fixes accepted "
-                                    f"(alarms {alarms}; counts {_interesting_counts(engine)})")
+        attack = (
+            f"a {case.drift_mps:g} m/s drift" if case.drift_mps else f"a {case.jump_m:.0f} m jump"
+        )
+        result.add(
+            "attack_missed",
+            f"{attack} at {case.attack_at_s:.1f} s not latched "
+            f"{case.stop_s - case.attack_at_s:g} s later, {accepted} jumped fixes accepted "
+            f"(alarms {alarms}; counts {_interesting_counts(engine)})",
+        )
 
 
 def _interesting_counts(engine: Engine) -> dict[str, int]:
-    return {k: v for k, v in sorted(engine.counts.items())
-            if k not in ("frames", "nmea_sentences", "speed_samples", "steering_samples", "can_unknown_id",
-                         "fixes_tested")}
+    return {
+        k: v
+        for k, v in sorted(engine.counts.items())
+        if k
+        not in (
+            "frames",
+            "nmea_sentences",
+            "speed_samples",
+            "steering_samples",
+            "can_unknown_id",
+            "fixes_tested",
+        )
+    }
 
 
 # -- the campaign -----------------------------------------------------------------------------------
@@ -715,8 +975,10 @@ def hostile_space() -> list[Hostile]:
     space += [Hostile("raw_line", v) for v in RAW_LINES]
     space += [Hostile("other_sentence", v) for v in OTHER_SENTENCES]
     for target in ("speed", "steering"):
-        space += [Hostile("can_frame", v, target=target)
-                  for v in ("ff", "zero", "random", "short", "empty", "long", "extended", "error")]
+        space += [
+            Hostile("can_frame", v, target=target)
+            for v in ("ff", "zero", "random", "short", "empty", "long", "extended", "error")
+        ]
         space += [Hostile("can_stamp", v, target=target) for v in CAN_STAMPS]
         space += [Hostile("candump_line", v, target=target) for v in CANDUMP_LINES]
     return space
@@ -751,8 +1013,17 @@ def random_case(rng: random.Random, hostile: Hostile) -> Case:
     hostile_at = start + rng.uniform(1.0, 4.0)
     attack_at = hostile_at + rng.uniform(2.0, 6.0)
     jump = rng.uniform(30.0, 120.0) if detector == "consistency" else rng.uniform(60.0, 120.0)
-    return Case(rng.choice(DRIVES), detector, mode, path, start, round(hostile_at, 2), round(attack_at, 2),
-                round(jump, 1), hostile)
+    return Case(
+        rng.choice(DRIVES),
+        detector,
+        mode,
+        path,
+        start,
+        round(hostile_at, 2),
+        round(attack_at, 2),
+        round(jump, 1),
+        hostile,
+    )
 
 
 def shrink(failure: Failure) -> Failure:
@@ -760,7 +1031,9 @@ def shrink(failure: Failure) -> Failure:
     case = failure.case
     candidates = []
     if case.hostile is not None and case.hostile.persistence != "once":
-        candidates.append(dataclasses.replace(case, hostile=dataclasses.replace(case.hostile, persistence="once")))
+        candidates.append(
+            dataclasses.replace(case, hostile=dataclasses.replace(case.hostile, persistence="once"))
+        )
     if case.path == "files":
         candidates.append(dataclasses.replace(case, path="engine"))
     if case.mode == "live":
@@ -779,8 +1052,11 @@ def shrink(failure: Failure) -> Failure:
 
 def _with(current: Case, candidate: Case, original: Case) -> Case:
     """Apply the one field ``candidate`` changed from ``original`` to ``current``."""
-    changes = {f.name: getattr(candidate, f.name) for f in dataclasses.fields(Case)
-               if getattr(candidate, f.name) != getattr(original, f.name)}
+    changes = {
+        f.name: getattr(candidate, f.name)
+        for f in dataclasses.fields(Case)
+        if getattr(candidate, f.name) != getattr(original, f.name)
+    }
     return dataclasses.replace(current, **changes)
 
 
@@ -802,7 +1078,12 @@ class CampaignReport:
         for failure in result.failures:
             self.by_invariant[failure.invariant] += 1
             h = failure.case.hostile
-            key = (failure.invariant, h.kind if h else "-", f"{h.target}" if h else "-", h.value[:60] if h else "-")
+            key = (
+                failure.invariant,
+                h.kind if h else "-",
+                f"{h.target}" if h else "-",
+                h.value[:60] if h else "-",
+            )
             count, first = self.groups.get(key, (0, failure))
             self.groups[key] = (count + 1, first)
 
@@ -811,8 +1092,13 @@ class CampaignReport:
         return sum(self.by_invariant.values())
 
 
-def run_campaign(seed: int, max_inputs: int, *, progress: Callable[[CampaignReport], None] | None = None,
-                 progress_every_s: float = 10.0) -> CampaignReport:
+def run_campaign(
+    seed: int,
+    max_inputs: int,
+    *,
+    progress: Callable[[CampaignReport], None] | None = None,
+    progress_every_s: float = 10.0,
+) -> CampaignReport:
     rng = random.Random(seed)
     hostiles = hostile_cycle(rng)
     report = CampaignReport(seed)
@@ -827,9 +1113,14 @@ def run_campaign(seed: int, max_inputs: int, *, progress: Callable[[CampaignRepo
     return report
 
 
-def print_report(report: CampaignReport, *, out: TextIO = sys.stdout, shrink_failures: bool = True) -> None:
-    print(f"fuzz campaign seed {report.seed}: {report.inputs} inputs, {report.cases} cases, "
-          f"{report.failures} failures, {report.elapsed_s:.1f} s", file=out)
+def print_report(
+    report: CampaignReport, *, out: TextIO = sys.stdout, shrink_failures: bool = True
+) -> None:
+    print(
+        f"fuzz campaign seed {report.seed}: {report.inputs} inputs, {report.cases} cases, "
+        f"{report.failures} failures, {report.elapsed_s:.1f} s",
+        file=out,
+    )
     if not report.unaccounted_checked:
         print("  unaccounted: NOT CHECKED (this Engine has no unaccounted())", file=out)
     for invariant in INVARIANTS:
@@ -837,7 +1128,10 @@ def print_report(report: CampaignReport, *, out: TextIO = sys.stdout, shrink_fai
     for key, (count, failure) in sorted(report.groups.items(), key=lambda kv: -kv[1][0]):
         if shrink_failures:
             failure = shrink(failure)
-        print(f"\n[{key[0]}] x{count}: {failure.case.hostile.describe() if failure.case.hostile else '-'}", file=out)
+        print(
+            f"\n[{key[0]}] x{count}: {failure.case.hostile.describe() if failure.case.hostile else '-'}",
+            file=out,
+        )
         print(f"  {failure.detail.splitlines()[0][:300]}", file=out)
         for line in failure.lines:
             print(f"  input: {line!r}", file=out)
@@ -846,7 +1140,9 @@ def print_report(report: CampaignReport, *, out: TextIO = sys.stdout, shrink_fai
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--inputs", type=int, default=1_000_000, help="stop after this many inputs (default 1e6)")
+    parser.add_argument(
+        "--inputs", type=int, default=1_000_000, help="stop after this many inputs (default 1e6)"
+    )
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--case", help="rerun one case, given as the JSON a failure prints")
     parser.add_argument("--no-shrink", action="store_true", help="report failures as found")
@@ -858,12 +1154,19 @@ def main(argv: list[str] | None = None) -> int:
             print(f"input: {line!r}")
         for f in result.failures:
             print(f"[{f.invariant}] {f.detail}")
-        print("alarms:", [(round(a.time - base_drive(result.case.drive).t0, 2), a.test) for a in result.alarms])
+        print(
+            "alarms:",
+            [(round(a.time - base_drive(result.case.drive).t0, 2), a.test) for a in result.alarms],
+        )
         return 1 if result.failures else 0
 
     def progress(report: CampaignReport) -> None:
-        print(f"{report.inputs:>9} inputs {report.cases:>5} cases {report.failures:>4} failures "
-              f"{report.elapsed_s:7.1f} s {dict(report.by_invariant)}", file=sys.stderr, flush=True)
+        print(
+            f"{report.inputs:>9} inputs {report.cases:>5} cases {report.failures:>4} failures "
+            f"{report.elapsed_s:7.1f} s {dict(report.by_invariant)}",
+            file=sys.stderr,
+            flush=True,
+        )
 
     report = run_campaign(args.seed, args.inputs, progress=progress)
     print_report(report, shrink_failures=not args.no_shrink)

@@ -12,12 +12,9 @@ import stat
 import pytest
 
 from canspoofd.errors import SourceError
-from canspoofd.events import GpsLost, Position
+from canspoofd.model.events import GpsLost, Position
 from canspoofd.sinks.alert_socket import AlertSocketServer, descriptor_budget
-
 from conftest import wait_for
-
-
 
 
 def test_fan_out_and_slow_client(tmp_path):
@@ -44,7 +41,9 @@ def test_fan_out_and_slow_client(tmp_path):
             for n in range(total):
                 server.publish(Position(time=float(n), lat=1.0, lon=2.0, source="gps" + "x" * 200))
                 if n % 16 == 15:
-                    await asyncio.sleep(0)  # let the fast client's writer run, as the real loop does
+                    await asyncio.sleep(
+                        0
+                    )  # let the fast client's writer run, as the real loop does
             await asyncio.wait_for(reader, 10)
             assert [e["time"] for e in got] == [float(n) for n in range(total)]
             assert server.dropped > 0  # only the stuck client lost events

@@ -3,9 +3,9 @@ import math
 import numpy as np
 import pytest
 
-from canspoofd.attacks import RealTurn, find_turns, mirror_about_line, mirror_vector, spoof_turn
-from canspoofd.geo import LocalFrame
-from canspoofd.samples import GpsFix
+from canspoofd.model.geo import LocalFrame
+from canspoofd.model.samples import GpsFix
+from canspoofd.sim.attacks import RealTurn, find_turns, mirror_about_line, mirror_vector, spoof_turn
 
 
 def test_mirror_about_the_road_line():

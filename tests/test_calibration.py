@@ -7,12 +7,11 @@ from dataclasses import replace
 
 import pytest
 
-from canspoofd.calibration import calibrate, reconstruction_error
 from canspoofd.errors import CalibrationError
-from canspoofd.profile import load_profile, render_profile
-from canspoofd.replay import load_drive
-from canspoofd.simulate import SimConfig, simulate, write_drive
-
+from canspoofd.learn.calibration import calibrate, reconstruction_error
+from canspoofd.model.profile import load_profile, render_profile
+from canspoofd.offline.replay import load_drive
+from canspoofd.sim.simulate import SimConfig, simulate, write_drive
 from conftest import FORD, PROFILES, RAV4, require_shared_data
 
 TRUE_RATIO, TRUE_OFFSET_DEG = 15.0, 2.0
@@ -22,10 +21,16 @@ TRUE_RATIO, TRUE_OFFSET_DEG = 15.0, 2.0
 def simulated(tmp_path_factory):
     """A 4-minute urban drive of a car whose real ratio and offset differ from its profile's."""
     profile = load_profile(PROFILES / "demo.toml")
-    cfg = SimConfig(duration_s=240.0, seed=11, true_steering_ratio=TRUE_RATIO,
-                    true_steering_offset_deg=TRUE_OFFSET_DEG)
+    cfg = SimConfig(
+        duration_s=240.0,
+        seed=11,
+        true_steering_ratio=TRUE_RATIO,
+        true_steering_offset_deg=TRUE_OFFSET_DEG,
+    )
     prefix = tmp_path_factory.mktemp("cal") / "drive"
-    write_drive(simulate(cfg, profile), prefix, command=["test"], profile_path=str(PROFILES / "demo.toml"))
+    write_drive(
+        simulate(cfg, profile), prefix, command=["test"], profile_path=str(PROFILES / "demo.toml")
+    )
     return profile, load_drive(profile, f"{prefix}.log", f"{prefix}.nmea")
 
 
@@ -39,7 +44,7 @@ def test_recovers_a_known_ratio_and_offset(simulated):
     assert result.after_kinematic.mean_m < result.before_kinematic.mean_m
     # Method II's fitted curvature where the drive turned: the truth is sin(delta / r) / l.
     fitted = result.apply(profile)
-    from canspoofd.regression import RegressionModel
+    from canspoofd.core.paper.regression import RegressionModel
 
     model = RegressionModel(result.regression_coeffs)
     for wheel_rad in (1.5, 3.0, -1.5, -3.0):
@@ -51,9 +56,14 @@ def test_recovers_a_known_ratio_and_offset(simulated):
 def test_calibrated_profile_is_written_and_loads(simulated, tmp_path):
     profile, drive = simulated
     out = tmp_path / "cal.toml"
-    out.write_text(render_profile(calibrate(profile, drive, noise=False).apply(profile), relative_to=tmp_path))
+    out.write_text(
+        render_profile(calibrate(profile, drive, noise=False).apply(profile), relative_to=tmp_path)
+    )
     again = load_profile(out)
-    assert again.steering_ratio == pytest.approx(TRUE_RATIO, abs=0.4) and len(again.regression_coeffs) == 4
+    assert (
+        again.steering_ratio == pytest.approx(TRUE_RATIO, abs=0.4)
+        and len(again.regression_coeffs) == 4
+    )
 
 
 def test_too_short_a_drive_is_refused(simulated):
@@ -66,10 +76,17 @@ def test_too_short_a_drive_is_refused(simulated):
 def test_inverted_sign_is_named(simulated):
     profile, drive = simulated
     flipped = replace(profile, steering=replace(profile.steering, positive="right"))
-    from canspoofd.samples import SteeringSample
+    from canspoofd.model.samples import SteeringSample
 
-    mirrored = replace(drive, samples=[replace(s, steering_wheel_rad=-s.steering_wheel_rad)
-                                       if isinstance(s, SteeringSample) else s for s in drive.samples])
+    mirrored = replace(
+        drive,
+        samples=[
+            replace(s, steering_wheel_rad=-s.steering_wheel_rad)
+            if isinstance(s, SteeringSample)
+            else s
+            for s in drive.samples
+        ],
+    )
     with pytest.raises(CalibrationError, match='set positive = "left"'):
         calibrate(flipped, mirrored)
 
@@ -84,7 +101,7 @@ def test_straight_highway_is_refused_on_real_data():
 
 def test_calibrates_the_real_ford(tmp_path):
     require_shared_data()
-    from canspoofd.real_drives import encoded_ford
+    from canspoofd.evaluation.real_drives import encoded_ford
 
     profile = load_profile(PROFILES / "ford_openxc.toml")
     can_log, nmea = encoded_ford(FORD.parent.parent, tmp_path)

@@ -19,14 +19,20 @@ from structlog.testing import capture_logs
 
 from canspoofd.errors import SourceError
 from canspoofd.sources import can_bus
-from canspoofd.sources.can_bus import (CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_RESTARTED, Backoff, BusState,
-                                       CanSource, bus_state_of, make_bus_factory, open_can_source)
-
+from canspoofd.sources.can_bus import (
+    CAN_ERR_BUSOFF,
+    CAN_ERR_CRTL,
+    CAN_ERR_RESTARTED,
+    Backoff,
+    BusState,
+    CanSource,
+    bus_state_of,
+    make_bus_factory,
+    open_can_source,
+)
 from conftest import wait_for
 
 _channels = itertools.count()
-
-
 
 
 class FdBus(can.BusABC):
@@ -84,7 +90,9 @@ def test_virtual_bus_is_recreated_after_failures_with_backoff():
     async def main() -> None:
         got: list[can.Message] = []
         with capture_logs() as logs:
-            source = CanSource(factory, got.append, name=channel, sleep=fake_sleep, thread_poll_s=0.02)
+            source = CanSource(
+                factory, got.append, name=channel, sleep=fake_sleep, thread_poll_s=0.02
+            )
             source.open()
             task = asyncio.create_task(source.run())
             sender = can.Bus(channel=channel, interface="virtual")
@@ -92,7 +100,12 @@ def test_virtual_bus_is_recreated_after_failures_with_backoff():
                 sender.send(can.Message(arbitration_id=0x10, data=b"\x01"))
                 await wait_for(lambda: len(got) == 1)
                 # The interface "disappears": the bus fails, and re-creating it fails twice.
-                plan.extend([OSError(errno.ENODEV, "No such device"), OSError(errno.ENODEV, "No such device")])
+                plan.extend(
+                    [
+                        OSError(errno.ENODEV, "No such device"),
+                        OSError(errno.ENODEV, "No such device"),
+                    ]
+                )
                 made[0].shutdown()
                 await wait_for(lambda: source.reconnects == 1)
                 assert delays == [0.5, 1.0, 2.0]
@@ -165,8 +178,12 @@ def test_a_handler_error_is_not_a_bus_failure():
         raise ZeroDivisionError("bug")
 
     async def main() -> None:
-        source = CanSource(lambda: can.Bus(channel=channel, interface="virtual"), handler, name=channel,
-                           thread_poll_s=0.02)
+        source = CanSource(
+            lambda: can.Bus(channel=channel, interface="virtual"),
+            handler,
+            name=channel,
+            thread_poll_s=0.02,
+        )
         source.open()
         task = asyncio.create_task(source.run())
         sender = can.Bus(channel=channel, interface="virtual")
@@ -235,8 +252,15 @@ def test_link_coming_back_up_cuts_the_backoff_short():
         await asyncio.sleep(0)
 
     async def main() -> None:
-        source = CanSource(factory, lambda m: None, name=channel, backoff=Backoff(10.0, 10.0),
-                           sleep=fake_sleep, thread_poll_s=0.02, link_probe=probe)
+        source = CanSource(
+            factory,
+            lambda m: None,
+            name=channel,
+            backoff=Backoff(10.0, 10.0),
+            sleep=fake_sleep,
+            thread_poll_s=0.02,
+            link_probe=probe,
+        )
         source.open()
         task = asyncio.create_task(source.run())
         try:
@@ -254,22 +278,28 @@ def test_link_coming_back_up_cuts_the_backoff_short():
 
 def _error_frame(error_class: int, controller: int = 0) -> can.Message:
     """An error frame as python-can's socketcan gives it: the class in the ID, the detail in data."""
-    return can.Message(is_error_frame=True, arbitration_id=error_class, is_extended_id=False,
-                       data=bytes([0, controller, 0, 0, 0, 0, 0, 0]))
+    return can.Message(
+        is_error_frame=True,
+        arbitration_id=error_class,
+        is_extended_id=False,
+        data=bytes([0, controller, 0, 0, 0, 0, 0, 0]),
+    )
 
 
 def test_the_bus_state_follows_error_frames_and_frames_keep_flowing():
     """Warning, error-passive, bus-off and a restart: each change logged once, every frame delivered."""
     channel = f"test-can-{next(_channels)}"
-    sent = [can.Message(arbitration_id=0x10, data=b"\x01"),
-            _error_frame(CAN_ERR_CRTL, 0x08),  # TX warning
-            _error_frame(CAN_ERR_CRTL, 0x20),  # TX passive
-            _error_frame(CAN_ERR_CRTL, 0x20),  # said again: no new change
-            can.Message(arbitration_id=0x11, data=b"\x02"),
-            _error_frame(CAN_ERR_BUSOFF),
-            _error_frame(0x08),  # a protocol error: no state in it
-            _error_frame(CAN_ERR_RESTARTED),
-            can.Message(arbitration_id=0x12, data=b"\x03")]
+    sent = [
+        can.Message(arbitration_id=0x10, data=b"\x01"),
+        _error_frame(CAN_ERR_CRTL, 0x08),  # TX warning
+        _error_frame(CAN_ERR_CRTL, 0x20),  # TX passive
+        _error_frame(CAN_ERR_CRTL, 0x20),  # said again: no new change
+        can.Message(arbitration_id=0x11, data=b"\x02"),
+        _error_frame(CAN_ERR_BUSOFF),
+        _error_frame(0x08),  # a protocol error: no state in it
+        _error_frame(CAN_ERR_RESTARTED),
+        can.Message(arbitration_id=0x12, data=b"\x03"),
+    ]
     got: list[can.Message] = []
     states: list[BusState] = []
 
@@ -277,8 +307,12 @@ def test_the_bus_state_follows_error_frames_and_frames_keep_flowing():
         got.append(msg)
         states.append(source.bus_state)
 
-    source = CanSource(lambda: can.Bus(channel=channel, interface="virtual"), handler, name=channel,
-                       thread_poll_s=0.02)
+    source = CanSource(
+        lambda: can.Bus(channel=channel, interface="virtual"),
+        handler,
+        name=channel,
+        thread_poll_s=0.02,
+    )
 
     async def main() -> None:
         with capture_logs() as logs:
@@ -294,11 +328,17 @@ def test_the_bus_state_follows_error_frames_and_frames_keep_flowing():
                 await asyncio.gather(task, return_exceptions=True)
                 await source.close()
                 sender.shutdown()
-        changes = [(e["old"], e["new"], e["cause"], e["log_level"]) for e in logs if e["event"] == "can_bus_state"]
-        assert changes == [("error-active", "warning", "controller", "warning"),
-                           ("warning", "error-passive", "controller", "warning"),
-                           ("error-passive", "bus-off", "busoff", "warning"),
-                           ("bus-off", "error-active", "restarted", "info")]
+        changes = [
+            (e["old"], e["new"], e["cause"], e["log_level"])
+            for e in logs
+            if e["event"] == "can_bus_state"
+        ]
+        assert changes == [
+            ("error-active", "warning", "controller", "warning"),
+            ("warning", "error-passive", "controller", "warning"),
+            ("error-passive", "bus-off", "busoff", "warning"),
+            ("bus-off", "error-active", "restarted", "info"),
+        ]
 
     asyncio.run(asyncio.wait_for(main(), 10))
     assert [m.arbitration_id for m in got] == [m.arbitration_id for m in sent]
@@ -308,23 +348,31 @@ def test_the_bus_state_follows_error_frames_and_frames_keep_flowing():
     assert source.bus_state_changes == {W: 1, P: 1, O: 1, A: 1}
 
 
-@pytest.mark.parametrize("error_class,controller,state", [
-    (CAN_ERR_CRTL, 0x04, BusState.WARNING),  # RX warning
-    (CAN_ERR_CRTL, 0x10, BusState.ERROR_PASSIVE),  # RX passive
-    (CAN_ERR_CRTL, 0x14, BusState.ERROR_PASSIVE),  # passive outranks warning
-    (CAN_ERR_CRTL, 0x40, BusState.ERROR_ACTIVE),  # back to active
-    (CAN_ERR_CRTL, 0x01, None),  # RX overflow: no state
-    (CAN_ERR_CRTL | CAN_ERR_BUSOFF, 0x20, BusState.BUS_OFF),
-    (0x20, 0x00, None),  # no ACK
-])
+@pytest.mark.parametrize(
+    "error_class,controller,state",
+    [
+        (CAN_ERR_CRTL, 0x04, BusState.WARNING),  # RX warning
+        (CAN_ERR_CRTL, 0x10, BusState.ERROR_PASSIVE),  # RX passive
+        (CAN_ERR_CRTL, 0x14, BusState.ERROR_PASSIVE),  # passive outranks warning
+        (CAN_ERR_CRTL, 0x40, BusState.ERROR_ACTIVE),  # back to active
+        (CAN_ERR_CRTL, 0x01, None),  # RX overflow: no state
+        (CAN_ERR_CRTL | CAN_ERR_BUSOFF, 0x20, BusState.BUS_OFF),
+        (0x20, 0x00, None),  # no ACK
+    ],
+)
 def test_error_frames_classify_into_bus_states(error_class, controller, state):
     reported = bus_state_of(_error_frame(error_class, controller))
     assert (reported[0] if reported else None) is state
 
 
 def test_a_short_controller_error_frame_reports_no_state():
-    assert bus_state_of(can.Message(is_error_frame=True, arbitration_id=CAN_ERR_CRTL, data=b"\0")) is None
-    assert bus_state_of(can.Message(arbitration_id=CAN_ERR_BUSOFF, data=b"")) is None  # not an error frame
+    assert (
+        bus_state_of(can.Message(is_error_frame=True, arbitration_id=CAN_ERR_CRTL, data=b"\0"))
+        is None
+    )
+    assert (
+        bus_state_of(can.Message(arbitration_id=CAN_ERR_BUSOFF, data=b"")) is None
+    )  # not an error frame
 
 
 def test_a_reopened_bus_starts_error_active():
@@ -339,7 +387,9 @@ def test_a_reopened_bus_starts_error_active():
         await asyncio.sleep(0)
 
     async def main() -> CanSource:
-        source = CanSource(factory, lambda m: None, name=channel, sleep=no_sleep, thread_poll_s=0.02)
+        source = CanSource(
+            factory, lambda m: None, name=channel, sleep=no_sleep, thread_poll_s=0.02
+        )
         source.open()
         task = asyncio.create_task(source.run())
         sender = can.Bus(channel=channel, interface="virtual")

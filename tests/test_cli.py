@@ -12,14 +12,31 @@ from conftest import FIXTURES, PROFILES, REPO
 
 
 def canspoofd(*args: str, **kw) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "canspoofd", *args], capture_output=True, text=True,
-                          cwd=REPO, timeout=300, **kw)
+    return subprocess.run(
+        [sys.executable, "-m", "canspoofd", *args],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=300,
+        **kw,
+    )
 
 
 def test_replay_writes_json_lines_events(tmp_path):
     out = tmp_path / "events.jsonl"
-    done = canspoofd("replay", "--can", str(FIXTURES / "attack_jump.log"), "--gps", str(FIXTURES / "attack_jump.nmea"),
-                     "--profile", str(PROFILES / "demo.toml"), "--events", str(out), "--positions", "--quiet")
+    done = canspoofd(
+        "replay",
+        "--can",
+        str(FIXTURES / "attack_jump.log"),
+        "--gps",
+        str(FIXTURES / "attack_jump.nmea"),
+        "--profile",
+        str(PROFILES / "demo.toml"),
+        "--events",
+        str(out),
+        "--positions",
+        "--quiet",
+    )
     assert done.returncode == 0, done.stderr
     events = [json.loads(line) for line in out.read_text().splitlines()]
     kinds = [e["event"] for e in events]
@@ -32,8 +49,18 @@ def test_replay_writes_json_lines_events(tmp_path):
 
 
 def test_replay_to_stdout_is_deterministic():
-    args = ("replay", "--can", str(FIXTURES / "attack_turn.log"), "--gps", str(FIXTURES / "attack_turn.nmea"),
-            "--profile", str(PROFILES / "demo.toml"), "--method", "regression", "--quiet")
+    args = (
+        "replay",
+        "--can",
+        str(FIXTURES / "attack_turn.log"),
+        "--gps",
+        str(FIXTURES / "attack_turn.nmea"),
+        "--profile",
+        str(PROFILES / "demo.toml"),
+        "--method",
+        "regression",
+        "--quiet",
+    )
     first, second = canspoofd(*args), canspoofd(*args)
     assert first.returncode == 0 and first.stdout == second.stdout and first.stdout.count("\n") >= 3
 
@@ -47,11 +74,20 @@ def test_demo_prints_alerts_and_writes_a_png(tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
 
 
-@pytest.mark.parametrize("args,message", [
-    (("replay", "--can", "nope.log", "--gps", "nope.nmea", "--profile", "dbc/demo.toml"), "does not exist"),
-    (("replay", "--can", "x.log", "--gps", "x.nmea", "--profile", "nope.toml"), "profile nope.toml does not exist"),
-    (("demo", "--fixture", "no_such_drive"), "no fixture 'no_such_drive'"),
-])
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (
+            ("replay", "--can", "nope.log", "--gps", "nope.nmea", "--profile", "dbc/demo.toml"),
+            "does not exist",
+        ),
+        (
+            ("replay", "--can", "x.log", "--gps", "x.nmea", "--profile", "nope.toml"),
+            "profile nope.toml does not exist",
+        ),
+        (("demo", "--fixture", "no_such_drive"), "no fixture 'no_such_drive'"),
+    ],
+)
 def test_errors_are_one_line_with_nonzero_status(args, message):
     done = canspoofd(*args)
     assert done.returncode == 2
@@ -61,29 +97,69 @@ def test_errors_are_one_line_with_nonzero_status(args, message):
 
 def test_calibrate_refuses_a_short_drive(tmp_path):
     short = tmp_path / "short.nmea"
-    short.write_text("".join(line + "\n" for line in (FIXTURES / "clean_urban.nmea").read_text().splitlines()[:200]))
-    done = canspoofd("calibrate", "--can", str(FIXTURES / "clean_urban.log"), "--gps", str(short),
-                     "--profile", str(PROFILES / "demo.toml"), "--out", str(tmp_path / "p.toml"))
+    short.write_text(
+        "".join(
+            line + "\n" for line in (FIXTURES / "clean_urban.nmea").read_text().splitlines()[:200]
+        )
+    )
+    done = canspoofd(
+        "calibrate",
+        "--can",
+        str(FIXTURES / "clean_urban.log"),
+        "--gps",
+        str(short),
+        "--profile",
+        str(PROFILES / "demo.toml"),
+        "--out",
+        str(tmp_path / "p.toml"),
+    )
     assert done.returncode == 2 and "drive too short" in done.stderr
 
 
 def test_noise_only_calibration_refuses_a_short_drive(tmp_path):
     short = tmp_path / "short.nmea"
-    short.write_text("".join(line + "\n" for line in (FIXTURES / "clean_urban.nmea").read_text().splitlines()[:200]))
-    done = canspoofd("calibrate", "--noise-only", "--can", str(FIXTURES / "clean_urban.log"), "--gps", str(short),
-                     "--profile", str(PROFILES / "demo.toml"), "--out", str(tmp_path / "p.toml"))
+    short.write_text(
+        "".join(
+            line + "\n" for line in (FIXTURES / "clean_urban.nmea").read_text().splitlines()[:200]
+        )
+    )
+    done = canspoofd(
+        "calibrate",
+        "--noise-only",
+        "--can",
+        str(FIXTURES / "clean_urban.log"),
+        "--gps",
+        str(short),
+        "--profile",
+        str(PROFILES / "demo.toml"),
+        "--out",
+        str(tmp_path / "p.toml"),
+    )
     assert done.returncode == 2 and "estimating the noise needs at least 30" in done.stderr
     assert not (tmp_path / "p.toml").exists()
 
 
 def test_calibrate_writes_a_profile_that_loads(tmp_path):
     out = tmp_path / "sub" / "calibrated.toml"
-    done = canspoofd("calibrate", "--can", str(FIXTURES / "clean_urban.log"), "--gps",
-                     str(FIXTURES / "clean_urban.nmea"), "--profile", str(PROFILES / "demo.toml"), "--out", str(out))
+    done = canspoofd(
+        "calibrate",
+        "--can",
+        str(FIXTURES / "clean_urban.log"),
+        "--gps",
+        str(FIXTURES / "clean_urban.nmea"),
+        "--profile",
+        str(PROFILES / "demo.toml"),
+        "--out",
+        str(out),
+    )
     assert done.returncode == 0, done.stderr
     assert "steering ratio" in done.stdout and f"wrote {out}" in done.stdout
-    assert "noise figures" in done.stdout and "mean NIS" in done.stdout and "replays of the drive" in done.stderr
-    from canspoofd.profile import load_profile
+    assert (
+        "noise figures" in done.stdout
+        and "mean NIS" in done.stdout
+        and "replays of the drive" in done.stderr
+    )
+    from canspoofd.model.profile import load_profile
 
     profile = load_profile(out)
     assert profile.dbc_path == (REPO / "dbc" / "canspoofd_demo.dbc").resolve()

@@ -3,18 +3,22 @@ import random
 
 import pytest
 
-from canspoofd.consistency import ConsistencyDetector, chi2_gate
-from canspoofd.detector import Verdict
-from canspoofd.estimator import Assessment, Innovation
+from canspoofd.core.estimator.consistency import ConsistencyDetector, chi2_gate
+from canspoofd.core.estimator.ekf import Assessment, Innovation
+from canspoofd.core.paper.detector import Verdict
 
 
 def fix(t, *, position=None, speed=None, course=None, horizon=None, looks=1):
     """An assessment whose NIS values are drawn from their chi-square laws unless given."""
     rng = random.Random(int(t * 1000))
-    inn = {"position": Innovation(position if position is not None else rng.expovariate(0.5), 2, (), 0.0),
-           "speed": Innovation(speed if speed is not None else rng.gauss(0, 1) ** 2, 1, (), 0.0),
-           "course": Innovation(course if course is not None else rng.gauss(0, 1) ** 2, 1, (), 0.0)}
-    looks_by = {k: 1 for k in inn}
+    inn = {
+        "position": Innovation(
+            position if position is not None else rng.expovariate(0.5), 2, (), 0.0
+        ),
+        "speed": Innovation(speed if speed is not None else rng.gauss(0, 1) ** 2, 1, (), 0.0),
+        "course": Innovation(course if course is not None else rng.gauss(0, 1) ** 2, 1, (), 0.0),
+    }
+    looks_by = dict.fromkeys(inn, 1)
     if horizon is not None:
         inn["horizon"] = Innovation(horizon, 2, (), 0.0)
         looks_by["horizon"] = looks
@@ -54,7 +58,7 @@ def test_a_small_persistent_bias_is_caught_by_the_window_only():
         if verdicts[-1] is Verdict.DETECTED:
             break
     assert verdicts[-1] is Verdict.DETECTED and det.test == "position_window"
-    assert 12.0 < chi2_gate(2, 1e-7)
+    assert chi2_gate(2, 1e-7) > 12.0
 
 
 def test_the_horizon_gate_is_corrected_for_the_runs_it_is_the_worst_of():
@@ -70,9 +74,16 @@ def test_latched_until_thirty_seconds_of_consistency():
     det.update(fix(0.2, position=100.0))
     assert det.latched
     # Consistent again, but one bad fix at 20 s restarts the clock (and stays in its window 10 s).
-    verdicts = [(0.2 * k, det.update(fix(0.2 * k, position=100.0 if k == 100 else None))) for k in range(2, 400)]
+    verdicts = [
+        (0.2 * k, det.update(fix(0.2 * k, position=100.0 if k == 100 else None)))
+        for k in range(2, 400)
+    ]
     cleared = [t for t, v in verdicts if v is Verdict.CLEARED]
-    assert len(cleared) == 1 and 20.0 + 30.0 <= cleared[0] <= 20.0 + 10.0 + 30.0 + 0.2 and not det.latched
+    assert (
+        len(cleared) == 1
+        and 20.0 + 30.0 <= cleared[0] <= 20.0 + 10.0 + 30.0 + 0.2
+        and not det.latched
+    )
 
 
 @pytest.mark.parametrize("rate_hz", [1.0, 2.0, 5.0, 10.0, 20.0])

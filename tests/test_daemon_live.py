@@ -27,14 +27,13 @@ from pathlib import Path
 import can
 import pytest
 
-from canspoofd.daemon import Daemon, DaemonConfig
-from canspoofd.decode import encode_speed_and_steering, load_dbc
-from canspoofd.geo import LocalFrame
-from canspoofd.nmea import format_fix
-from canspoofd.profile import load_profile
-from canspoofd.sdnotify import SdNotifier
+from canspoofd.core.decode import encode_speed_and_steering, load_dbc
+from canspoofd.core.nmea import format_fix
+from canspoofd.live.daemon import Daemon, DaemonConfig
+from canspoofd.live.sdnotify import SdNotifier
+from canspoofd.model.geo import LocalFrame
+from canspoofd.model.profile import load_profile
 from canspoofd.sources.can_bus import Backoff
-
 from conftest import wait_for
 
 REPO = Path(__file__).resolve().parents[1]
@@ -48,11 +47,10 @@ SCHEMA = {"time", "gps", "reconstructed", "distance_m", "method", "detector"}
 def fast_profile():
     profile = load_profile(DEMO)
     # Align on a short, recent window so a few seconds of driving are enough.
-    rec = dataclasses.replace(profile.reconstruction, anchor_lag_s=0.5, align_window_s=1.5,
-                              min_align_travel_m=5.0)
+    rec = dataclasses.replace(
+        profile.reconstruction, anchor_lag_s=0.5, align_window_s=1.5, min_align_travel_m=5.0
+    )
     return dataclasses.replace(profile, reconstruction=rec)
-
-
 
 
 class NotifySocket:
@@ -86,7 +84,7 @@ class Client:
         self.events: list[dict] = []
         self.task: asyncio.Task | None = None
 
-    async def connect(self, path: Path) -> "Client":
+    async def connect(self, path: Path) -> Client:
         reader, self.writer = await asyncio.open_unix_connection(str(path))
 
         async def collect() -> None:
@@ -119,7 +117,7 @@ class Pty:
         """All of ``data``, or an error: for tests that must know every byte was sent."""
         view = memoryview(data)
         while view:
-            view = view[os.write(self.master, view):]
+            view = view[os.write(self.master, view) :]
 
     def close(self) -> None:
         for fd in (self.master, self.slave):
@@ -140,10 +138,14 @@ class StraightDrive:
     """A car driving north at SPEED_MPS on a virtual bus: speed and steering at 50 Hz, and RMC+GGA
     at 10 Hz handed to ``write_gps``. Setting ``jump_m`` moves the GPS that far east."""
 
-    def __init__(self, sender: can.BusABC, profile, write_gps, *, on_lines=lambda lines, jumped: None) -> None:
+    def __init__(
+        self, sender: can.BusABC, profile, write_gps, *, on_lines=lambda lines, jumped: None
+    ) -> None:
         db = load_dbc(profile.dbc_path)
-        self._frames = [encode_speed_and_steering(db, profile, speed_mps=SPEED_MPS),
-                        encode_speed_and_steering(db, profile, steering_wheel_rad=0.0)]
+        self._frames = [
+            encode_speed_and_steering(db, profile, speed_mps=SPEED_MPS),
+            encode_speed_and_steering(db, profile, steering_wheel_rad=0.0),
+        ]
         self._sender, self._write_gps, self._on_lines = sender, write_gps, on_lines
         self._frame = LocalFrame(LAT0, LON0)
         self.start = time.time()  # when the car passed (LAT0, LON0)
@@ -155,7 +157,9 @@ class StraightDrive:
         while not self.stop:
             now = time.time()
             for frame_id, data in self._frames:
-                self._sender.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+                self._sender.send(
+                    can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
+                )
             if tick % 5 == 0:
                 lat, lon = self._frame.to_latlon(self.jump_m, SPEED_MPS * (now - self.start))
                 lines = format_fix(now, lat, lon, speed_mps=SPEED_MPS, course_deg=0.0)
@@ -186,14 +190,26 @@ def test_live_drive_detects_jump_and_survives_faults(tmp_path):
         buses.append(bus)
         return bus
 
-    from canspoofd.decode import FrameDecoder
+    from canspoofd.core.decode import FrameDecoder
+
     filters = FrameDecoder(profile).can_filters()
     speed_id, _ = encode_speed_and_steering(db, profile, speed_mps=SPEED_MPS)
 
-    config = DaemonConfig(profile=profile, iface=channel, gps=str(link), can_interface="virtual",
-                          alert_socket=alerts, events_path=tmp_path / "events.jsonl", consecutive=1,
-                          positions=True, can_backoff=Backoff(0.05, 0.2), gps_backoff=Backoff(0.05, 0.2),
-                          status_period_s=0.2, watchdog_input_s=1.0, can_bus_factory=factory)
+    config = DaemonConfig(
+        profile=profile,
+        iface=channel,
+        gps=str(link),
+        can_interface="virtual",
+        alert_socket=alerts,
+        events_path=tmp_path / "events.jsonl",
+        consecutive=1,
+        positions=True,
+        can_backoff=Backoff(0.05, 0.2),
+        gps_backoff=Backoff(0.05, 0.2),
+        status_period_s=0.2,
+        watchdog_input_s=1.0,
+        can_bus_factory=factory,
+    )
     notifier = SdNotifier(str(notify.path), watchdog_usec=200_000)
 
     async def main():
@@ -225,10 +241,22 @@ def test_live_drive_detects_jump_and_survives_faults(tmp_path):
             # Bad input: none of it may stop the daemon; all of it is counted.
             state["pty"].write("$GPRMC,this,is,not,nmea*00\r\n$GPGGA,garbage\r\n")
             sender.send(can.Message(arbitration_id=speed_id, data=b"\x01", is_extended_id=False))
-            sender.send(can.Message(arbitration_id=speed_id, is_error_frame=True, is_extended_id=False,
-                                    data=b"\x00" * 8))
-            await wait_for(lambda: daemon.engine.counts["can_wrong_dlc"] >= 1
-                           and daemon.engine.counts["can_error_frame"] >= 1, 5, "bad frames counted")
+            sender.send(
+                can.Message(
+                    arbitration_id=speed_id,
+                    is_error_frame=True,
+                    is_extended_id=False,
+                    data=b"\x00" * 8,
+                )
+            )
+            await wait_for(
+                lambda: (
+                    daemon.engine.counts["can_wrong_dlc"] >= 1
+                    and daemon.engine.counts["can_error_frame"] >= 1
+                ),
+                5,
+                "bad frames counted",
+            )
 
             # Unplug the GPS and plug in "another" one at the same path.
             ptys.append(Pty())
@@ -237,21 +265,28 @@ def test_live_drive_detects_jump_and_survives_faults(tmp_path):
             state["pty"] = ptys[1]
             await wait_for(lambda: daemon.gps.reconnects == 1, 5, "GPS reconnect")
             fixes = daemon.engine.counts["fixes"]
-            await wait_for(lambda: daemon.engine.counts["fixes"] >= fixes + 5, 5, "fixes from the new port")
+            await wait_for(
+                lambda: daemon.engine.counts["fixes"] >= fixes + 5, 5, "fixes from the new port"
+            )
 
             # The CAN interface goes away, the first two re-opens fail, then it is back.
             fail_next.extend([OSError(errno.ENODEV, "No such device")] * 2)
             buses[0].shutdown()
             await wait_for(lambda: daemon.can.reconnects == 1, 5, "CAN reconnect")
             frames = daemon.engine.counts["frames"]
-            await wait_for(lambda: daemon.engine.counts["frames"] >= frames + 20, 5, "frames on the new bus")
+            await wait_for(
+                lambda: daemon.engine.counts["frames"] >= frames + 20, 5, "frames on the new bus"
+            )
 
             # Enough trusted driving for the reconstruction to be aligned, then the spoof.
             await wait_for(lambda: daemon.engine.counts["fixes_tested"] >= 5, 10, "tested fixes")
             assert not first.has("spoofing_detected")
             car.jump_m = 100.0
-            await wait_for(lambda: first.has("spoofing_detected") and second.has("spoofing_detected"),
-                           5, "spoofing_detected on both clients")
+            await wait_for(
+                lambda: first.has("spoofing_detected") and second.has("spoofing_detected"),
+                5,
+                "spoofing_detected on both clients",
+            )
             assert notify.seen("WATCHDOG=1")
         finally:
             car.stop = True
@@ -260,7 +295,9 @@ def test_live_drive_detects_jump_and_survives_faults(tmp_path):
             summary = await asyncio.wait_for(run, 10)
             poller.cancel()
             sender.shutdown()
-        await wait_for(lambda: first.has("summary") and second.has("summary"), 5, "summary on the socket")
+        await wait_for(
+            lambda: first.has("summary") and second.has("summary"), 5, "summary on the socket"
+        )
         stuck.close()
         return daemon, summary, first, second
 
@@ -275,10 +312,15 @@ def test_live_drive_detects_jump_and_survives_faults(tmp_path):
     kinds = first.kinds()
     assert kinds[0] == "started" and first.events[0]["mode"] == "live"
     detected = next(e for e in first.events if e["event"] == "spoofing_detected")
-    assert SCHEMA <= detected.keys()
-    assert set(detected["gps"]) == {"lat", "lon"} and set(detected["reconstructed"]) == {"lat", "lon"}
+    assert detected.keys() >= SCHEMA
+    assert set(detected["gps"]) == {"lat", "lon"} and set(detected["reconstructed"]) == {
+        "lat",
+        "lon",
+    }
     assert 80.0 < detected["distance_m"] < 120.0
-    assert detected["method"] == "kinematic" and detected["detector"] == "consistency"  # the default
+    assert (
+        detected["method"] == "kinematic" and detected["detector"] == "consistency"
+    )  # the default
     assert detected["test"] == "position" and detected["statistic"] > detected["gate"] > 0
     assert kinds.count("spoofing_detected") == 1
     assert kinds[-1] == "summary"
@@ -310,8 +352,14 @@ def test_sigterm_stops_cleanly_with_summary(tmp_path):
     profile = fast_profile()
     pty = Pty()
     notify = NotifySocket(tmp_path / "notify.sock")
-    config = DaemonConfig(profile=profile, iface=f"sig-{uuid.uuid4().hex[:8]}", gps=pty.name,
-                          can_interface="virtual", alert_socket=tmp_path / "a.sock", status_period_s=0.1)
+    config = DaemonConfig(
+        profile=profile,
+        iface=f"sig-{uuid.uuid4().hex[:8]}",
+        gps=pty.name,
+        can_interface="virtual",
+        alert_socket=tmp_path / "a.sock",
+        status_period_s=0.1,
+    )
     previous = signal.getsignal(signal.SIGTERM)
 
     async def main():
@@ -331,25 +379,68 @@ def test_sigterm_stops_cleanly_with_summary(tmp_path):
         summary = asyncio.run(asyncio.wait_for(main(), 20))
     finally:
         pty.close()
-    assert summary.counts.get("nmea_bad_checksum", 0) + summary.counts.get("nmea_parse_error", 0) == 1
+    assert (
+        summary.counts.get("nmea_bad_checksum", 0) + summary.counts.get("nmea_parse_error", 0) == 1
+    )
     assert notify.seen("STOPPING=1")
     assert signal.getsignal(signal.SIGTERM) == previous  # handlers are put back
     notify.close()
 
 
 def run_cli(*args: str, **kwargs) -> subprocess.CompletedProcess:
-    return subprocess.run([str(CANSPOOFD), *args], capture_output=True, text=True, timeout=30, **kwargs)
+    return subprocess.run(
+        [str(CANSPOOFD), *args], capture_output=True, text=True, timeout=30, **kwargs
+    )
 
 
-@pytest.mark.parametrize("args, expected", [
-    (["--iface", "nosuchcan0", "--gps", "/dev/null", "--profile", str(DEMO)], "nosuchcan0 does not exist"),
-    (["--iface", "nosuchcan0", "--gps", "/dev/null", "--profile", "/nonexistent/profile.toml"],
-     "profile /nonexistent/profile.toml does not exist"),
-    (["--iface", "x", "--gps", "/nonexistent/ttyUSB9", "--profile", str(DEMO), "--can-interface", "virtual",
-      "--alert-socket", "none"], "GPS port /nonexistent/ttyUSB9 does not exist"),
-    (["--iface", "x", "--gps", "/dev/null", "--profile", str(DEMO), "--max-alert-clients", "0"],
-     "--max-alert-clients must be positive"),
-])
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        (
+            ["--iface", "nosuchcan0", "--gps", "/dev/null", "--profile", str(DEMO)],
+            "nosuchcan0 does not exist",
+        ),
+        (
+            [
+                "--iface",
+                "nosuchcan0",
+                "--gps",
+                "/dev/null",
+                "--profile",
+                "/nonexistent/profile.toml",
+            ],
+            "profile /nonexistent/profile.toml does not exist",
+        ),
+        (
+            [
+                "--iface",
+                "x",
+                "--gps",
+                "/nonexistent/ttyUSB9",
+                "--profile",
+                str(DEMO),
+                "--can-interface",
+                "virtual",
+                "--alert-socket",
+                "none",
+            ],
+            "GPS port /nonexistent/ttyUSB9 does not exist",
+        ),
+        (
+            [
+                "--iface",
+                "x",
+                "--gps",
+                "/dev/null",
+                "--profile",
+                str(DEMO),
+                "--max-alert-clients",
+                "0",
+            ],
+            "--max-alert-clients must be positive",
+        ),
+    ],
+)
 def test_startup_errors_are_one_line(args, expected):
     result = run_cli(*args)
     assert result.returncode != 0
@@ -364,10 +455,27 @@ def test_process_sigterm_exit_zero(tmp_path):
     notify = NotifySocket(tmp_path / "notify.sock")
     events = tmp_path / "events.jsonl"
     env = {**os.environ, "NOTIFY_SOCKET": str(notify.path), "WATCHDOG_USEC": "1000000"}
-    proc = subprocess.Popen([str(CANSPOOFD), "--iface", "vcan-test", "--can-interface", "virtual",
-                             "--gps", pty.name, "--profile", str(DEMO), "--events", str(events),
-                             "--alert-socket", str(tmp_path / "alerts.sock")],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(
+        [
+            str(CANSPOOFD),
+            "--iface",
+            "vcan-test",
+            "--can-interface",
+            "virtual",
+            "--gps",
+            pty.name,
+            "--profile",
+            str(DEMO),
+            "--events",
+            str(events),
+            "--alert-socket",
+            str(tmp_path / "alerts.sock"),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     try:
         deadline = time.monotonic() + 20
         while not notify.seen("READY=1"):
@@ -395,7 +503,9 @@ def test_process_sigterm_exit_zero(tmp_path):
     assert kinds == ["started", "summary"]
     assert any(r["event"] == "signal_received" and r["signal"] == "SIGTERM" for r in records)
     assert any(r["event"] == "events_reopened" for r in records)
-    assert [json.loads(x)["event"] for x in (tmp_path / "events.jsonl.1").read_text().splitlines()] == ["started"]
+    assert [
+        json.loads(x)["event"] for x in (tmp_path / "events.jsonl.1").read_text().splitlines()
+    ] == ["started"]
     assert [json.loads(x)["event"] for x in events.read_text().splitlines()] == ["summary"]
     assert notify.seen("STOPPING=1")
     notify.close()
@@ -408,8 +518,15 @@ def test_watchdog_fed_only_while_can_flows(tmp_path):
     channel = f"wd-{uuid.uuid4().hex[:8]}"
     pty = Pty()
     notify = NotifySocket(tmp_path / "notify.sock")
-    config = DaemonConfig(profile=profile, iface=channel, gps=pty.name, can_interface="virtual",
-                          alert_socket=None, log_events=False, watchdog_input_s=0.3)
+    config = DaemonConfig(
+        profile=profile,
+        iface=channel,
+        gps=pty.name,
+        can_interface="virtual",
+        alert_socket=None,
+        log_events=False,
+        watchdog_input_s=0.3,
+    )
 
     def pings() -> int:
         return notify.poll().count("WATCHDOG=1")
@@ -429,7 +546,9 @@ def test_watchdog_fed_only_while_can_flows(tmp_path):
             assert pings() == starved_at
             # Frames again: pings resume.
             for _ in range(3):
-                sender.send(can.Message(arbitration_id=speed_id, data=speed_data, is_extended_id=False))
+                sender.send(
+                    can.Message(arbitration_id=speed_id, data=speed_data, is_extended_id=False)
+                )
             await wait_for(lambda: pings() > starved_at, 5, "pings resume")
         finally:
             stop.set()
@@ -448,8 +567,13 @@ def test_gps_file_is_fed_at_its_recorded_rate(tmp_path):
 
     path = tmp_path / "drive.nmea"
     t0 = 1_700_000_000.0
-    path.write_text("".join(line + "\n" for n in range(6)
-                            for line in format_fix(t0 + 0.1 * n, LAT0, LON0, speed_mps=0.0, course_deg=0.0)))
+    path.write_text(
+        "".join(
+            line + "\n"
+            for n in range(6)
+            for line in format_fix(t0 + 0.1 * n, LAT0, LON0, speed_mps=0.0, course_deg=0.0)
+        )
+    )
     got: list[tuple[str, float]] = []
 
     async def main():

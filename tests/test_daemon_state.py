@@ -10,17 +10,22 @@ from dataclasses import replace
 
 import pytest
 
-from canspoofd.daemon import Daemon, DaemonConfig
-from canspoofd.online_calibration import LearnedCalibration
-from canspoofd.sdnotify import SdNotifier
-from canspoofd.state_file import save_state, state_path
-
+from canspoofd.core.online_calibration import LearnedCalibration
+from canspoofd.learn.state_file import save_state, state_path
+from canspoofd.live.daemon import Daemon, DaemonConfig
+from canspoofd.live.sdnotify import SdNotifier
 from test_engine import straight_drive
 
 
 def _daemon(profile, state_dir) -> Daemon:
-    config = DaemonConfig(profile=profile, iface="vcan0", gps="/dev/null", alert_socket=None,
-                          log_events=False, state_dir=state_dir)
+    config = DaemonConfig(
+        profile=profile,
+        iface="vcan0",
+        gps="/dev/null",
+        alert_socket=None,
+        log_events=False,
+        state_dir=state_dir,
+    )
     return Daemon(config, SdNotifier(None))
 
 
@@ -69,14 +74,22 @@ def test_an_unwritable_state_dir_is_logged_not_fatal(demo_profile, tmp_path):
     daemon.save_learned()  # must not raise
 
 
-@pytest.mark.parametrize("ratio, status", [("1e9", "state_out_of_bounds"), ("9" * 400, "state_corrupt")])
-def test_a_hostile_state_file_is_refused_counted_and_not_saved_back(demo_profile, tmp_path, ratio, status):
+@pytest.mark.parametrize(
+    "ratio, status", [("1e9", "state_out_of_bounds"), ("9" * 400, "state_corrupt")]
+)
+def test_a_hostile_state_file_is_refused_counted_and_not_saved_back(
+    demo_profile, tmp_path, ratio, status
+):
     """A ratio no learning could reach: the configured car stands, the summary says why, the file stays."""
     vehicle = json.dumps({"name": demo_profile.name, "dbc_path": str(demo_profile.dbc_path)})
-    text = (f'{{"schema": 1, "vehicle": {vehicle}, "steering_ratio": {ratio}, "steering_offset_deg": 0, '
-            '"speed_scale": 1, "spans_used": 5}')
+    text = (
+        f'{{"schema": 1, "vehicle": {vehicle}, "steering_ratio": {ratio}, "steering_offset_deg": 0, '
+        '"speed_scale": 1, "spans_used": 5}'
+    )
     state_path(tmp_path).write_text(text)
-    daemon = _daemon(demo_profile, tmp_path)  # used to raise OverflowError: exit 1, restarted forever
+    daemon = _daemon(
+        demo_profile, tmp_path
+    )  # used to raise OverflowError: exit 1, restarted forever
     assert daemon.engine.profile.steering_ratio == demo_profile.steering_ratio
     assert daemon.summary().counts[status] == 1
     daemon.save_learned()  # nothing learned this run: the refused file is not rewritten either
@@ -90,10 +103,15 @@ def tiny_tmpfs(tmp_path):
     mountpoint.mkdir()
     if shutil.which("mount") is None:
         pytest.skip("no mount(8) here to make a small tmpfs")
-    result = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=16k", "tmpfs", str(mountpoint)],
-                            capture_output=True, text=True)
+    result = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=16k", "tmpfs", str(mountpoint)],
+        capture_output=True,
+        text=True,
+    )
     if result.returncode != 0:
-        pytest.skip(f"cannot mount a small tmpfs here: {result.stderr.strip() or result.returncode}")
+        pytest.skip(
+            f"cannot mount a small tmpfs here: {result.stderr.strip() or result.returncode}"
+        )
     try:
         yield mountpoint
     finally:
@@ -109,7 +127,9 @@ def _fill(directory) -> None:
             assert exc.errno == errno.ENOSPC
 
 
-def test_a_full_state_disk_is_counted_logged_sparingly_and_retried(demo_profile, tiny_tmpfs, capsys):
+def test_a_full_state_disk_is_counted_logged_sparingly_and_retried(
+    demo_profile, tiny_tmpfs, capsys
+):
     daemon = _daemon(demo_profile, tiny_tmpfs)
     for t, kind, payload in straight_drive(demo_profile, seconds=20.0):
         if kind == 0:
@@ -122,8 +142,12 @@ def test_a_full_state_disk_is_counted_logged_sparingly_and_retried(demo_profile,
         daemon.save_learned()  # must not raise; each period tries again
     assert daemon.summary().counts["calibration_save_failed"] == 12
     logged = capsys.readouterr()
-    assert (logged.out + logged.err).count("calibration_save_failed") == 4  # the 1st, 2nd, 3rd and 10th
-    assert sorted(p.name for p in tiny_tmpfs.iterdir()) == ["filler"]  # no temporary file left behind
+    assert (logged.out + logged.err).count(
+        "calibration_save_failed"
+    ) == 4  # the 1st, 2nd, 3rd and 10th
+    assert sorted(p.name for p in tiny_tmpfs.iterdir()) == [
+        "filler"
+    ]  # no temporary file left behind
     (tiny_tmpfs / "filler").unlink()  # space again: the next period saves
     daemon.save_learned()
     assert state_path(tiny_tmpfs).exists()

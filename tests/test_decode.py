@@ -3,11 +3,10 @@ import struct
 
 import pytest
 
-from canspoofd.decode import FrameDecoder, encode_speed_and_steering, load_dbc
+from canspoofd.core.decode import FrameDecoder, encode_speed_and_steering, load_dbc
 from canspoofd.errors import FrameRejected
-from canspoofd.profile import load_profile
-from canspoofd.samples import SpeedSample, SteeringSample
-
+from canspoofd.model.profile import load_profile
+from canspoofd.model.samples import SpeedSample, SteeringSample
 from conftest import PROFILES, RAV4, require_shared_data
 
 
@@ -26,7 +25,11 @@ def test_speed_units_to_mps(demo_profile):
 
 @pytest.mark.parametrize("positive,sign", [("left", 1.0), ("right", -1.0)])
 def test_steering_sign_is_left_positive(positive, sign, tmp_path):
-    text = (PROFILES / "demo.toml").read_text().replace('positive = "left"', f'positive = "{positive}"')
+    text = (
+        (PROFILES / "demo.toml")
+        .read_text()
+        .replace('positive = "left"', f'positive = "{positive}"')
+    )
     text = text.replace('dbc = "canspoofd_demo.dbc"', f'dbc = "{PROFILES / "canspoofd_demo.dbc"}"')
     path = tmp_path / "p.toml"
     path.write_text(text)
@@ -136,7 +139,9 @@ def float_profile(tmp_path):
     return write_float_profile(tmp_path)
 
 
-@pytest.mark.parametrize("speed,fine", [(math.nan, 0.0), (math.inf, 0.0), (3e38, 3e38), (math.inf, -math.inf)])
+@pytest.mark.parametrize(
+    "speed,fine", [(math.nan, 0.0), (math.inf, 0.0), (3e38, 3e38), (math.inf, -math.inf)]
+)
 def test_non_finite_float_signals_are_undecodable(float_profile, speed, fine):
     decoder = FrameDecoder(float_profile)
     data = struct.pack("<ff", speed, fine)
@@ -150,8 +155,9 @@ def test_non_finite_float_signals_are_undecodable(float_profile, speed, fine):
 
 def test_a_scaled_double_that_overflows_is_undecodable(float_profile):
     decoder = FrameDecoder(float_profile)
-    assert decoder.decode(0x19A, struct.pack("<d", 9.0), 1.0, is_extended=True).steering_wheel_rad == \
-        pytest.approx(math.radians(90.0))
+    assert decoder.decode(
+        0x19A, struct.pack("<d", 9.0), 1.0, is_extended=True
+    ).steering_wheel_rad == pytest.approx(math.radians(90.0))
     with pytest.raises(FrameRejected) as info:
         decoder.decode(0x19A, struct.pack("<d", 1e308), 1.0, is_extended=True)  # times 10 is inf
     assert info.value.reason == "undecodable"
@@ -166,8 +172,11 @@ def test_a_frame_in_the_other_id_format_is_not_the_message(float_profile, demo_p
     with pytest.raises(FrameRejected) as info:  # and the other way round: STEER_X is 29-bit only
         FrameDecoder(float_profile).decode(0x19A, struct.pack("<d", 9.0), 1.0, is_extended=False)
     assert info.value.reason == "unknown_id"
-    assert FrameDecoder(float_profile).can_filters()[1] == {"can_id": 0x19A, "can_mask": 0x1FFFFFFF,
-                                                            "extended": True}
+    assert FrameDecoder(float_profile).can_filters()[1] == {
+        "can_id": 0x19A,
+        "can_mask": 0x1FFFFFFF,
+        "extended": True,
+    }
 
 
 @pytest.mark.parametrize("time", [math.nan, math.inf, -math.inf])

@@ -1,4 +1,4 @@
-from canspoofd.detector import Evidence, PaperDetector, Verdict
+from canspoofd.core.paper.detector import Evidence, PaperDetector, Verdict
 
 
 def ev(distance_m: float) -> Evidence:

@@ -7,12 +7,18 @@ import math
 import numpy as np
 import pytest
 
-from canspoofd.decode import FrameDecoder, encode_speed_and_steering, load_dbc
-from canspoofd.engine import CLOCK_STEP_SAMPLES, Engine
-from canspoofd.events import GpsLost, GpsRestored, Position, SpoofingDetected, Started, Summary
-from canspoofd.geo import LocalFrame
-from canspoofd.nmea import format_fix
-
+from canspoofd.core.decode import FrameDecoder, encode_speed_and_steering, load_dbc
+from canspoofd.core.engine import CLOCK_STEP_SAMPLES, Engine
+from canspoofd.core.nmea import format_fix
+from canspoofd.model.events import (
+    GpsLost,
+    GpsRestored,
+    Position,
+    SpoofingDetected,
+    Started,
+    Summary,
+)
+from canspoofd.model.geo import LocalFrame
 from conftest import FIXTURES
 
 T0 = 1767225600.0
@@ -20,8 +26,9 @@ LAT0, LON0 = 42.30, -83.23
 SPEED_MPS = 10.0
 
 
-def straight_drive(profile, *, seconds=60.0, jump_at=None, jump_m=50.0, gps_gap=None, gps_rate=5.0,
-                   hdop=0.9):
+def straight_drive(
+    profile, *, seconds=60.0, jump_at=None, jump_m=50.0, gps_gap=None, gps_rate=5.0, hdop=0.9
+):
     """East at 10 m/s: CAN speed 50 Hz, steering 100 Hz, RMC+GGA at gps_rate; optional jump or gap."""
     db = load_dbc(profile.dbc_path)
     frame = LocalFrame(LAT0, LON0)
@@ -71,7 +78,9 @@ def test_clean_drive_gives_no_alert_and_small_error(demo_profile):
 
 @pytest.mark.parametrize("method,fixes_needed", [("kinematic", 10), ("regression", 1)])
 def test_jump_is_detected_by_the_paper_rule(demo_profile, method, fixes_needed):
-    events = run(make_engine(demo_profile, method=method), straight_drive(demo_profile, jump_at=40.0))
+    events = run(
+        make_engine(demo_profile, method=method), straight_drive(demo_profile, jump_at=40.0)
+    )
     alarms = [e for e in events if isinstance(e, SpoofingDetected)]
     assert len(alarms) == 1
     alarm = alarms[0]
@@ -118,11 +127,15 @@ def test_bad_input_is_counted_never_fatal(demo_profile):
     items = sorted(items + junk, key=lambda i: (i[0], i[1]))
     items.insert(len(items) // 2, (T0 + 1.0, 0, items[0][2]))  # a frame from the past
     reasons = []
-    engine = make_engine(demo_profile, on_reject=lambda src, reason, detail, n: reasons.append((src, reason)))
+    engine = make_engine(
+        demo_profile, on_reject=lambda src, reason, detail, n: reasons.append((src, reason))
+    )
     events = run(engine, items)
     counts = events[-1].counts
     assert counts["can_wrong_dlc"] == 1 and counts["can_unknown_id"] == 1
-    assert counts["nmea_bad_checksum"] + counts["nmea_parse_error"] == 2 and counts["nmea_no_fix"] == 1
+    assert (
+        counts["nmea_bad_checksum"] + counts["nmea_parse_error"] == 2 and counts["nmea_no_fix"] == 1
+    )
     assert counts["can_time_backwards"] == 1
     assert counts["bad_inputs"] == 4  # unknown ids and no-fix epochs are not "bad"
     assert ("can", "time_backwards") in reasons and ("nmea", "no_fix") in reasons
@@ -138,8 +151,11 @@ def test_same_input_same_output(demo_profile):
 
 
 def test_can_outage_leaves_fixes_untested_then_re_anchors(demo_profile):
-    items = [i for i in straight_drive(demo_profile, seconds=60.0)
-             if not (i[1] == 0 and 30.0 <= i[0] - T0 < 35.0)]  # CAN silent for 5 s
+    items = [
+        i
+        for i in straight_drive(demo_profile, seconds=60.0)
+        if not (i[1] == 0 and 30.0 <= i[0] - T0 < 35.0)
+    ]  # CAN silent for 5 s
     events = run(make_engine(demo_profile, consecutive=1), items)
     counts = events[-1].counts
     assert not [e for e in events if isinstance(e, SpoofingDetected)]
@@ -150,40 +166,51 @@ def test_can_outage_leaves_fixes_untested_then_re_anchors(demo_profile):
 @pytest.mark.parametrize("method", ["kinematic", "regression"])
 def test_short_can_outage_is_no_false_alarm(demo_profile, method):
     # Shorter than can_timeout_s: no re-anchoring, but fixes must not meet a pose that stopped moving.
-    items = [i for i in straight_drive(demo_profile, seconds=40.0)
-             if not (i[1] == 0 and 20.0 <= i[0] - T0 < 21.8)]
+    items = [
+        i
+        for i in straight_drive(demo_profile, seconds=40.0)
+        if not (i[1] == 0 and 20.0 <= i[0] - T0 < 21.8)
+    ]
     events = run(make_engine(demo_profile, method=method), items)
     assert not [e for e in events if isinstance(e, SpoofingDetected)]
     assert "can_outages" not in events[-1].counts and events[-1].counts["fixes_without_can"] >= 6
 
 
 def test_every_epoch_has_one_position_and_suspect_ones_are_reconstructed(demo_profile):
-    events = run(make_engine(demo_profile, positions=True), straight_drive(demo_profile, seconds=60.0, jump_at=40.0))
+    events = run(
+        make_engine(demo_profile, positions=True),
+        straight_drive(demo_profile, seconds=60.0, jump_at=40.0),
+    )
     alarm = next(e for e in events if isinstance(e, SpoofingDetected))
     positions = [e for e in events if isinstance(e, Position)]
     before = [p for p in positions if p.time < T0 + 40.0 - 1e-6]
     suspect = [p for p in positions if T0 + 40.0 - 1e-6 <= p.time < alarm.time]
     assert all(p.source == "gps" for p in before) and len(before) == 200
-    assert len(suspect) == 9 and all(p.source == "reconstructed" for p in suspect)  # the 9 fixes before the 10th
+    assert len(suspect) == 9 and all(
+        p.source == "reconstructed" for p in suspect
+    )  # the 9 fixes before the 10th
     after = [p for p in positions if p.time > alarm.time]
     assert after and all(p.source == "reconstructed" for p in after)
 
 
 def test_online_learning_uses_only_vetted_fixes_and_freezes_on_an_alarm(demo_profile):
-    from canspoofd.online_calibration import OnlineCalibrator
+    from canspoofd.core.online_calibration import OnlineCalibrator
 
     learner = OnlineCalibrator(demo_profile)
     engine = make_engine(demo_profile, learner=learner)
     run(engine, straight_drive(demo_profile, seconds=60.0, jump_at=40.0))
     counts = learner.counts
     assert learner.frozen  # the jump latched the detector
-    assert counts["fixes_untrusted"] + counts["fixes_while_frozen"] >= 100  # every fix from the jump on
+    assert (
+        counts["fixes_untrusted"] + counts["fixes_while_frozen"] >= 100
+    )  # every fix from the jump on
     learned = learner.current()
     assert learned.spans_used > 100
     assert learned.updated_time < T0 + 40.0  # nothing learned from the jump on
 
 
 # -- the consistency detector on the estimator -------------------------------------------------
+
 
 def live_drive(profile, *, push_at=None, push_s=2.0, degraded_after=None, jump_at=None):
     """straight_drive's car with live stamps: each sentence received 50 ms after its UTC epoch.
@@ -205,7 +232,9 @@ def live_drive(profile, *, push_at=None, push_s=2.0, degraded_after=None, jump_a
         y = 0.4 * math.cos(k * 2.3) + (50.0 if jump_at is not None and t - T0 >= jump_at else 0.0)
         utc = t + (push_s if push_at is not None and t - T0 >= push_at else 0.0)
         sats = 3 if degraded_after is not None and t - T0 >= degraded_after else 9
-        for line in format_fix(utc, *frame.to_latlon(x, y), speed_mps=SPEED_MPS, course_deg=90.0, satellites=sats):
+        for line in format_fix(
+            utc, *frame.to_latlon(x, y), speed_mps=SPEED_MPS, course_deg=90.0, satellites=sats
+        ):
             items.append((t + 0.05, 1, line))
     items.sort(key=lambda item: (item[0], item[1]))
     return items
@@ -214,23 +243,36 @@ def live_drive(profile, *, push_at=None, push_s=2.0, degraded_after=None, jump_a
 def run_live(engine, items):
     events = []
     for t, kind, payload in items:
-        events += engine.feed_frame(payload[0], payload[1], t) if kind == 0 else engine.feed_sentence(payload, t)
+        events += (
+            engine.feed_frame(payload[0], payload[1], t)
+            if kind == 0
+            else engine.feed_sentence(payload, t)
+        )
     return events
 
 
 def test_consistency_passes_a_clean_live_drive(demo_profile):
     engine = make_engine(demo_profile, detector_name="consistency", mode="live")
-    assert not [e for e in run_live(engine, live_drive(demo_profile)) if isinstance(e, SpoofingDetected)]
+    assert not [
+        e for e in run_live(engine, live_drive(demo_profile)) if isinstance(e, SpoofingDetected)
+    ]
     assert engine.counts["fixes_tested"] > 250
 
 
 def test_a_time_push_fires_the_clock_test(demo_profile):
     engine = make_engine(demo_profile, detector_name="consistency", mode="live")
-    alarms = [e for e in run_live(engine, live_drive(demo_profile, push_at=40.0)) if isinstance(e, SpoofingDetected)]
+    alarms = [
+        e
+        for e in run_live(engine, live_drive(demo_profile, push_at=40.0))
+        if isinstance(e, SpoofingDetected)
+    ]
     assert len(alarms) == 1 and alarms[0].test == "clock"
     # Two fixes in a row at 5 Hz (the second confirms), and the statistic is the 2 s jump over 0.25 s.
     assert alarms[0].time - T0 == pytest.approx(40.2 + 0.05, abs=1e-6)
-    assert alarms[0].statistic == pytest.approx((2.0 / 0.25) ** 2, rel=0.05) and alarms[0].gate < alarms[0].statistic
+    assert (
+        alarms[0].statistic == pytest.approx((2.0 / 0.25) ** 2, rel=0.05)
+        and alarms[0].gate < alarms[0].statistic
+    )
 
 
 def test_a_fix_the_receiver_calls_poor_teaches_nothing_but_is_still_tested(demo_profile):
@@ -251,7 +293,7 @@ def test_a_fix_the_receiver_calls_poor_does_not_teach_the_filter(demo_profile):
     assert not [e for e in events if isinstance(e, SpoofingDetected)]
     assert engine.counts["fixes_receiver_degraded"] == engine.counts["fixes"] - 101
     # Nothing since 20 s updated the filter: its position variance only grew from there.
-    assert engine.estimator.filter.P[0, 0] > 10 * demo_profile.estimator.gps_white_sigma_m ** 2
+    assert engine.estimator.filter.P[0, 0] > 10 * demo_profile.estimator.gps_white_sigma_m**2
     assert not engine.gps_usable
 
 
@@ -277,23 +319,35 @@ def test_a_held_speed_goes_stale_while_can_is_late_under_consistency(demo_profil
         if 40.5 <= t < 41.0:
             continue  # CAN late
         if k % 2 == 0:
-            items.append((T0 + t, 0, encode_speed_and_steering(db, demo_profile, speed_mps=speed(t))))
-        items.append((T0 + t, 0, encode_speed_and_steering(db, demo_profile, steering_wheel_rad=0.0)))
+            items.append(
+                (T0 + t, 0, encode_speed_and_steering(db, demo_profile, speed_mps=speed(t)))
+            )
+        items.append(
+            (T0 + t, 0, encode_speed_and_steering(db, demo_profile, steering_wheel_rad=0.0))
+        )
     for k in range(500):  # 10 Hz: four fixes fall in the pause
         t = k / 10
-        for line in format_fix(T0 + t, *frame.to_latlon(x(t), 0.0), speed_mps=speed(t), course_deg=90.0):
+        for line in format_fix(
+            T0 + t, *frame.to_latlon(x(t), 0.0), speed_mps=speed(t), course_deg=90.0
+        ):
             items.append((T0 + t, 1, line))
     items.sort(key=lambda item: (item[0], item[1]))
     engine = make_engine(demo_profile, detector_name="consistency")
     assert not [e for e in run(engine, items) if isinstance(e, SpoofingDetected)]
-    assert engine.counts["fixes_without_can"] <= 1  # 40.6-40.9 were tested (41.0 may come before CAN)
+    assert (
+        engine.counts["fixes_without_can"] <= 1
+    )  # 40.6-40.9 were tested (41.0 may come before CAN)
 
 
 def test_with_no_false_alarm_rate_every_fix_is_taken_and_reported(demo_profile):
     """p_false = 0 (a drive known clean, for estimating noise): a 50 m jump updates the filter, no alarm."""
     seen = []
-    engine = make_engine(demo_profile, detector_name="consistency", p_false=0.0,
-                         on_assessment=lambda a, verdict: seen.append((a, verdict)))
+    engine = make_engine(
+        demo_profile,
+        detector_name="consistency",
+        p_false=0.0,
+        on_assessment=lambda a, verdict: seen.append((a, verdict)),
+    )
     events = run(engine, straight_drive(demo_profile, jump_at=30.0))
     assert not [e for e in events if isinstance(e, SpoofingDetected)]
     assert len(seen) == engine.counts["fixes_tested"] > 250
@@ -304,7 +358,11 @@ def test_with_no_false_alarm_rate_every_fix_is_taken_and_reported(demo_profile):
     assert jumped[-1].innovations["position"].nis < 20.0
     # The bank reports every run old enough, tested or not; "horizon" is the worst of the tested.
     assert any(a.bank for a, _ in seen)
-    assert all(a.innovations["horizon"].nis <= max(i.nis for i in a.bank) for a, _ in seen if "horizon" in a.innovations)
+    assert all(
+        a.innovations["horizon"].nis <= max(i.nis for i in a.bank)
+        for a, _ in seen
+        if "horizon" in a.innovations
+    )
 
 
 @pytest.mark.parametrize("shift_s", [0.4, -0.4])
@@ -314,14 +372,20 @@ def test_a_bus_back_with_other_timing_after_an_outage_is_no_false_alarm(demo_pro
     the latency was known, the speed test false-alarmed at 44.4 s (0.4 s later) and 44.0 s (earlier)."""
     from dataclasses import replace
 
-    from canspoofd.replay import load_drive, replay_drive
+    from canspoofd.offline.replay import load_drive, replay_drive
 
     drive = load_drive(demo_profile, FIXTURES / "clean_urban.log", FIXTURES / "clean_urban.nmea")
     s0 = drive.fixes[0].time
-    kept = [replace(s, time=s.time + (shift_s if s.time >= s0 + 43.0 else 0.0))
-            for s in drive.samples if s0 + 10.0 <= s.time < s0 + 80.0 and not s0 + 40.0 <= s.time < s0 + 43.0]
-    shifted = replace(drive, samples=sorted(kept, key=lambda s: s.time),
-                      fixes=[f for f in drive.fixes if s0 + 10.0 <= f.time < s0 + 80.0])
+    kept = [
+        replace(s, time=s.time + (shift_s if s.time >= s0 + 43.0 else 0.0))
+        for s in drive.samples
+        if s0 + 10.0 <= s.time < s0 + 80.0 and not s0 + 40.0 <= s.time < s0 + 43.0
+    ]
+    shifted = replace(
+        drive,
+        samples=sorted(kept, key=lambda s: s.time),
+        fixes=[f for f in drive.fixes if s0 + 10.0 <= f.time < s0 + 80.0],
+    )
     engine = Engine(profile=demo_profile, method="regression", detector_name="consistency")
     events = replay_drive(engine, shifted)
     assert engine.counts["can_outages"] == 1
@@ -329,6 +393,7 @@ def test_a_bus_back_with_other_timing_after_an_outage_is_no_false_alarm(demo_pro
 
 
 # -- hostile input: what the receiver says is the spoofer's to write ---------------------------
+
 
 def _alarms(events):
     return [e for e in events if isinstance(e, SpoofingDetected)]
@@ -339,7 +404,7 @@ def _alarms(events):
 def test_a_non_finite_fix_is_refused_at_the_door_and_detection_goes_on(demo_profile, field, value):
     from dataclasses import replace
 
-    from canspoofd.nmea import NmeaParser
+    from canspoofd.core.nmea import NmeaParser
 
     engine = make_engine(demo_profile, detector_name="consistency")
     parser = NmeaParser()
@@ -356,12 +421,15 @@ def test_a_non_finite_fix_is_refused_at_the_door_and_detection_goes_on(demo_prof
     summary = engine.finish()
     assert summary.counts["gps_non_finite"] == 1 and summary.counts["bad_inputs"] == 1
     assert [round(a.time - T0, 1) for a in _alarms(events)] == [40.2]
-    assert np.isfinite(engine.estimator.filter.s).all() and np.isfinite(engine.estimator.filter.P).all()
+    assert (
+        np.isfinite(engine.estimator.filter.s).all()
+        and np.isfinite(engine.estimator.filter.P).all()
+    )
     assert "NaN" not in summary.to_json() and "Infinity" not in summary.to_json()
 
 
 def test_a_non_finite_can_sample_is_refused(demo_profile):
-    from canspoofd.samples import SpeedSample, SteeringSample
+    from canspoofd.model.samples import SpeedSample, SteeringSample
 
     engine = make_engine(demo_profile)
     engine.feed_sample(SpeedSample(T0, 10.0))
@@ -386,12 +454,12 @@ def test_a_clean_drive_with_a_poor_hdop_is_no_false_alarm(demo_profile):
 
 @pytest.mark.parametrize("detector", ["paper", "consistency"])
 def test_one_fix_dated_a_day_ahead_costs_one_fix_not_the_drive(demo_profile, detector):
-    from canspoofd.nmea import format_sentence
+    from canspoofd.core.nmea import format_sentence
 
     items = straight_drive(demo_profile, jump_at=40.0)
     at = next(i for i, item in enumerate(items) if item[1] == 1 and item[0] >= T0 + 30.0)
     rmc = items[at][2]
-    body = rmc[1:rmc.index("*")].split(",")
+    body = rmc[1 : rmc.index("*")].split(",")
     body[9] = "020126"  # the epoch's time of day, a day later
     items.insert(at, (items[at][0], 1, format_sentence(",".join(body))))
     engine = make_engine(demo_profile, detector_name=detector)
@@ -419,8 +487,8 @@ def test_a_hostile_fix_does_not_poison_what_the_car_learns(demo_profile):
     """The learner's figures after a drive with a NaN and an infinite fix equal those without them."""
     from dataclasses import replace
 
-    from canspoofd.nmea import NmeaParser
-    from canspoofd.online_calibration import OnlineCalibrator
+    from canspoofd.core.nmea import NmeaParser
+    from canspoofd.core.online_calibration import OnlineCalibrator
 
     def learned(poison):
         learner = OnlineCalibrator(demo_profile)
@@ -444,15 +512,24 @@ def test_a_hostile_fix_does_not_poison_what_the_car_learns(demo_profile):
 
 
 @pytest.mark.parametrize("ahead_s", [1e11 - T0, 86400.0, 5.0])
-def test_forged_can_stamps_that_confirm_each_other_cost_a_quarter_second_not_the_drive(demo_profile, ahead_s):
+def test_forged_can_stamps_that_confirm_each_other_cost_a_quarter_second_not_the_drive(
+    demo_profile, ahead_s
+):
     """Two frames stamped far ahead confirm each other; the bus that goes on behind them wins back."""
     items = straight_drive(demo_profile, jump_at=40.0)
     at = next(i for i, item in enumerate(items) if item[0] >= T0 + 20.0)
-    items[at:at] = [(T0 + 20.0 + ahead_s, 0, items[at][2]), (T0 + 20.0 + ahead_s + 0.01, 0, items[at][2])]
+    items[at:at] = [
+        (T0 + 20.0 + ahead_s, 0, items[at][2]),
+        (T0 + 20.0 + ahead_s + 0.01, 0, items[at][2]),
+    ]
     engine = make_engine(demo_profile, detector_name="consistency")
     events = list(engine.start(T0))
     for t, kind, payload in items:
-        events += engine.feed_frame(payload[0], payload[1], t) if kind == 0 else engine.feed_sentence(payload)
+        events += (
+            engine.feed_frame(payload[0], payload[1], t)
+            if kind == 0
+            else engine.feed_sentence(payload)
+        )
     counts = engine.finish().counts
     assert counts["can_clock_steps"] == 1 and counts["can_time_backwards"] == CLOCK_STEP_SAMPLES - 1
     assert _alarms(events) and 40.0 <= _alarms(events)[0].time - T0 < 43.0
@@ -463,4 +540,6 @@ def test_a_lone_frame_from_the_past_is_one_time_backwards(demo_profile):
     items = straight_drive(demo_profile, seconds=30.0)
     items.insert(len(items) // 2, (T0 + 1.0, 0, items[0][2]))
     events = run(make_engine(demo_profile, detector_name="consistency"), items)
-    assert events[-1].counts["can_time_backwards"] == 1 and "can_clock_steps" not in events[-1].counts
+    assert (
+        events[-1].counts["can_time_backwards"] == 1 and "can_clock_steps" not in events[-1].counts
+    )

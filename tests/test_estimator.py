@@ -6,17 +6,34 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from canspoofd.estimator import (B, G, K, TH, X, Y, DeadReckoner, Estimator, Measurement,
-                                 initial_covariance, initial_state)
-from canspoofd.kinematics import KinematicModel
-from canspoofd.profile import EstimatorConfig
+from canspoofd.core.estimator.ekf import (
+    TH,
+    B,
+    DeadReckoner,
+    Estimator,
+    G,
+    K,
+    Measurement,
+    X,
+    Y,
+    initial_covariance,
+    initial_state,
+)
+from canspoofd.core.kinematics import KinematicModel
+from canspoofd.model.profile import EstimatorConfig
 
 CFG = EstimatorConfig()
 MODEL = KinematicModel(wheelbase_m=2.7, steering_ratio=12.4)
 
 
-def drive(run: DeadReckoner, speed_mps: float, wheel_rad: float, seconds: float, t0: float = 0.0,
-          step_s: float = 0.01) -> float:
+def drive(
+    run: DeadReckoner,
+    speed_mps: float,
+    wheel_rad: float,
+    seconds: float,
+    t0: float = 0.0,
+    step_s: float = 0.01,
+) -> float:
     n = int(round(seconds / step_s))
     for i in range(1, n + 1):
         t = t0 + i * step_s
@@ -25,7 +42,9 @@ def drive(run: DeadReckoner, speed_mps: float, wheel_rad: float, seconds: float,
     return t0 + n * step_s
 
 
-def reckoner(heading: float = 0.0, state=None, speed_mps: float = 0.0, wheel_rad: float = 0.0) -> DeadReckoner:
+def reckoner(
+    heading: float = 0.0, state=None, speed_mps: float = 0.0, wheel_rad: float = 0.0
+) -> DeadReckoner:
     s = initial_state(0.0, 0.0, heading) if state is None else state
     run = DeadReckoner(MODEL, CFG, s, initial_covariance(CFG, math.radians(1.0)), 0.0)
     run.set_speed(0.0, speed_mps)
@@ -37,8 +56,9 @@ def test_straight_line_goes_v_t_and_the_along_track_variance_grows_with_the_scal
     run = reckoner(heading=math.radians(30.0), speed_mps=10.0)
     drive(run, 10.0, 0.0, 20.0)
     run.flush()
-    assert (run.s[X], run.s[Y]) == pytest.approx((200.0 * math.cos(math.radians(30)),
-                                                  200.0 * math.sin(math.radians(30))), abs=1e-6)
+    assert (run.s[X], run.s[Y]) == pytest.approx(
+        (200.0 * math.cos(math.radians(30)), 200.0 * math.sin(math.radians(30))), abs=1e-6
+    )
     c, s = math.cos(math.radians(30)), math.sin(math.radians(30))
     along = np.array([c, s]) @ run.P[:2, :2] @ np.array([c, s])
     across = np.array([-s, c]) @ run.P[:2, :2] @ np.array([-s, c])
@@ -84,8 +104,15 @@ def test_the_carried_jacobian_is_the_derivative_of_the_euler_map(index, eps):
     assert (b.s[TH] - a.s[TH]) / eps == pytest.approx(st[col], rel=1e-3, abs=1e-5)
 
 
-def straight_fixes(est: Estimator, *, offset_rad: float, seconds: float, v: float = 15.0,
-                   latency_s: float = 0.0, rng=None):
+def straight_fixes(
+    est: Estimator,
+    *,
+    offset_rad: float,
+    seconds: float,
+    v: float = 15.0,
+    latency_s: float = 0.0,
+    rng=None,
+):
     """A car going east at v with its steering sensor reading offset_rad; GPS at 5 Hz, noise-free."""
     nis = []
     t, next_fix, last_fix = 0.0, 0.2, None
@@ -144,17 +171,20 @@ def test_without_gps_the_covariance_only_grows():
 
 def test_a_restart_keeps_what_was_learned_but_not_how_well_the_latency_was_known():
     """After a CAN outage the car is the same, but a re-created bus may stamp its frames differently."""
-    from canspoofd.estimator import CALIBRATION, LAT
+    from canspoofd.core.estimator.ekf import CALIBRATION, LAT
 
     est = Estimator(MODEL, CFG)
     straight_fixes(est, offset_rad=math.radians(1.0), seconds=120.0)
-    learned, cov = est.filter.s[CALIBRATION].copy(), est.filter.P[np.ix_(CALIBRATION, CALIBRATION)].copy()
-    assert cov[CALIBRATION.index(LAT), CALIBRATION.index(LAT)] < 0.5 * CFG.gps_latency_sigma_s ** 2
+    learned, cov = (
+        est.filter.s[CALIBRATION].copy(),
+        est.filter.P[np.ix_(CALIBRATION, CALIBRATION)].copy(),
+    )
+    assert cov[CALIBRATION.index(LAT), CALIBRATION.index(LAT)] < 0.5 * CFG.gps_latency_sigma_s**2
     est.reset()
     values, kept = est._learned
     assert np.array_equal(values, learned)
     lat = CALIBRATION.index(LAT)
-    assert kept[lat, lat] == pytest.approx(CFG.gps_latency_sigma_s ** 2)
-    assert not kept[lat, :lat].any() and not kept[lat, lat + 1:].any()
+    assert kept[lat, lat] == pytest.approx(CFG.gps_latency_sigma_s**2)
+    assert not kept[lat, :lat].any() and not kept[lat, lat + 1 :].any()
     others = [i for i in range(len(CALIBRATION)) if i != lat]
     assert np.array_equal(kept[np.ix_(others, others)], cov[np.ix_(others, others)])

@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from canspoofd.events import Summary
+from canspoofd.model.events import Summary
 
 
 def _strict(text: str) -> object:
@@ -19,7 +19,13 @@ def _strict(text: str) -> object:
 
 @pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
 def test_a_non_finite_figure_is_null_in_the_json(value):
-    summary = Summary(time=value, counts={"fixes": 3}, reconstruction_error_m={"mean": value, "max": 1.5})
+    summary = Summary(
+        time=value, counts={"fixes": 3}, reconstruction_error_m={"mean": value, "max": 1.5}
+    )
     body = _strict(summary.to_json())
-    assert body == {"event": "summary", "time": None, "counts": {"fixes": 3},
-                    "reconstruction_error_m": {"mean": None, "max": 1.5}}
+    assert body == {
+        "event": "summary",
+        "time": None,
+        "counts": {"fixes": 3},
+        "reconstruction_error_m": {"mean": None, "max": 1.5},
+    }

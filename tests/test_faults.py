@@ -34,18 +34,17 @@ import can
 import pytest
 import structlog
 
-from canspoofd.daemon import Daemon, DaemonConfig, route_library_logs
-from canspoofd.decode import FrameDecoder
+from canspoofd.core.decode import FrameDecoder
+from canspoofd.data import find_fixture
 from canspoofd.errors import SourceError
-from canspoofd.events import Event, GpsLost, Summary
-from canspoofd.fixtures import find_fixture
+from canspoofd.live.daemon import Daemon, DaemonConfig, route_library_logs
+from canspoofd.live.sdnotify import SdNotifier
 from canspoofd.log import configure
-from canspoofd.profile import load_profile
-from canspoofd.sdnotify import SdNotifier
+from canspoofd.model.events import Event, GpsLost, Summary
+from canspoofd.model.profile import load_profile
 from canspoofd.sinks.alert_socket import AlertSocketServer
 from canspoofd.sinks.jsonl_file import JsonLinesFile
 from canspoofd.sources.logs import FrameRecord, read_can_log, read_nmea_file
-
 from conftest import wait_for
 from test_daemon_live import Pty
 
@@ -90,7 +89,11 @@ class Epoch:
 def load_epochs(name: str, frame_ids: set[int], until_s: float | None = None) -> list[Epoch]:
     """The drive as NMEA epochs, each with the CAN frames (of ``frame_ids``) recorded up to it."""
     fixture = find_fixture(name)
-    frames = [r for r in read_can_log(fixture.can_log) if isinstance(r, FrameRecord) and r.frame_id in frame_ids]
+    frames = [
+        r
+        for r in read_can_log(fixture.can_log)
+        if isinstance(r, FrameRecord) and r.frame_id in frame_ids
+    ]
     sentences = list(read_nmea_file(fixture.nmea))
     start_s = sentences[0].time
     epochs: list[Epoch] = []
@@ -127,8 +130,13 @@ class FixturePlayer:
         self.frames_sent = 0
         self.sentences_sent = 0
 
-    async def play(self, epochs: list[Epoch], *, on_epoch: OnEpoch = lambda _s: None,
-                   encode: Callable[[list[str]], bytes] | None = None) -> None:
+    async def play(
+        self,
+        epochs: list[Epoch],
+        *,
+        on_epoch: OnEpoch = lambda _s: None,
+        encode: Callable[[list[str]], bytes] | None = None,
+    ) -> None:
         encode = encode or as_received
         daemon, clock = self.daemon, self.clock
         start_s = epochs[0].time_s
@@ -136,8 +144,14 @@ class FixturePlayer:
             clock.drive_s = epoch.time_s
             for frame in epoch.frames:
                 # What the kernel would have stamped: the wall clock when the frame came in.
-                self.sender.send(can.Message(arbitration_id=frame.frame_id, data=frame.data, is_extended_id=False,
-                                             timestamp=frame.time + clock.wall_step_s))
+                self.sender.send(
+                    can.Message(
+                        arbitration_id=frame.frame_id,
+                        data=frame.data,
+                        is_extended_id=False,
+                        timestamp=frame.time + clock.wall_step_s,
+                    )
+                )
             # A step now falls between the kernel's stamp of these frames and the daemon's read.
             extra = on_epoch(epoch.time_s - start_s) or []
             for message in extra:
@@ -150,23 +164,35 @@ class FixturePlayer:
             deadline = time.monotonic() + 5.0
             # Polled every millisecond, not wait_for's 10: there are 750 epochs to a drive.
             while daemon.can.frames < frames or daemon.engine.counts["nmea_sentences"] < sentences:
-                assert time.monotonic() < deadline, f"epoch at {epoch.time_s - start_s:.1f} s not taken"
+                assert time.monotonic() < deadline, (
+                    f"epoch at {epoch.time_s - start_s:.1f} s not taken"
+                )
                 await asyncio.sleep(0.001)
 
 
 def fixture_config(tmp_path: Path, clock: SteppingClock, **overrides) -> DaemonConfig:
-    settings = dict(profile=load_profile(DEMO), iface=f"faults-{uuid.uuid4().hex[:8]}",
-                    gps=str(tmp_path / "gps"), can_interface="virtual", alert_socket=None, log_events=False,
-                    clock=clock)
+    settings = dict(
+        profile=load_profile(DEMO),
+        iface=f"faults-{uuid.uuid4().hex[:8]}",
+        gps=str(tmp_path / "gps"),
+        can_interface="virtual",
+        alert_socket=None,
+        log_events=False,
+        clock=clock,
+    )
     settings.update(overrides)
     return DaemonConfig(**settings)  # type: ignore[arg-type]
 
 
-async def start_daemon(config: DaemonConfig) -> tuple[Daemon, asyncio.Event, asyncio.Task[Summary], Collector]:
+async def start_daemon(
+    config: DaemonConfig,
+) -> tuple[Daemon, asyncio.Event, asyncio.Task[Summary], Collector]:
     daemon = Daemon(config, SdNotifier(None))
     stop = asyncio.Event()
     run = asyncio.create_task(daemon.serve(stop))
-    await wait_for(lambda: daemon.gps is not None and daemon.can is not None or run.done(), 10, "daemon open")
+    await wait_for(
+        lambda: (daemon.gps is not None and daemon.can is not None) or run.done(), 10, "daemon open"
+    )
     assert not run.done(), run
     collector = Collector()
     daemon.sinks.append(collector)
@@ -259,15 +285,26 @@ def test_more_alert_clients_than_descriptors_still_detects(tmp_path):
     (tmp_path / "gps").symlink_to(pty.name)
     epochs = load_epochs("attack_jump", demo_frame_ids(), until_s=62.0)
     clock = SteppingClock(epochs[0].time_s)
-    config = fixture_config(tmp_path, clock, alert_socket=tmp_path / "alerts.sock",
-                            events_path=tmp_path / "events.jsonl", state_dir=tmp_path / "state")
+    config = fixture_config(
+        tmp_path,
+        clock,
+        alert_socket=tmp_path / "alerts.sock",
+        events_path=tmp_path / "events.jsonl",
+        state_dir=tmp_path / "state",
+    )
     logs = io.StringIO()
     configure(json=True, stream=logs)
 
     async def main() -> tuple[Summary, int, Daemon]:
-        warm_up = await asyncio.create_subprocess_exec(sys.executable, "-c", IDLE_CLIENTS, str(config.alert_socket),
-                                                       "0", stdin=asyncio.subprocess.DEVNULL,
-                                                       stdout=asyncio.subprocess.DEVNULL)
+        warm_up = await asyncio.create_subprocess_exec(
+            sys.executable,
+            "-c",
+            IDLE_CLIENTS,
+            str(config.alert_socket),
+            "0",
+            stdin=asyncio.subprocess.DEVNULL,
+            stdout=asyncio.subprocess.DEVNULL,
+        )
         await warm_up.wait()  # the subprocess machinery's own descriptors, opened before the limit
         open_now = len(os.listdir("/proc/self/fd"))
         limit = open_now + 40
@@ -276,15 +313,23 @@ def test_more_alert_clients_than_descriptors_still_detects(tmp_path):
             cap = daemon.alerts.max_clients  # type: ignore[union-attr]
             assert 0 < cap < 40
             clients = await asyncio.create_subprocess_exec(
-                sys.executable, "-c", IDLE_CLIENTS, str(config.alert_socket), str(limit + 60),
-                stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE)
+                sys.executable,
+                "-c",
+                IDLE_CLIENTS,
+                str(config.alert_socket),
+                str(limit + 60),
+                stdin=asyncio.subprocess.PIPE,
+                stdout=asyncio.subprocess.PIPE,
+            )
             assert clients.stdin is not None and clients.stdout is not None
             clients.stdin.write(b"go\n")
             connected = int(await asyncio.wait_for(clients.stdout.readline(), 20))
             sender = can.Bus(channel=config.iface, interface="virtual", preserve_timestamps=True)
             try:
                 await FixturePlayer(daemon, clock, sender, pty).play(epochs)
-                await wait_for(lambda: "spoofing_detected" in collector.kinds(), 5, "the jump detected")
+                await wait_for(
+                    lambda: "spoofing_detected" in collector.kinds(), 5, "the jump detected"
+                )
             finally:
                 stop.set()
                 sender.shutdown()
@@ -302,7 +347,9 @@ def test_more_alert_clients_than_descriptors_still_detects(tmp_path):
     cap = daemon.alerts.max_clients  # type: ignore[union-attr]
     assert counts["spoofing_detected"] == 1
     assert connected > 40 + cap
-    assert counts["alert_clients_refused"] == connected - cap and counts["alert_accept_failed"] == 0, counts
+    assert (
+        counts["alert_clients_refused"] == connected - cap and counts["alert_accept_failed"] == 0
+    ), counts
     records = json_log(logs)
     budget = [r for r in records if r["event"] == "descriptor_budget"]
     assert budget and budget[0]["max_alert_clients"] == cap and budget[0]["level"] == "warning"
@@ -322,8 +369,15 @@ def test_an_accept_without_descriptors_is_counted_and_retried(tmp_path):
     async def main() -> AlertSocketServer:
         server = AlertSocketServer(path)
         await server.start()
-        client = await asyncio.create_subprocess_exec(sys.executable, "-c", IDLE_CLIENTS, str(path), "1",
-                                                      stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE)
+        client = await asyncio.create_subprocess_exec(
+            sys.executable,
+            "-c",
+            IDLE_CLIENTS,
+            str(path),
+            "1",
+            stdin=asyncio.subprocess.PIPE,
+            stdout=asyncio.subprocess.PIPE,
+        )
         assert client.stdin is not None and client.stdout is not None
         try:
             with descriptor_limit(len(os.listdir("/proc/self/fd")) - 1):  # not one to spare
@@ -356,8 +410,11 @@ def test_library_logs_are_counted_json_not_a_flood():
         route_library_logs()
         route_library_logs()  # idempotent: one handler
         for n in range(10_000):
-            logging.getLogger("asyncio").error("socket.accept() out of system resource\nsocket: <fd=%d>", n,
-                                               exc_info=OSError(24, "Too many open files"))
+            logging.getLogger("asyncio").error(
+                "socket.accept() out of system resource\nsocket: <fd=%d>",
+                n,
+                exc_info=OSError(24, "Too many open files"),
+            )
         logging.getLogger("can.interfaces.socketcan").warning("bus error")
     finally:
         root.handlers[:], root.level = handlers, level
@@ -366,24 +423,36 @@ def test_library_logs_are_counted_json_not_a_flood():
     flood = [r for r in records if r["library"] == "asyncio"]
     assert [r["count"] for r in flood] == [1, 2, 3, 10, 100, 1000, 10_000]
     assert flood[0]["level"] == "error" and "Too many open files" in flood[0]["error"]
-    assert [r["library"] for r in records if r["library"] != "asyncio"] == ["can.interfaces.socketcan"]
+    assert [r["library"] for r in records if r["library"] != "asyncio"] == [
+        "can.interfaces.socketcan"
+    ]
 
 
 # -- 4. the events file is rotated ---------------------------------------------------------------
+
 
 def test_sighup_reopens_the_events_file_after_a_rotation(tmp_path):
     """logrotate renames the file, then `systemctl kill -s HUP`: what follows goes to a new file."""
     pty = Pty()
     events = tmp_path / "events.jsonl"
-    config = DaemonConfig(profile=load_profile(DEMO), iface=f"hup-{uuid.uuid4().hex[:8]}", gps=pty.name,
-                          can_interface="virtual", alert_socket=None, log_events=False, events_path=events)
+    config = DaemonConfig(
+        profile=load_profile(DEMO),
+        iface=f"hup-{uuid.uuid4().hex[:8]}",
+        gps=pty.name,
+        can_interface="virtual",
+        alert_socket=None,
+        log_events=False,
+        events_path=events,
+    )
     previous = signal.getsignal(signal.SIGHUP)
 
     async def main() -> None:
         daemon = Daemon(config, SdNotifier(None))
         stop = asyncio.Event()
         run = asyncio.create_task(daemon.serve(stop, handle_signals=True))
-        await wait_for(lambda: events.exists() and events.read_text() or run.done(), 10, "started written")
+        await wait_for(
+            lambda: (events.exists() and events.read_text()) or run.done(), 10, "started written"
+        )
         events.rename(tmp_path / "events.jsonl.1")
         os.kill(os.getpid(), signal.SIGHUP)
         await wait_for(lambda: events.exists() or run.done(), 5, "a new events file")
@@ -395,12 +464,15 @@ def test_sighup_reopens_the_events_file_after_a_rotation(tmp_path):
         asyncio.run(asyncio.wait_for(main(), 20))
     finally:
         pty.close()
-    assert [json.loads(x)["event"] for x in (tmp_path / "events.jsonl.1").read_text().splitlines()] == ["started"]
+    assert [
+        json.loads(x)["event"] for x in (tmp_path / "events.jsonl.1").read_text().splitlines()
+    ] == ["started"]
     assert [json.loads(x)["event"] for x in events.read_text().splitlines()] == ["summary"]
     assert signal.getsignal(signal.SIGHUP) == previous  # put back, as SIGTERM's is
 
 
 # -- 5. a full disk ------------------------------------------------------------------------------
+
 
 def test_events_on_a_full_disk_are_counted_and_detection_goes_on(tmp_path):
     """/dev/full fails every write with ENOSPC: the jump is still detected, each lost event counted."""
@@ -438,6 +510,7 @@ def test_events_on_a_full_disk_are_counted_and_detection_goes_on(tmp_path):
 
 # -- 6. binary on the GPS port, and a CAN controller in trouble ---------------------------------
 
+
 def ubx_packet(msg_class: int, msg_id: int, payload: bytes) -> bytes:
     """A u-blox UBX frame: sync 0xB5 0x62, class, id, length (LE), payload, 8-bit Fletcher checksum
     over class to payload (u-blox 8 / M8 protocol specification, UBX-13003221, section 32.4)."""
@@ -453,9 +526,17 @@ def ubx_packet(msg_class: int, msg_id: int, payload: bytes) -> bytes:
 UBX_NAV_PVT = ubx_packet(0x01, 0x07, bytes(range(92)))
 
 
-def play_until_detected(config: DaemonConfig, clock: SteppingClock, pty: Pty, epochs: list[Epoch], channel: str, *,
-                        started: Callable[[Daemon], object] | None = None, on_epoch: OnEpoch = lambda _s: None,
-                        encode: Callable[[list[str]], bytes] | None = None) -> Summary:
+def play_until_detected(
+    config: DaemonConfig,
+    clock: SteppingClock,
+    pty: Pty,
+    epochs: list[Epoch],
+    channel: str,
+    *,
+    started: Callable[[Daemon], object] | None = None,
+    on_epoch: OnEpoch = lambda _s: None,
+    encode: Callable[[list[str]], bytes] | None = None,
+) -> Summary:
     """An attack fixture through the daemon (CAN on a virtual bus, NMEA on the pty) until it is detected."""
 
     async def main() -> Summary:
@@ -464,7 +545,9 @@ def play_until_detected(config: DaemonConfig, clock: SteppingClock, pty: Pty, ep
             started(daemon)
         sender = can.Bus(channel=channel, interface="virtual", preserve_timestamps=True)
         try:
-            await FixturePlayer(daemon, clock, sender, pty).play(epochs, on_epoch=on_epoch, encode=encode)
+            await FixturePlayer(daemon, clock, sender, pty).play(
+                epochs, on_epoch=on_epoch, encode=encode
+            )
             await wait_for(lambda: "spoofing_detected" in collector.kinds(), 5, "the jump detected")
         finally:
             stop.set()
@@ -500,8 +583,12 @@ def test_ubx_between_sentences_costs_no_sentence_and_the_attack_is_detected(tmp_
 
 def can_error_frame(error_class: int, controller: int = 0) -> can.Message:
     """What SocketCAN delivers (linux/can/error.h): the class in the ID, the controller's detail in data[1]."""
-    return can.Message(is_error_frame=True, arbitration_id=error_class, is_extended_id=False,
-                       data=bytes([0, controller, 0, 0, 0, 0, 0, 0]))
+    return can.Message(
+        is_error_frame=True,
+        arbitration_id=error_class,
+        is_extended_id=False,
+        data=bytes([0, controller, 0, 0, 0, 0, 0, 0]),
+    )
 
 
 CAN_ERR_CRTL, CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, CAN_ERR_CRTL_TX_PASSIVE = 0x004, 0x040, 0x100, 0x20
@@ -515,10 +602,17 @@ def test_error_passive_and_bus_off_mid_drive_are_reported_and_detection_goes_on(
     # No ID filter on the daemon's virtual bus: on SocketCAN the ID filters do not apply to error
     # frames (CAN_RAW_ERR_FILTER does), but python-can's software filter for virtual would drop them.
     channel = f"faults-{uuid.uuid4().hex[:8]}"
-    config = fixture_config(tmp_path, clock, iface=channel,
-                            can_bus_factory=lambda: can.Bus(channel=channel, interface="virtual"))
-    faults = {20.0: [can_error_frame(CAN_ERR_CRTL, CAN_ERR_CRTL_TX_PASSIVE)] * 3,
-              30.0: [can_error_frame(CAN_ERR_BUSOFF)], 40.0: [can_error_frame(CAN_ERR_RESTARTED)]}
+    config = fixture_config(
+        tmp_path,
+        clock,
+        iface=channel,
+        can_bus_factory=lambda: can.Bus(channel=channel, interface="virtual"),
+    )
+    faults = {
+        20.0: [can_error_frame(CAN_ERR_CRTL, CAN_ERR_CRTL_TX_PASSIVE)] * 3,
+        30.0: [can_error_frame(CAN_ERR_BUSOFF)],
+        40.0: [can_error_frame(CAN_ERR_RESTARTED)],
+    }
     statuses: dict[float, str] = {}
     holder: dict[str, Daemon] = {}
 
@@ -529,13 +623,24 @@ def test_error_passive_and_bus_off_mid_drive_are_reported_and_detection_goes_on(
                 statuses[at_s] = holder["daemon"].status()
         return [message for t in due for message in faults.pop(t)]
 
-    summary = play_until_detected(config, clock, pty, epochs, channel, on_epoch=inject,
-                                  started=lambda daemon: holder.update(daemon=daemon))
+    summary = play_until_detected(
+        config,
+        clock,
+        pty,
+        epochs,
+        channel,
+        on_epoch=inject,
+        started=lambda daemon: holder.update(daemon=daemon),
+    )
     counts = summary.counts
-    assert "can bus error-passive" in statuses[20.0] and "can bus bus-off" in statuses[30.0], statuses
+    assert "can bus error-passive" in statuses[20.0] and "can bus bus-off" in statuses[30.0], (
+        statuses
+    )
     assert "can bus error-active" in statuses[40.0], statuses
     # The vcan tier reads the status line with this pattern (tests/vcan/daemon_harness.py).
-    assert re.search(r"(\d+) fixes, (\d+) frames, can (\w+), gps port (\w+)", statuses[30.0]), statuses
+    assert re.search(r"(\d+) fixes, (\d+) frames, can (\w+), gps port (\w+)", statuses[30.0]), (
+        statuses
+    )
     assert counts["can_entered_error_passive"] == 1 and counts["can_entered_bus_off"] == 1, counts
     assert counts["can_entered_error_active"] == 1 and counts["can_error_frame"] == 5, counts
     assert counts["spoofing_detected"] == 1 and counts["bad_inputs"] == 0, counts
@@ -553,13 +658,17 @@ def test_an_events_fifo_whose_reader_stalls_loses_events_not_time(tmp_path):
         sink = JsonLinesFile(fifo)
         for n in range(3000):  # ~60 bytes each: more than a 64 KiB pipe holds
             sink.publish(GpsLost(time=float(n), last_fix_time=0.0))
-        assert sink.written > 0 and sink.write_failed > 0 and sink.written + sink.write_failed == 3000
+        assert (
+            sink.written > 0 and sink.write_failed > 0 and sink.written + sink.write_failed == 3000
+        )
         received = b""
         with contextlib.suppress(BlockingIOError):  # until the pipe is empty
             while chunk := os.read(reader, 65536):
                 received += chunk
         lines = received.decode().splitlines()
-        assert len(lines) == sink.written and all(json.loads(x)["event"] == "gps_lost" for x in lines)
+        assert len(lines) == sink.written and all(
+            json.loads(x)["event"] == "gps_lost" for x in lines
+        )
         sink.close()
     finally:
         os.close(reader)
@@ -582,4 +691,6 @@ def test_a_sink_that_always_fails_is_counted_and_logged_sparingly(tmp_path):
     assert len(healthy.events) == 1000  # the one after it still gets everything
     assert daemon.summary().counts["sink_failures"] == 1000
     failures = [r for r in json_log(logs) if r["event"] == "sink_failed"]
-    assert [r["count"] for r in failures] == [1, 2, 3, 10, 100, 1000] and "a sink bug" in failures[0]["exception"]
+    assert [r["count"] for r in failures] == [1, 2, 3, 10, 100, 1000] and "a sink bug" in failures[
+        0
+    ]["exception"]

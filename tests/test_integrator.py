@@ -4,10 +4,10 @@ import math
 
 import pytest
 
-from canspoofd.integrator import StepOutcome, StreamingIntegrator
-from canspoofd.kinematics import KinematicModel, Pose
-from canspoofd.regression import RegressionModel, default_coeffs
-from canspoofd.samples import SpeedSample, SteeringSample
+from canspoofd.core.kinematics import KinematicModel, Pose
+from canspoofd.core.paper.integrator import StepOutcome, StreamingIntegrator
+from canspoofd.core.paper.regression import RegressionModel, default_coeffs
+from canspoofd.model.samples import SpeedSample, SteeringSample
 
 WHEELBASE_M, RATIO = 2.7, 12.4
 
@@ -21,8 +21,10 @@ def _drive(integrator, speed_mps, wheel_rad, seconds, rate_hz=100.0, t0=0.0):
     return integrator
 
 
-@pytest.mark.parametrize("model", [KinematicModel(WHEELBASE_M, RATIO),
-                                   RegressionModel(default_coeffs(WHEELBASE_M, RATIO))])
+@pytest.mark.parametrize(
+    "model",
+    [KinematicModel(WHEELBASE_M, RATIO), RegressionModel(default_coeffs(WHEELBASE_M, RATIO))],
+)
 def test_straight_line(model):
     integ = StreamingIntegrator(model, pose=Pose(0.0, 0.0, math.radians(30)))
     _drive(integ, 12.0, 0.0, 10.0)
@@ -49,8 +51,10 @@ def test_kinematic_circle_has_radius_l_over_tan_phi():
         integ.feed(SteeringSample(t, wheel))
         points.append((integ.pose.x_m, integ.pose.y_m))
     # Starting at the origin heading east and turning left, the centre is at (0, R).
-    radii = [math.hypot(x, y - radius) for x, y in points[len(points) // 8:]]
-    assert max(abs(r - radius) for r in radii) < 0.01 * radius  # explicit Euler drifts outward slowly
+    radii = [math.hypot(x, y - radius) for x, y in points[len(points) // 8 :]]
+    assert (
+        max(abs(r - radius) for r in radii) < 0.01 * radius
+    )  # explicit Euler drifts outward slowly
     assert math.hypot(*points[-1]) < 0.05 * radius  # back where it started
     assert integ.pose.heading_rad == pytest.approx(2 * math.pi, abs=0.01)
 

@@ -6,17 +6,25 @@ import json
 
 import pytest
 
-from canspoofd import engine, matrix
-from canspoofd.profile import load_profile
+from canspoofd.core import engine as engine
+from canspoofd.evaluation import matrix as matrix
+from canspoofd.model.profile import load_profile
 
 PNG = b"\x89PNG\r\n\x1a\n"
-KEEP = {("urban", "none"), ("urban", "turn"), ("urban", "jump 30 m"), ("urban", "dropout 30 s"),
-        ("highway", "drift 3 m/s")}
+KEEP = {
+    ("urban", "none"),
+    ("urban", "turn"),
+    ("urban", "jump 30 m"),
+    ("urban", "dropout 30 s"),
+    ("highway", "drift 3 m/s"),
+}
 
 
 @pytest.fixture(scope="module")
 def items():
-    chosen = [sc for sc in matrix.scenarios(1, 150.0, quick=True) if (sc.scenario, sc.label) in KEEP]
+    chosen = [
+        sc for sc in matrix.scenarios(1, 150.0, quick=True) if (sc.scenario, sc.label) in KEEP
+    ]
     assert len(chosen) == len(KEEP)
     return chosen
 
@@ -29,8 +37,11 @@ def raw(items):
 def test_every_drive_method_and_detector_has_a_row(raw, items):
     pairs = {(m, d) for m in engine.METHODS for d in engine.DETECTORS}
     for sc in items:
-        mine = {(r["method"], r["detector"]) for r in raw["runs"] if r["label"] == sc.label
-                and r["scenario"] == sc.scenario}
+        mine = {
+            (r["method"], r["detector"])
+            for r in raw["runs"]
+            if r["label"] == sc.label and r["scenario"] == sc.scenario
+        }
         assert mine == pairs
     assert {r["label"] for r in raw["fallback"]} == {"dropout 30 s"}
     assert {r["horizon_s"] for r in raw["open_loop"]} == set(matrix.OPEN_LOOP_HORIZONS_S)
@@ -40,8 +51,12 @@ def test_every_drive_method_and_detector_has_a_row(raw, items):
 def test_aggregates_agree_with_the_rows(raw):
     summary = matrix.summarise(raw)
     for agg in summary["detection"]:
-        rows = [r for r in raw["runs"] if (r["label"], r["scenario"], r["method"], r["detector"])
-                == (agg["label"], agg["scenario"], agg["method"], agg["detector"])]
+        rows = [
+            r
+            for r in raw["runs"]
+            if (r["label"], r["scenario"], r["method"], r["detector"])
+            == (agg["label"], agg["scenario"], agg["method"], agg["detector"])
+        ]
         hits = [r for r in rows if r["detected"]]
         assert agg["runs"] == len(rows) and agg["detected"] == len(hits)
         assert agg["rate"] == pytest.approx(len(hits) / len(rows))
@@ -50,16 +65,29 @@ def test_aggregates_agree_with_the_rows(raw):
             assert min(r["delay_s"] for r in hits) <= agg["median_delay_s"] <= agg["max_delay_s"]
     assert not any(a["attack"] in ("none", "dropout") for a in summary["detection"])
     for fa in summary["false_alarms"]:
-        rows = [r for r in raw["runs"] if r["method"] == fa["method"] and r["detector"] == fa["detector"]]
+        rows = [
+            r
+            for r in raw["runs"]
+            if r["method"] == fa["method"] and r["detector"] == fa["detector"]
+        ]
         assert fa["all_clean_time"]["false_alarms"] == sum(r["false_alarms"] for r in rows)
-        assert fa["all_clean_time"]["hours"] == pytest.approx(sum(r["clean_hours"] for r in rows), abs=1e-4)
+        assert fa["all_clean_time"]["hours"] == pytest.approx(
+            sum(r["clean_hours"] for r in rows), abs=1e-4
+        )
         dropouts = [r for r in rows if r["attack"] == "dropout"]
         assert fa["dropout_drives"]["false_alarms"] == sum(r["false_alarms"] for r in dropouts)
         clean = [r for r in rows if r["attack"] == "none"]
-        assert fa["clean_drives"]["hours"] == pytest.approx(sum(r["clean_hours"] for r in clean), abs=1e-4)
+        assert fa["clean_drives"]["hours"] == pytest.approx(
+            sum(r["clean_hours"] for r in clean), abs=1e-4
+        )
     for ol in summary["open_loop"]:
-        errors = [r["error_m"] for r in raw["open_loop"] if r["method"] == ol["method"]
-                  and r["horizon_s"] == ol["horizon_s"] and ol["scenario"] in ("both", r["scenario"])]
+        errors = [
+            r["error_m"]
+            for r in raw["open_loop"]
+            if r["method"] == ol["method"]
+            and r["horizon_s"] == ol["horizon_s"]
+            and ol["scenario"] in ("both", r["scenario"])
+        ]
         assert ol["n"] == len(errors)
         if errors:
             assert min(errors) <= ol["median_m"] <= ol["p95_m"] <= max(errors)
@@ -72,14 +100,20 @@ def test_the_car_is_slightly_wrong_and_the_drives_make_sense(raw):
         assert abs(e["true_steering_ratio"] / profile.steering_ratio - 1.0) <= matrix.RATIO_ERROR
         assert abs(e["true_steering_offset_deg"]) <= matrix.OFFSET_ERROR_DEG
         assert abs(e["speed_scale_error"]) <= matrix.SPEED_SCALE_ERROR
-    assert matrix.car_errors(0, profile) == matrix.car_errors(0, profile) != matrix.car_errors(1, profile)
+    assert (
+        matrix.car_errors(0, profile)
+        == matrix.car_errors(0, profile)
+        != matrix.car_errors(1, profile)
+    )
     jump = [r for r in raw["runs"] if r["label"] == "jump 30 m"]
     assert all(r["detected"] for r in jump)  # 30 m is twice the threshold: always seen
     assert all(r["onset_s"] == matrix.ONSET_S for r in jump)
     turn = next(r for r in raw["runs"] if r["attack"] == "turn")
     assert turn["onset_s"] >= matrix.ONSET_S  # at the first intersection after the onset
-    assert all(r["outage_s"] == pytest.approx(30.0, abs=0.5) and r["error_m"] is not None
-               for r in raw["fallback"])
+    assert all(
+        r["outage_s"] == pytest.approx(30.0, abs=0.5) and r["error_m"] is not None
+        for r in raw["fallback"]
+    )
     ten = [r["error_m"] for r in raw["open_loop"] if r["horizon_s"] == 10.0]
     sixty = [r["error_m"] for r in raw["open_loop"] if r["horizon_s"] == 60.0]
     assert max(ten) < 15.0 and sorted(sixty)[len(sixty) // 2] > sorted(ten)[len(ten) // 2]
@@ -90,11 +124,20 @@ def test_report_has_every_attack_and_plots_are_png(raw, items, tmp_path):
 
     summary = matrix.summarise(raw)
     plots = write_matrix_plots(raw, items, tmp_path)
-    report = matrix.markdown_report(raw, summary, command="canspoofd evaluate --matrix --quick", seeds=1,
-                                    duration_s=150.0, elapsed_s=1.0, profile=load_profile(matrix.DEFAULT_PROFILE),
-                                    plots=plots)
+    report = matrix.markdown_report(
+        raw,
+        summary,
+        command="canspoofd evaluate --matrix --quick",
+        seeds=1,
+        duration_s=150.0,
+        elapsed_s=1.0,
+        profile=load_profile(matrix.DEFAULT_PROFILE),
+        plots=plots,
+    )
     for label in ("turn", "jump 30 m", "drift 3 m/s"):
-        assert report.count(f"| {label} |") == 1 + len(engine.METHODS) * len(engine.DETECTORS)  # summary + table
+        assert report.count(f"| {label} |") == 1 + len(engine.METHODS) * len(
+            engine.DETECTORS
+        )  # summary + table
     assert "| dropout 30 s |" in report and "## Open-loop reconstruction error" in report
     assert "canspoofd evaluate --matrix --quick" in report
     assert len(plots) == 3

@@ -21,14 +21,13 @@ import can
 import pytest
 from structlog.testing import capture_logs
 
-from canspoofd.daemon import Daemon, DaemonConfig
+from canspoofd.core.nmea import NmeaParser, format_fix
 from canspoofd.errors import SourceError
-from canspoofd.events import Position
-from canspoofd.geo import LocalFrame
-from canspoofd.nmea import NmeaParser, format_fix
-from canspoofd.sdnotify import SdNotifier
+from canspoofd.live.daemon import Daemon, DaemonConfig
+from canspoofd.live.sdnotify import SdNotifier
+from canspoofd.model.events import Position
+from canspoofd.model.geo import LocalFrame
 from canspoofd.sinks.nmea_out import NmeaOut
-
 from conftest import wait_for
 from test_daemon_live import LAT0, LON0, SPEED_MPS, Pty, StraightDrive, fast_profile
 
@@ -69,8 +68,14 @@ def fix_lines(n: int, *, east_m: float = 0.0) -> list[str]:
 
 def reconstructed(n: int) -> Position:
     lat, lon = FRAME.to_latlon(0.0, SPEED_MPS * 0.1 * n)
-    return Position(time=T0 + 0.1 * n, lat=lat, lon=lon, source="reconstructed", speed_mps=SPEED_MPS,
-                    course_deg=0.0)
+    return Position(
+        time=T0 + 0.1 * n,
+        lat=lat,
+        lon=lon,
+        source="reconstructed",
+        speed_mps=SPEED_MPS,
+        course_deg=0.0,
+    )
 
 
 def check_estimated(lines: list[str], position: Position) -> None:
@@ -87,6 +92,7 @@ def check_estimated(lines: list[str], position: Position) -> None:
 
 
 # -- the sink alone: pty --------------------------------------------------------------------
+
 
 def test_pty_passes_through_while_trusted_and_synthesises_otherwise(tmp_path):
     path = tmp_path / "run" / "nmea"
@@ -106,7 +112,9 @@ def test_pty_passes_through_while_trusted_and_synthesises_otherwise(tmp_path):
 
             sink.trusted = False
             sink.forward(fix_lines(1, east_m=100.0)[0])  # untrusted: never passed on
-            sink.publish(Position(time=T0, lat=LAT0, lon=LON0, source="gps"))  # only reconstructions
+            sink.publish(
+                Position(time=T0, lat=LAT0, lon=LON0, source="gps")
+            )  # only reconstructions
             position = reconstructed(2)
             sink.publish(position)
             out = read_lines(reader, 2)
@@ -146,8 +154,13 @@ def test_pty_without_reader_drops_old_lines_and_never_blocks(tmp_path):
             os.write(writer, b"$PUBX,00*33\r\n" * 100)
             os.close(writer)
             backlog = read_available(reader)
-            assert 0 < len(backlog) <= 1024 + 200  # max_backlog and the epoch written after the check
-            assert backlog.endswith(b"\r\n") and backlog.decode().splitlines()[-1] == fix_lines(3099)[-1]
+            assert (
+                0 < len(backlog) <= 1024 + 200
+            )  # max_backlog and the epoch written after the check
+            assert (
+                backlog.endswith(b"\r\n")
+                and backlog.decode().splitlines()[-1] == fix_lines(3099)[-1]
+            )
             for line in fix_lines(3100):
                 sink.forward(line)
             assert read_lines(reader, 2) == fix_lines(3100)
@@ -186,6 +199,7 @@ def test_drops_are_logged_at_powers_of_ten(tmp_path):
 
 
 # -- the sink alone: FIFO -------------------------------------------------------------------
+
 
 def test_fifo_without_reader_then_with_one_then_full_then_gone(tmp_path):
     path = tmp_path / "nmea.fifo"
@@ -230,6 +244,7 @@ def test_fifo_without_reader_then_with_one_then_full_then_gone(tmp_path):
 
 # -- in the live daemon ---------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("consecutive", [1, 3])
 def test_daemon_switches_to_dead_reckoning_on_a_gps_jump(tmp_path, consecutive):
     """consecutive=3: the first jumped epochs are only suspect (the engine has not latched), and
@@ -239,9 +254,18 @@ def test_daemon_switches_to_dead_reckoning_on_a_gps_jump(tmp_path, consecutive):
     gps = Pty()
     out_path = tmp_path / "run" / "nmea"
     events_path = tmp_path / "events.jsonl"
-    config = DaemonConfig(profile=profile, iface=channel, gps=gps.name, can_interface="virtual",
-                          alert_socket=None, log_events=False, events_path=events_path, consecutive=consecutive,
-                          nmea_out=out_path, status_period_s=0.2)
+    config = DaemonConfig(
+        profile=profile,
+        iface=channel,
+        gps=gps.name,
+        can_interface="virtual",
+        alert_socket=None,
+        log_events=False,
+        events_path=events_path,
+        consecutive=consecutive,
+        nmea_out=out_path,
+        status_period_s=0.2,
+    )
     frame = FRAME
     sent: dict[str, bool] = {}  # every line the receiver sent -> jumped?
     received = bytearray()
@@ -250,26 +274,39 @@ def test_daemon_switches_to_dead_reckoning_on_a_gps_jump(tmp_path, consecutive):
         daemon = Daemon(config, SdNotifier(None))
         stop = asyncio.Event()
         run = asyncio.create_task(daemon.serve(stop))
-        await wait_for(lambda: run.done() or (daemon.nmea_out is not None and daemon.nmea_out.kind == "pty"),
-                       10, "the NMEA output")
+        await wait_for(
+            lambda: run.done() or (daemon.nmea_out is not None and daemon.nmea_out.kind == "pty"),
+            10,
+            "the NMEA output",
+        )
         assert not run.done(), run
         reader = open_reader(out_path)
         loop = asyncio.get_running_loop()
         loop.add_reader(reader, lambda: received.extend(os.read(reader, 65536)))
         sender = can.Bus(channel=channel, interface="virtual")
-        car = StraightDrive(sender, profile, gps.write,
-                            on_lines=lambda lines, jumped: sent.update((line, jumped) for line in lines))
+        car = StraightDrive(
+            sender,
+            profile,
+            gps.write,
+            on_lines=lambda lines, jumped: sent.update((line, jumped) for line in lines),
+        )
 
         def estimated() -> int:
-            return sum(1 for line in bytes(received).decode().splitlines() if line.endswith(",E*", 0, -2))
+            return sum(
+                1 for line in bytes(received).decode().splitlines() if line.endswith(",E*", 0, -2)
+            )
 
         driver = asyncio.create_task(car.run())
         try:
             await wait_for(lambda: daemon.engine.counts["fixes_tested"] >= 5, 10, "tested fixes")
-            await wait_for(lambda: received.count(b"\n") >= 10, 5, "pass-through on the NMEA output")
+            await wait_for(
+                lambda: received.count(b"\n") >= 10, 5, "pass-through on the NMEA output"
+            )
             assert estimated() == 0
             car.jump_m = 100.0
-            await wait_for(lambda: daemon.engine.counts["spoofing_detected"] == 1, 5, "spoofing detected")
+            await wait_for(
+                lambda: daemon.engine.counts["spoofing_detected"] == 1, 5, "spoofing detected"
+            )
             await wait_for(lambda: estimated() >= 2, 5, "two dead-reckoned RMC on the NMEA output")
         finally:
             car.stop = True
@@ -289,7 +326,9 @@ def test_daemon_switches_to_dead_reckoning_on_a_gps_jump(tmp_path, consecutive):
     lines = bytes(received).decode().split("\r\n")
     assert lines[-1] == "" and all(lines[:-1])  # whole lines only
     lines = lines[:-1]
-    first_e = next(i for i, line in enumerate(lines) if "RMC" in line and line.endswith(",E*", 0, -2))
+    first_e = next(
+        i for i, line in enumerate(lines) if "RMC" in line and line.endswith(",E*", 0, -2)
+    )
     passed, synthesised = lines[:first_e], lines[first_e:]
     assert len(passed) >= 10
     # Before the switch: the receiver's own sentences, unchanged, none of them jumped.
@@ -312,7 +351,9 @@ def test_daemon_switches_to_dead_reckoning_on_a_gps_jump(tmp_path, consecutive):
         fix = parser.feed(line)
         if fix is not None:
             assert abs(frame.to_xy(fix.lat_deg, fix.lon_deg)[0]) < 10.0
-    assert summary.counts["nmea_out_written"] == len(lines) and summary.counts["nmea_out_dropped"] == 0
+    assert (
+        summary.counts["nmea_out_written"] == len(lines) and summary.counts["nmea_out_dropped"] == 0
+    )
     # The engine made position events for the NMEA output; the JSON consumers did not ask for them.
     kinds = [json.loads(line)["event"] for line in events_path.read_text().splitlines()]
     assert "position" not in kinds and "spoofing_detected" in kinds
@@ -323,11 +364,20 @@ def test_daemon_refuses_an_nmea_out_that_is_not_a_fifo_or_pty(tmp_path):
     gps = Pty()
     bad = tmp_path / "nmea"
     bad.write_text("")
-    config = DaemonConfig(profile=fast_profile(), iface=f"bad-{uuid.uuid4().hex[:8]}", gps=gps.name,
-                          can_interface="virtual", alert_socket=None, log_events=False, nmea_out=bad)
+    config = DaemonConfig(
+        profile=fast_profile(),
+        iface=f"bad-{uuid.uuid4().hex[:8]}",
+        gps=gps.name,
+        can_interface="virtual",
+        alert_socket=None,
+        log_events=False,
+        nmea_out=bad,
+    )
     try:
         with pytest.raises(SourceError, match="--nmea-out"):
-            asyncio.run(asyncio.wait_for(Daemon(config, SdNotifier(None)).serve(asyncio.Event()), 10))
+            asyncio.run(
+                asyncio.wait_for(Daemon(config, SdNotifier(None)).serve(asyncio.Event()), 10)
+            )
     finally:
         gps.close()
 

@@ -7,9 +7,8 @@ import asyncio
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from canspoofd.nmea import format_fix
+from canspoofd.core.nmea import format_fix
 from canspoofd.sources.nmea_source import MAX_LINE_BYTES, SerialNmeaSource, _LineSplitter
-
 from conftest import wait_for
 from test_daemon_live import Pty
 
@@ -25,17 +24,25 @@ def ubx(msg_class: int, msg_id: int, payload: bytes) -> bytes:
     return b"\xb5\x62" + body + bytes([ck_a, ck_b])
 
 
-SENTENCES = [line for n in range(5) for line in format_fix(1767225600.0 + n * 0.2, 42.3, -83.2,
-                                                           speed_mps=10.0, course_deg=90.0)]
+SENTENCES = [
+    line
+    for n in range(5)
+    for line in format_fix(1767225600.0 + n * 0.2, 42.3, -83.2, speed_mps=10.0, course_deg=90.0)
+]
 PACKETS = [
     ubx(0x01, 0x07, bytes(range(92))),  # NAV-PVT: its 92 bytes hold 0x0A ('\n') and 0x24 ('$')
-    ubx(0x01, 0x35, b"\r\n$\x00\x01\r\n$$!" + bytes(range(200, 256)) + b"$"),  # NAV-SAT: CR LF and starts
-    ubx(0x02, 0x15, bytes(range(11, 36)) * 100),  # RXM-RAWX, 2500 bytes without '\n': past MAX_LINE_BYTES
+    ubx(
+        0x01, 0x35, b"\r\n$\x00\x01\r\n$$!" + bytes(range(200, 256)) + b"$"
+    ),  # NAV-SAT: CR LF and starts
+    ubx(
+        0x02, 0x15, bytes(range(11, 36)) * 100
+    ),  # RXM-RAWX, 2500 bytes without '\n': past MAX_LINE_BYTES
     ubx(0x05, 0x01, b"\x06\x01"),  # ACK-ACK
 ]
 # Each packet follows a sentence's CR LF, as a receiver sends them: between sentences, never inside one.
 STREAM = b"".join(s.encode() + b"\r\n" + p for s, p in zip(SENTENCES, PACKETS * 2)) + b"".join(
-    s.encode() + b"\r\n" for s in SENTENCES[len(PACKETS) * 2:])
+    s.encode() + b"\r\n" for s in SENTENCES[len(PACKETS) * 2 :]
+)
 UBX_BYTES = sum(map(len, PACKETS)) * 2
 
 
@@ -63,8 +70,13 @@ def test_any_split_of_the_stream_gives_the_same_sentences(cuts):
 
 def test_a_line_without_a_sentence_is_noise_and_a_bad_sentence_is_passed_on():
     splitter = _LineSplitter()
-    assert splitter.feed(b"\xff\xfe garbage at the wrong baud\r\n\r\n$GPRMC,junk*00\r\n") == ["$GPRMC,junk*00"]
-    assert splitter.noise_bytes == len(b"\xff\xfe garbage at the wrong baud\r\n") and splitter.noise_lines == 1
+    assert splitter.feed(b"\xff\xfe garbage at the wrong baud\r\n\r\n$GPRMC,junk*00\r\n") == [
+        "$GPRMC,junk*00"
+    ]
+    assert (
+        splitter.noise_bytes == len(b"\xff\xfe garbage at the wrong baud\r\n")
+        and splitter.noise_lines == 1
+    )
 
 
 def test_text_inside_a_packet_that_reads_as_a_line_is_handed_on_for_the_parser_to_reject():
@@ -84,7 +96,7 @@ def test_the_serial_source_recovers_every_sentence_from_a_pty():
         task = asyncio.create_task(source.run())
         try:
             for n in range(0, len(STREAM), 97):
-                pty.write_bytes(STREAM[n:n + 97])
+                pty.write_bytes(STREAM[n : n + 97])
                 await asyncio.sleep(0)
             await wait_for(lambda: len(got) >= len(SENTENCES), 5, "every sentence")
         finally:

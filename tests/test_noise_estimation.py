@@ -8,12 +8,22 @@ from dataclasses import replace
 
 import pytest
 
-from canspoofd.noise_estimation import (FIGURES, estimate_noise, likelihood, one_per_correlation_time,
-                                        with_default_figures)
-from canspoofd.profile import EstimatorConfig, load_profile
-from canspoofd.replay import load_drive
-from canspoofd.simulate import GPS_BIAS_SIGMA_M, GPS_WHITE_SIGMA_M, SimConfig, simulate, write_drive
-
+from canspoofd.learn.noise_estimation import (
+    FIGURES,
+    estimate_noise,
+    likelihood,
+    one_per_correlation_time,
+    with_default_figures,
+)
+from canspoofd.model.profile import EstimatorConfig, load_profile
+from canspoofd.offline.replay import load_drive
+from canspoofd.sim.simulate import (
+    GPS_BIAS_SIGMA_M,
+    GPS_WHITE_SIGMA_M,
+    SimConfig,
+    simulate,
+    write_drive,
+)
 from conftest import FORD, PROFILES, RAV4, require_shared_data
 
 
@@ -25,7 +35,12 @@ def simulated(tmp_path_factory):
     for scale in (1.0, 3.0):
         prefix = tmp_path_factory.mktemp("noise") / "drive"
         cfg = SimConfig(duration_s=180.0, seed=5, gps_noise_scale=scale)
-        write_drive(simulate(cfg, profile), prefix, command=["test"], profile_path=str(PROFILES / "demo.toml"))
+        write_drive(
+            simulate(cfg, profile),
+            prefix,
+            command=["test"],
+            profile_path=str(PROFILES / "demo.toml"),
+        )
         drives[scale] = load_drive(profile, f"{prefix}.log", f"{prefix}.nmea")
     return profile, drives
 
@@ -34,7 +49,9 @@ def test_fixes_are_thinned_to_one_per_correlation_time(simulated):
     drive = simulated[1][1.0]
     thinned = one_per_correlation_time(drive, 1.0)
     gaps = [b.time - a.time for a, b in zip(thinned.fixes, thinned.fixes[1:])]
-    assert min(gaps) >= 1.0 - 1e-3 and len(thinned.fixes) == pytest.approx(len(drive.fixes) / 5, rel=0.02)
+    assert min(gaps) >= 1.0 - 1e-3 and len(thinned.fixes) == pytest.approx(
+        len(drive.fixes) / 5, rel=0.02
+    )
 
 
 def test_the_estimate_follows_a_known_receiver_noise(simulated):
@@ -54,21 +71,25 @@ def test_the_estimate_follows_a_known_receiver_noise(simulated):
 def test_the_likelihood_is_lower_away_from_the_truth(simulated):
     profile, drive = simulated[0], simulated[1][3.0]
     truth = replace(profile.estimator, gps_bias_sigma_m=3.0 * GPS_BIAS_SIGMA_M)
-    at = {s: likelihood(replace(profile, estimator=replace(truth, gps_white_sigma_m=s)), drive)
-          for s in (0.3, 1.2, 4.8)}
+    at = {
+        s: likelihood(replace(profile, estimator=replace(truth, gps_white_sigma_m=s)), drive)
+        for s in (0.3, 1.2, 4.8)
+    }
     assert at[1.2].log_likelihood > max(at[0.3].log_likelihood, at[4.8].log_likelihood)
     assert at[1.2].fixes == at[0.3].fixes  # the same innovations at every figure: comparable sums
 
 
 def test_the_shipped_ford_figures_are_the_estimate_on_its_drive(tmp_path):
     require_shared_data()
-    from canspoofd.real_drives import encoded_ford
+    from canspoofd.evaluation.real_drives import encoded_ford
 
     shipped = load_profile(PROFILES / "ford_openxc.toml")
     drive = load_drive(shipped, *encoded_ford(FORD.parent.parent, tmp_path))
     result = estimate_noise(with_default_figures(shipped), drive)
     for name in FIGURES:
-        assert result.figures[name] == pytest.approx(getattr(shipped.estimator, name), rel=0.01), name
+        assert result.figures[name] == pytest.approx(getattr(shipped.estimator, name), rel=0.01), (
+            name
+        )
     assert set(result.identified) == {"gps_white_sigma_m", "slip_m2_per_m"}
     # The check: at the estimate the innovations' NIS averages about its 2 degrees of freedom.
     assert 1.5 <= result.at_estimate.mean_nis <= 2.5

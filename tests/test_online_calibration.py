@@ -8,12 +8,11 @@ from dataclasses import replace
 
 import pytest
 
-from canspoofd.online_calibration import OnlineCalibrator
-from canspoofd.profile import load_profile
-from canspoofd.replay import load_drive
-from canspoofd.samples import GpsFix, SpeedSample, SteeringSample
-from canspoofd.simulate import SimConfig, simulate, write_drive
-
+from canspoofd.core.online_calibration import OnlineCalibrator
+from canspoofd.model.profile import load_profile
+from canspoofd.model.samples import GpsFix, SpeedSample, SteeringSample
+from canspoofd.offline.replay import load_drive
+from canspoofd.sim.simulate import SimConfig, simulate, write_drive
 from conftest import PROFILES
 
 TRUE_RATIO, TRUE_OFFSET_DEG, TRUE_SCALE = 15.0, 2.0, 1.0 / 1.02  # CAN reads 2 % fast
@@ -22,16 +21,26 @@ TRUE_RATIO, TRUE_OFFSET_DEG, TRUE_SCALE = 15.0, 2.0, 1.0 / 1.02  # CAN reads 2 %
 @pytest.fixture(scope="module")
 def simulated(tmp_path_factory):
     profile = load_profile(PROFILES / "demo.toml")
-    cfg = SimConfig(duration_s=240.0, seed=12, true_steering_ratio=TRUE_RATIO,
-                    true_steering_offset_deg=TRUE_OFFSET_DEG, speed_scale_error=0.02)
+    cfg = SimConfig(
+        duration_s=240.0,
+        seed=12,
+        true_steering_ratio=TRUE_RATIO,
+        true_steering_offset_deg=TRUE_OFFSET_DEG,
+        speed_scale_error=0.02,
+    )
     prefix = tmp_path_factory.mktemp("online") / "drive"
-    write_drive(simulate(cfg, profile), prefix, command=["test"], profile_path=str(PROFILES / "demo.toml"))
+    write_drive(
+        simulate(cfg, profile), prefix, command=["test"], profile_path=str(PROFILES / "demo.toml")
+    )
     return profile, load_drive(profile, f"{prefix}.log", f"{prefix}.nmea")
 
 
 def run(calibrator, drive, trusted=lambda fix: True, on_fix=None):
-    merged = heapq.merge(((s.time, 0, s) for s in drive.samples), ((f.time, 1, f) for f in drive.fixes),
-                         key=lambda item: (item[0], item[1]))
+    merged = heapq.merge(
+        ((s.time, 0, s) for s in drive.samples),
+        ((f.time, 1, f) for f in drive.fixes),
+        key=lambda item: (item[0], item[1]),
+    )
     for _, kind, item in merged:
         if kind == 0:
             calibrator.feed_sample(item)
@@ -54,25 +63,53 @@ def test_converges_near_the_truth(simulated):
 
 def test_reports_the_prior_until_enough_turning(simulated):
     profile, drive = simulated
-    early = replace(drive, fixes=drive.fixes[:50], samples=[s for s in drive.samples if s.time < drive.fixes[50].time])
+    early = replace(
+        drive,
+        fixes=drive.fixes[:50],
+        samples=[s for s in drive.samples if s.time < drive.fixes[50].time],
+    )
     learned = run(OnlineCalibrator(profile), early)
-    assert (learned.steering_ratio, learned.steering_offset_deg, learned.speed_scale) == (12.4, 0.0, 1.0)
+    assert (learned.steering_ratio, learned.steering_offset_deg, learned.speed_scale) == (
+        12.4,
+        0.0,
+        1.0,
+    )
 
 
 def test_nothing_after_untrusted_or_frozen_changes_it(simulated):
     profile, drive = simulated
     cut = drive.fixes[0].time + 120.0
-    reference = run(OnlineCalibrator(profile), replace(drive, fixes=[f for f in drive.fixes if f.time <= cut],
-                                                       samples=[s for s in drive.samples if s.time <= cut]))
+    reference = run(
+        OnlineCalibrator(profile),
+        replace(
+            drive,
+            fixes=[f for f in drive.fixes if f.time <= cut],
+            samples=[s for s in drive.samples if s.time <= cut],
+        ),
+    )
     # The rest of the drive spoofed and poisoned (a different car), but marked untrusted: no change.
-    poisoned = replace(drive, samples=[replace(s, steering_wheel_rad=3 * s.steering_wheel_rad)
-                                       if isinstance(s, SteeringSample) and s.time > cut else s
-                                       for s in drive.samples])
+    poisoned = replace(
+        drive,
+        samples=[
+            replace(s, steering_wheel_rad=3 * s.steering_wheel_rad)
+            if isinstance(s, SteeringSample) and s.time > cut
+            else s
+            for s in drive.samples
+        ],
+    )
     assert run(OnlineCalibrator(profile), poisoned, trusted=lambda f: f.time <= cut) == reference
 
     calibrator = OnlineCalibrator(profile)
-    run(calibrator, poisoned, on_fix=lambda f: calibrator.freeze("suspect") if f.time >= cut else None)
-    assert calibrator.current() == reference and calibrator.frozen and calibrator.freeze_reason == "suspect"
+    run(
+        calibrator,
+        poisoned,
+        on_fix=lambda f: calibrator.freeze("suspect") if f.time >= cut else None,
+    )
+    assert (
+        calibrator.current() == reference
+        and calibrator.frozen
+        and calibrator.freeze_reason == "suspect"
+    )
     assert calibrator.counts["fixes_while_frozen"] > 0
 
 
@@ -84,7 +121,9 @@ def test_bounds_hold_on_garbage(demo_profile):
         calibrator.feed_sample(SpeedSample(now, 20.0))
         calibrator.feed_sample(SteeringSample(now + 0.01, 1.5 * math.sin(i / 7.0)))
         if i % 2 == 0:
-            calibrator.feed_fix(GpsFix(now + 0.02, lat + 1e-4 * math.sin(i / 3.0), lon + 2e-5 * i), True)
+            calibrator.feed_fix(
+                GpsFix(now + 0.02, lat + 1e-4 * math.sin(i / 3.0), lon + 2e-5 * i), True
+            )
         learned = calibrator.current()
         assert 6.2 <= learned.steering_ratio <= 24.8
         assert -15.0 <= learned.steering_offset_deg <= 15.0 and 0.9 <= learned.speed_scale <= 1.1

@@ -10,16 +10,19 @@ import pytest
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 TRACE = SHARED_DATA / "real" / "openxc_ford_dearborn" / "drivingnew.trace"
 if not TRACE.exists():
-    pytest.skip(f"the OpenXC Ford trace is not at {TRACE} (../shared/data exists only in the development "
-                "workspace)", allow_module_level=True)
+    pytest.skip(
+        f"the OpenXC Ford trace is not at {TRACE} (../shared/data exists only in the development "
+        "workspace)",
+        allow_module_level=True,
+    )
 
 from canspoofd.cli import main  # noqa: E402
-from canspoofd.decode import FrameDecoder  # noqa: E402
+from canspoofd.core.decode import FrameDecoder  # noqa: E402
+from canspoofd.core.nmea import KNOTS_TO_MPS, NmeaParser  # noqa: E402
 from canspoofd.errors import NmeaRejected  # noqa: E402
-from canspoofd.nmea import KNOTS_TO_MPS, NmeaParser  # noqa: E402
-from canspoofd.openxc import encode, parse_trace, read_trace  # noqa: E402
-from canspoofd.profile import load_profile  # noqa: E402
-from canspoofd.samples import SpeedSample, SteeringSample  # noqa: E402
+from canspoofd.model.profile import load_profile  # noqa: E402
+from canspoofd.model.samples import SpeedSample, SteeringSample  # noqa: E402
+from canspoofd.offline.openxc import encode, parse_trace, read_trace  # noqa: E402
 from canspoofd.sources.logs import FrameRecord, read_candump, read_nmea_file  # noqa: E402
 
 pytestmark = pytest.mark.realdata
@@ -102,12 +105,20 @@ def test_nmea_matches_the_trace_positions(encoded):
 
 def test_malformed_lines_are_counted_not_fatal():
     good = TRACE.read_text().splitlines()[:60]
-    bad = ["garbage", "1332794185.5: {not json}", '1332794185.6: {"name":"vehicle_speed"}',
-           '1332794185.7: {"name":"vehicle_speed","value":"fast"}', '1332794185.8: {"name":"latitude","value":0.0}',
-           ""]
+    bad = [
+        "garbage",
+        "1332794185.5: {not json}",
+        '1332794185.6: {"name":"vehicle_speed"}',
+        '1332794185.7: {"name":"vehicle_speed","value":"fast"}',
+        '1332794185.8: {"name":"latitude","value":0.0}',
+        "",
+    ]
     trace = parse_trace(good[:30] + bad + good[30:])
     assert trace.malformed == 5
-    assert trace.malformed_reasons["not a trace line"] == 1 and trace.malformed_reasons["bad JSON"] == 1
+    assert (
+        trace.malformed_reasons["not a trace line"] == 1
+        and trace.malformed_reasons["bad JSON"] == 1
+    )
     reference = parse_trace(good)
     assert trace.speed_kph == reference.speed_kph and trace.fixes == reference.fixes
     drive = encode(trace, load_profile(PROFILE))

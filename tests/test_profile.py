@@ -3,20 +3,25 @@ from pathlib import Path
 
 import pytest
 
-from canspoofd.decode import FrameDecoder
+from canspoofd.core.decode import FrameDecoder
 from canspoofd.errors import DbcError, ProfileError
-from canspoofd.profile import load_profile, parse_profile, render_profile
-
+from canspoofd.model.profile import load_profile, parse_profile, render_profile
 from conftest import PROFILES
 
 
 def _raw(**over):
     raw = {
         "vehicle": {"name": "t", "wheelbase_m": 2.7, "steering_ratio": 12.4},
-        "can": {"dbc": str(PROFILES / "canspoofd_demo.dbc"),
-                "speed": {"message": "VEHICLE_SPEED", "signal": "SPEED", "unit": "km/h"},
-                "steering": {"message": "STEERING_WHEEL", "signal": "STEER_ANGLE", "unit": "deg",
-                             "positive": "left"}},
+        "can": {
+            "dbc": str(PROFILES / "canspoofd_demo.dbc"),
+            "speed": {"message": "VEHICLE_SPEED", "signal": "SPEED", "unit": "km/h"},
+            "steering": {
+                "message": "STEERING_WHEEL",
+                "signal": "STEER_ANGLE",
+                "unit": "deg",
+                "positive": "left",
+            },
+        },
     }
     for path, value in over.items():
         table = raw
@@ -46,12 +51,15 @@ def test_invalid_toml(tmp_path):
         load_profile(bad)
 
 
-@pytest.mark.parametrize("path,value,match", [
-    ("vehicle.wheelbase_m", -1.0, "wheelbase_m must be positive"),
-    ("vehicle.steering_ratio", "x", "steering_ratio' has the wrong type"),
-    ("can.speed.unit", "furlong/fortnight", "unit 'furlong/fortnight' is not one of"),
-    ("can.steering.positive", "up", "positive must be 'left' or 'right'"),
-])
+@pytest.mark.parametrize(
+    "path,value,match",
+    [
+        ("vehicle.wheelbase_m", -1.0, "wheelbase_m must be positive"),
+        ("vehicle.steering_ratio", "x", "steering_ratio' has the wrong type"),
+        ("can.speed.unit", "furlong/fortnight", "unit 'furlong/fortnight' is not one of"),
+        ("can.steering.positive", "up", "positive must be 'left' or 'right'"),
+    ],
+)
 def test_invalid_values_name_the_key(path, value, match):
     with pytest.raises(ProfileError, match=match):
         parse_profile(_raw(**{path: value}), base_dir=Path("."))
@@ -64,11 +72,18 @@ def test_missing_key_is_named():
         parse_profile(raw, base_dir=Path("."))
 
 
-@pytest.mark.parametrize("path,value,match", [
-    ("can.dbc", "/nonexistent/x.dbc", "DBC file /nonexistent/x.dbc does not exist"),
-    ("can.speed.message", "NO_SUCH_MSG", "message 'NO_SUCH_MSG' is not in the DBC"),
-    ("can.steering.signal", "NO_SUCH_SIG", "signal 'NO_SUCH_SIG' is not in message 'STEERING_WHEEL'"),
-])
+@pytest.mark.parametrize(
+    "path,value,match",
+    [
+        ("can.dbc", "/nonexistent/x.dbc", "DBC file /nonexistent/x.dbc does not exist"),
+        ("can.speed.message", "NO_SUCH_MSG", "message 'NO_SUCH_MSG' is not in the DBC"),
+        (
+            "can.steering.signal",
+            "NO_SUCH_SIG",
+            "signal 'NO_SUCH_SIG' is not in message 'STEERING_WHEEL'",
+        ),
+    ],
+)
 def test_missing_dbc_items_fail_at_start_up(path, value, match):
     profile = parse_profile(_raw(**{path: value}), base_dir=Path("."))
     with pytest.raises(DbcError, match=match):
@@ -77,7 +92,8 @@ def test_missing_dbc_items_fail_at_start_up(path, value, match):
 
 def test_render_round_trips(tmp_path):
     profile = load_profile(PROFILES / "toyota_rav4_2018.toml").with_calibration(
-        steering_ratio=15.5, steering_offset_deg=-1.25, regression_coeffs=(0.0, 0.02, 0.0, 1e-4))
+        steering_ratio=15.5, steering_offset_deg=-1.25, regression_coeffs=(0.0, 0.02, 0.0, 1e-4)
+    )
     out = tmp_path / "sub" / "p.toml"
     out.parent.mkdir()
     out.write_text(render_profile(profile, relative_to=out.parent))

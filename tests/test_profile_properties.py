@@ -14,15 +14,39 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from canspoofd.errors import ProfileError
-from canspoofd.profile import load_profile, parse_profile
+from canspoofd.model.profile import load_profile, parse_profile
 
 ROOT = Path(__file__).resolve().parents[1]
-PROFILES = [ROOT / "dbc" / name for name in ("demo.toml", "toyota_rav4_2018.toml", "ford_openxc.toml")]
+PROFILES = [
+    ROOT / "dbc" / name for name in ("demo.toml", "toyota_rav4_2018.toml", "ford_openxc.toml")
+]
 BASES = [tomllib.loads(path.read_text()) for path in PROFILES]
 
 HOSTILE = st.one_of(
-    st.sampled_from([math.nan, math.inf, -math.inf, 1e308, -1e308, 0.0, -1.0, 0, -5, 10**400, True, "",
-                     "left", "right", "km/h", "nan", [], [math.nan], {}, {"x": 1}]),
+    st.sampled_from(
+        [
+            math.nan,
+            math.inf,
+            -math.inf,
+            1e308,
+            -1e308,
+            0.0,
+            -1.0,
+            0,
+            -5,
+            10**400,
+            True,
+            "",
+            "left",
+            "right",
+            "km/h",
+            "nan",
+            [],
+            [math.nan],
+            {},
+            {"x": 1},
+        ]
+    ),
     st.floats(allow_nan=True, allow_infinity=True),
     st.integers(),
     st.text(max_size=8),
@@ -50,10 +74,28 @@ def mutated(draw: st.DrawFn) -> tuple[int, dict[str, Any]]:
         if action == "delete":
             parent.pop(path[-1], None)
         elif action == "add":
-            parent[draw(st.sampled_from(["reconstruction", "estimator", "detector", "regression", "x"]))] = \
-                draw(st.one_of(HOSTILE, st.dictionaries(st.sampled_from(
-                    ["max_can_gap_s", "gps_timeout_s", "paper", "curvature_coeffs", "gps_white_sigma_m"]),
-                    HOSTILE, max_size=2)))
+            parent[
+                draw(
+                    st.sampled_from(["reconstruction", "estimator", "detector", "regression", "x"])
+                )
+            ] = draw(
+                st.one_of(
+                    HOSTILE,
+                    st.dictionaries(
+                        st.sampled_from(
+                            [
+                                "max_can_gap_s",
+                                "gps_timeout_s",
+                                "paper",
+                                "curvature_coeffs",
+                                "gps_white_sigma_m",
+                            ]
+                        ),
+                        HOSTILE,
+                        max_size=2,
+                    ),
+                )
+            )
         else:
             parent[path[-1]] = draw(HOSTILE)
     return which, doc
@@ -95,11 +137,16 @@ def test_any_file_is_a_profile_or_one_profile_error(tmp_path_factory, data):
 
 def test_nan_and_inf_in_toml_are_refused_by_name(tmp_path):
     text = (ROOT / "dbc" / "demo.toml").read_text()
-    for key, value in (("steering_offset_deg = 0.0", "steering_offset_deg = nan"),
-                       ("wheelbase_m = 2.7", "wheelbase_m = inf"), ("speed_scale = 1.0", "speed_scale = inf")):
+    for key, value in (
+        ("steering_offset_deg = 0.0", "steering_offset_deg = nan"),
+        ("wheelbase_m = 2.7", "wheelbase_m = inf"),
+        ("speed_scale = 1.0", "speed_scale = inf"),
+    ):
         path = tmp_path / "p.toml"
         path.write_text(text.replace(key, value))
-        (tmp_path / "canspoofd_demo.dbc").write_text((ROOT / "dbc" / "canspoofd_demo.dbc").read_text())
+        (tmp_path / "canspoofd_demo.dbc").write_text(
+            (ROOT / "dbc" / "canspoofd_demo.dbc").read_text()
+        )
         try:
             load_profile(path)
         except ProfileError as exc:

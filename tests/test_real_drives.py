@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from canspoofd.evaluation import PAPER, dropout_fallback, evaluate_case
-from canspoofd.real_drives import real_cases
-
+from canspoofd.evaluation.real_drives import real_cases
+from canspoofd.evaluation.scoring import PAPER, dropout_fallback, evaluate_case
 from conftest import SHARED_DATA, require_shared_data
 
 
@@ -16,11 +15,19 @@ def cases(tmp_path_factory):
     return {c.name: c for c in real_cases(SHARED_DATA, tmp_path_factory.mktemp("real"))}
 
 
-CLEAN = ["comma2k19_rav4_highway", "openxc_ford_dearborn", "openxc_ford_dearborn_calibrated_in_sample"]
+CLEAN = [
+    "comma2k19_rav4_highway",
+    "openxc_ford_dearborn",
+    "openxc_ford_dearborn_calibrated_in_sample",
+]
 
 
 def shipped_ford_turns(cases):
-    return [c for c in cases.values() if c.attack == "turn" and c.group.startswith("openxc_ford_dearborn:")]
+    return [
+        c
+        for c in cases.values()
+        if c.attack == "turn" and c.group.startswith("openxc_ford_dearborn:")
+    ]
 
 
 @pytest.mark.parametrize("method", ["kinematic", "regression"])
@@ -77,11 +84,14 @@ def test_rav4_speeds_and_error(cases):
 
 def test_each_ford_half_is_also_run_with_figures_estimated_on_the_other(cases):
     """Out of sample: the shipped figures saw the whole drive, these saw only the other half."""
-    from canspoofd.noise_estimation import FIGURES
+    from canspoofd.learn.noise_estimation import FIGURES
 
     shipped = cases["openxc_ford_dearborn"]
     for tested, other in (("first", "second"), ("second", "first")):
         case = cases[f"openxc_ford_dearborn_{tested}_half_noise_from_{other}"]
         assert 80 <= len(case.drive.fixes) <= len(shipped.drive.fixes) / 2 + 1
-        assert any(getattr(case.profile.estimator, k) != getattr(shipped.profile.estimator, k) for k in FIGURES)
+        assert any(
+            getattr(case.profile.estimator, k) != getattr(shipped.profile.estimator, k)
+            for k in FIGURES
+        )
         assert case.profile.steering_ratio == shipped.profile.steering_ratio  # the car as shipped

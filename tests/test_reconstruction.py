@@ -3,9 +3,9 @@ import math
 import numpy as np
 import pytest
 
-from canspoofd.kinematics import Pose
-from canspoofd.profile import Reconstruction
-from canspoofd.reconstruction import Epoch, Reconstructor, fit_rigid
+from canspoofd.core.kinematics import Pose
+from canspoofd.core.paper.reconstruction import Epoch, Reconstructor, fit_rigid
+from canspoofd.model.profile import Reconstruction
 
 
 def test_fit_rigid_recovers_rotation_and_translation():
@@ -44,19 +44,25 @@ def test_window_is_lagged_and_maps_dr_to_gps():
 
 
 def test_no_transform_before_the_window_has_travel():
-    rec = Reconstructor(Reconstruction(anchor_lag_s=4.0, align_window_s=5.0, min_align_travel_m=15.0))
+    rec = Reconstructor(
+        Reconstruction(anchor_lag_s=4.0, align_window_s=5.0, min_align_travel_m=15.0)
+    )
     _straight(rec, 3.0)  # nothing is 4 s old yet
     assert rec.align(3.2) is None and rec.predict(Pose()) is None
 
 
 def test_standing_still_keeps_the_rotation():
-    rec = Reconstructor(Reconstruction(anchor_lag_s=2.0, align_window_s=5.0, min_align_travel_m=15.0))
+    rec = Reconstructor(
+        Reconstruction(anchor_lag_s=2.0, align_window_s=5.0, min_align_travel_m=15.0)
+    )
     _straight(rec, 20.0, rotation=math.radians(-30))
     stop = (100 + 200 * math.cos(-math.pi / 6), 50 + 200 * math.sin(-math.pi / 6))
 
     def stand(k):  # stopped: DR stands still, GPS jitters around the stop
         t = 20.2 + k * 0.2
-        rec.add_trusted(Epoch(t, 200.0, 0.0, 200.0, stop[0] + 0.5 * (-1) ** k, stop[1] + 0.3 * (-1) ** (k // 2)))
+        rec.add_trusted(
+            Epoch(t, 200.0, 0.0, 200.0, stop[0] + 0.5 * (-1) ** k, stop[1] + 0.3 * (-1) ** (k // 2))
+        )
         return rec.align(t + 0.2)
 
     for k in range(40):  # long enough for the window to hold only the stop
@@ -69,7 +75,9 @@ def test_standing_still_keeps_the_rotation():
 
 
 def test_freeze_keeps_the_transform_and_drops_unvetted_fixes():
-    rec = Reconstructor(Reconstruction(anchor_lag_s=4.0, align_window_s=5.0, min_align_travel_m=15.0))
+    rec = Reconstructor(
+        Reconstruction(anchor_lag_s=4.0, align_window_s=5.0, min_align_travel_m=15.0)
+    )
     _straight(rec, 30.0)
     before = rec.align(30.0)
     rec.freeze(30.0)

@@ -17,14 +17,13 @@ import os
 import numpy as np
 import pytest
 
-from canspoofd.decode import FrameDecoder
-from canspoofd.engine import Engine
-from canspoofd.events import ALERT_KINDS, SpoofingDetected
-from canspoofd.fixtures import find_fixture, list_fixtures
-from canspoofd.geo import geodesic_distance_m
-from canspoofd.profile import load_profile
-from canspoofd.replay import replay
-
+from canspoofd.core.decode import FrameDecoder
+from canspoofd.core.engine import Engine
+from canspoofd.data import find_fixture, list_fixtures
+from canspoofd.model.events import ALERT_KINDS, SpoofingDetected
+from canspoofd.model.geo import geodesic_distance_m
+from canspoofd.model.profile import load_profile
+from canspoofd.offline.replay import replay
 from conftest import FIXTURES, REPO
 
 GOLDEN = REPO / "tests" / "golden"
@@ -40,18 +39,28 @@ BOUNDS_S = {
 }
 # The consistency detector, same methods: the targets (turn <= 5 s; jump, freeze, delay <= 3 s;
 # the 3 m/s drift well inside the 1 m/s target of 15 s).
-CONSISTENCY_BOUNDS_S = {"attack_turn": 5.0, "attack_jump": 3.0, "attack_delay": 3.0, "attack_freeze": 3.0,
-                        "attack_drift": 15.0}
+CONSISTENCY_BOUNDS_S = {
+    "attack_turn": 5.0,
+    "attack_jump": 3.0,
+    "attack_delay": 3.0,
+    "attack_freeze": 3.0,
+    "attack_drift": 15.0,
+}
 CLEAN = ("clean_urban", "clean_highway", "dropout_30s")
 METHODS = ("kinematic", "regression")
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _run(name: str, method: str, detector: str = "paper", positions: bool = False) -> tuple:
     fixture = find_fixture(name, FIXTURES)
     profile = load_profile(fixture.profile_path)
-    engine = Engine(profile=profile, decoder=FrameDecoder(profile), method=method, detector_name=detector,
-                    positions=positions)
+    engine = Engine(
+        profile=profile,
+        decoder=FrameDecoder(profile),
+        method=method,
+        detector_name=detector,
+        positions=positions,
+    )
     return tuple(replay(engine, fixture.can_log, fixture.nmea))
 
 
@@ -65,7 +74,9 @@ def _canon(value, key=""):
 
 
 def _alert_lines(events: tuple) -> list[str]:
-    return [json.dumps(_canon(e.to_dict()), sort_keys=True) for e in events if e.kind in ALERT_KINDS]
+    return [
+        json.dumps(_canon(e.to_dict()), sort_keys=True) for e in events if e.kind in ALERT_KINDS
+    ]
 
 
 def test_every_fixture_has_a_golden_and_a_bound():
@@ -122,8 +133,15 @@ def test_dropout_is_lost_and_restored_with_reconstructed_positions(detector):
     assert len(backup) == pytest.approx(restored.time - lost.time, abs=1.5)
     # Where the backup said the car was, against the simulator's truth (1 Hz rows, interpolated).
     rows = np.array(fixture.meta["truth"]["rows"])
-    errors = [geodesic_distance_m(p.lat, p.lon, float(np.interp(p.time, rows[:, 0], rows[:, 1])),
-                                  float(np.interp(p.time, rows[:, 0], rows[:, 2]))) for p in backup]
+    errors = [
+        geodesic_distance_m(
+            p.lat,
+            p.lon,
+            float(np.interp(p.time, rows[:, 0], rows[:, 1])),
+            float(np.interp(p.time, rows[:, 0], rows[:, 2])),
+        )
+        for p in backup
+    ]
     assert len(errors) >= 25 and max(errors) < 10.0
 
 
@@ -131,7 +149,9 @@ def test_dropout_is_lost_and_restored_with_reconstructed_positions(detector):
 @pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("name", sorted(set(BOUNDS_S) | set(CLEAN)))
 def test_alert_events_match_the_golden_file(name, method, detector):
-    path = GOLDEN / (f"{name}.{method}.jsonl" if detector == "paper" else f"{name}.{method}.{detector}.jsonl")
+    path = GOLDEN / (
+        f"{name}.{method}.jsonl" if detector == "paper" else f"{name}.{method}.{detector}.jsonl"
+    )
     lines = _alert_lines(_run(name, method, detector))
     if os.environ.get("CANSPOOFD_UPDATE_GOLDEN"):
         path.write_text("".join(line + "\n" for line in lines))

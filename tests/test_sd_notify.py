@@ -6,7 +6,7 @@ import os
 import socket
 import uuid
 
-from canspoofd.sdnotify import SdNotifier, watchdog_usec
+from canspoofd.live.sdnotify import SdNotifier, watchdog_usec
 
 
 def recv_all(sock: socket.socket) -> list[str]:
@@ -56,7 +56,9 @@ def test_gone_manager_does_not_raise(tmp_path):
 
 def test_watchdog_env():
     assert watchdog_usec({"WATCHDOG_USEC": "20000000"}) == 20_000_000
-    assert watchdog_usec({"WATCHDOG_USEC": "20000000", "WATCHDOG_PID": str(os.getpid())}) == 20_000_000
+    assert (
+        watchdog_usec({"WATCHDOG_USEC": "20000000", "WATCHDOG_PID": str(os.getpid())}) == 20_000_000
+    )
     assert watchdog_usec({"WATCHDOG_USEC": "20000000", "WATCHDOG_PID": "1"}) is None
     assert watchdog_usec({"WATCHDOG_USEC": "junk"}) is None
     assert SdNotifier.from_env({"WATCHDOG_USEC": "4000000"}).watchdog_interval_s == 2.0

@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 
 from canspoofd.cli import main
-from canspoofd.decode import FrameDecoder
+from canspoofd.core.decode import FrameDecoder
+from canspoofd.core.nmea import NmeaParser
 from canspoofd.errors import NmeaRejected
-from canspoofd.geo import LocalFrame, course_to_heading_rad, wrap_pi
-from canspoofd.nmea import NmeaParser
-from canspoofd.profile import load_profile
-from canspoofd.samples import GpsFix, SpeedSample
-from canspoofd.simulate import SPEED_SENSOR_MIN_MPS, AttackSpec, Drive, SimConfig, simulate
+from canspoofd.model.geo import LocalFrame, course_to_heading_rad, wrap_pi
+from canspoofd.model.profile import load_profile
+from canspoofd.model.samples import GpsFix, SpeedSample
+from canspoofd.sim.simulate import SPEED_SENSOR_MIN_MPS, AttackSpec, Drive, SimConfig, simulate
 from canspoofd.sources.logs import FrameRecord, read_candump, read_nmea_file
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,7 +32,9 @@ def profile():
 
 def run(profile, **kwargs) -> Drive:
     attack = kwargs.pop("attack", AttackSpec())
-    return simulate(SimConfig(duration_s=kwargs.pop("duration_s", 40.0), attack=attack, **kwargs), profile)
+    return simulate(
+        SimConfig(duration_s=kwargs.pop("duration_s", 40.0), attack=attack, **kwargs), profile
+    )
 
 
 def parse_fixes(lines) -> tuple[list[GpsFix], Counter]:
@@ -62,13 +64,28 @@ def truth_xy(drive: Drive, t_abs: float) -> tuple[float, float]:
 
 def _cli(tmp_path: Path, name: str, *extra: str) -> Path:
     prefix = tmp_path / name
-    assert main(["simulate", "--out", str(prefix), "--profile", str(PROFILE_PATH), "--duration", "20",
-                 *extra]) == 0
+    assert (
+        main(
+            [
+                "simulate",
+                "--out",
+                str(prefix),
+                "--profile",
+                str(PROFILE_PATH),
+                "--duration",
+                "20",
+                *extra,
+            ]
+        )
+        == 0
+    )
     return prefix
 
 
 def _read(prefix: Path) -> dict[str, bytes]:
-    return {ext: prefix.with_name(prefix.name + ext).read_bytes() for ext in (".log", ".nmea", ".json")}
+    return {
+        ext: prefix.with_name(prefix.name + ext).read_bytes() for ext in (".log", ".nmea", ".json")
+    }
 
 
 def test_same_seed_same_bytes_other_seed_differs(tmp_path, capsys):
@@ -96,8 +113,22 @@ def test_json_describes_the_drive(tmp_path):
 
 
 def test_reproduce_command_reproduces(tmp_path):
-    prefix = _cli(tmp_path, "r", "--seed", "3", "--attack", "delay", "--attack-start", "8", "--delay-s", "4",
-                  "--gps-rate", "10", "--true-steering-offset-deg", "2.5")
+    prefix = _cli(
+        tmp_path,
+        "r",
+        "--seed",
+        "3",
+        "--attack",
+        "delay",
+        "--attack-start",
+        "8",
+        "--delay-s",
+        "4",
+        "--gps-rate",
+        "10",
+        "--true-steering-offset-deg",
+        "2.5",
+    )
     first = _read(prefix)
     command = json.loads(first[".json"])["command"].split()
     assert command[:2] == ["canspoofd", "simulate"]
@@ -106,8 +137,24 @@ def test_reproduce_command_reproduces(tmp_path):
 
 
 def test_bad_arguments_are_one_line_errors(tmp_path, capsys):
-    assert main(["simulate", "--out", str(tmp_path / "x"), "--profile", str(PROFILE_PATH), "--duration", "20",
-                 "--attack", "turn", "--attack-start", "19"]) == 2
+    assert (
+        main(
+            [
+                "simulate",
+                "--out",
+                str(tmp_path / "x"),
+                "--profile",
+                str(PROFILE_PATH),
+                "--duration",
+                "20",
+                "--attack",
+                "turn",
+                "--attack-start",
+                "19",
+            ]
+        )
+        == 2
+    )
     assert "no turn" in capsys.readouterr().err
 
 
@@ -123,7 +170,7 @@ def test_frame_rates_and_log_format(profile, tmp_path):
     assert path.read_text().startswith("(17672256")
     assert " vcan0 " in path.read_text().splitlines()[0]
     times = [r.time for r in records]
-    assert times == sorted(times) and START <= times[0] and times[-1] < START + 20.0
+    assert times == sorted(times) and times[0] >= START and times[-1] < START + 20.0
     rates = {k: v / 20.0 for k, v in Counter(r.frame_id for r in records).items()}
     expected = {0x1F4: 50, 0x186: 100, 0x200: 50, 0x220: 25, 0x420: 5, 0x2F8: 20, 0x6A1: 1}
     assert set(rates) == set(expected)
@@ -134,8 +181,14 @@ def test_frame_rates_and_log_format(profile, tmp_path):
 
 @pytest.mark.parametrize("noise", [0.0, 1.0])
 def test_speed_and_steering_decode_to_truth(profile, noise):
-    drive = run(profile, duration_s=30.0, sensor_noise_scale=noise, speed_scale_error=0.02,
-                true_steering_offset_deg=3.0, true_steering_ratio=14.0)
+    drive = run(
+        profile,
+        duration_s=30.0,
+        sensor_noise_scale=noise,
+        speed_scale_error=0.02,
+        true_steering_offset_deg=3.0,
+        true_steering_ratio=14.0,
+    )
     decoder = FrameDecoder(profile)
     # Half a DBC step (0.01 km/h, 0.1 deg) plus five sigma of the sensor noise.
     speed_tol = 0.005 / 3.6 + noise * 5 * 0.03 / 3.6 + 1e-9
@@ -161,7 +214,9 @@ def test_speed_and_steering_decode_to_truth(profile, noise):
         assert all((b - a) % 16 == 1 for a, b in zip(seq, seq[1:]))
     # The true offset shows as the wheel reading on straight road.
     straight = np.abs(drive.truth.road_wheel_rad) < 1e-3
-    assert np.degrees(np.median(drive.truth.steering_wheel_rad[straight])) == pytest.approx(3.0, abs=0.3)
+    assert np.degrees(np.median(drive.truth.steering_wheel_rad[straight])) == pytest.approx(
+        3.0, abs=0.3
+    )
 
 
 def test_drive_is_realistic(profile):
@@ -189,7 +244,9 @@ def test_nmea_parses_without_rejections(profile, tmp_path):
     assert len(fixes) == 150 and len(drive.gps.lines) == 300
     assert [f.time for f in fixes[:3]] == [START, START + 0.2, START + 0.4]
     # RMC comes before its GGA, so the first fix has no GGA data yet.
-    assert all(8 <= f.satellites <= 12 and 0.8 <= f.hdop <= 1.2 and f.quality == 1 for f in fixes[1:])
+    assert all(
+        8 <= f.satellites <= 12 and 0.8 <= f.hdop <= 1.2 and f.quality == 1 for f in fixes[1:]
+    )
     errors = [math.dist(fix_xy(drive, f), truth_xy(drive, f.time)) for f in fixes]
     assert 0.3 < float(np.mean(errors)) < 4.0 and max(errors) < 8.0  # receiver noise, not more
     path = tmp_path / "d.nmea"
@@ -218,7 +275,10 @@ def exact(profile, attack: AttackSpec, **kwargs) -> tuple[Drive, list[GpsFix]]:
 
 
 def offsets(drive: Drive, fixes: list[GpsFix], delay_s: float = 0.0) -> list[tuple[float, float]]:
-    return [(f.time - START, math.dist(fix_xy(drive, f), truth_xy(drive, f.time - delay_s))) for f in fixes]
+    return [
+        (f.time - START, math.dist(fix_xy(drive, f), truth_xy(drive, f.time - delay_s)))
+        for f in fixes
+    ]
 
 
 def test_jump_offsets_by_jump_m_to_the_left(profile):
@@ -229,7 +289,9 @@ def test_jump_offsets_by_jump_m_to_the_left(profile):
     fix = next(f for f in fixes if f.time - START >= 12.0)
     gx, gy = fix_xy(drive, fix)
     tx, ty = truth_xy(drive, fix.time)
-    assert -math.sin(heading) * (gx - tx) + math.cos(heading) * (gy - ty) == pytest.approx(50.0, abs=0.05)
+    assert -math.sin(heading) * (gx - tx) + math.cos(heading) * (gy - ty) == pytest.approx(
+        50.0, abs=0.05
+    )
 
 
 def test_drift_grows_at_drift_mps(profile):
@@ -266,7 +328,9 @@ def test_push_reports_the_truth_delay_s_ahead(profile):
     late = [f for f in fixes if 12.0 <= f.time - START < 40.0 - 3.0]
     assert all(d < 0.05 for _, d in offsets(drive, early))
     assert all(d < 0.05 for _, d in offsets(drive, late, delay_s=-3.0))
-    assert max(d for _, d in offsets(drive, late)) > 10.0  # ahead of the car, by about 3 s of driving
+    assert (
+        max(d for _, d in offsets(drive, late)) > 10.0
+    )  # ahead of the car, by about 3 s of driving
     ve, vn = drive.truth.ground_velocity(np.array([f.time - START + 3.0 for f in late]))
     assert [f.speed_mps for f in late] == pytest.approx(np.hypot(ve, vn).tolist(), abs=0.01)
     assert drive.config.attack.params()["push_s"] == 3.0
@@ -290,13 +354,16 @@ def test_turn_mirrors_the_true_turn(profile):
     assert spoof_change == pytest.approx(-true_change, abs=math.radians(2.0))
     # Same speed, and the two tracks part: tens of metres apart a few seconds after the turn.
     assert [f.speed_mps for f in during] == pytest.approx(
-        [math.hypot(*drive.truth.ground_velocity(f.time - START)) for f in during], abs=0.01)
+        [math.hypot(*drive.truth.ground_velocity(f.time - START)) for f in during], abs=0.01
+    )
     assert max(d for _, d in offsets(drive, during)) > 30.0
     assert window.detail["true_turn"] == ("left" if true_change > 0 else "right")
 
 
 def test_highway_turn_attack_uses_the_next_curve(profile):
-    drive, fixes = exact(profile, AttackSpec("turn", start_s=5.0), duration_s=60.0, scenario="highway")
+    drive, fixes = exact(
+        profile, AttackSpec("turn", start_s=5.0), duration_s=60.0, scenario="highway"
+    )
     assert drive.attack is not None and drive.attack.start_s < 60.0
     assert max(d for _, d in offsets(drive, fixes)) > 1.0
 

@@ -19,7 +19,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="canspoofd",
         description="Detect GPS spoofing by checking GNSS fixes against dead reckoning from CAN "
-                    "speed and steering. With no subcommand: run the live daemon.")
+        "speed and steering. With no subcommand: run the live daemon.",
+    )
     parser.add_argument("--version", action="version", version=f"canspoofd {__version__}")
     live.add_arguments(parser)
     parser.set_defaults(func=live.run)

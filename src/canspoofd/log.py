@@ -13,8 +13,10 @@ def configure(*, json: bool, stream: TextIO | None = None, level: int = logging.
     # JSON: a traceback as the "exception" string (the renderer alone writes "exc_info": true and
     # loses it); the console renderer formats exc_info itself.
     renderers: list[structlog.types.Processor] = (
-        [structlog.processors.format_exc_info, structlog.processors.JSONRenderer()] if json
-        else [structlog.dev.ConsoleRenderer(colors=False)])
+        [structlog.processors.format_exc_info, structlog.processors.JSONRenderer()]
+        if json
+        else [structlog.dev.ConsoleRenderer(colors=False)]
+    )
     structlog.configure(
         processors=[
             structlog.processors.add_log_level,
@@ -27,14 +29,20 @@ def configure(*, json: bool, stream: TextIO | None = None, level: int = logging.
     )
 
 
-def get_logger(name: str) -> structlog.typing.FilteringBoundLogger:
-    return structlog.get_logger(name)
+def get_logger(name: str, **context: object) -> structlog.typing.FilteringBoundLogger:
+    """The one logger factory: every line carries ``logger=name`` and the given context."""
+    logger: structlog.typing.FilteringBoundLogger = structlog.get_logger(name).bind(
+        logger=name, **context
+    )
+    return logger
 
 
 class RejectLogger:
     """Logs the first rejections of each kind, then every power of ten, so floods stay readable."""
 
-    def __init__(self, logger: structlog.typing.FilteringBoundLogger, *, quiet: tuple[str, ...] = ()) -> None:
+    def __init__(
+        self, logger: structlog.typing.FilteringBoundLogger, *, quiet: tuple[str, ...] = ()
+    ) -> None:
         self._log = logger
         self._quiet = set(quiet)
 
@@ -42,7 +50,9 @@ class RejectLogger:
         if f"{source}_{reason}" in self._quiet:
             return
         if worth_logging(count):
-            self._log.warning("input_rejected", source=source, reason=reason, detail=detail, count=count)
+            self._log.warning(
+                "input_rejected", source=source, reason=reason, detail=detail, count=count
+            )
 
 
 def worth_logging(count: int) -> bool:

@@ -7,7 +7,6 @@ import tempfile
 from pathlib import Path
 
 import pytest
-
 from daemon_harness import FIGURES, IFACE, DaemonProcess, Drive, Playback, PtyGps, restore_link
 
 
@@ -20,6 +19,7 @@ def pytest_terminal_summary(terminalreporter):
 
 
 # -- fixtures -------------------------------------------------------------------------------------
+
 
 @pytest.fixture
 def vcan_link():

@@ -31,9 +31,10 @@ import threading
 import time
 import tty
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 REPO = Path(__file__).resolve().parents[2]
 FIXTURES = REPO / "vcan_fixtures"
@@ -54,6 +55,7 @@ def figure(text: str) -> None:
 
 # -- small utilities ------------------------------------------------------------------------------
 
+
 def ip(*args: str) -> None:
     subprocess.run(["ip", *args], check=True)
 
@@ -68,8 +70,14 @@ def restore_link(iface: str = IFACE) -> None:
     ip("link", "set", iface, "up")
 
 
-def wait_for(pred: Callable[[], Any], timeout: float, what: str, *,
-             alive: Callable[[], None] | None = None, poll: float = 0.05) -> Any:
+def wait_for(
+    pred: Callable[[], Any],
+    timeout: float,
+    what: str,
+    *,
+    alive: Callable[[], None] | None = None,
+    poll: float = 0.05,
+) -> Any:
     """Poll ``pred`` until it is truthy (TCG guests are slow: never a fixed sleep)."""
     end = time.monotonic() + timeout
     while True:
@@ -99,12 +107,14 @@ def can_stats() -> dict[str, int]:
 
 
 def link_stats(iface: str = IFACE) -> dict[str, dict[str, int]]:
-    out = subprocess.run(["ip", "-s", "-j", "link", "show", iface], check=True, capture_output=True,
-                         text=True).stdout
+    out = subprocess.run(
+        ["ip", "-s", "-j", "link", "show", iface], check=True, capture_output=True, text=True
+    ).stdout
     return json.loads(out)[0]["stats64"]
 
 
 # -- drives ---------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class Drive:
@@ -113,9 +123,9 @@ class Drive:
     name: str
     meta: dict[str, Any]
     frame_times: list[float]
-    frame_lines: list[str]          # candump -L lines, newline included
+    frame_lines: list[str]  # candump -L lines, newline included
     sentence_times: list[float]
-    sentence_lines: list[str]       # without line end
+    sentence_lines: list[str]  # without line end
 
     @property
     def start(self) -> float:
@@ -126,13 +136,22 @@ class Drive:
         attack = self.meta.get("attack") or {}
         return attack.get("start_time") if attack.get("kind") not in (None, "none") else None
 
-    def window(self, lo_s: float, hi_s: float) -> "Drive":
+    def window(self, lo_s: float, hi_s: float) -> Drive:
         """The part of the drive from lo_s to hi_s seconds after its start (a 'prefix' when lo_s is 0)."""
         lo, hi = self.start + lo_s, self.start + hi_s
         f0, f1 = bisect.bisect_left(self.frame_times, lo), bisect.bisect_left(self.frame_times, hi)
-        s0, s1 = bisect.bisect_left(self.sentence_times, lo), bisect.bisect_left(self.sentence_times, hi)
-        return Drive(self.name, self.meta, self.frame_times[f0:f1], self.frame_lines[f0:f1],
-                     self.sentence_times[s0:s1], self.sentence_lines[s0:s1])
+        s0, s1 = (
+            bisect.bisect_left(self.sentence_times, lo),
+            bisect.bisect_left(self.sentence_times, hi),
+        )
+        return Drive(
+            self.name,
+            self.meta,
+            self.frame_times[f0:f1],
+            self.frame_lines[f0:f1],
+            self.sentence_times[s0:s1],
+            self.sentence_lines[s0:s1],
+        )
 
     def frames_between(self, lo: float, hi: float) -> tuple[list[float], list[str]]:
         """Frames with lo <= log time < hi (absolute log times)."""
@@ -148,7 +167,7 @@ def frame_id(line: str) -> int:
     return int(line.split()[2].split("#", 1)[0], 16)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def load_drive(name: str) -> Drive:
     from canspoofd.sources.logs import read_nmea_file  # the NMEA times as the project reads them
 
@@ -157,25 +176,28 @@ def load_drive(name: str) -> Drive:
     with (FIXTURES / f"{name}.log").open() as handle:
         for line in handle:
             if line.startswith("("):
-                times.append(float(line[1:line.index(")")]))
+                times.append(float(line[1 : line.index(")")]))
                 lines.append(line)
     records = list(read_nmea_file(FIXTURES / f"{name}.nmea"))  # a stream: read it once
     return Drive(name, meta, times, lines, [r.time for r in records], [r.line for r in records])
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def decoded_ids() -> dict[str, int]:
     """{'speed': id, 'steering': id}: the IDs the daemon installs kernel filters for (demo profile)."""
-    from canspoofd.decode import load_dbc
-    from canspoofd.profile import load_profile
+    from canspoofd.core.decode import load_dbc
+    from canspoofd.model.profile import load_profile
 
     profile = load_profile(PROFILE)
     db = load_dbc(profile.dbc_path, strict=profile.dbc_strict)
-    return {kind: db.get_message_by_name(spec.message).frame_id
-            for kind, spec in (("speed", profile.speed), ("steering", profile.steering))}
+    return {
+        kind: db.get_message_by_name(spec.message).frame_id
+        for kind, spec in (("speed", profile.speed), ("steering", profile.steering))
+    }
 
 
 # -- the GPS: a pty behind a symlink --------------------------------------------------------------
+
 
 class PtyGps:
     """A GPS "serial port": a pty whose slave the daemon opens through a symlink.
@@ -213,8 +235,10 @@ class PtyGps:
             deadline = time.monotonic() + patience_s
             while view:
                 try:
-                    view = view[os.write(self.master, view):]
-                except BlockingIOError:  # the daemon is behind (a TCG guest stalls): give it a moment
+                    view = view[os.write(self.master, view) :]
+                except (
+                    BlockingIOError
+                ):  # the daemon is behind (a TCG guest stalls): give it a moment
                     if time.monotonic() > deadline:
                         self.write_failures += 1
                         return False
@@ -244,6 +268,7 @@ class PtyGps:
 
 
 # -- readers --------------------------------------------------------------------------------------
+
 
 class LineLog:
     """JSON lines read by a thread from a stream; non-JSON lines kept as {'raw': ...}."""
@@ -318,7 +343,7 @@ class NotifySocket:
         while not self._closed:
             try:
                 data = self.sock.recv(65536)
-            except socket.timeout:
+            except TimeoutError:
                 continue
             except OSError:
                 return
@@ -332,7 +357,11 @@ class NotifySocket:
         for wall, text in list(self.messages):
             for part in text.split("\n"):
                 if part.startswith("STATUS=") and (m := STATUS_RE.search(part)):
-                    out.append(Status(wall, part[7:], int(m.group(1)), int(m.group(2)), m.group(3), m.group(4)))
+                    out.append(
+                        Status(
+                            wall, part[7:], int(m.group(1)), int(m.group(2)), m.group(3), m.group(4)
+                        )
+                    )
         return out
 
     def last_status(self) -> Status | None:
@@ -347,18 +376,21 @@ class NotifySocket:
 
 # -- the daemon -----------------------------------------------------------------------------------
 
+
 @dataclass
 class Stopped:
     returncode: int
-    summary: dict[str, Any]            # the summary event from the alert socket
+    summary: dict[str, Any]  # the summary event from the alert socket
     counts: dict[str, int]
-    stop_s: float                      # SIGTERM to exit
+    stop_s: float  # SIGTERM to exit
 
 
 class DaemonProcess:
     """`python -m canspoofd --iface vcan0 --gps LINK ...` as a separate process."""
 
-    def __init__(self, workdir: Path, gps: PtyGps, args: list[str], *, watchdog_usec: int | None) -> None:
+    def __init__(
+        self, workdir: Path, gps: PtyGps, args: list[str], *, watchdog_usec: int | None
+    ) -> None:
         self.workdir = workdir
         self.gps = gps
         self.alert_path = workdir / "alerts.sock"
@@ -370,12 +402,25 @@ class DaemonProcess:
             env["WATCHDOG_USEC"] = str(watchdog_usec)
         else:
             env.pop("WATCHDOG_USEC", None)
-        self.argv = [sys.executable, "-m", "canspoofd", "--iface", IFACE, "--gps", str(gps.link),
-                     "--profile", str(PROFILE), "--alert-socket", str(self.alert_path), *args]
+        self.argv = [
+            sys.executable,
+            "-m",
+            "canspoofd",
+            "--iface",
+            IFACE,
+            "--gps",
+            str(gps.link),
+            "--profile",
+            str(PROFILE),
+            "--alert-socket",
+            str(self.alert_path),
+            *args,
+        ]
         self.started_monotonic = time.monotonic()
         self._stderr = self.stderr_path.open("wb")
-        self.proc = subprocess.Popen(self.argv, stdout=subprocess.PIPE, stderr=self._stderr, env=env,
-                                     start_new_session=True)
+        self.proc = subprocess.Popen(
+            self.argv, stdout=subprocess.PIPE, stderr=self._stderr, env=env, start_new_session=True
+        )
         self.stdout = LineLog(self.proc.stdout, "daemon stdout reader")
         self.alerts: AlertClient | None = None
         self.ready_s: float | None = None
@@ -389,27 +434,43 @@ class DaemonProcess:
     def check_alive(self) -> None:
         rc = self.proc.poll()
         if rc is not None:
-            raise AssertionError(f"daemon exited with status {rc}; stderr: {self.stderr_tail()!r}; "
-                                 f"last stdout: {self.stdout.items[-5:]!r}")
+            raise AssertionError(
+                f"daemon exited with status {rc}; stderr: {self.stderr_tail()!r}; "
+                f"last stdout: {self.stdout.items[-5:]!r}"
+            )
 
     def wait_ready(self, timeout: float = 180.0) -> None:
-        wait_for(lambda: self.notify.seen("READY=1"), timeout, "READY=1 from the daemon", alive=self.check_alive)
+        wait_for(
+            lambda: self.notify.seen("READY=1"),
+            timeout,
+            "READY=1 from the daemon",
+            alive=self.check_alive,
+        )
         self.ready_s = time.monotonic() - self.started_monotonic
         self.alerts = AlertClient(self.alert_path)
-        wait_for(lambda: self.alerts.events("started"), 30, "the started event on the alert socket",
-                 alive=self.check_alive)
+        wait_for(
+            lambda: self.alerts.events("started"),
+            30,
+            "the started event on the alert socket",
+            alive=self.check_alive,
+        )
 
     def logs(self, kind: str) -> list[dict[str, Any]]:
         return self.stdout.events(kind)
 
     def wait_log(self, kind: str, count: int = 1, timeout: float = 30.0) -> dict[str, Any]:
-        wait_for(lambda: len(self.logs(kind)) >= count, timeout, f"{count}x {kind!r} in the daemon's log",
-                 alive=self.check_alive)
+        wait_for(
+            lambda: len(self.logs(kind)) >= count,
+            timeout,
+            f"{count}x {kind!r} in the daemon's log",
+            alive=self.check_alive,
+        )
         return self.logs(kind)[count - 1]
 
     def wait_status(self, pred: Callable[[Status], bool], timeout: float, what: str) -> Status:
         def found():
             return next((s for s in self.notify.statuses() if pred(s)), None)
+
         return wait_for(found, timeout, what, alive=self.check_alive)
 
     def stop(self, timeout: float = 90.0) -> Stopped:
@@ -438,20 +499,29 @@ class DaemonProcess:
 
 # -- playback: CAN through canplayer, NMEA through the pty, on one clock ---------------------------
 
+
 class CanSegment:
     """One canplayer process playing some of a drive's lines from stdin at their recorded pace."""
 
-    def __init__(self, lines: list[str], ids: Counter[int], *, ignore_timestamps: bool = False,
-                 iface: str = IFACE) -> None:
+    def __init__(
+        self,
+        lines: list[str],
+        ids: Counter[int],
+        *,
+        ignore_timestamps: bool = False,
+        iface: str = IFACE,
+    ) -> None:
         self.lines = lines
         self.ids = ids
         argv = ["canplayer", *(["-t"] if ignore_timestamps else []), f"{iface}={LOG_IFACE}"]
-        self.proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
-                                     stderr=subprocess.PIPE)
+        self.proc = subprocess.Popen(
+            argv, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+        )
         self.writer: threading.Thread | None = None
 
     def feed_at(self, wall: float) -> None:
         """Write the lines into canplayer's stdin from ``wall`` on (it syncs on the first one)."""
+
         def write() -> None:
             sleep_until_wall(wall)
             try:
@@ -460,6 +530,7 @@ class CanSegment:
                 self.proc.stdin.close()
             except (BrokenPipeError, OSError, ValueError):
                 pass  # canplayer died; wait() reports it
+
         self.writer = threading.Thread(target=write, daemon=True, name="canplayer feeder")
         self.writer.start()
 
@@ -478,15 +549,20 @@ class CanSegment:
             self.proc.wait(10)
 
 
-def first_frame_stamp(lines: list[str], segment_start: Callable[[], CanSegment], timeout: float = 30.0
-                      ) -> tuple[CanSegment, float]:
+def first_frame_stamp(
+    lines: list[str], segment_start: Callable[[], CanSegment], timeout: float = 30.0
+) -> tuple[CanSegment, float]:
     """Start a segment and return it with the kernel's receive time of its first frame."""
     can_id = frame_id(lines[0])
     sock = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
     try:
         mask = 0x1FFFFFFF if can_id > 0x7FF else 0x7FF
         flag = 0x80000000 if can_id > 0x7FF else 0
-        sock.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER, struct.pack("=II", can_id | flag, mask | flag))
+        sock.setsockopt(
+            socket.SOL_CAN_RAW,
+            socket.CAN_RAW_FILTER,
+            struct.pack("=II", can_id | flag, mask | flag),
+        )
         sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMP, 1)
         sock.bind((IFACE,))
         sock.settimeout(timeout)
@@ -514,7 +590,9 @@ class Playback:
         self.gps = gps
         self.base_log: float | None = None
         self.base_wall: float | None = None
-        self.latency_s = 0.0  # from writing canplayer's first line to the kernel's stamp on its frame
+        self.latency_s = (
+            0.0  # from writing canplayer's first line to the kernel's stamp on its frame
+        )
         self.segments: list[CanSegment] = []
         self.sent = Counter()  # frames handed to canplayer, by ID
         self.epochs_written = 0

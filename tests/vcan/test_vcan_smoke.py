@@ -20,9 +20,7 @@ import time
 import pytest
 
 IN_TIER = bool(os.environ.get("CANSPOOFD_VCAN_TIER"))
-pytestmark = pytest.mark.skipif(
-    not IN_TIER, reason="vcan tier only: run via tests/vcan/run"
-)
+pytestmark = pytest.mark.skipif(not IN_TIER, reason="vcan tier only: run via tests/vcan/run")
 
 
 def ip(*args):
@@ -50,9 +48,11 @@ def vcan0():
 
 def test_python_can_roundtrip(vcan0):
     import can  # in the tier, a missing python-can is a failure
-    with can.Bus(interface="socketcan", channel=vcan0) as tx, can.Bus(
-        interface="socketcan", channel=vcan0
-    ) as rx:
+
+    with (
+        can.Bus(interface="socketcan", channel=vcan0) as tx,
+        can.Bus(interface="socketcan", channel=vcan0) as rx,
+    ):
         tx.send(can.Message(arbitration_id=0x123, data=b"\x11\x22", is_extended_id=False))
         msg = rx.recv(timeout=10)
         assert msg is not None
@@ -74,9 +74,7 @@ def test_link_down_up_delete_readd(vcan0):
 
 
 def test_cansend_seen_by_candump(vcan0):
-    dump = subprocess.Popen(
-        ["candump", "-n", "1", vcan0], stdout=subprocess.PIPE, text=True
-    )
+    dump = subprocess.Popen(["candump", "-n", "1", vcan0], stdout=subprocess.PIPE, text=True)
     try:
         # candump needs a moment to bind; resend until it has seen a frame.
         deadline = time.monotonic() + 20

@@ -4,37 +4,75 @@ from __future__ import annotations
 
 import argparse
 import sys
-from contextlib import contextmanager
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TextIO
 
-from canspoofd.decode import FrameDecoder
-from canspoofd.engine import DEFAULT_DETECTOR, DETECTORS, METHODS, Engine, RejectHook
-from canspoofd.profile import VehicleProfile, load_profile
+from canspoofd.core.decode import FrameDecoder
+from canspoofd.core.engine import DEFAULT_DETECTOR, DETECTORS, METHODS, Engine, RejectHook
+from canspoofd.model.profile import VehicleProfile, load_profile
 
 
-def add_core_options(parser: argparse.ArgumentParser, *, profile_default: str | None = None) -> None:
-    parser.add_argument("--profile", default=profile_default, required=profile_default is None,
-                        help="vehicle profile TOML" + (f" (default {profile_default})" if profile_default else ""))
-    parser.add_argument("--method", choices=METHODS, default="kinematic",
-                        help="reconstruction: the kinematic model (Method I) or the regression (Method II)")
-    parser.add_argument("--detector", choices=DETECTORS, default=DEFAULT_DETECTOR,
-                        help="detection rule: the estimator's consistency tests (default) or the paper's")
-    parser.add_argument("--threshold-m", type=float, default=None,
-                        help="paper detector: distance threshold (default from the profile, 15 m)")
-    parser.add_argument("--consecutive", type=int, default=None,
-                        help="paper detector: fixes over the threshold in a row (default 10 for Method I, 1 for II)")
-    parser.add_argument("--positions", action="store_true",
-                        help="also emit position events (GPS, or the reconstruction while GPS is lost or distrusted)")
+def add_core_options(
+    parser: argparse.ArgumentParser, *, profile_default: str | None = None
+) -> None:
+    parser.add_argument(
+        "--profile",
+        default=profile_default,
+        required=profile_default is None,
+        help="vehicle profile TOML" + (f" (default {profile_default})" if profile_default else ""),
+    )
+    parser.add_argument(
+        "--method",
+        choices=METHODS,
+        default="kinematic",
+        help="reconstruction: the kinematic model (Method I) or the regression (Method II)",
+    )
+    parser.add_argument(
+        "--detector",
+        choices=DETECTORS,
+        default=DEFAULT_DETECTOR,
+        help="detection rule: the estimator's consistency tests (default) or the paper's",
+    )
+    parser.add_argument(
+        "--threshold-m",
+        type=float,
+        default=None,
+        help="paper detector: distance threshold (default from the profile, 15 m)",
+    )
+    parser.add_argument(
+        "--consecutive",
+        type=int,
+        default=None,
+        help="paper detector: fixes over the threshold in a row (default 10 for Method I, 1 for II)",
+    )
+    parser.add_argument(
+        "--positions",
+        action="store_true",
+        help="also emit position events (GPS, or the reconstruction while GPS is lost or distrusted)",
+    )
 
 
-def make_engine(args: argparse.Namespace, *, mode: str, profile: VehicleProfile | None = None,
-                on_reject: RejectHook | None = None) -> Engine:
+def make_engine(
+    args: argparse.Namespace,
+    *,
+    mode: str,
+    profile: VehicleProfile | None = None,
+    on_reject: RejectHook | None = None,
+) -> Engine:
     profile = profile or load_profile(args.profile)
-    return Engine(profile=profile, decoder=FrameDecoder(profile), method=args.method,
-                  detector_name=args.detector, positions=args.positions, mode=mode,
-                  threshold_m=args.threshold_m, consecutive=args.consecutive, on_reject=on_reject)
+    return Engine(
+        profile=profile,
+        decoder=FrameDecoder(profile),
+        method=args.method,
+        detector_name=args.detector,
+        positions=args.positions,
+        mode=mode,
+        threshold_m=args.threshold_m,
+        consecutive=args.consecutive,
+        on_reject=on_reject,
+    )
 
 
 @contextmanager

@@ -5,22 +5,27 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from canspoofd.decode import FrameDecoder
-from canspoofd.engine import DEFAULT_DETECTOR, DETECTORS, METHODS, Engine
-from canspoofd.events import Position, Summary
-from canspoofd.fixtures import DEFAULT_DIR, DEMO_FIXTURE, find_fixture
+from canspoofd.core.decode import FrameDecoder
+from canspoofd.core.engine import DEFAULT_DETECTOR, DETECTORS, METHODS, Engine
+from canspoofd.data import DEFAULT_DIR, DEMO_FIXTURE, find_fixture
+from canspoofd.evaluation.plot import plot_track
 from canspoofd.log import configure
-from canspoofd.plot import plot_track
-from canspoofd.profile import load_profile
-from canspoofd.replay import replay
+from canspoofd.model.events import Position, Summary
+from canspoofd.model.profile import load_profile
+from canspoofd.offline.replay import replay
 from canspoofd.sinks.human import format_event
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
-    parser = sub.add_parser("demo", help="replay a bundled attacked drive and plot it",
-                            description="Replay a drive from vcan_fixtures/ through the full pipeline, print "
-                                        "human-readable alerts and a summary, and write a PNG plot.")
-    parser.add_argument("--fixture", default=DEMO_FIXTURE, help=f"fixture name (default {DEMO_FIXTURE})")
+    parser = sub.add_parser(
+        "demo",
+        help="replay a bundled attacked drive and plot it",
+        description="Replay a drive from vcan_fixtures/ through the full pipeline, print "
+        "human-readable alerts and a summary, and write a PNG plot.",
+    )
+    parser.add_argument(
+        "--fixture", default=DEMO_FIXTURE, help=f"fixture name (default {DEMO_FIXTURE})"
+    )
     parser.add_argument("--fixtures-dir", type=Path, default=DEFAULT_DIR)
     parser.add_argument("--method", choices=METHODS, default="kinematic")
     parser.add_argument("--detector", choices=DETECTORS, default=DEFAULT_DETECTOR)
@@ -32,15 +37,28 @@ def run(args: argparse.Namespace) -> int:
     configure(json=False)
     fixture = find_fixture(args.fixture, args.fixtures_dir)
     profile = load_profile(fixture.profile_path)
-    engine = Engine(profile=profile, decoder=FrameDecoder(profile), method=args.method, detector_name=args.detector,
-                    record_trace=True)
-    rule = (f"the paper's detector ({engine.detector.threshold_m:g} m, {engine.detector.consecutive} fixes in a row)"
-            if args.detector == "paper" else "the consistency detector (chi-square gates on the estimator, "
-                                             "1e-7 per test and fix)")
-    print(f"canspoofd demo: {fixture.name} ({fixture.attack} attack"
-          + (f", starting {fixture.attack_start - float(fixture.meta.get('start_time', fixture.attack_start)):.0f} s in"
-             if fixture.attack_start is not None else "") + f"), Method {'I' if args.method == 'kinematic' else 'II'}, "
-          + rule)
+    engine = Engine(
+        profile=profile,
+        decoder=FrameDecoder(profile),
+        method=args.method,
+        detector_name=args.detector,
+        record_trace=True,
+    )
+    rule = (
+        f"the paper's detector ({engine.detector.threshold_m:g} m, {engine.detector.consecutive} fixes in a row)"
+        if args.detector == "paper"
+        else "the consistency detector (chi-square gates on the estimator, 1e-7 per test and fix)"
+    )
+    print(
+        f"canspoofd demo: {fixture.name} ({fixture.attack} attack"
+        + (
+            f", starting {fixture.attack_start - float(fixture.meta.get('start_time', fixture.attack_start)):.0f} s in"
+            if fixture.attack_start is not None
+            else ""
+        )
+        + f"), Method {'I' if args.method == 'kinematic' else 'II'}, "
+        + rule
+    )
     events = []
     start = None
     for event in replay(engine, fixture.can_log, fixture.nmea):
@@ -49,12 +67,25 @@ def run(args: argparse.Namespace) -> int:
             events.append(event)
             print(format_event(event, start_time=start))
         if isinstance(event, Summary) and fixture.attack_start is not None:
-            detected = [e for e in events if e.kind == "spoofing_detected" and e.time >= fixture.attack_start]
+            detected = [
+                e
+                for e in events
+                if e.kind == "spoofing_detected" and e.time >= fixture.attack_start
+            ]
             if detected:
-                print(f"detected {detected[0].time - fixture.attack_start:.1f} s after the attack began")
+                print(
+                    f"detected {detected[0].time - fixture.attack_start:.1f} s after the attack began"
+                )
             else:
                 print("the attack was NOT detected")
-    out = plot_track(engine.trace, events, args.out, title=f"canspoofd demo: {fixture.name}, {args.method}, {args.detector}",
-                     threshold_m=engine.detector.threshold_m, attack_start=fixture.attack_start, start_time=start)
+    out = plot_track(
+        engine.trace,
+        events,
+        args.out,
+        title=f"canspoofd demo: {fixture.name}, {args.method}, {args.detector}",
+        threshold_m=engine.detector.threshold_m,
+        attack_start=fixture.attack_start,
+        start_time=start,
+    )
     print(f"plot: {out}")
     return 0

@@ -10,34 +10,61 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from canspoofd.engine import DETECTORS, METHODS
+from canspoofd.core.engine import DETECTORS, METHODS
+from canspoofd.data import DEFAULT_DIR
 from canspoofd.errors import CanspoofdError
-from canspoofd.evaluation import (PAPER, Case, Fallback, Result, dropout_fallback, evaluate_case, fallback_table,
-                                  fixture_cases, markdown_table)
-from canspoofd.fixtures import DEFAULT_DIR
-from canspoofd.profile import load_profile
-from canspoofd.real_drives import DEFAULT_SHARED_DATA, real_cases
+from canspoofd.evaluation.real_drives import DEFAULT_SHARED_DATA, real_cases
+from canspoofd.evaluation.scoring import (
+    PAPER,
+    Case,
+    Fallback,
+    Result,
+    dropout_fallback,
+    evaluate_case,
+    fallback_table,
+    fixture_cases,
+    markdown_table,
+)
+from canspoofd.model.profile import load_profile
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
-    parser = sub.add_parser("evaluate", help="reconstruction error, detection delay and false alarms, side by side",
-                            description="Replay every bundled fixture, and the real drives in the shared data "
-                                        "folder when present, with both methods; write a Markdown table, JSON "
-                                        "and one track plot per drive. With --matrix: the simulated "
-                                        "scenario matrix instead.")
+    parser = sub.add_parser(
+        "evaluate",
+        help="reconstruction error, detection delay and false alarms, side by side",
+        description="Replay every bundled fixture, and the real drives in the shared data "
+        "folder when present, with both methods; write a Markdown table, JSON "
+        "and one track plot per drive. With --matrix: the simulated "
+        "scenario matrix instead.",
+    )
     parser.add_argument("--fixtures-dir", type=Path, default=DEFAULT_DIR)
-    parser.add_argument("--shared-data", type=Path, default=DEFAULT_SHARED_DATA,
-                        help=f"folder with real/ and dbc/ (default {DEFAULT_SHARED_DATA}); skipped when absent")
-    parser.add_argument("--out", type=Path, default=None, help="default out/results (out/matrix with --matrix)")
+    parser.add_argument(
+        "--shared-data",
+        type=Path,
+        default=DEFAULT_SHARED_DATA,
+        help=f"folder with real/ and dbc/ (default {DEFAULT_SHARED_DATA}); skipped when absent",
+    )
+    parser.add_argument(
+        "--out", type=Path, default=None, help="default out/results (out/matrix with --matrix)"
+    )
     parser.add_argument("--no-plots", action="store_true")
     matrix = parser.add_argument_group("the scenario matrix (--matrix)")
-    matrix.add_argument("--matrix", action="store_true",
-                        help="instead: every attack on simulated urban and highway drives over --seeds seeds, "
-                             "every method and detector, with a slightly wrong profile per seed; writes "
-                             "matrix.md, matrix.json and plots to --out (default out/matrix)")
-    matrix.add_argument("--seeds", type=int, default=5, help="matrix: seeds per scenario (default 5)")
-    matrix.add_argument("--duration", type=float, default=240.0, help="matrix: seconds per drive (default 240)")
-    matrix.add_argument("--quick", action="store_true", help="matrix: 1 seed, 150 s, a subset of the attacks")
+    matrix.add_argument(
+        "--matrix",
+        action="store_true",
+        help="instead: every attack on simulated urban and highway drives over --seeds seeds, "
+        "every method and detector, with a slightly wrong profile per seed; writes "
+        "matrix.md, matrix.json and plots to --out (default out/matrix)",
+    )
+    matrix.add_argument(
+        "--seeds", type=int, default=5, help="matrix: seeds per scenario (default 5)"
+    )
+    matrix.add_argument(
+        "--duration", type=float, default=240.0, help="matrix: seconds per drive (default 240)"
+    )
+    matrix.add_argument(
+        "--quick", action="store_true", help="matrix: 1 seed, 150 s, a subset of the attacks"
+    )
     matrix.add_argument("--workers", type=int, default=2, help="matrix: processes (default 2)")
     parser.set_defaults(func=run, out=None)
 
@@ -47,13 +74,25 @@ def run(args: argparse.Namespace) -> int:
         return run_matrix(args)
     args.out = args.out or Path("out/results")
     cases = fixture_cases(args.fixtures_dir)
-    cases.extend(real_cases(args.shared_data, args.out / "real", log=lambda m: print(m, file=sys.stderr)))
+    cases.extend(
+        real_cases(args.shared_data, args.out / "real", log=lambda m: print(m, file=sys.stderr))
+    )
     results, fallbacks = evaluate_cases(cases, None if args.no_plots else args.out / "plots")
     args.out.mkdir(parents=True, exist_ok=True)
     table = cases_report(results, fallbacks)
-    (args.out / "results.md").write_text("# canspoofd results\n\nMade by `canspoofd evaluate`.\n\n" + table + "\n")
-    (args.out / "results.json").write_text(json.dumps({"paper": PAPER, "results": [asdict(r) for r in results],
-                                                       "fallback": [asdict(f) for f in fallbacks]}, indent=1))
+    (args.out / "results.md").write_text(
+        "# canspoofd results\n\nMade by `canspoofd evaluate`.\n\n" + table + "\n"
+    )
+    (args.out / "results.json").write_text(
+        json.dumps(
+            {
+                "paper": PAPER,
+                "results": [asdict(r) for r in results],
+                "fallback": [asdict(f) for f in fallbacks],
+            },
+            indent=1,
+        )
+    )
     print(table)
     print(f"\nwrote {args.out / 'results.md'}, {args.out / 'results.json'}", file=sys.stderr)
     return 0
@@ -65,17 +104,24 @@ def evaluate_cases(cases: list[Case], plots: Path | None) -> tuple[list[Result],
     for n, case in enumerate(cases, 1):
         for method in METHODS:
             for detector in DETECTORS:
-                print(f"[{n}/{len(cases)}] {case.name} ({case.source}, {case.attack}), {method}, {detector}",
-                      file=sys.stderr)
+                print(
+                    f"[{n}/{len(cases)}] {case.name} ({case.source}, {case.attack}), {method}, {detector}",
+                    file=sys.stderr,
+                )
                 result, engine, events = evaluate_case(case, method, detector)
                 results.append(result)
                 if plots is not None and engine.trace:
-                    from canspoofd.plot import plot_track
+                    from canspoofd.evaluation.plot import plot_track
 
-                    plot_track(engine.trace, events, plots / f"{case.name}_{method}_{detector}.png",
-                               title=f"{case.name}: {case.attack}, {method}, {detector} detector",
-                               threshold_m=engine.detector.threshold_m, attack_start=case.attack_start,
-                               start_time=case.drive.samples[0].time if case.drive.samples else None)
+                    plot_track(
+                        engine.trace,
+                        events,
+                        plots / f"{case.name}_{method}_{detector}.png",
+                        title=f"{case.name}: {case.attack}, {method}, {detector} detector",
+                        threshold_m=engine.detector.threshold_m,
+                        attack_start=case.attack_start,
+                        start_time=case.drive.samples[0].time if case.drive.samples else None,
+                    )
     fallbacks = []
     for case in cases:
         if case.dropouts:
@@ -87,29 +133,48 @@ def evaluate_cases(cases: list[Case], plots: Path | None) -> tuple[list[Result],
 def cases_report(results: list[Result], fallbacks: list[Fallback]) -> str:
     table = markdown_table(results)
     if fallbacks:
-        table += ("\n\nFallback: 30 s GPS dropouts cut into the real drives every 5 s (from 15 s in); the "
-                  "last reconstructed position before GPS is back, against the real fixes withheld.\n\n"
-                  + fallback_table(fallbacks))
+        table += (
+            "\n\nFallback: 30 s GPS dropouts cut into the real drives every 5 s (from 15 s in); the "
+            "last reconstructed position before GPS is back, against the real fixes withheld.\n\n"
+            + fallback_table(fallbacks)
+        )
     return table
 
 
 def run_matrix(args: argparse.Namespace) -> int:
-    from canspoofd import matrix
+    from canspoofd.evaluation import matrix as matrix
 
     if args.quick:
         args.seeds, args.duration = 1, 150.0
     if args.seeds < 1 or args.duration < matrix.ONSET_S + 30.0:
-        raise CanspoofdError(f"--matrix needs --seeds >= 1 and --duration >= {matrix.ONSET_S + 30.0:g} s")
+        raise CanspoofdError(
+            f"--matrix needs --seeds >= 1 and --duration >= {matrix.ONSET_S + 30.0:g} s"
+        )
     out = args.out or Path("out/matrix")
-    command = shlex.join(["canspoofd", "evaluate", "--matrix", *(["--quick"] if args.quick else
-                          ["--seeds", str(args.seeds), "--duration", f"{args.duration:g}"]), "--out", str(out)])
+    command = shlex.join(
+        [
+            "canspoofd",
+            "evaluate",
+            "--matrix",
+            *(
+                ["--quick"]
+                if args.quick
+                else ["--seeds", str(args.seeds), "--duration", f"{args.duration:g}"]
+            ),
+            "--out",
+            str(out),
+        ]
+    )
     items = matrix.scenarios(args.seeds, args.duration, quick=args.quick)
     began = time.monotonic()
 
     def done(n: int, total: int, sc: matrix.Scenario) -> None:
         spent = time.monotonic() - began
-        print(f"[{n}/{total}] {sc.scenario} seed {sc.seed}: {sc.label}; {spent:.0f} s, "
-              f"ETA {spent / n * (total - n):.0f} s", file=sys.stderr)
+        print(
+            f"[{n}/{total}] {sc.scenario} seed {sc.seed}: {sc.label}; {spent:.0f} s, "
+            f"ETA {spent / n * (total - n):.0f} s",
+            file=sys.stderr,
+        )
 
     raw = matrix.run_matrix(items, workers=args.workers, on_done=done)
     summary = matrix.summarise(raw)
@@ -119,37 +184,72 @@ def run_matrix(args: argparse.Namespace) -> int:
     plots = [] if args.no_plots else write_matrix_plots(raw, items, out)
     out.mkdir(parents=True, exist_ok=True)
     profile = load_profile(matrix.DEFAULT_PROFILE)
-    (out / "matrix.md").write_text(matrix.markdown_report(raw, summary, command=command, seeds=args.seeds,
-                                                          duration_s=args.duration, elapsed_s=elapsed,
-                                                          profile=profile, plots=plots)
-                                 + ("\n## The real drives\n\nThe same detectors and methods on the drives in "
-                                    f"`{args.shared_data}` (`canspoofd evaluate` without `--matrix` adds the "
-                                    "fixtures).\n\n" + cases_report(real_results, real_fallbacks) + "\n"
-                                    if real else ""))
-    extra = {"real": [asdict(r) for r in real_results], "real_fallback": [asdict(f) for f in real_fallbacks]}
-    (out / "matrix.json").write_text(json.dumps(matrix_json(raw, summary, command, args, extra), indent=1) + "\n")
+    (out / "matrix.md").write_text(
+        matrix.markdown_report(
+            raw,
+            summary,
+            command=command,
+            seeds=args.seeds,
+            duration_s=args.duration,
+            elapsed_s=elapsed,
+            profile=profile,
+            plots=plots,
+        )
+        + (
+            "\n## The real drives\n\nThe same detectors and methods on the drives in "
+            f"`{args.shared_data}` (`canspoofd evaluate` without `--matrix` adds the "
+            "fixtures).\n\n" + cases_report(real_results, real_fallbacks) + "\n"
+            if real
+            else ""
+        )
+    )
+    extra = {
+        "real": [asdict(r) for r in real_results],
+        "real_fallback": [asdict(f) for f in real_fallbacks],
+    }
+    (out / "matrix.json").write_text(
+        json.dumps(matrix_json(raw, summary, command, args, extra), indent=1) + "\n"
+    )
     print(matrix.summary_table(summary))
-    print(f"\n{len(items)} drives in {elapsed:.0f} s; wrote {out / 'matrix.md'}, {out / 'matrix.json'}",
-          file=sys.stderr)
+    print(
+        f"\n{len(items)} drives in {elapsed:.0f} s; wrote {out / 'matrix.md'}, {out / 'matrix.json'}",
+        file=sys.stderr,
+    )
     return 0
 
 
-def matrix_json(raw: dict, summary: dict, command: str, args: argparse.Namespace, extra: dict) -> dict:
+def matrix_json(
+    raw: dict, summary: dict, command: str, args: argparse.Namespace, extra: dict
+) -> dict:
     """Everything but the run time, so two runs of the same command give the same file."""
-    return {"command": command, "seeds": args.seeds, "duration_s": args.duration, "quick": args.quick,
-            "summary": summary, **raw, **extra}
+    return {
+        "command": command,
+        "seeds": args.seeds,
+        "duration_s": args.duration,
+        "quick": args.quick,
+        "summary": summary,
+        **raw,
+        **extra,
+    }
 
 
 def write_matrix_plots(raw: dict, items: list, out: Path) -> list[str]:
-    from canspoofd import matrix
-    from canspoofd.engine import DEFAULT_DETECTOR, METHODS
-    from canspoofd.plot import plot_delay_vs_drift, plot_error_vs_outage, plot_track
+    from canspoofd.core.engine import DEFAULT_DETECTOR, METHODS
+    from canspoofd.evaluation import matrix as matrix
+    from canspoofd.evaluation.plot import plot_delay_vs_drift, plot_error_vs_outage, plot_track
 
     sc = next(s for s in items if s.kind == "turn")
     method, detector = METHODS[0], DEFAULT_DETECTOR
     trace, events, threshold, onset, start = matrix.example(sc, method, detector)
-    plot_track(trace, events, out / "example_turn.png", title=f"{sc.scenario} seed {sc.seed}: the paper's "
-               f"turn, {method}, {detector} detector", threshold_m=threshold, attack_start=onset, start_time=start)
+    plot_track(
+        trace,
+        events,
+        out / "example_turn.png",
+        title=f"{sc.scenario} seed {sc.seed}: the paper's turn, {method}, {detector} detector",
+        threshold_m=threshold,
+        attack_start=onset,
+        start_time=start,
+    )
     plot_delay_vs_drift(raw["runs"], out / "delay_vs_drift.png")
     plot_error_vs_outage(raw["open_loop"], raw["fallback"], out / "error_vs_outage.png")
     return ["example_turn.png", "delay_vs_drift.png", "error_vs_outage.png"]

@@ -32,8 +32,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from canspoofd.errors import SourceError
-from canspoofd.events import Event, Started
 from canspoofd.log import get_logger, worth_logging
+from canspoofd.model.events import Event, Started
 
 DEFAULT_QUEUE_SIZE = 256
 # Enough for every local consumer (a logger, a UI, gpsd's helpers); each one costs a descriptor.
@@ -57,7 +57,11 @@ class DescriptorBudget:
 
     @property
     def room(self) -> int | None:
-        return None if self.nofile_soft is None else max(0, self.nofile_soft - self.open_now - self.reserve)
+        return (
+            None
+            if self.nofile_soft is None
+            else max(0, self.nofile_soft - self.open_now - self.reserve)
+        )
 
 
 def descriptor_budget(reserve: int) -> DescriptorBudget:
@@ -71,8 +75,14 @@ def descriptor_budget(reserve: int) -> DescriptorBudget:
 
 
 class _Client:
-    def __init__(self, server: "AlertSocketServer", number: int, reader: asyncio.StreamReader,
-                 writer: asyncio.StreamWriter, queue_size: int) -> None:
+    def __init__(
+        self,
+        server: AlertSocketServer,
+        number: int,
+        reader: asyncio.StreamReader,
+        writer: asyncio.StreamWriter,
+        queue_size: int,
+    ) -> None:
         self.server = server
         self.number = number
         self.reader = reader
@@ -88,8 +98,12 @@ class _Client:
             self.dropped += 1
             self.server.dropped += 1
             if worth_logging(self.dropped):
-                self.server.log.warning("alert_client_slow", client=self.number, dropped=self.dropped,
-                                        queue=self.queue.maxsize)
+                self.server.log.warning(
+                    "alert_client_slow",
+                    client=self.number,
+                    dropped=self.dropped,
+                    queue=self.queue.maxsize,
+                )
 
     async def pump(self) -> None:
         while True:
@@ -105,12 +119,17 @@ class _Client:
 
 
 class AlertSocketServer:
-    def __init__(self, path: Path, *, queue_size: int = DEFAULT_QUEUE_SIZE,
-                 max_clients: int = DEFAULT_MAX_CLIENTS) -> None:
+    def __init__(
+        self,
+        path: Path,
+        *,
+        queue_size: int = DEFAULT_QUEUE_SIZE,
+        max_clients: int = DEFAULT_MAX_CLIENTS,
+    ) -> None:
         self.path = path
         self.queue_size = queue_size
         self.max_clients = max_clients
-        self.log = get_logger("alerts").bind(logger="alerts", socket=str(path))
+        self.log = get_logger("alerts", socket=str(path))
         self._listener: socket.socket | None = None
         self._acceptor: asyncio.Task[None] | None = None
         self._clients: dict[int, _Client] = {}
@@ -121,7 +140,9 @@ class AlertSocketServer:
         self.connected_total = 0
         self.dropped = 0
         self.refused = 0  # over max_clients: closed at once
-        self.accept_failed = 0  # accept() errors: out of descriptors (EMFILE, ENFILE) or memory, mostly
+        self.accept_failed = (
+            0  # accept() errors: out of descriptors (EMFILE, ENFILE) or memory, mostly
+        )
 
     @property
     def clients(self) -> int:
@@ -138,10 +159,14 @@ class AlertSocketServer:
             self._inode = os.stat(self.path).st_ino
         except OSError as exc:
             listener.close()
-            raise SourceError(f"cannot listen on alert socket {self.path}: {exc.strerror or exc}: pass "
-                              "--alert-socket PATH (a writable directory, path under 108 bytes)") from None
+            raise SourceError(
+                f"cannot listen on alert socket {self.path}: {exc.strerror or exc}: pass "
+                "--alert-socket PATH (a writable directory, path under 108 bytes)"
+            ) from None
         self._listener = listener
-        self._acceptor = asyncio.create_task(self._accept_loop(listener), name="alert socket accept")
+        self._acceptor = asyncio.create_task(
+            self._accept_loop(listener), name="alert socket accept"
+        )
         self._acceptor.add_done_callback(self._acceptor_done)
         self.log.info("alert_socket_listening", max_clients=self.max_clients)
 
@@ -158,15 +183,22 @@ class AlertSocketServer:
             except OSError as exc:  # EMFILE and the like; whatever it is, the listener must live on
                 self.accept_failed += 1
                 if worth_logging(self.accept_failed):
-                    self.log.error("alert_accept_failed", error=exc.strerror or str(exc), count=self.accept_failed,
-                                   retry_s=ACCEPT_RETRY_S, clients=len(self._handlers))
+                    self.log.error(
+                        "alert_accept_failed",
+                        error=exc.strerror or str(exc),
+                        count=self.accept_failed,
+                        retry_s=ACCEPT_RETRY_S,
+                        clients=len(self._handlers),
+                    )
                 await asyncio.sleep(ACCEPT_RETRY_S)
                 continue
             if len(self._handlers) >= self.max_clients:
                 conn.close()  # before anything else: this descriptor is what the cap protects
                 self.refused += 1
                 if worth_logging(self.refused):
-                    self.log.warning("alert_client_refused", refused=self.refused, max_clients=self.max_clients)
+                    self.log.warning(
+                        "alert_client_refused", refused=self.refused, max_clients=self.max_clients
+                    )
                 continue
             handler = asyncio.create_task(self._serve(conn), name="alert client")
             self._handlers.add(handler)
@@ -186,17 +218,23 @@ class AlertSocketServer:
             # Created by us, only owner and group may look inside (systemd: RuntimeDirectoryMode=).
             parent.mkdir(mode=PARENT_MODE, parents=True, exist_ok=True)
         except OSError as exc:
-            raise SourceError(f"cannot create {parent} for the alert socket: {exc.strerror}: pass "
-                              "--alert-socket PATH in a writable directory (systemd: RuntimeDirectory=canspoofd)") from None
+            raise SourceError(
+                f"cannot create {parent} for the alert socket: {exc.strerror}: pass "
+                "--alert-socket PATH in a writable directory (systemd: RuntimeDirectory=canspoofd)"
+            ) from None
         try:
             st = os.lstat(self.path)
         except FileNotFoundError:
             return
         if not stat.S_ISSOCK(st.st_mode):
-            raise SourceError(f"{self.path} exists and is not a socket: remove it or pass --alert-socket PATH")
+            raise SourceError(
+                f"{self.path} exists and is not a socket: remove it or pass --alert-socket PATH"
+            )
         if _someone_listening(self.path):
-            raise SourceError(f"alert socket {self.path} is in use by another canspoofd: stop it "
-                              "or pass --alert-socket PATH")
+            raise SourceError(
+                f"alert socket {self.path} is in use by another canspoofd: stop it "
+                "or pass --alert-socket PATH"
+            )
         self.path.unlink()  # stale: left by a daemon that did not shut down cleanly
         self.log.info("alert_socket_stale_removed")
 
@@ -226,10 +264,16 @@ class AlertSocketServer:
             try:
                 # A client that stopped reading never lets the close complete: cut it off.
                 await asyncio.wait_for(writer.wait_closed(), CLOSE_TIMEOUT_S)
-            except (OSError, asyncio.TimeoutError):
+            except (TimeoutError, OSError):
                 writer.transport.abort()
-            self.log.info("alert_client_disconnected", client=client.number, reason=reason,
-                          sent=client.sent, dropped=client.dropped, clients=len(self._clients))
+            self.log.info(
+                "alert_client_disconnected",
+                client=client.number,
+                reason=reason,
+                sent=client.sent,
+                dropped=client.dropped,
+                clients=len(self._clients),
+            )
 
     def publish(self, event: Event) -> None:
         line = (event.to_json() + "\n").encode()
@@ -240,12 +284,14 @@ class AlertSocketServer:
 
     async def flush(self, timeout_s: float = 1.0) -> None:
         """Give clients a moment to receive what is queued (the summary at shutdown)."""
+
         async def drained() -> None:
             while any(not c.queue.empty() for c in self._clients.values()):
                 await asyncio.sleep(0.01)
+
         try:
             await asyncio.wait_for(drained(), timeout_s)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             pass
 
     async def close(self) -> None:

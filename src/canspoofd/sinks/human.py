@@ -4,12 +4,20 @@ from __future__ import annotations
 
 import datetime as dt
 
-from canspoofd.events import (Event, GpsLost, GpsRestored, Position, SpoofingCleared, SpoofingDetected,
-                              Started, Summary)
+from canspoofd.model.events import (
+    Event,
+    GpsLost,
+    GpsRestored,
+    Position,
+    SpoofingCleared,
+    SpoofingDetected,
+    Started,
+    Summary,
+)
 
 
 def _clock(t: float) -> str:
-    return dt.datetime.fromtimestamp(t, tz=dt.timezone.utc).strftime("%H:%M:%S.%f")[:-4]
+    return dt.datetime.fromtimestamp(t, tz=dt.UTC).strftime("%H:%M:%S.%f")[:-4]
 
 
 def format_event(event: Event, *, start_time: float | None = None) -> str:
@@ -18,9 +26,11 @@ def format_event(event: Event, *, start_time: float | None = None) -> str:
     if isinstance(event, Started):
         return f"{head}started: {event.vehicle}, method {event.method}, detector {event.detector}"
     if isinstance(event, SpoofingDetected):
-        return (f"{head}SPOOFING DETECTED  GPS {event.gps.lat:.6f},{event.gps.lon:.6f} is {event.distance_m:.1f} m "
-                f"from the reconstruction {event.reconstructed.lat:.6f},{event.reconstructed.lon:.6f} "
-                f"[{event.test} {event.statistic:.1f} > {event.gate:.1f}, {event.method}/{event.detector}]")
+        return (
+            f"{head}SPOOFING DETECTED  GPS {event.gps.lat:.6f},{event.gps.lon:.6f} is {event.distance_m:.1f} m "
+            f"from the reconstruction {event.reconstructed.lat:.6f},{event.reconstructed.lon:.6f} "
+            f"[{event.test} {event.statistic:.1f} > {event.gate:.1f}, {event.method}/{event.detector}]"
+        )
     if isinstance(event, SpoofingCleared):
         return f"{head}spoofing cleared: GPS back within {event.distance_m:.1f} m of the reconstruction"
     if isinstance(event, GpsLost):
@@ -34,7 +44,9 @@ def format_event(event: Event, *, start_time: float | None = None) -> str:
         c = event.counts
         mean = f"{err['mean']:.2f}" if err.get("mean") is not None else "n/a"
         peak = f"{err['max']:.2f}" if err.get("max") is not None else "n/a"
-        return (f"{head}summary: {c.get('frames', 0)} frames, {c.get('speed_samples', 0) + c.get('steering_samples', 0)}"
-                f" samples, {c.get('fixes', 0)} fixes, {c.get('bad_inputs', 0)} bad inputs, "
-                f"{c.get('alerts', 0)} alerts; reconstruction error mean {mean} m, max {peak} m")
+        return (
+            f"{head}summary: {c.get('frames', 0)} frames, {c.get('speed_samples', 0) + c.get('steering_samples', 0)}"
+            f" samples, {c.get('fixes', 0)} fixes, {c.get('bad_inputs', 0)} bad inputs, "
+            f"{c.get('alerts', 0)} alerts; reconstruction error mean {mean} m, max {peak} m"
+        )
     return f"{head}{event.kind}"

@@ -7,13 +7,13 @@ the same objects as the alert socket, plus structlog's level and timestamp.
 
 from __future__ import annotations
 
-from canspoofd.events import ALERT_KINDS, Event
 from canspoofd.log import get_logger
+from canspoofd.model.events import ALERT_KINDS, Event
 
 
 class LogSink:
     def __init__(self) -> None:
-        self._log = get_logger("events").bind(logger="events")
+        self._log = get_logger("events")
 
     def publish(self, event: Event) -> None:
         body = event.to_dict()

@@ -43,10 +43,10 @@ import termios
 import tty
 from pathlib import Path
 
+from canspoofd.core.nmea import format_fix
 from canspoofd.errors import SourceError
-from canspoofd.events import Event, Position
 from canspoofd.log import get_logger, worth_logging
-from canspoofd.nmea import format_fix
+from canspoofd.model.events import Event, Position
 
 # About a second of a chatty 10 Hz receiver; gpsd reads each line as it comes.
 DEFAULT_MAX_BACKLOG = 2048
@@ -61,7 +61,7 @@ class NmeaOut:
     def __init__(self, path: Path, *, max_backlog: int = DEFAULT_MAX_BACKLOG) -> None:
         self.path = path
         self.max_backlog = max_backlog
-        self.log = get_logger("nmea_out").bind(logger="nmea_out", path=str(path))
+        self.log = get_logger("nmea_out", path=str(path))
         self.kind: str | None = None  # pty | fifo
         self.device: str | None = None  # the pty slave PATH points to
         self.trusted = True
@@ -80,7 +80,9 @@ class NmeaOut:
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise SourceError(f"cannot create {self.path.parent} for --nmea-out: {exc.strerror}") from None
+            raise SourceError(
+                f"cannot create {self.path.parent} for --nmea-out: {exc.strerror}"
+            ) from None
         try:
             st = os.lstat(self.path)
         except FileNotFoundError:
@@ -94,8 +96,10 @@ class NmeaOut:
         except OSError:
             is_fifo = False
         if not is_fifo:
-            raise SourceError(f"--nmea-out {self.path} exists and is neither a FIFO nor a symlink to a pty: "
-                              "remove it, or pass a path that does not exist (a pty is created there)")
+            raise SourceError(
+                f"--nmea-out {self.path} exists and is neither a FIFO nor a symlink to a pty: "
+                "remove it, or pass a path that does not exist (a pty is created there)"
+            )
         self.kind = "fifo"
         self._open_fifo()
         self.log.info("nmea_out_fifo", reader=self._fifo is not None)
@@ -114,7 +118,9 @@ class NmeaOut:
         except OSError as exc:
             os.close(master)
             os.close(slave)
-            raise SourceError(f"cannot create the --nmea-out pty at {self.path}: {exc.strerror or exc}") from None
+            raise SourceError(
+                f"cannot create the --nmea-out pty at {self.path}: {exc.strerror or exc}"
+            ) from None
         self.kind, self.device, self._master, self._slave = "pty", name, master, slave
         self.log.info("nmea_out_pty", device=name)
 
@@ -155,8 +161,17 @@ class NmeaOut:
         if self.trusted or not isinstance(event, Position) or event.source != "reconstructed":
             return
         self.synthesised += 1
-        self._write(format_fix(event.time, event.lat, event.lon, speed_mps=event.speed_mps or 0.0,
-                               course_deg=event.course_deg or 0.0, satellites=0, mode="E"))
+        self._write(
+            format_fix(
+                event.time,
+                event.lat,
+                event.lon,
+                speed_mps=event.speed_mps or 0.0,
+                course_deg=event.course_deg or 0.0,
+                satellites=0,
+                mode="E",
+            )
+        )
 
     # -- output ---------------------------------------------------------------------------
 
@@ -180,7 +195,7 @@ class NmeaOut:
         assert fd is not None
         try:
             if self._pending:
-                self._pending = self._pending[os.write(fd, self._pending):]
+                self._pending = self._pending[os.write(fd, self._pending) :]
                 if self._pending:
                     self._drop("reader_slow", len(lines))
                     return
@@ -247,10 +262,15 @@ class NmeaOut:
         before = self.dropped
         self.dropped += lines
         # Log when the count passes 1, 2, 3 or a power of ten.
-        crossed = any(worth_logging(n) for n in range(before + 1, self.dropped + 1)) \
-            if lines < 1000 else True
+        crossed = (
+            any(worth_logging(n) for n in range(before + 1, self.dropped + 1))
+            if lines < 1000
+            else True
+        )
         if crossed:
             self._drop_log(reason, self.dropped, **extra)
 
     def _drop_log(self, reason: str, dropped: int, **extra: object) -> None:
-        self.log.warning("nmea_out_dropped", reason=reason, dropped=dropped, kind=self.kind, **extra)
+        self.log.warning(
+            "nmea_out_dropped", reason=reason, dropped=dropped, kind=self.kind, **extra
+        )

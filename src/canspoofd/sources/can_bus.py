@@ -118,10 +118,12 @@ class Backoff:
 
     def delay_s(self, attempt: int) -> float:
         """The wait before re-open attempt ``attempt`` (0-based)."""
-        return min(self.initial_s * self.factor ** attempt, self.max_s)
+        return min(self.initial_s * self.factor**attempt, self.max_s)
 
 
-def make_bus_factory(iface: str, interface: str, filters: list[dict[str, Any]] | None) -> BusFactory:
+def make_bus_factory(
+    iface: str, interface: str, filters: list[dict[str, Any]] | None
+) -> BusFactory:
     """A factory for the configured bus; on socketcan it refuses a missing or down link."""
 
     def factory() -> can.BusABC:
@@ -165,28 +167,44 @@ def open_error(iface: str, interface: str, exc: BaseException) -> SourceError:
     """A start-up failure to open the bus, as one line that says what to do."""
     code = getattr(exc, "errno", None) or getattr(exc, "error_code", None)
     if isinstance(exc, can.CanInterfaceNotImplementedError):
-        return SourceError(f"CAN interface type {interface!r} is not available ({exc}): "
-                           "pass --can-interface socketcan (or another python-can interface)")
+        return SourceError(
+            f"CAN interface type {interface!r} is not available ({exc}): "
+            "pass --can-interface socketcan (or another python-can interface)"
+        )
     if interface == "socketcan":
         if code == errno.ENODEV:
-            return SourceError(f"CAN interface {iface} does not exist: ip link add dev {iface} type vcan && "
-                               f"ip link set {iface} up (or bring up the adapter: ip link set {iface} up "
-                               "type can bitrate 500000), or pass --iface")
+            return SourceError(
+                f"CAN interface {iface} does not exist: ip link add dev {iface} type vcan && "
+                f"ip link set {iface} up (or bring up the adapter: ip link set {iface} up "
+                "type can bitrate 500000), or pass --iface"
+            )
         if code in (errno.EAFNOSUPPORT, errno.EPROTONOSUPPORT):
-            return SourceError("this kernel has no SocketCAN: modprobe can can_raw (and vcan for a "
-                               "virtual bus), or pass --can-interface")
+            return SourceError(
+                "this kernel has no SocketCAN: modprobe can can_raw (and vcan for a "
+                "virtual bus), or pass --can-interface"
+            )
         if code in (errno.EPERM, errno.EACCES):
-            return SourceError(f"permission denied opening CAN interface {iface}: allow AF_CAN "
-                               "(RestrictAddressFamilies=AF_CAN AF_UNIX in the unit)")
+            return SourceError(
+                f"permission denied opening CAN interface {iface}: allow AF_CAN "
+                "(RestrictAddressFamilies=AF_CAN AF_UNIX in the unit)"
+            )
     return SourceError(f"cannot open CAN interface {iface} ({interface}): {exc}")
 
 
 class CanSource:
     """One supervised bus: ``open()`` once (may raise), then ``run()`` until cancelled, then ``close()``."""
 
-    def __init__(self, factory: BusFactory, on_frame: FrameHandler, *, name: str,
-                 backoff: Backoff = Backoff(), sleep: Sleep = asyncio.sleep,
-                 thread_poll_s: float = 0.1, link_probe: LinkProbe | None = None) -> None:
+    def __init__(
+        self,
+        factory: BusFactory,
+        on_frame: FrameHandler,
+        *,
+        name: str,
+        backoff: Backoff = Backoff(),
+        sleep: Sleep = asyncio.sleep,
+        thread_poll_s: float = 0.1,
+        link_probe: LinkProbe | None = None,
+    ) -> None:
         self._factory = factory
         self._probe = link_probe
         self._on_frame = on_frame
@@ -194,7 +212,7 @@ class CanSource:
         self.backoff = backoff
         self._sleep = sleep
         self._poll_s = thread_poll_s
-        self._log = get_logger("can").bind(logger="can", iface=name)
+        self._log = get_logger("can", iface=name)
         self.bus: can.BusABC | None = None
         self.state = "closed"  # closed | up | down
         self.frames = 0
@@ -251,8 +269,12 @@ class CanSource:
             loop.add_reader(fd, self._drain, bus, fd, fail)
         else:
             self._stop_thread = stop = threading.Event()
-            self._thread = threading.Thread(target=self._pump, args=(bus, loop, stop, fail), daemon=True,
-                                            name=f"canspoofd CAN reader {self.name}")
+            self._thread = threading.Thread(
+                target=self._pump,
+                args=(bus, loop, stop, fail),
+                daemon=True,
+                name=f"canspoofd CAN reader {self.name}",
+            )
             self._thread.start()
         return await failed
 
@@ -261,7 +283,9 @@ class CanSource:
             try:
                 msg = bus.recv(0)
             except Exception as exc:  # any recv failure means this bus is done: re-create it
-                asyncio.get_running_loop().remove_reader(fd)  # the fd stays readable: stop the callbacks
+                asyncio.get_running_loop().remove_reader(
+                    fd
+                )  # the fd stays readable: stop the callbacks
                 self._fd = None
                 fail(exc)
                 return
@@ -269,8 +293,13 @@ class CanSource:
                 return
             self._deliver(msg)
 
-    def _pump(self, bus: can.BusABC, loop: asyncio.AbstractEventLoop, stop: threading.Event,
-              fail: Callable[[BaseException], None]) -> None:
+    def _pump(
+        self,
+        bus: can.BusABC,
+        loop: asyncio.AbstractEventLoop,
+        stop: threading.Event,
+        fail: Callable[[BaseException], None],
+    ) -> None:
         """Reader thread for buses without a file descriptor; never touches loop state directly."""
         try:
             while not stop.is_set():
@@ -335,18 +364,23 @@ class CanSource:
             try:
                 bus = self._factory()
             except (OSError, can.CanError) as exc:
-                self._log.info("can_reopen_failed", attempt=self._attempt, error=str(exc),
-                               errno=_errno(exc), next_retry_s=self.backoff.delay_s(self._attempt))
+                self._log.info(
+                    "can_reopen_failed",
+                    attempt=self._attempt,
+                    error=str(exc),
+                    errno=_errno(exc),
+                    next_retry_s=self.backoff.delay_s(self._attempt),
+                )
                 continue
             self.bus = bus
             self.state = "up"
             self.reconnects += 1
             # Bringing the link back up restarts its controller, and no error frame will say so.
             self._set_bus_state(BusState.ERROR_ACTIVE, "reopened")
-            self._log.warning("can_up", attempts=self._attempt,
-                              down_s=round(time.monotonic() - down_since, 3))
+            self._log.warning(
+                "can_up", attempts=self._attempt, down_s=round(time.monotonic() - down_since, 3)
+            )
             return
-
 
     async def _wait(self, delay_s: float) -> None:
         """Sleep ``delay_s``, or less if the link is seen coming (back) up meanwhile."""
@@ -377,16 +411,31 @@ def _errno(exc: BaseException) -> int | None:
     return code if isinstance(code, int) else None
 
 
-def open_can_source(iface: str, interface: str, on_frame: FrameHandler, *,
-                    filters: list[dict[str, Any]] | None, backoff: Backoff = Backoff(),
-                    factory: BusFactory | None = None) -> CanSource:
+def open_can_source(
+    iface: str,
+    interface: str,
+    on_frame: FrameHandler,
+    *,
+    filters: list[dict[str, Any]] | None,
+    backoff: Backoff = Backoff(),
+    factory: BusFactory | None = None,
+) -> CanSource:
     """Check and open the bus at start-up; a failure is a one-line SourceError."""
-    log = get_logger("can").bind(logger="can", iface=iface)
+    log = get_logger("can", iface=iface)
     if factory is None and interface == "socketcan" and link_exists(iface) is False:
         raise open_error(iface, interface, OSError(errno.ENODEV, "no such device"))
-    probe = (lambda: link_is_up(iface)) if interface == "socketcan" and link_exists(iface) is not None else None
-    source = CanSource(factory or _startup_factory(iface, interface, filters), on_frame,
-                       name=iface, backoff=backoff, link_probe=probe)
+    probe = (
+        (lambda: link_is_up(iface))
+        if interface == "socketcan" and link_exists(iface) is not None
+        else None
+    )
+    source = CanSource(
+        factory or _startup_factory(iface, interface, filters),
+        on_frame,
+        name=iface,
+        backoff=backoff,
+        link_probe=probe,
+    )
     try:
         source.open()
     except (OSError, can.CanError, ValueError) as exc:
@@ -402,6 +451,8 @@ def open_can_source(iface: str, interface: str, on_frame: FrameHandler, *,
     return source
 
 
-def _startup_factory(iface: str, interface: str, filters: list[dict[str, Any]] | None) -> BusFactory:
+def _startup_factory(
+    iface: str, interface: str, filters: list[dict[str, Any]] | None
+) -> BusFactory:
     # At start-up a down link is fine (it may come up with the ignition): only its absence is fatal.
     return lambda: can.Bus(channel=iface, interface=interface, can_filters=filters)

@@ -17,9 +17,15 @@ from typing import TextIO
 
 import can
 
+from canspoofd.core.nmea import (
+    MAX_UNCONFIRMED_TIME_JUMP_S,
+    DayClock,
+    TimeOfDay,
+    parse_ddmmyy,
+    parse_time_of_day,
+    parse_zda_date,
+)
 from canspoofd.errors import NmeaRejected, SourceError
-from canspoofd.nmea import (MAX_UNCONFIRMED_TIME_JUMP_S, DayClock, TimeOfDay, parse_ddmmyy, parse_time_of_day,
-                            parse_zda_date)
 
 # linux/can.h: the flag bit of an error frame's ID, and the 11- and 29-bit ID masks.
 CAN_ERR_FLAG = 0x20000000
@@ -66,8 +72,10 @@ class SentenceRecord:
 
 # candump -L (can-utils lib.c sprint_canframe): an 11-bit ID as 3 hex digits, a 29-bit ID or an
 # error frame's class as 8. The sign is let in so that a negative stamp is time_invalid, not malformed.
-_CANDUMP = re.compile(r"^\((-?\d+(?:\.\d+)?)\)\s+(\S+)\s+([0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})#(R\d?|[0-9A-Fa-f]*)"
-                      r"(?:\s+[RT])?$")
+_CANDUMP = re.compile(
+    r"^\((-?\d+(?:\.\d+)?)\)\s+(\S+)\s+([0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})#(R\d?|[0-9A-Fa-f]*)"
+    r"(?:\s+[RT])?$"
+)
 
 # A record before its clock is checked: (line number, text for a BadLine, record).
 _Numbered = tuple[int, str, FrameRecord | BadLine]
@@ -107,8 +115,13 @@ def _parse_candump(text: str, line_no: int) -> FrameRecord | BadLine:
     # Bits candump never prints: above 11 bits in a standard ID, the EFF/RTR flags in an 8-digit one.
     if len(data) > 8 or can_id > (CAN_ERR_FLAG | CAN_EFF_MASK if eight_digits else CAN_SFF_MASK):
         return BadLine(None, "can", line_no, text[:80])
-    return FrameRecord(float(stamp), can_id & CAN_EFF_MASK, data, is_error_frame,
-                       is_extended=eight_digits and not is_error_frame)
+    return FrameRecord(
+        float(stamp),
+        can_id & CAN_EFF_MASK,
+        data,
+        is_error_frame,
+        is_extended=eight_digits and not is_error_frame,
+    )
 
 
 def _checked_clock(records: Iterable[_Numbered]) -> Iterator[FrameRecord | BadLine]:
@@ -141,7 +154,9 @@ def _checked_clock(records: Iterable[_Numbered]) -> Iterator[FrameRecord | BadLi
         pending, held = None, []
 
     for line_no, text, record in records:
-        if isinstance(record, FrameRecord) and not (math.isfinite(record.time) and record.time >= 0.0):
+        if isinstance(record, FrameRecord) and not (
+            math.isfinite(record.time) and record.time >= 0.0
+        ):
             record = BadLine(None, "can", line_no, text, "time_invalid")
         if isinstance(record, BadLine):
             if pending is None:
@@ -190,8 +205,13 @@ def _numbered_messages(messages: Iterable[can.Message]) -> Iterator[_Numbered]:
         if msg.is_fd or len(data) > 8:
             yield n, text, BadLine(None, "can", n, text)
             continue
-        record = FrameRecord(float(msg.timestamp), msg.arbitration_id, data, msg.is_error_frame,
-                             is_extended=msg.is_extended_id and not msg.is_error_frame)
+        record = FrameRecord(
+            float(msg.timestamp),
+            msg.arbitration_id,
+            data,
+            msg.is_error_frame,
+            is_extended=msg.is_extended_id and not msg.is_error_frame,
+        )
         yield n, text, record
 
 
@@ -218,7 +238,9 @@ class _Stamp:
 
     def utc(self, clock: DayClock) -> float | None:
         """The line's UNIX time on ``clock``, which it advances."""
-        return clock.dated(self.date, self.tod) if self.date is not None else clock.undated(self.tod)
+        return (
+            clock.dated(self.date, self.tod) if self.date is not None else clock.undated(self.tod)
+        )
 
 
 def read_nmea_file(path: str | Path) -> Iterator[SentenceRecord]:
@@ -320,22 +342,35 @@ def _ordered(handle: TextIO, start: tuple[DayClock, float] | None) -> Iterator[S
             if stamp is not None:
                 trial = clock.copy()
                 utc = stamp.utc(trial)
-                accepted = utc is not None and (running is None or abs(utc - running) <= MAX_UNCONFIRMED_NMEA_JUMP_S
-                                                or _confirmed(utc, trial, clock, running, ahead, entries))
+                accepted = utc is not None and (
+                    running is None
+                    or abs(utc - running) <= MAX_UNCONFIRMED_NMEA_JUMP_S
+                    or _confirmed(utc, trial, clock, running, ahead, entries)
+                )
                 if accepted:
                     clock, running = trial, utc
             if held is not None and not accepted and len(held) < NMEA_LOOKAHEAD_LINES:
                 held.append(text)
                 continue
             if held is not None:
-                yield from (SentenceRecord(running if running is not None else 0.0, line) for line in held)
+                yield from (
+                    SentenceRecord(running if running is not None else 0.0, line) for line in held
+                )
                 held = None
             yield SentenceRecord(running if running is not None else 0.0, text)
-        yield from (SentenceRecord(running if running is not None else 0.0, line) for line in held or ())
+        yield from (
+            SentenceRecord(running if running is not None else 0.0, line) for line in held or ()
+        )
 
 
-def _confirmed(jump_utc: float, after: DayClock, before: DayClock, running: float,
-               ahead: deque[tuple[str, _Stamp | None]], entries: Iterator[tuple[str, _Stamp | None]]) -> bool:
+def _confirmed(
+    jump_utc: float,
+    after: DayClock,
+    before: DayClock,
+    running: float,
+    ahead: deque[tuple[str, _Stamp | None]],
+    entries: Iterator[tuple[str, _Stamp | None]],
+) -> bool:
     """Whether the first later line that tells the jump from the running time apart agrees with the jump.
 
     Each later line is read on both clocks: a GGA after an RMC with a new date says the same on

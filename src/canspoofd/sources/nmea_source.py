@@ -33,10 +33,10 @@ from pathlib import Path
 
 import serial
 
-from canspoofd.clock import ReceiveClock
 from canspoofd.errors import SourceError
 from canspoofd.log import get_logger
 from canspoofd.sources.can_bus import Backoff
+from canspoofd.sources.clock import ReceiveClock
 from canspoofd.sources.logs import SentenceRecord, read_nmea_file
 
 LineHandler = Callable[[str, float], None]  # (line, receive time in UNIX seconds)
@@ -75,13 +75,17 @@ class _LineSplitter:
         lines: list[str] = []
         while (end := self._buffer.find(b"\n")) >= 0:
             raw = bytes(self._buffer[:end])
-            del self._buffer[:end + 1]
+            del self._buffer[: end + 1]
             if (line := self._sentence(raw)) is not None:
                 lines.append(line)
         if len(self._buffer) > MAX_LINE_BYTES:
             # No line end this long: keep a sentence that may have begun, drop the rest as noise.
             start = _last_start(self._buffer)
-            cut = start if start >= 0 and len(self._buffer) - start <= MAX_LINE_BYTES else len(self._buffer)
+            cut = (
+                start
+                if start >= 0 and len(self._buffer) - start <= MAX_LINE_BYTES
+                else len(self._buffer)
+            )
             self._noise(cut)
             del self._buffer[:cut]
         return lines
@@ -118,22 +122,37 @@ def _last_start(data: bytes | bytearray) -> int:
 def open_error(path: str, exc: BaseException) -> SourceError:
     code = getattr(exc, "errno", None)
     if code == errno.ENOENT:
-        return SourceError(f"GPS port {path} does not exist: plug in the receiver "
-                           "(ls /dev/ttyUSB* /dev/ttyACM*) or pass --gps PORT|NMEA-FILE")
+        return SourceError(
+            f"GPS port {path} does not exist: plug in the receiver "
+            "(ls /dev/ttyUSB* /dev/ttyACM*) or pass --gps PORT|NMEA-FILE"
+        )
     if code in (errno.EACCES, errno.EPERM):
-        return SourceError(f"permission denied opening GPS port {path}: add the user to the dialout "
-                           "group (usermod -aG dialout USER, then log in again)")
+        return SourceError(
+            f"permission denied opening GPS port {path}: add the user to the dialout "
+            "group (usermod -aG dialout USER, then log in again)"
+        )
     if code == errno.EBUSY:
         return SourceError(f"GPS port {path} is busy: stop the other reader (gpsd, ModemManager)")
-    return SourceError(f"cannot open GPS port {path} as a serial port ({exc}): pass a tty such as "
-                       "/dev/ttyUSB0 or an NMEA file with --gps")
+    return SourceError(
+        f"cannot open GPS port {path} as a serial port ({exc}): pass a tty such as "
+        "/dev/ttyUSB0 or an NMEA file with --gps"
+    )
 
 
 class SerialNmeaSource:
     kind = "serial"
 
-    def __init__(self, path: str, baud: int, on_line: LineHandler, *, backoff: Backoff = Backoff(),
-                 sleep: Sleep = asyncio.sleep, check_period_s: float = 1.0, stamp: Stamp | None = None) -> None:
+    def __init__(
+        self,
+        path: str,
+        baud: int,
+        on_line: LineHandler,
+        *,
+        backoff: Backoff = Backoff(),
+        sleep: Sleep = asyncio.sleep,
+        check_period_s: float = 1.0,
+        stamp: Stamp | None = None,
+    ) -> None:
         self.path = path
         self.baud = baud
         self._on_line = on_line
@@ -141,7 +160,7 @@ class SerialNmeaSource:
         self.backoff = backoff
         self._sleep = sleep
         self._check_period_s = check_period_s
-        self._log = get_logger("gps").bind(logger="gps", port=path)
+        self._log = get_logger("gps", port=path)
         self._port: serial.Serial | None = None
         self._device: tuple[int, int] | None = None  # (st_dev, st_ino) of what we opened
         self._fd: int | None = None
@@ -197,13 +216,21 @@ class SerialNmeaSource:
                 try:
                     self._open_port()
                 except (OSError, serial.SerialException, ValueError) as err:
-                    self._log.info("gps_reopen_failed", attempt=attempt, error=str(err),
-                                   next_retry_s=self.backoff.delay_s(attempt))
+                    self._log.info(
+                        "gps_reopen_failed",
+                        attempt=attempt,
+                        error=str(err),
+                        next_retry_s=self.backoff.delay_s(attempt),
+                    )
                     continue
                 break
             self.reconnects += 1
-            self._log.warning("gps_up", attempts=attempt, down_s=round(time.monotonic() - down_since, 3),
-                              device=os.path.realpath(self.path))
+            self._log.warning(
+                "gps_up",
+                attempts=attempt,
+                down_s=round(time.monotonic() - down_since, 3),
+                device=os.path.realpath(self.path),
+            )
             attempt = 0
 
     async def _serve(self) -> BaseException:
@@ -285,13 +312,19 @@ class NmeaFileSource:
 
     kind = "file"
 
-    def __init__(self, path: str, on_line: LineHandler, *, sleep: Sleep = asyncio.sleep,
-                 stamp: Stamp | None = None) -> None:
+    def __init__(
+        self,
+        path: str,
+        on_line: LineHandler,
+        *,
+        sleep: Sleep = asyncio.sleep,
+        stamp: Stamp | None = None,
+    ) -> None:
         self.path = path
         self._on_line = on_line
         self._sleep = sleep
         self._stamp: Stamp = stamp or ReceiveClock().now
-        self._log = get_logger("gps").bind(logger="gps", file=path)
+        self._log = get_logger("gps", file=path)
         self._records: Iterator[SentenceRecord] | None = None
         self.state = "closed"  # closed | up | finished
         self.lines = 0
@@ -333,8 +366,14 @@ class NmeaFileSource:
 GpsSource = SerialNmeaSource | NmeaFileSource
 
 
-def open_gps_source(path: str, baud: int, on_line: LineHandler, *, backoff: Backoff = Backoff(),
-                    stamp: Stamp | None = None) -> GpsSource:
+def open_gps_source(
+    path: str,
+    baud: int,
+    on_line: LineHandler,
+    *,
+    backoff: Backoff = Backoff(),
+    stamp: Stamp | None = None,
+) -> GpsSource:
     """A regular file is a recording to pace; anything else (a tty, a symlink to one) is a serial port.
 
     ``stamp`` gives each line its receive time (default: a ReceiveClock of its own)."""
@@ -342,8 +381,11 @@ def open_gps_source(path: str, baud: int, on_line: LineHandler, *, backoff: Back
         is_file = stat.S_ISREG(os.stat(path).st_mode)
     except OSError:
         is_file = False
-    if is_file or (not Path(path).exists() and not path.startswith("/dev/")
-                   and Path(path).suffix.lower() in (".nmea", ".txt", ".log")):
+    if is_file or (
+        not Path(path).exists()
+        and not path.startswith("/dev/")
+        and Path(path).suffix.lower() in (".nmea", ".txt", ".log")
+    ):
         source: GpsSource = NmeaFileSource(path, on_line, stamp=stamp)
     else:
         source = SerialNmeaSource(path, baud, on_line, backoff=backoff, stamp=stamp)

@@ -1,0 +1,603 @@
+"""The estimator: an extended Kalman filter on the CAN-driven kinematic model.
+
+State (9): position x, y [m], heading theta [rad], steering-wheel offset
+error b [rad], speed scale k, curvature gain g, the receiver's slowly
+wandering position bias ex, ey [m], and its latency L [s]. Prediction is
+the model driven by CAN, one explicit Euler step per sample, as the paper's
+Method I (or Method II, whose curvature it uses instead):
+
+    v = k v_can,  (a, c) = model.motion(delta - b)      a: along factor, c: curvature per metre
+    x += v a cos(theta) dt,  y += v a sin(theta) dt,  theta += g v c dt
+    e  <- e exp(-dt / tau)                              (Gauss-Markov receiver bias)
+
+The Jacobian of that map is carried along the nominal trajectory as
+sensitivities of (x, y, theta) to (theta, b, k, g) at the last covariance
+flush, so P = F P F^T + Q is folded in only when a fix needs it (or every
+``FLUSH_S``): exact chain rule, at a fraction of a matrix product per sample.
+
+Q comes from the sensors, not from a tuned knob: the steering and speed
+sensors' noise and the error of holding a 3 Hz signal between samples (a
+change of curvature dc over a hold of T seconds leaves v T dc / 2 of heading
+unexplained), the model's error in turns (``yaw_model_rel`` of the yaw rate)
+and a slip term per metre; a speed held while CAN is late goes stale at a
+car's acceleration. The prior on b, k and g is how wrong a shipped profile
+typically is. P therefore grows with distance and time since the
+last trusted fix, and with calibration uncertainty.
+
+Updates: GPS position (with the receiver's bias), speed and course. The
+receiver reports where the car was L before the fix is stamped; the
+measurement model walks the state back along the velocity by that much (at
+30 m/s, 100 ms is 3 m), and its speed by L times CAN's acceleration. L
+starts at the profile's ``gps_latency_s`` and is learned: it shows wherever
+the car speeds up, brakes or turns. Only a Doppler course is used: one derived
+from the bearing between fixes is a function of positions the filter has
+already taken, so using it again would count them twice.
+
+Pure: driven by sample timestamps only.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from canspoofd.model.geo import course_to_heading_rad, wrap_pi
+from canspoofd.model.profile import EstimatorConfig
+
+X, Y, TH, B, K, G, EX, EY, LAT = range(9)
+N_STATES = 9
+CALIBRATION = [B, K, G, LAT]  # what the filter learns of the car and the receiver
+FLUSH_S = 0.25
+MAX_AHEAD_S = (
+    0.5  # the engine tests no fix more than max_can_gap_s (0.5 s) past the last CAN sample
+)
+ACCEL_TAU_S = 0.5
+# The receiver's latency drifts little: (1 ms)^2 per second keeps it learnable, not wandering.
+LATENCY_WALK_S2_PER_S = 1e-6
+# A course from a crawl is noise: below this the course is not used.
+COURSE_MIN_SPEED_MPS = 3.0
+_CURVE_H = 1e-4  # rad: step of the numerical derivative of the curvature
+
+
+class Motion(Protocol):
+    """What the estimator needs of a model: along factor and curvature per metre of v dt."""
+
+    def motion(self, steering_wheel_rad: float) -> tuple[float, float]: ...
+
+
+@dataclass(frozen=True, slots=True)
+class Innovation:
+    """One test's residual against the filter: NIS, its degrees of freedom, and log det S.
+
+    The Gaussian log-likelihood of the residual is -(nis + log_det_s + dof log 2 pi) / 2: what
+    the noise figures are estimated by (canspoofd.learn.noise_estimation).
+    """
+
+    nis: float
+    dof: int
+    residual: tuple[float, ...]
+    log_det_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class Measurement:
+    """One receiver epoch in the local frame, with what its noise should be."""
+
+    time: float
+    x_m: float
+    y_m: float
+    speed_mps: float | None
+    course_deg: float | None
+    hdop: float | None
+    interval_s: float  # since the previous fix
+
+
+class DeadReckoner:
+    """Nominal state, covariance and the sensitivities since the last flush."""
+
+    def __init__(
+        self, model: Motion, cfg: EstimatorConfig, state: np.ndarray, cov: np.ndarray, time: float
+    ) -> None:
+        self.model, self.cfg = model, cfg
+        self.s = state.astype(float).copy()
+        self.P = cov.astype(float).copy()
+        self.time = time
+        self.v_raw = 0.0
+        self.accel_mps2 = 0.0
+        self.delta = 0.0
+        self.speed_interval_s = 0.0
+        self.steer_interval_s = 0.0
+        self._speed_time: float | None = None
+        self._steer_time: float | None = None
+        self._steer_sigma = math.radians(cfg.steering_sigma_deg)
+        self._refresh_motion()
+        self._reset_sensitivities()
+
+    def copy(self) -> DeadReckoner:
+        self.flush()
+        other = DeadReckoner(self.model, self.cfg, self.s, self.P, self.time)
+        other.v_raw, other.delta, other.accel_mps2 = self.v_raw, self.delta, self.accel_mps2
+        other.speed_interval_s, other.steer_interval_s = (
+            self.speed_interval_s,
+            self.steer_interval_s,
+        )
+        other._speed_time, other._steer_time = self._speed_time, self._steer_time
+        other._refresh_motion()
+        return other
+
+    # -- inputs ---------------------------------------------------------------------------
+
+    def set_speed(self, time: float, speed_raw_mps: float) -> None:
+        self.advance(time)
+        if self._speed_time is not None:
+            self.speed_interval_s = time - self._speed_time
+            # The held speed was wrong by up to the change over the hold: along-track error.
+            hold = (speed_raw_mps - self.v_raw) * self.s[K] * self.speed_interval_s / 2.0
+            self._q_along += hold * hold / 3.0
+            if self.speed_interval_s > 0.0:
+                # Smoothed over about ACCEL_TAU_S: a wheel-speed signal's quantisation is noisy per sample.
+                w = min(1.0, self.speed_interval_s / ACCEL_TAU_S)
+                self.accel_mps2 += w * (
+                    (speed_raw_mps - self.v_raw) / self.speed_interval_s - self.accel_mps2
+                )
+        self._speed_time = time
+        self.v_raw = speed_raw_mps
+
+    def set_steering(self, time: float, steering_wheel_rad: float) -> None:
+        self.advance(time)
+        if self._steer_time is not None:
+            self.steer_interval_s = time - self._steer_time
+            old_c = self._curv
+            self.delta = steering_wheel_rad
+            self._refresh_motion()
+            hold = (
+                self.s[G]
+                * self.s[K]
+                * self.v_raw
+                * self.steer_interval_s
+                * (self._curv - old_c)
+                / 2.0
+            )
+            self._q_heading += hold * hold / 3.0
+        else:
+            self.delta = steering_wheel_rad
+            self._refresh_motion()
+        self._steer_time = time
+
+    def advance(self, time: float) -> None:
+        """Euler from self.time to ``time`` on the held inputs."""
+        dt = time - self.time
+        if dt <= 0.0:
+            return
+        s, cfg = self.s, self.cfg
+        k, g = s[K], s[G]
+        v = k * self.v_raw
+        ds = v * self._along * dt
+        dth = g * v * self._curv * dt
+        c, sn = math.cos(s[TH]), math.sin(s[TH])
+        sx, sy, st = self._sx, self._sy, self._st
+        for j in range(4):
+            sx[j] -= ds * sn * st[j]
+            sy[j] += ds * c * st[j]
+        if k:
+            sx[2] += ds * c / k
+            sy[2] += ds * sn / k
+            st[2] += dth / k
+        if g:
+            st[3] += dth / g
+        st[1] -= g * v * self._dcurv * dt
+        dds_db = -v * self._dalong_db * dt
+        sx[1] += dds_db * c
+        sy[1] += dds_db * sn
+        s[X] += ds * c
+        s[Y] += ds * sn
+        s[TH] += dth
+        yaw_rate = dth / dt
+        self._q_heading += (
+            (cfg.yaw_model_rel * yaw_rate) ** 2 * cfg.yaw_model_tau_s
+            + (g * v * self._dcurv * self._steer_sigma) ** 2 * max(self.steer_interval_s, dt)
+        ) * dt
+        self._q_along += (k * cfg.speed_sigma_mps) ** 2 * max(self.speed_interval_s, dt) * dt
+        self._q_slip += cfg.slip_m2_per_m * abs(ds)
+        self._distance += abs(ds)
+        self._elapsed += dt
+        self.time = time
+        if self._elapsed >= FLUSH_S:
+            self.flush()
+
+    # -- covariance ---------------------------------------------------------------------------
+
+    def flush(self) -> None:
+        """Fold the sensitivities and the noise gathered since the last flush into P."""
+        if self._elapsed <= 0.0:
+            return
+        cfg, s = self.cfg, self.s
+        F = np.eye(N_STATES)
+        F[X, [TH, B, K, G]] = self._sx
+        F[Y, [TH, B, K, G]] = self._sy
+        F[TH, [TH, B, K, G]] = self._st
+        decay = math.exp(-self._elapsed / cfg.gps_bias_tau_s)
+        F[EX, EX] = F[EY, EY] = decay
+        s[EX] *= decay
+        s[EY] *= decay
+        Q = np.zeros((N_STATES, N_STATES))
+        c, sn = math.cos(s[TH]), math.sin(s[TH])
+        # Along and across the road: speed error along, slip across.
+        along, across = self._q_along + self._q_slip, self._q_slip
+        Q[X, X] = along * c * c + across * sn * sn
+        Q[Y, Y] = along * sn * sn + across * c * c
+        Q[X, Y] = Q[Y, X] = (along - across) * c * sn
+        # Heading noise injected through the interval reaches the position by about half its length.
+        half = self._distance / 2.0
+        Q[TH, TH] = self._q_heading
+        Q[X, X] += self._q_heading * (half * sn) ** 2
+        Q[Y, Y] += self._q_heading * (half * c) ** 2
+        Q[X, Y] -= self._q_heading * half * half * c * sn
+        Q[Y, X] = Q[X, Y]
+        Q[X, TH] = Q[TH, X] = -self._q_heading * half * sn
+        Q[Y, TH] = Q[TH, Y] = self._q_heading * half * c
+        Q[B, B] = cfg.offset_walk_rad2_per_s * self._elapsed
+        Q[K, K] = cfg.scale_walk_per_s * self._elapsed
+        Q[G, G] = cfg.gain_walk_per_s * self._elapsed
+        Q[LAT, LAT] = LATENCY_WALK_S2_PER_S * self._elapsed
+        Q[EX, EX] = Q[EY, EY] = cfg.gps_bias_sigma_m**2 * (1.0 - decay * decay)
+        self.P = F @ self.P @ F.T + Q
+        self._reset_sensitivities()
+
+    def _reset_sensitivities(self) -> None:
+        self._sx = [0.0, 0.0, 0.0, 0.0]
+        self._sy = [0.0, 0.0, 0.0, 0.0]
+        self._st = [1.0, 0.0, 0.0, 0.0]
+        self._q_heading = self._q_along = self._q_slip = 0.0
+        self._distance = self._elapsed = 0.0
+
+    def _refresh_motion(self) -> None:
+        d = self.delta - self.s[B]
+        self._along, self._curv = self.model.motion(d)
+        up, down = self.model.motion(d + _CURVE_H), self.model.motion(d - _CURVE_H)
+        self._dcurv = (up[1] - down[1]) / (2 * _CURVE_H)
+        self._dalong_db = (up[0] - down[0]) / (2 * _CURVE_H)
+
+    # -- what the state says ------------------------------------------------------------------
+
+    @property
+    def speed_mps(self) -> float:
+        return self.s[K] * self.v_raw * self._along
+
+    @property
+    def yaw_rate_rps(self) -> float:
+        return self.s[G] * self.s[K] * self.v_raw * self._curv
+
+    def predicted_at(self, time: float) -> tuple[float, float, float]:
+        """(x, y, heading) carried on the held inputs to ``time`` (not committed)."""
+        dt = time - self.time
+        v = self.speed_mps
+        th = self.s[TH]
+        return (
+            self.s[X] + v * math.cos(th) * dt,
+            self.s[Y] + v * math.sin(th) * dt,
+            th + self.yaw_rate_rps * dt,
+        )
+
+    def position_innovation(
+        self, m: Measurement
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Residual, H, R of the position at the fix's epoch (walked back along the velocity), and S."""
+        # Up to the fix, but never far past the bus: a receiver clock pushed forward must not drag
+        # the filter ahead (the clock test sees the push).
+        self.advance(min(m.time, self.time + MAX_AHEAD_S))
+        self.flush()
+        s, cfg = self.s, self.cfg
+        lat = self._back_s(m.time)
+        v, th = self.speed_mps, s[TH]
+        c, sn = math.cos(th), math.sin(th)
+        h = np.array([s[X] + s[EX] - lat * v * c, s[Y] + s[EY] - lat * v * sn])
+        H = np.zeros((2, N_STATES))
+        H[0, X] = H[1, Y] = H[0, EX] = H[1, EY] = 1.0
+        H[0, TH], H[1, TH] = lat * v * sn, -lat * v * c
+        H[0, LAT], H[1, LAT] = -v * c, -v * sn
+        if s[K]:
+            H[0, K], H[1, K] = -lat * v / s[K] * c, -lat * v / s[K] * sn
+        # The profile's figure, whatever the receiver reports: an HDOP is the spoofer's to write, and
+        # may narrow trust (``teaching_noise``) but never widen a gate.
+        sigma = cfg.gps_white_sigma_m
+        R = np.eye(2) * sigma * sigma
+        # A speed held since its last sample: the car may have sped up or braked meanwhile.
+        along = 0.5 * cfg.accel_sigma_mps2 * self._speed_age(m.time) ** 2
+        R += along * along * np.outer((c, sn), (c, sn))
+        r = np.array([m.x_m, m.y_m]) - h
+        return r, H, R, H @ self.P @ H.T + R
+
+    def motion_innovations(self, m: Measurement) -> list[tuple[str, float, np.ndarray, float]]:
+        """(test, residual, H row, R) for the receiver's speed and course, where they mean something."""
+        s, cfg = self.s, self.cfg
+        out: list[tuple[str, float, np.ndarray, float]] = []
+        v = self.speed_mps
+        if cfg.gps_speed == "doppler" and m.speed_mps is not None:
+            H = np.zeros(N_STATES)
+            if s[K]:
+                H[K] = v / s[K]
+            H[B] = -s[K] * self.v_raw * self._dalong_db
+            # The receiver's speed is the car's latency ago: while the car speeds up or brakes, it lags.
+            H[LAT] = -self.accel_mps2
+            stale = cfg.accel_sigma_mps2 * self._speed_age(m.time)
+            out.append(
+                (
+                    "speed",
+                    m.speed_mps - (v - self.accel_mps2 * self._back_s(m.time)),
+                    H,
+                    cfg.gps_velocity_sigma_mps**2 + stale * stale,
+                )
+            )
+        moving = min(v, m.speed_mps if m.speed_mps is not None else v) > COURSE_MIN_SPEED_MPS
+        # A course derived from the bearing between fixes is not a measurement: its positions already are.
+        if cfg.gps_course == "doppler" and m.course_deg is not None and moving:
+            H = np.zeros(N_STATES)
+            H[TH], H[LAT] = 1.0, -self.yaw_rate_rps
+            heading = s[TH] - self.yaw_rate_rps * self._back_s(m.time)
+            out.append(
+                (
+                    "course",
+                    wrap_pi(course_to_heading_rad(m.course_deg) - heading),
+                    H,
+                    (cfg.gps_velocity_sigma_mps / v) ** 2,
+                )
+            )
+        return out
+
+    def _speed_age(self, time: float) -> float:
+        """How far the held speed's sample is from the epoch it is compared at, either way."""
+        return abs(time - self.s[LAT] - self._speed_time) if self._speed_time is not None else 0.0
+
+    def _back_s(self, time: float) -> float:
+        """How far the state is ahead of the fix's epoch: the receiver's latency (a state), plus any
+        CAN sample already taken after the epoch (a fix stamped by its epoch can be older than the bus)."""
+        return float(self.s[LAT]) + max(self.time - time, 0.0)
+
+    def update(self, residual: np.ndarray, H: np.ndarray, R: np.ndarray) -> None:
+        """The Joseph-form Kalman update."""
+        S = H @ self.P @ H.T + R
+        Kg = np.linalg.solve(S, H @ self.P).T
+        self.s += Kg @ residual
+        self.s[TH] = wrap_pi(self.s[TH])
+        I_KH = np.eye(N_STATES) - Kg @ H
+        self.P = I_KH @ self.P @ I_KH.T + Kg @ R @ Kg.T
+        self._refresh_motion()
+
+
+def teaching_noise(cfg: EstimatorConfig, hdop: float | None) -> np.ndarray:
+    """What a reported HDOP over 1 adds to R for the update only: a poor fix moves the filter less.
+
+    R_update = (sigma * max(HDOP, 1))^2 I, against the test's sigma^2 I."""
+    factor = 1.0 if hdop is None else max(hdop, 1.0)  # finite: the engine refuses any other
+    return np.eye(2) * cfg.gps_white_sigma_m**2 * (factor * factor - 1.0)
+
+
+def nis(residual: np.ndarray, S: np.ndarray) -> float:
+    return float(residual @ np.linalg.solve(S, residual))
+
+
+def log_det(S: np.ndarray) -> float:
+    return float(np.linalg.slogdet(S)[1])
+
+
+def initial_covariance(cfg: EstimatorConfig, heading_sigma_rad: float) -> np.ndarray:
+    P = np.zeros((N_STATES, N_STATES))
+    P[X, X] = P[Y, Y] = cfg.gps_white_sigma_m**2 + cfg.gps_bias_sigma_m**2
+    P[TH, TH] = heading_sigma_rad**2
+    P[B, B] = math.radians(cfg.offset_sigma_deg) ** 2
+    P[K, K] = cfg.speed_scale_sigma**2
+    P[G, G] = cfg.gain_sigma**2
+    P[EX, EX] = P[EY, EY] = cfg.gps_bias_sigma_m**2
+    P[LAT, LAT] = cfg.gps_latency_sigma_s**2
+    # Position and bias start fully correlated: the first fix cannot tell them apart.
+    P[X, EX] = P[EX, X] = P[Y, EY] = P[EY, Y] = -(cfg.gps_bias_sigma_m**2)
+    return P
+
+
+def initial_state(x_m: float, y_m: float, heading_rad: float, latency_s: float = 0.0) -> np.ndarray:
+    s = np.zeros(N_STATES)
+    s[X], s[Y], s[TH], s[K], s[G], s[LAT] = x_m, y_m, heading_rad, 1.0, 1.0, latency_s
+    return s
+
+
+# -- the filter, its start and its long-horizon bank --------------------------------------------
+
+BANK_SPAWN_S = 10.0
+BANK_MAX_AGE_S = 60.0
+BANK_MIN_AGE_S = 10.0
+# Past this heading uncertainty a run's error is an arc, not the line its covariance describes:
+# its chi-square no longer means anything, so it is not tested.
+BANK_MAX_HEADING_SIGMA_RAD = math.radians(5.0)
+# How far apart, and how close in time, two fixes must be for their bearing to say the heading.
+INIT_CHORD_M = 10.0
+INIT_CHORD_S = 3.0
+
+
+@dataclass(frozen=True, slots=True)
+class Assessment:
+    """One fix against the filter: the tests' innovations and the pose it was tested against."""
+
+    time: float
+    x_m: float
+    y_m: float
+    heading_rad: float
+    innovations: dict[str, Innovation]
+    looks: dict[str, int]  # how many comparisons a test is the worst of (its gate is corrected)
+    # Every run old enough, tested or not: the noise figures are estimated from these too.
+    bank: tuple[Innovation, ...] = ()
+
+
+class Estimator:
+    """The EKF, started from GPS, plus dead-reckoning runs from anchors up to a minute old.
+
+    Only fixes the detector accepted update it (``accept``); a rejected fix
+    leaves it dead-reckoning on CAN with a growing P. The bank's runs are
+    copies of the filter taken every ``BANK_SPAWN_S`` after an accepted fix,
+    so each one predicts the present from an anchor 10-60 s old: a spoofer
+    who pulls the filter along slowly inside its per-fix gate still parts
+    from them.
+    """
+
+    def __init__(self, model: Motion, cfg: EstimatorConfig) -> None:
+        self.model, self.cfg = model, cfg
+        self.filter: DeadReckoner | None = None
+        self.bank: list[DeadReckoner] = []
+        self._spawned: list[float] = []
+        self._first: Measurement | None = None
+        self._pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._inputs: tuple[float | None, float | None, float | None, float | None] = (
+            None,
+            None,
+            None,
+            None,
+        )
+        self._learned: tuple[np.ndarray, np.ndarray] | None = None
+
+    def reset(self) -> None:
+        """CAN broke off: the pose is unknown; start again from the next fixes.
+
+        What was learned of the car (offset, scale, gain) is kept: the car did not change while
+        its bus was away. The latency is kept too, but as no better known than at the start: it is
+        the bus's timing against the receiver's, and a re-created bus (a new socket, a restarted
+        gateway or player) may stamp its frames differently.
+        """
+        if self.filter is not None:
+            values = self.filter.s[CALIBRATION].copy()
+            cov = self.filter.P[np.ix_(CALIBRATION, CALIBRATION)].copy()
+            lat = CALIBRATION.index(LAT)
+            cov[lat, :] = cov[:, lat] = 0.0
+            cov[lat, lat] = self.cfg.gps_latency_sigma_s**2
+            self._learned = (values, cov)
+        self.filter, self.bank, self._spawned, self._first, self._pending = None, [], [], None, None
+
+    def feed_speed(self, time: float, speed_mps: float) -> None:
+        self._inputs = (time, speed_mps, self._inputs[2], self._inputs[3])
+        for run in self._runs():
+            run.set_speed(time, speed_mps)
+
+    def feed_steering(self, time: float, steering_wheel_rad: float) -> None:
+        self._inputs = (self._inputs[0], self._inputs[1], time, steering_wheel_rad)
+        for run in self._runs():
+            run.set_steering(time, steering_wheel_rad)
+
+    def _runs(self) -> list[DeadReckoner]:
+        return ([self.filter] if self.filter is not None else []) + self.bank
+
+    def assess(self, m: Measurement) -> Assessment | None:
+        """Test a fix against the filter and the bank; None while the filter is still starting."""
+        if self.filter is None:
+            self._try_start(m)
+            return None
+        if not all(math.isfinite(v) for v in (m.time, m.x_m, m.y_m, m.interval_s)):
+            raise ValueError(f"non-finite measurement {m}: the engine refuses such fixes")
+        f = self.filter
+        r, H, R, S = f.position_innovation(m)
+        innovations = {"position": Innovation(nis(r, S), 2, tuple(r), log_det(S))}
+        rows, residuals, noise = [H], [r], [R + teaching_noise(self.cfg, m.hdop)]
+        for name, res, h, var in f.motion_innovations(m):
+            s_var = float(h @ f.P @ h) + var
+            innovations[name] = Innovation(res * res / s_var, 1, (res,), math.log(s_var))
+            rows.append(h[None, :])
+            residuals.append(np.array([res]))
+            noise.append(np.array([[var]]))
+        bank: list[Innovation] = []
+        tested: list[Innovation] = []
+        for run, born in zip(self.bank, self._spawned):
+            if m.time - born < BANK_MIN_AGE_S:
+                continue
+            rr, _, _, ss = run.position_innovation(m)
+            bank.append(Innovation(nis(rr, ss), 2, tuple(rr), log_det(ss)))
+            if run.P[TH, TH] <= BANK_MAX_HEADING_SIGMA_RAD**2:
+                tested.append(bank[-1])
+        looks_by_test = dict.fromkeys(innovations, 1)
+        if tested:
+            innovations["horizon"] = max(tested, key=lambda inn: inn.nis)
+            looks_by_test["horizon"] = len(tested)
+        # Fixes closer than the receiver's correlation time: each teaches only its share.
+        share = max(1.0, self.cfg.gps_noise_tau_s / m.interval_s) if m.interval_s > 0.0 else 1.0
+        self._pending = (np.concatenate(residuals), np.vstack(rows), _block_diag(noise) * share)
+        return Assessment(
+            m.time,
+            float(f.s[X]),
+            float(f.s[Y]),
+            float(f.s[TH]),
+            innovations,
+            looks_by_test,
+            tuple(bank),
+        )
+
+    def accept(self, time: float) -> None:
+        """The detector trusted the assessed fix: update, and anchor a new bank run when due."""
+        if self.filter is None or self._pending is None:
+            return
+        self.filter.update(*self._pending)
+        self._pending = None
+        keep = [
+            (run, born)
+            for run, born in zip(self.bank, self._spawned)
+            if time - born <= BANK_MAX_AGE_S
+        ]
+        self.bank = [run for run, _ in keep]
+        self._spawned = [born for _, born in keep]
+        if not self._spawned or time - self._spawned[-1] >= BANK_SPAWN_S:
+            self.bank.append(self.filter.copy())
+            self._spawned.append(time)
+
+    def reject(self) -> None:
+        self._pending = None
+
+    def pose(self, time: float) -> tuple[float, float, float] | None:
+        """The reconstruction (receiver bias left out) at ``time``."""
+        return None if self.filter is None else self.filter.predicted_at(time)
+
+    def _try_start(self, m: Measurement) -> None:
+        t_speed, v, t_steer, delta = self._inputs
+        if v is None or delta is None:
+            return
+        cfg = self.cfg
+        if (
+            cfg.gps_course == "doppler"
+            and m.course_deg is not None
+            and (m.speed_mps or 0.0) > COURSE_MIN_SPEED_MPS
+        ):
+            heading = course_to_heading_rad(m.course_deg)
+            sigma = 3.0 * cfg.gps_velocity_sigma_mps / m.speed_mps  # type: ignore[operator]
+        else:
+            # No Doppler course: the bearing between two fixes INIT_CHORD_M apart within INIT_CHORD_S.
+            if self._first is None or m.time - self._first.time > INIT_CHORD_S:
+                self._first = m
+                return
+            dx, dy = m.x_m - self._first.x_m, m.y_m - self._first.y_m
+            chord = math.hypot(dx, dy)
+            if chord < INIT_CHORD_M:
+                return
+            heading = math.atan2(dy, dx)
+            # Two fixes' white noise across the chord (the bias cancels), and 3 deg for a car turning meanwhile.
+            sigma = 3.0 * math.sqrt(2.0) * cfg.gps_white_sigma_m / chord + math.radians(3.0)
+        P = initial_covariance(cfg, sigma)
+        state = initial_state(m.x_m, m.y_m, heading, cfg.gps_latency_s)
+        if self._learned is not None:
+            state[CALIBRATION], P[np.ix_(CALIBRATION, CALIBRATION)] = self._learned
+        # The fix says where the car was a latency ago.
+        ahead = state[LAT] * v
+        state[X] += ahead * math.cos(heading)
+        state[Y] += ahead * math.sin(heading)
+        self.filter = DeadReckoner(self.model, cfg, state, P, m.time)
+        self.filter.set_speed(t_speed or m.time, v)
+        self.filter.set_steering(t_steer or m.time, delta)
+        self.filter.time = m.time
+
+
+def _block_diag(blocks: list[np.ndarray]) -> np.ndarray:
+    n = sum(b.shape[0] for b in blocks)
+    out = np.zeros((n, n))
+    i = 0
+    for b in blocks:
+        j = i + b.shape[0]
+        out[i:j, i:j] = b
+        i = j
+    return out

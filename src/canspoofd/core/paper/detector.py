@@ -1,0 +1,66 @@
+"""The paper's detector: a fixed distance threshold over consecutive fixes.
+
+Edge Computing based GPS Spoofing Detection Methods: alarm when the distance
+between the GPS fix and the reconstruction exceeds 15 m for 10 consecutive
+fixes (Method I) or for one fix (Method II). Once alarmed, GPS stays
+distrusted until ``clear_consecutive`` fixes in a row are back under the
+threshold.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+
+@dataclass(frozen=True, slots=True)
+class Evidence:
+    """What one fix says against the re-anchored reconstruction: all the paper's rule looks at."""
+
+    time: float
+    distance_m: float
+
+
+class Verdict(Enum):
+    TRUSTED = "trusted"  # passed: may re-anchor the reconstruction
+    SUSPECT = "suspect"  # over the threshold (or a gate), not yet enough in a row: held back
+    DETECTED = "detected"  # this fix raised the alarm
+    SPOOFED = "spoofed"  # alarm latched
+    CLEARED = "cleared"  # this fix ended the alarm
+
+    @property
+    def trusted(self) -> bool:
+        return self in (Verdict.TRUSTED, Verdict.CLEARED)
+
+
+@dataclass(slots=True)
+class PaperDetector:
+    threshold_m: float = 15.0
+    consecutive: int = 10
+    clear_consecutive: int = 10
+    name: str = "paper"
+    test: str = "distance"
+    statistic: float = 0.0  # the distance that raised the alarm
+    gate: float = 0.0
+    _over: int = 0
+    _under: int = 0
+    latched: bool = False
+
+    def update(self, ev: Evidence) -> Verdict:
+        over = ev.distance_m > self.threshold_m
+        if not self.latched:
+            self._over = self._over + 1 if over else 0
+            if self._over >= self.consecutive:
+                self.latched, self._under, self.statistic, self.gate = (
+                    True,
+                    0,
+                    ev.distance_m,
+                    self.threshold_m,
+                )
+                return Verdict.DETECTED
+            return Verdict.SUSPECT if over else Verdict.TRUSTED
+        self._under = 0 if over else self._under + 1
+        if self._under >= self.clear_consecutive:
+            self.latched, self._over = False, 0
+            return Verdict.CLEARED
+        return Verdict.SPOOFED

@@ -1,0 +1,74 @@
+"""The streaming Euler integrator: the pose advances on every CAN sample.
+
+Speed and steering arrive in separate messages at their own rates. Between
+samples both are held (zero-order hold), so the step from the previous sample
+time to this one uses the values known at its start: explicit Euler, driven
+only by the samples' own timestamps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+from typing import Protocol
+
+from canspoofd.core.kinematics import Pose
+from canspoofd.model.samples import CanSample, SpeedSample
+
+
+class Model(Protocol):
+    name: str
+
+    def step(
+        self, pose: Pose, speed_mps: float, steering_wheel_rad: float, dt_s: float
+    ) -> Pose: ...
+
+
+class StepOutcome(Enum):
+    OK = "ok"
+    WAITING = "waiting"  # both signals not seen yet: time advances, the pose does not
+    GAP = "gap"  # integrated across a gap longer than max_gap_s (held values)
+    BACKWARDS = "time_backwards"  # dropped: older than the last sample
+
+
+@dataclass(slots=True)
+class StreamingIntegrator:
+    model: Model
+    speed_scale: float = 1.0
+    max_gap_s: float = 0.5
+    pose: Pose = Pose()
+    time: float | None = None
+    speed_mps: float | None = None
+    steering_wheel_rad: float | None = None
+    odometer_m: float = 0.0
+
+    def feed(self, sample: CanSample) -> StepOutcome:
+        if self.time is not None and sample.time < self.time:
+            return StepOutcome.BACKWARDS
+        outcome = StepOutcome.WAITING
+        if (
+            self.time is not None
+            and self.speed_mps is not None
+            and self.steering_wheel_rad is not None
+        ):
+            dt = sample.time - self.time
+            self.pose = self.model.step(self.pose, self.speed_mps, self.steering_wheel_rad, dt)
+            self.odometer_m += self.speed_mps * dt
+            outcome = StepOutcome.GAP if dt > self.max_gap_s else StepOutcome.OK
+        self.time = sample.time
+        if isinstance(sample, SpeedSample):
+            self.speed_mps = sample.speed_mps * self.speed_scale
+        else:
+            self.steering_wheel_rad = sample.steering_wheel_rad
+        return outcome
+
+    @property
+    def ready(self) -> bool:
+        return self.speed_mps is not None and self.steering_wheel_rad is not None
+
+    def pose_at(self, time: float) -> Pose:
+        """The pose carried (or, for a slightly older time, walked back) to ``time``."""
+        if self.time is None or not self.ready:
+            return self.pose
+        dt = max(min(time - self.time, self.max_gap_s), -self.max_gap_s)
+        return self.model.step(self.pose, self.speed_mps, self.steering_wheel_rad, dt)  # type: ignore[arg-type]

@@ -1,0 +1,289 @@
+"""Calibration from a drive where GPS is trusted: steering ratio, offset, speed scale, Method II.
+
+1. The GPS track gives the heading change over short spans (3 s; the
+   headings of ~1 s chords at the span's ends). CAN gives, over the same span, the moments
+   M_k = integral of v (delta - delta0)^k dt (speed and wheel held between samples).
+2. Both methods are linear in their unknowns on these spans, so no derivative
+   of noisy GPS is taken and CAN is not smoothed:
+       Method I,  small angles:  d(theta) = (M_1 - delta0 M_0) / (r l)
+       Method II:               d(theta) = sum_k c_k M_k
+   Least squares (3-sigma outliers dropped twice) gives r, delta0 and c_k.
+3. Like the paper, r is then swept over 11..20 (and around the LS value) to
+   minimise the mean reconstruction error of a replay of the drive; the
+   offset is swept around its LS value the same way, and both are refined.
+4. The speed scale is the median of GPS over CAN distance on straight spans.
+5. On the calibrated car, the noise figures the consistency gates rest on are
+   estimated by maximum likelihood (canspoofd.learn.noise_estimation).
+
+Only spans where the model holds are used: speed over 3 m/s, and a wheel
+angle within two turns of centre.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from canspoofd.core.engine import Engine
+
+# One span definition for offline and online calibration; a turn is a radius under 200 m.
+from canspoofd.core.online_calibration import (
+    CHORD_HALF_S,
+    MIN_TURNING_S,
+    SPAN_S,
+    STRAIGHT_SPAN_RAD,
+    TURN_CURVATURE_PER_M,
+)
+from canspoofd.core.online_calibration import MIN_HEADING_SPEED_MPS as MIN_SPEED_MPS
+from canspoofd.core.paper.regression import DEGREE
+from canspoofd.errors import CalibrationError
+from canspoofd.learn.noise_estimation import NoiseEstimate, estimate_noise
+from canspoofd.model.geo import LocalFrame
+from canspoofd.model.profile import VehicleProfile
+from canspoofd.model.samples import SpeedSample
+from canspoofd.offline.replay import Drive, replay_drive
+
+# Past full lock (about 1.5 turns on most cars) a reading is bogus. No tighter cap: the Method II
+# polynomial must be fitted over every wheel angle it will be used at, a cubic extrapolates badly.
+MAX_WHEEL_RAD = math.radians(720.0)
+MIN_MOVING_S = 60.0
+PAPER_RATIO_RANGE = (11.0, 20.0)
+
+
+@dataclass(frozen=True, slots=True)
+class ErrorFigures:
+    mean_m: float
+    max_m: float
+    fixes: int
+
+
+@dataclass(frozen=True, slots=True)
+class CalibrationResult:
+    steering_ratio: float
+    steering_ratio_least_squares: float
+    steering_offset_deg: float
+    steering_offset_least_squares_deg: float
+    speed_scale: float
+    regression_coeffs: tuple[float, ...]
+    heading_rms_deg: float  # Method II's residual on the spans
+    spans: int
+    turning_s: float
+    before_kinematic: ErrorFigures
+    after_kinematic: ErrorFigures
+    after_regression: ErrorFigures
+    sweep: tuple[tuple[tuple[float, float], float], ...]  # ((ratio, offset deg), mean error m)
+    noise: NoiseEstimate | None
+
+    def apply(self, profile: VehicleProfile) -> VehicleProfile:
+        car = replace(
+            profile.with_calibration(
+                steering_ratio=round(self.steering_ratio, 3),
+                steering_offset_deg=round(self.steering_offset_deg, 3),
+                regression_coeffs=self.regression_coeffs,
+            ),
+            speed_scale=round(self.speed_scale, 4),
+        )
+        return car if self.noise is None else self.noise.apply(car)
+
+
+class Spans:
+    """GPS heading change and CAN moments over short spans between fixes."""
+
+    def __init__(self, drive: Drive, *, span_s: float = SPAN_S) -> None:
+        if len(drive.fixes) < 10:
+            raise CalibrationError(
+                f"the drive has {len(drive.fixes)} GPS fixes; calibration needs a drive "
+                "of a few minutes with GPS"
+            )
+        speeds = [s for s in drive.samples if isinstance(s, SpeedSample)]
+        wheels = [s for s in drive.samples if not isinstance(s, SpeedSample)]
+        if len(speeds) < 10 or len(wheels) < 10:
+            raise CalibrationError(
+                "the CAN log has no speed or no steering samples for this profile: "
+                "check [can.speed] and [can.steering]"
+            )
+        # The zero-order-hold grid of both signals, as the integrator sees them.
+        st, sv = np.array([s.time for s in speeds]), np.array([s.speed_mps for s in speeds])
+        wt, wv = (
+            np.array([s.time for s in wheels]),
+            np.array([s.steering_wheel_rad for s in wheels]),
+        )
+        grid = np.union1d(st, wt)
+        self._t = grid
+        self._v = sv[np.clip(np.searchsorted(st, grid, side="right") - 1, 0, None)]
+        self._d = wv[np.clip(np.searchsorted(wt, grid, side="right") - 1, 0, None)]
+        self._dt = np.diff(grid, append=grid[-1])
+
+        frame = LocalFrame(drive.fixes[0].lat_deg, drive.fixes[0].lon_deg)
+        t = np.array([f.time for f in drive.fixes])
+        xy = np.array([frame.to_xy(f.lat_deg, f.lon_deg) for f in drive.fixes])
+        rate_hz = (len(t) - 1) / max(t[-1] - t[0], 1e-9)
+        # Chords about a second long: shorter ones turn receiver noise into degrees of heading.
+        h = max(1, int(round(CHORD_HALF_S * rate_hz)))
+        chord = xy[2 * h :] - xy[: -2 * h]
+        heading = np.unwrap(np.arctan2(chord[:, 1], chord[:, 0]))
+        chord_ok = np.hypot(chord[:, 0], chord[:, 1]) > 2.0
+        tc, xc = t[h:-h], xy[h:-h]
+        m = max(1, int(round(span_s * rate_hz)))
+        a, b = np.arange(len(tc) - m), np.arange(m, len(tc))
+        self.start, self.end = tc[a], tc[b]
+        self.heading_change_rad = heading[b] - heading[a]
+        self.gps_distance_m = np.hypot(*(xc[b] - xc[a]).T)
+        self.can_distance_m = self.moment(0)
+        duration = self.end - self.start
+        lo = np.searchsorted(grid, self.start)
+        hi = np.searchsorted(grid, self.end, side="right")
+        wheel_peak = np.array(
+            [np.max(np.abs(self._d[i:j])) if j > i else np.inf for i, j in zip(lo, hi)]
+        )
+        with np.errstate(invalid="ignore", divide="ignore"):
+            self.valid = (
+                chord_ok[a]
+                & chord_ok[b]
+                & (self.can_distance_m > MIN_SPEED_MPS * duration)
+                & (wheel_peak < MAX_WHEEL_RAD)
+                & (duration < 3 * span_s)
+            )
+        self.fix_period_s = 1.0 / rate_hz
+
+    def moment(self, k: int, offset_rad: float = 0.0) -> np.ndarray:
+        """Per span: the integral of v (delta - offset)^k dt."""
+        cumulative = np.concatenate(
+            [[0.0], np.cumsum(self._v * (self._d - offset_rad) ** k * self._dt)]
+        )[:-1]
+        return np.interp(self.end, self._t, cumulative) - np.interp(self.start, self._t, cumulative)
+
+
+def _robust_lstsq(features: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, float]:
+    keep = np.ones(len(target), dtype=bool)
+    for _ in range(3):
+        coeffs = np.linalg.lstsq(features[keep], target[keep], rcond=None)[0]
+        resid = target - features @ coeffs
+        sigma = float(np.std(resid[keep]))
+        keep = np.abs(resid) <= 3.0 * sigma + 1e-12
+    return coeffs, float(np.sqrt(np.mean(resid[keep] ** 2)))
+
+
+def reconstruction_error(
+    profile: VehicleProfile, drive: Drive, method: str = "kinematic"
+) -> ErrorFigures:
+    """Mean and max distance between each fix and the re-anchored reconstruction, nothing latched."""
+    engine = Engine(profile=profile, method=method, threshold_m=math.inf)
+    replay_drive(engine, drive)
+    stats = engine.errors
+    if stats.n == 0:
+        return ErrorFigures(math.nan, math.nan, 0)
+    return ErrorFigures(stats.total_m / stats.n, stats.max_m, stats.n)
+
+
+def calibrate(
+    profile: VehicleProfile,
+    drive: Drive,
+    *,
+    ratio_range: tuple[float, float] = PAPER_RATIO_RANGE,
+    noise: bool = True,
+    progress: Callable[[int], None] = lambda evaluations: None,
+) -> CalibrationResult:
+    spans = Spans(drive)
+    ok = spans.valid
+    moving_s = float(np.sum(ok)) * spans.fix_period_s
+    if moving_s < MIN_MOVING_S:
+        raise CalibrationError(
+            f"drive too short: {moving_s:.0f} s above {MIN_SPEED_MPS:.0f} m/s with GPS; "
+            f"calibration needs at least {MIN_MOVING_S:.0f} s"
+        )
+    with np.errstate(invalid="ignore", divide="ignore"):
+        curvature = np.abs(spans.heading_change_rad) / spans.can_distance_m
+    turning_s = float(np.sum(ok & (curvature > TURN_CURVATURE_PER_M))) * spans.fix_period_s
+    if turning_s < MIN_TURNING_S:
+        raise CalibrationError(
+            f"drive too straight: {turning_s:.0f} s of turning tighter than a 200 m radius; "
+            f"calibration needs at least {MIN_TURNING_S:.0f} s (drive a few junctions or a "
+            "roundabout)"
+        )
+
+    target = spans.heading_change_rad[ok]
+    (a, b), _ = _robust_lstsq(np.column_stack([spans.moment(1)[ok], spans.moment(0)[ok]]), target)
+    if a <= 0:
+        flip = "right" if profile.steering.positive == "left" else "left"
+        raise CalibrationError(
+            "the steering sign looks inverted (the car turns against the wheel): set "
+            f'positive = "{flip}" under [can.steering] and calibrate again'
+        )
+    ratio_ls = 1.0 / (a * profile.wheelbase_m)
+    offset_ls_deg = math.degrees(-b / a)
+    offset_deg = offset_ls_deg
+
+    straight = (
+        ok & (np.abs(spans.heading_change_rad) < STRAIGHT_SPAN_RAD) & (spans.can_distance_m > 10.0)
+    )
+    scale = (
+        float(np.median(spans.gps_distance_m[straight] / spans.can_distance_m[straight]))
+        if straight.any()
+        else 1.0
+    ) * profile.speed_scale
+    if not 0.8 < scale < 1.25:
+        raise CalibrationError(
+            f"GPS and CAN speed disagree by a factor {scale:.2f}: check [can.speed] unit"
+        )
+
+    sweep: dict[tuple[float, float], float] = {}
+
+    def error_at(r: float, offset: float) -> float:
+        key = (round(r, 3), round(offset, 3))
+        if key not in sweep:
+            trial = replace(
+                profile, steering_ratio=key[0], steering_offset_deg=key[1], speed_scale=scale
+            )
+            sweep[key] = reconstruction_error(trial, drive).mean_m
+        return sweep[key]
+
+    # The paper's sweep over r, then the offset around the LS value, then both refined.
+    lo, hi = min(ratio_range[0], ratio_ls * 0.9), max(ratio_range[1], ratio_ls * 1.1)
+
+    def best_of(values: np.ndarray, error: Callable[[float], float]) -> float:
+        return float(min((float(v) for v in values), key=error))
+
+    ratio = best_of(np.arange(lo, hi + 1e-9, 0.5), lambda r: error_at(r, offset_deg))
+    offset_deg = best_of(
+        np.arange(offset_deg - 5.0, offset_deg + 5.0 + 1e-9, 0.5), lambda o: error_at(ratio, o)
+    )
+    for _ in range(2):
+        ratio = best_of(
+            np.arange(ratio - 0.5, ratio + 0.5 + 1e-9, 0.05), lambda r: error_at(r, offset_deg)
+        )
+        offset_deg = best_of(
+            np.arange(offset_deg - 0.5, offset_deg + 0.5 + 1e-9, 0.1), lambda o: error_at(ratio, o)
+        )
+    best, offset_deg = round(ratio, 3), round(offset_deg, 3)
+    offset_rad = math.radians(offset_deg)
+    # Method II's moments are in CAN metres; the scale turns them into true ones.
+    features = np.column_stack([scale * spans.moment(k, offset_rad)[ok] for k in range(DEGREE + 1)])
+    coeffs, rms = _robust_lstsq(features, target)
+    regression = tuple(float(c) for c in coeffs)
+    fitted = replace(
+        profile,
+        steering_ratio=best,
+        steering_offset_deg=offset_deg,
+        speed_scale=scale,
+        regression_coeffs=regression,
+    )
+    return CalibrationResult(
+        steering_ratio=best,
+        steering_ratio_least_squares=ratio_ls,
+        steering_offset_deg=offset_deg,
+        steering_offset_least_squares_deg=offset_ls_deg,
+        speed_scale=scale,
+        regression_coeffs=regression,
+        heading_rms_deg=math.degrees(rms),
+        spans=int(np.sum(ok)),
+        turning_s=turning_s,
+        before_kinematic=reconstruction_error(profile, drive),
+        after_kinematic=reconstruction_error(fitted, drive),
+        after_regression=reconstruction_error(fitted, drive, "regression"),
+        sweep=tuple(sorted(sweep.items())),
+        noise=estimate_noise(fitted, drive, progress=progress) if noise else None,
+    )

@@ -1,0 +1,139 @@
+"""Replay: a CAN log and an NMEA file through the same Engine as live mode.
+
+Inputs are merged by their own timestamps and fed as fast as the CPU allows;
+the same input always gives the same events.
+"""
+
+from __future__ import annotations
+
+import heapq
+from collections import Counter
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from canspoofd.core.decode import FrameDecoder
+from canspoofd.core.engine import Engine
+from canspoofd.core.nmea import NmeaParser
+from canspoofd.errors import FrameRejected, NmeaRejected
+from canspoofd.model.events import Event
+from canspoofd.model.profile import VehicleProfile
+from canspoofd.model.samples import CanSample, GpsFix
+from canspoofd.sources.logs import (
+    BadLine,
+    FrameRecord,
+    SentenceRecord,
+    read_can_log,
+    read_nmea_file,
+)
+
+Progress = Callable[[float], None]
+
+
+def replay(
+    engine: Engine,
+    can_log: str | Path,
+    nmea_file: str | Path,
+    *,
+    progress: Progress | None = None,
+    progress_every: int = 200_000,
+) -> Iterator[Event]:
+    """Yield every event of the drive, ending with the summary."""
+    sentences = read_nmea_file(nmea_file)
+    frames = read_can_log(can_log)
+    # CAN before NMEA at equal times: the fix is then tested against the freshest pose.
+    merged = heapq.merge(
+        ((_time(r), 0, r) for r in frames),
+        ((r.time, 1, r) for r in sentences),
+        key=lambda item: (item[0], item[1]),
+    )
+    started = False
+    for n, (time, _, record) in enumerate(merged):
+        if not started:
+            started = True
+            yield from engine.start(time)
+        if isinstance(record, FrameRecord):
+            yield from engine.feed_frame(
+                record.frame_id,
+                record.data,
+                record.time,
+                is_error_frame=record.is_error_frame,
+                is_extended=record.is_extended,
+            )
+        elif isinstance(record, SentenceRecord):
+            yield from engine.feed_sentence(record.line)
+        else:
+            engine.feed_bad_line(
+                record.source, record.reason, f"line {record.line_no}: {record.text!r}"
+            )
+        if progress is not None and n % progress_every == 0:
+            progress(time)
+    yield engine.finish()
+
+
+@dataclass(frozen=True, slots=True)
+class Drive:
+    """A recorded drive decoded once: for calibration and evaluation sweeps."""
+
+    samples: list[CanSample]
+    fixes: list[GpsFix]
+    frames: int
+    rejected: dict[str, int]
+
+    def between(self, start: float, end: float) -> Drive:
+        """The part of the drive from ``start`` to before ``end`` (for out-of-sample checks)."""
+        return replace(
+            self,
+            samples=[s for s in self.samples if start <= s.time < end],
+            fixes=[f for f in self.fixes if start <= f.time < end],
+        )
+
+
+def load_drive(profile: VehicleProfile, can_log: str | Path, nmea_file: str | Path) -> Drive:
+    """Decode a drive's CAN log and NMEA file into time-ordered samples and fixes."""
+    decoder = FrameDecoder(profile)
+    parser = NmeaParser()
+    rejected: Counter[str] = Counter()
+    samples: list[CanSample] = []
+    frames = 0
+    for record in read_can_log(can_log):
+        frames += 1
+        if isinstance(record, BadLine):
+            rejected[f"{record.source}_{record.reason}"] += 1
+            continue
+        try:
+            samples.append(
+                decoder.decode(
+                    record.frame_id, record.data, record.time, is_extended=record.is_extended
+                )
+            )
+        except FrameRejected as exc:
+            rejected[f"can_{exc.reason}"] += 1
+    fixes: list[GpsFix] = []
+    for sentence in read_nmea_file(nmea_file):
+        try:
+            fix = parser.feed(sentence.line)
+        except NmeaRejected as exc:
+            rejected[f"nmea_{exc.reason}"] += 1
+            continue
+        if fix is not None:
+            fixes.append(fix)
+    samples.sort(key=lambda s: s.time)
+    return Drive(samples, fixes, frames, dict(rejected))
+
+
+def replay_drive(engine: Engine, drive: Drive) -> list[Event]:
+    """Replay already decoded samples and fixes (same ordering rule as ``replay``)."""
+    merged = heapq.merge(
+        ((s.time, 0, s) for s in drive.samples),
+        ((f.time, 1, f) for f in drive.fixes),
+        key=lambda item: (item[0], item[1]),
+    )
+    events: list[Event] = []
+    for _, kind, item in merged:
+        events.extend(engine.feed_sample(item) if kind == 0 else engine.feed_fix(item))  # type: ignore[arg-type]
+    return events
+
+
+def _time(record: FrameRecord | BadLine) -> float:
+    return record.time if record.time is not None else float("-inf")
