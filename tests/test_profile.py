@@ -115,3 +115,49 @@ def test_estimator_section_is_validated():
     raw["estimator"] = {"gps_white_sigma": 1.0}
     with pytest.raises(ProfileError, match="gps_white_sigma"):
         parse_profile(raw, base_dir=Path("."))
+
+
+@pytest.mark.parametrize(
+    "path,value,message",
+    [
+        (
+            "vehicle.wheelbase",
+            2.7,
+            "unknown key 'wheelbase' in [vehicle] (did you mean 'wheelbase_m'?)",
+        ),
+        (
+            "can.steering.sign",
+            "LWI_VZ_Lenkradwinkel",
+            "unknown key 'sign' in [can.steering] (did you mean 'signal'?)",
+        ),
+        ("can.speed.positive", "left", "unknown key 'positive' in [can.speed]"),
+        ("reconstruction", {"anchor_lag": 3.0}, "'anchor_lag' in [reconstruction]"),
+        ("vehicles", {}, "unknown key 'vehicles' in the top level (did you mean 'vehicle'?)"),
+        ("vehicle.colour", "red", "'colour' in [vehicle] (it may hold name, wheelbase_m,"),
+    ],
+)
+def test_an_unknown_key_is_named_with_its_table_and_the_closest_key(path, value, message):
+    with pytest.raises(ProfileError) as info:
+        parse_profile(_raw(**{path: value}), base_dir=Path("."))
+    assert message in str(info.value)
+
+
+def test_every_unknown_key_is_named_at_once(tmp_path):
+    text = (PROFILES / "demo.toml").read_text()
+    text = text.replace("wheelbase_m = 2.7", "wheelbase = 2.7")
+    text = text.replace('positive = "left"', 'positive = "left"\nsign = "STEER_SIGN"')
+    (tmp_path / "canspoofd_demo.dbc").write_bytes((PROFILES / "canspoofd_demo.dbc").read_bytes())
+    (tmp_path / "p.toml").write_text(text)
+    with pytest.raises(ProfileError) as info:
+        load_profile(tmp_path / "p.toml")
+    assert str(info.value).startswith(
+        f"{tmp_path / 'p.toml'}: unknown key 'wheelbase' in [vehicle]"
+    )
+    assert "unknown key 'sign' in [can.steering]" in str(info.value)
+
+
+def test_a_rendered_profile_holds_only_known_keys(tmp_path):
+    for path in PROFILES.glob("*.toml"):
+        out = tmp_path / path.name
+        out.write_text(render_profile(load_profile(path), relative_to=tmp_path))
+        assert load_profile(out).name == load_profile(path).name

@@ -3,6 +3,7 @@ ProfileError that names what is wrong; nothing else escapes."""
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import math
@@ -14,7 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from canspoofd.errors import ProfileError
-from canspoofd.model.profile import load_profile, parse_profile
+from canspoofd.model.profile import PROFILE_KEYS, load_profile, parse_profile
 
 ROOT = Path(__file__).resolve().parents[1]
 PROFILES = [
@@ -57,7 +58,7 @@ HOSTILE = st.one_of(
 def _leaves(doc: dict[str, Any], prefix: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
     out: list[tuple[str, ...]] = [prefix] if prefix else []
     for key, value in doc.items():
-        out += _leaves(value, prefix + (key,)) if isinstance(value, dict) else [prefix + (key,)]
+        out += _leaves(value, (*prefix, key)) if isinstance(value, dict) else [(*prefix, key)]
     return out
 
 
@@ -129,10 +130,8 @@ def test_any_profile_document_is_finite_or_one_profile_error(case):
 def test_any_file_is_a_profile_or_one_profile_error(tmp_path_factory, data):
     path = tmp_path_factory.mktemp("profile") / "p.toml"
     path.write_bytes(data)
-    try:
+    with contextlib.suppress(ProfileError):
         load_profile(path)
-    except ProfileError:
-        pass
 
 
 def test_nan_and_inf_in_toml_are_refused_by_name(tmp_path):
@@ -153,3 +152,28 @@ def test_nan_and_inf_in_toml_are_refused_by_name(tmp_path):
             assert value.split(" = ")[0] in str(exc)
         else:
             raise AssertionError(f"{value} was accepted")
+
+
+@st.composite
+def with_unknown_key(draw: st.DrawFn) -> tuple[str, str, dict[str, Any]]:
+    table = draw(st.sampled_from(sorted(PROFILE_KEYS)))
+    key = draw(st.text(min_size=1, max_size=12).filter(lambda k: k not in PROFILE_KEYS[table]))
+    doc = copy.deepcopy(BASES[0])
+    parent = doc
+    for name in table.split(".") if table else ():
+        parent = parent.setdefault(name, {})
+    parent[key] = draw(HOSTILE)
+    return table, key, doc
+
+
+@settings(max_examples=200, deadline=None)
+@given(with_unknown_key())
+def test_any_key_not_in_the_schema_is_a_profile_error_naming_it(case):
+    table, key, doc = case
+    try:
+        parse_profile(doc, base_dir=PROFILES[0].parent, source=PROFILES[0])
+    except ProfileError as exc:
+        where = f"[{table}]" if table else "the top level"
+        assert f"unknown key '{key}' in {where}" in str(exc)
+    else:
+        raise AssertionError(f"unknown key {key!r} in [{table}] was accepted")

@@ -1,12 +1,14 @@
 """The vehicle profile: a TOML file validated into frozen dataclasses.
 
-Every key is documented in README.md ("The vehicle profile"). Paths inside
-the profile are relative to the profile file.
+Every key is documented in docs/design.md ("The vehicle profile, every key");
+a key the loader does not know is an error. Paths inside the profile are
+relative to the profile file.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 import tomllib
 from dataclasses import dataclass, field, replace
@@ -100,7 +102,8 @@ class EstimatorConfig:
     slip_m2_per_m: float = 0.01
     steering_sigma_deg: float = 0.1
     speed_sigma_mps: float = 0.05
-    # How fast a held speed goes stale when CAN is late: a car's acceleration or braking in normal driving.
+    # How fast a held speed goes stale when CAN is late: a car's acceleration or braking in
+    # normal driving.
     accel_sigma_mps2: float = 2.0
     offset_walk_rad2_per_s: float = 3e-8
     scale_walk_per_s: float = 1e-8
@@ -165,6 +168,27 @@ class VehicleProfile:
         )
 
 
+def _field_names(cls: type) -> tuple[str, ...]:
+    return tuple(f.name for f in dataclasses.fields(cls))
+
+
+_SIGNAL_KEYS = ("message", "signal", "unit", "add")
+# Every key a profile may hold, by table ("" is the top level): any other key is a ProfileError, so
+# that a typo (wheelbase for wheelbase_m) cannot silently leave a default in force.
+PROFILE_KEYS: dict[str, tuple[str, ...]] = {
+    "": ("vehicle", "can", "regression", "reconstruction", "detector", "estimator"),
+    "vehicle": ("name", "wheelbase_m", "steering_ratio", "steering_offset_deg", "speed_scale"),
+    "can": ("dbc", "strict", "speed", "steering"),
+    "can.speed": _SIGNAL_KEYS,
+    "can.steering": (*_SIGNAL_KEYS, "positive"),
+    "regression": ("curvature_coeffs",),
+    "reconstruction": _field_names(Reconstruction),
+    "detector": ("paper",),
+    "detector.paper": _field_names(PaperDetectorConfig),
+    "estimator": _field_names(EstimatorConfig),
+}
+
+
 def load_profile(path: str | Path) -> VehicleProfile:
     """Read and validate a profile; every failure is a ProfileError naming the key."""
     path = Path(path)
@@ -188,6 +212,9 @@ def parse_profile(
     raw: dict[str, Any], *, base_dir: Path, source: Path | None = None
 ) -> VehicleProfile:
     where = str(source) if source else "profile"
+    unknown = _unknown_keys(raw)
+    if unknown:
+        raise ProfileError(f"{where}: " + "; ".join(unknown))
     vehicle = _table(raw, "vehicle", where)
     can = _table(raw, "can", where)
     dbc = _get(can, "dbc", str, f"{where}: [can]")
@@ -198,6 +225,10 @@ def parse_profile(
     regression = _optional_table(raw, "regression", where)
     estimator_raw = _optional_table(raw, "estimator", where)
     try:
+        # A name (gps_speed, gps_course) stays a string; every other figure is a float.
+        estimator: dict[str, Any] = {
+            k: (v if isinstance(v, str) else float(v)) for k, v in estimator_raw.items()
+        }
         profile = VehicleProfile(
             name=_get(vehicle, "name", str, f"{where}: [vehicle]"),
             wheelbase_m=_positive(
@@ -228,19 +259,30 @@ def parse_profile(
             regression_coeffs=tuple(float(c) for c in regression.get("curvature_coeffs", ())),
             reconstruction=Reconstruction(**{k: float(v) for k, v in rec_raw.items()}),
             paper=PaperDetectorConfig(**paper_raw),
-            estimator=EstimatorConfig(
-                **{k: (v if isinstance(v, str) else float(v)) for k, v in estimator_raw.items()}
-            ),
+            estimator=EstimatorConfig(**estimator),
             source_path=source,
         )
-    except (
-        TypeError,
-        ValueError,
-        OverflowError,
-    ) as exc:  # an unknown key or bad value in [estimator] ...
+    except (TypeError, ValueError, OverflowError) as exc:  # a bad value in [estimator] ...
         raise ProfileError(f"{where}: {exc}") from None
     _require_finite(profile, where)
     return profile
+
+
+def _unknown_keys(raw: dict[str, Any], table: str = "") -> list[str]:
+    """One line per key not in PROFILE_KEYS: the key, its table and the closest valid key."""
+    known = PROFILE_KEYS[table]
+    out: list[str] = []
+    for key, value in raw.items():
+        path = f"{table}.{key}" if table else str(key)
+        if key not in known:
+            close = difflib.get_close_matches(str(key), known, n=1)
+            hint = f"did you mean '{close[0]}'?" if close else f"it may hold {', '.join(known)}"
+            out.append(
+                f"unknown key '{key}' in {f'[{table}]' if table else 'the top level'} ({hint})"
+            )
+        elif path in PROFILE_KEYS and isinstance(value, dict):
+            out += _unknown_keys(value, path)
+    return out
 
 
 def _optional_table(raw: dict[str, Any], key: str, where: str) -> dict[str, Any]:
@@ -251,7 +293,7 @@ def _optional_table(raw: dict[str, Any], key: str, where: str) -> dict[str, Any]
 
 
 def _require_finite(value: Any, where: str, path: str = "") -> None:
-    """TOML has nan and inf: no figure of a profile may be either (the core takes only finite input)."""
+    """TOML has nan and inf: no figure of a profile may be either (the core takes finite input)."""
     if isinstance(value, float) and not math.isfinite(value):
         raise ProfileError(f"{where}: {path} must be a finite number, got {value}")
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
