@@ -12,6 +12,8 @@ import asyncio
 import errno
 import itertools
 import socket
+import subprocess
+import sys
 
 import can
 import pytest
@@ -28,9 +30,10 @@ from canspoofd.sources.can_bus import (
     CanSource,
     bus_state_of,
     make_bus_factory,
+    missing_interface_hint,
     open_can_source,
 )
-from conftest import wait_for
+from conftest import PROFILES, wait_for
 
 _channels = itertools.count()
 
@@ -214,12 +217,60 @@ def test_socketcan_factory_waits_for_the_link_to_exist_and_be_up(tmp_path, monke
     assert down.value.errno == errno.ENETDOWN
 
 
+@pytest.mark.parametrize("iface", ["vcan0", "vcan7"])
+def test_a_missing_vcan_is_created_with_its_module_loaded(iface):
+    hint = missing_interface_hint(iface)
+    assert hint.startswith(f"CAN interface {iface} does not exist")
+    modprobe = hint.index("sudo modprobe vcan &&")
+    assert modprobe < hint.index(f"sudo ip link add dev {iface} type vcan &&")
+    assert hint.endswith(f"sudo ip link set up {iface}")
+    assert "--iface" not in hint
+
+
+@pytest.mark.parametrize("iface", ["can0", "slcan0", "nosuchcan0"])
+def test_a_missing_adapter_is_never_faked_with_a_vcan(iface):
+    hint = missing_interface_hint(iface)
+    assert "type vcan" not in hint and "modprobe vcan" not in hint
+    assert "ip link add" not in hint
+    assert "adapter is not present" in hint and "ip link show" in hint
+    assert f"ip link set {iface} up type can bitrate 500000" in hint
+    assert "systemd-networkd .network" in hint
+    assert "--iface" not in hint
+
+
 def test_absent_socketcan_interface_is_one_line_source_error():
     with pytest.raises(SourceError) as err:
         open_can_source("nosuchcan0", "socketcan", lambda m: None, filters=None)
     text = str(err.value)
-    assert "nosuchcan0 does not exist" in text and "ip link add dev nosuchcan0 type vcan" in text
+    assert text == missing_interface_hint("nosuchcan0")
     assert "\n" not in text
+
+
+@pytest.mark.skipif(
+    not can_bus.SYS_NET.is_dir(), reason="no /sys/class/net to tell a link is absent"
+)
+def test_the_daemon_names_the_missing_adapter_and_exits_2(tmp_path):
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "canspoofd",
+            "--iface",
+            "nosuch0",
+            "--gps",
+            "X",
+            "--profile",
+            str(PROFILES / "demo.toml"),
+            "--alert-socket",
+            "none",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=tmp_path,
+    )
+    assert run.returncode == 2, run.stderr
+    assert run.stderr.strip() == f"canspoofd: error: {missing_interface_hint('nosuch0')}"
 
 
 def test_unknown_interface_type_is_source_error():
@@ -228,7 +279,7 @@ def test_unknown_interface_type_is_source_error():
 
 
 def test_link_coming_back_up_cuts_the_backoff_short():
-    """A 10 s backoff, but the (socketcan) link probe sees the link up after ~0.5 s: re-open then."""
+    """A 10 s backoff, but the (socketcan) link probe sees the link up after ~0.5 s: re-open."""
     channel = f"test-can-{next(_channels)}"
     link = {"up": True, "probes": 0}
     made: list[can.BusABC] = []
@@ -277,7 +328,7 @@ def test_link_coming_back_up_cuts_the_backoff_short():
 
 
 def _error_frame(error_class: int, controller: int = 0) -> can.Message:
-    """An error frame as python-can's socketcan gives it: the class in the ID, the detail in data."""
+    """An error frame as python-can's socketcan gives it: the class in the ID, detail in data."""
     return can.Message(
         is_error_frame=True,
         arbitration_id=error_class,
@@ -287,7 +338,7 @@ def _error_frame(error_class: int, controller: int = 0) -> can.Message:
 
 
 def test_the_bus_state_follows_error_frames_and_frames_keep_flowing():
-    """Warning, error-passive, bus-off and a restart: each change logged once, every frame delivered."""
+    """Warning, error-passive, bus-off and a restart: each change logged once, all frames kept."""
     channel = f"test-can-{next(_channels)}"
     sent = [
         can.Message(arbitration_id=0x10, data=b"\x01"),
@@ -342,10 +393,10 @@ def test_the_bus_state_follows_error_frames_and_frames_keep_flowing():
 
     asyncio.run(asyncio.wait_for(main(), 10))
     assert [m.arbitration_id for m in got] == [m.arbitration_id for m in sent]
-    A, W, P, O = BusState.ERROR_ACTIVE, BusState.WARNING, BusState.ERROR_PASSIVE, BusState.BUS_OFF
-    assert states == [A, W, P, P, P, O, O, A, A]  # the state as the handler saw each frame
+    A, W, P, B = BusState.ERROR_ACTIVE, BusState.WARNING, BusState.ERROR_PASSIVE, BusState.BUS_OFF
+    assert states == [A, W, P, P, P, B, B, A, A]  # the state as the handler saw each frame
     assert source.bus_state is A and source.error_frames == 6 and source.frames == 9
-    assert source.bus_state_changes == {W: 1, P: 1, O: 1, A: 1}
+    assert source.bus_state_changes == {W: 1, P: 1, B: 1, A: 1}
 
 
 @pytest.mark.parametrize(

@@ -46,9 +46,10 @@ from canspoofd.sinks.alert_socket import (
 from canspoofd.sinks.jsonl_file import JsonLinesFile
 from canspoofd.sinks.log_sink import LogSink
 from canspoofd.sinks.nmea_out import NmeaOut
-from canspoofd.sources.can_bus import Backoff, BusFactory, CanSource, open_can_source
+from canspoofd.sources.can_bus import BusFactory, CanSource, open_can_source
 from canspoofd.sources.clock import Clock, ReceiveClock
 from canspoofd.sources.nmea_source import GpsSource, SerialNmeaSource, open_gps_source
+from canspoofd.sources.supervisor import DEFAULT_BACKOFF, Backoff
 
 DEFAULT_ALERT_SOCKET = Path("/run/canspoofd/alerts.sock")
 # How long ago the kernel may have stamped a frame we read only now: the loop drains the socket
@@ -81,8 +82,8 @@ class DaemonConfig:
     state_dir: Path | None = None
     state_save_period_s: float = 300.0
     log_events: bool = True  # events as structlog JSON lines on stdout
-    can_backoff: Backoff = Backoff()
-    gps_backoff: Backoff = Backoff()
+    can_backoff: Backoff = DEFAULT_BACKOFF
+    gps_backoff: Backoff = DEFAULT_BACKOFF
     status_period_s: float = 5.0
     log_status_period_s: float = 60.0
     # The watchdog is fed only while a CAN frame arrived this recently: a silent
@@ -117,7 +118,8 @@ class Daemon:
         self.state_counts: Counter[str] = Counter()  # state_<status> of the state file's load
         profile = config.profile
         if config.state_dir is not None:
-            # What earlier runs learned drives this one; the learner's bounds stay around the configured car.
+            # What earlier runs learned drives this one; the learner's bounds stay around the
+            # configured car.
             loaded = load_state(config.profile, config.state_dir, counts=self.state_counts)
             profile = apply_learned(config.profile, loaded.calibration)
             self.learner = OnlineCalibrator(config.profile, prior=loaded.calibration)
@@ -154,7 +156,7 @@ class Daemon:
     # -- input callbacks (loop thread) ----------------------------------------------------
 
     def can_stamp(self, kernel_s: float | None) -> float:
-        """A frame's receive time: now on the receive clock, less how long ago the kernel stamped it.
+        """A frame's receive time: now on the receive clock, less the age of its kernel stamp.
 
         ``stamp = now + clamp(kernel_s - wall, -MAX_FRAME_AGE_S, 0)``. The kernel stamps frames
         on CLOCK_REALTIME, which steps; only its distance to the wall clock read now is used, so
@@ -223,7 +225,8 @@ class Daemon:
             self.log.exception("engine_failed_on_input", source=source)
 
     def _sink_failed(self, sink: str) -> None:
-        """Called from an ``except``: counted (``sink_failures``), the traceback logged at worth_logging's rate."""
+        """Called from an ``except``: counted (``sink_failures``), the traceback logged at the
+        rate ``worth_logging`` gives."""
         self.sink_failures[sink] += 1
         if worth_logging(self.sink_failures[sink]):
             self.log.exception("sink_failed", sink=sink, count=self.sink_failures[sink])
@@ -285,7 +288,7 @@ class Daemon:
             raise
 
     def _alert_client_cap(self) -> int:
-        """The configured cap, or what RLIMIT_NOFILE leaves once FD_RESERVE is kept for our own files."""
+        """The configured cap, or what RLIMIT_NOFILE leaves after FD_RESERVE for our own files."""
         budget = descriptor_budget(FD_RESERVE)
         wanted = self.config.max_alert_clients
         cap = wanted if budget.room is None else min(wanted, budget.room)
@@ -602,7 +605,7 @@ async def run_daemon(
     notifier: SdNotifier | None = None,
     handle_signals: bool = False,
 ) -> Summary:
-    """Run until ``stop_event`` is set (or SIGTERM/SIGINT with ``handle_signals``); return the summary.
+    """Run until ``stop_event`` is set (or SIGTERM/SIGINT with ``handle_signals``); the summary.
 
     Raises SourceError/ProfileError before anything starts if an input cannot
     be opened. Tests that need to look inside use ``Daemon`` directly.

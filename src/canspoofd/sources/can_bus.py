@@ -11,17 +11,15 @@ never to a listener, and nothing would reconnect.
 
 Any exception from ``recv`` (OSError, can.CanOperationError: ENETDOWN when the
 link is set down, ENODEV when it is deleted) marks the bus failed. The
-supervisor then closes it and re-creates it through the bus factory with
-exponential backoff (``Backoff``: 0.5 s doubling to 10 s). On socketcan a
-re-created socket is accepted only once the interface exists *and* is up,
-because the kernel lets a raw socket bind to a down interface and then fails
-it at once with ENETDOWN, which would otherwise flap up/down every 0.5 s. The
-backoff resets only when a frame arrives, so a bus that opens but fails
-straight away still backs off. While waiting, a socketcan link is watched in
-sysfs every 0.25 s (a file read: cheap, and allowed where netlink is not), and
-the moment it goes from down or absent to up the re-open is tried at once: the
-backoff spaces out failing attempts and their log lines, but must not leave the
-detector blind for seconds after the bus is back.
+reconnect supervisor (supervisor.py) then closes it and re-creates it through
+the bus factory with exponential backoff (0.5 s doubling to 10 s), which starts
+again from 0.5 s only once a frame arrives. On socketcan a re-created socket is
+accepted only once the interface exists *and* is up, because the kernel lets a
+raw socket bind to a down interface and then fails it at once with ENETDOWN,
+which would otherwise flap up/down every 0.5 s. While waiting, a socketcan link
+is watched in sysfs every 0.25 s (a file read: cheap, and allowed where netlink
+is not), and the moment it goes from down or absent to up the re-open is tried
+at once.
 
 Error frames (SocketCAN delivers them once the socket's error filter asks, as
 python-can's does) say how the controller itself is doing: its
@@ -33,32 +31,38 @@ bus-off) is kept as ``bus_state`` and each change logged once
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import errno
 import threading
 import time
 from collections import Counter
-from collections.abc import Awaitable, Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
 from enum import StrEnum
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import can
 
 from canspoofd.errors import SourceError
 from canspoofd.log import get_logger
+from canspoofd.sources.supervisor import (
+    DEFAULT_BACKOFF,
+    Backoff,
+    LinkProbe,
+    Sleep,
+    SourceState,
+    Supervisor,
+    errno_of,
+)
 
 FrameHandler = Callable[[can.Message], None]
 BusFactory = Callable[[], can.BusABC]
-Sleep = Callable[[float], Awaitable[None]]
-LinkProbe = Callable[[], bool]  # True when the link looks usable (exists and is up)
 
 SYS_NET = Path("/sys/class/net")
 IFF_UP = 0x1
 # Frames handed over per readiness callback before yielding to the loop, so a
 # flooded bus cannot starve the GPS reader, the socket clients or the watchdog.
 DRAIN_BATCH = 256
-PROBE_PERIOD_S = 0.25
 
 # linux/can/error.h: the error class is in the error frame's ID, the controller's detail in data[1].
 CAN_ERR_CRTL = 0x004
@@ -72,7 +76,7 @@ CAN_ERR_CRTL_ACTIVE = 0x40
 
 
 class BusState(StrEnum):
-    """The controller's fault-confinement state (ISO 11898-1), as SocketCAN's error frames report it.
+    """The controller's fault-confinement state (ISO 11898-1), as SocketCAN's error frames say.
 
     Warning: an error counter reached 96; error-passive: 128 (the node may no longer signal
     errors actively); bus-off: the transmit counter passed 255 and the node left the bus until
@@ -108,17 +112,6 @@ def bus_state_of(msg: can.Message) -> tuple[BusState, str] | None:
     if detail & CAN_ERR_CRTL_ACTIVE:
         return BusState.ERROR_ACTIVE, "controller"
     return None
-
-
-@dataclass(frozen=True, slots=True)
-class Backoff:
-    initial_s: float = 0.5
-    max_s: float = 10.0
-    factor: float = 2.0
-
-    def delay_s(self, attempt: int) -> float:
-        """The wait before re-open attempt ``attempt`` (0-based)."""
-        return min(self.initial_s * self.factor**attempt, self.max_s)
 
 
 def make_bus_factory(
@@ -163,9 +156,32 @@ def link_exists(iface: str) -> bool | None:
     return (SYS_NET / iface).exists()
 
 
+def missing_interface_hint(iface: str) -> str:
+    """What to do about a SocketCAN interface that does not exist, by the kind its name says.
+
+    A ``vcan*`` name is a virtual bus to create (the vcan module is not loaded on a fresh
+    system, so ``ip link add ... type vcan`` alone fails). Any other name is a real adapter
+    that is absent or not configured: a vcan of that name would be a silent bus that looks
+    like the car's.
+    """
+    if iface.startswith("vcan"):
+        return (
+            f"CAN interface {iface} does not exist: create the virtual bus with "
+            f"sudo modprobe vcan && sudo ip link add dev {iface} type vcan && "
+            f"sudo ip link set up {iface}"
+        )
+    return (
+        f"CAN interface {iface} does not exist: the adapter is not present; check that the "
+        "USB CAN adapter is plugged in and its driver loaded (ip link show lists the "
+        f"interfaces there are), then bring {iface} up at the car's bitrate "
+        f"(sudo ip link set {iface} up type can bitrate 500000) or with a systemd-networkd "
+        f".network file for {iface}"
+    )
+
+
 def open_error(iface: str, interface: str, exc: BaseException) -> SourceError:
     """A start-up failure to open the bus, as one line that says what to do."""
-    code = getattr(exc, "errno", None) or getattr(exc, "error_code", None)
+    code = errno_of(exc)
     if isinstance(exc, can.CanInterfaceNotImplementedError):
         return SourceError(
             f"CAN interface type {interface!r} is not available ({exc}): "
@@ -173,11 +189,7 @@ def open_error(iface: str, interface: str, exc: BaseException) -> SourceError:
         )
     if interface == "socketcan":
         if code == errno.ENODEV:
-            return SourceError(
-                f"CAN interface {iface} does not exist: ip link add dev {iface} type vcan && "
-                f"ip link set {iface} up (or bring up the adapter: ip link set {iface} up "
-                "type can bitrate 500000), or pass --iface"
-            )
+            return SourceError(missing_interface_hint(iface))
         if code in (errno.EAFNOSUPPORT, errno.EPROTONOSUPPORT):
             return SourceError(
                 "this kernel has no SocketCAN: modprobe can can_raw (and vcan for a "
@@ -192,7 +204,7 @@ def open_error(iface: str, interface: str, exc: BaseException) -> SourceError:
 
 
 class CanSource:
-    """One supervised bus: ``open()`` once (may raise), then ``run()`` until cancelled, then ``close()``."""
+    """One supervised bus: ``open()`` once (may raise), ``run()`` until cancelled, ``close()``."""
 
     def __init__(
         self,
@@ -200,62 +212,72 @@ class CanSource:
         on_frame: FrameHandler,
         *,
         name: str,
-        backoff: Backoff = Backoff(),
+        backoff: Backoff = DEFAULT_BACKOFF,
         sleep: Sleep = asyncio.sleep,
         thread_poll_s: float = 0.1,
         link_probe: LinkProbe | None = None,
     ) -> None:
-        self._factory = factory
-        self._probe = link_probe
+        self.factory = factory
         self._on_frame = on_frame
         self.name = name
-        self.backoff = backoff
-        self._sleep = sleep
         self._poll_s = thread_poll_s
         self._log = get_logger("can", iface=name)
+        self.supervisor = Supervisor(
+            "can",
+            self,
+            self._log,
+            retry_on=(OSError, can.CanError),
+            backoff=backoff,
+            sleep=sleep,
+            probe=link_probe,
+        )
         self.bus: can.BusABC | None = None
-        self.state = "closed"  # closed | up | down
         self.frames = 0
         self.error_frames = 0
-        # A controller comes up error-active when its link is brought up; error frames say otherwise.
+        # A controller comes up error-active with its link; error frames say otherwise.
         self.bus_state = BusState.ERROR_ACTIVE
         self.bus_state_changes: Counter[BusState] = Counter()  # entries into each state
-        self.failures = 0
-        self.reconnects = 0
         self.last_frame_monotonic: float | None = None
-        self._attempt = 0
         self._fd: int | None = None
         self._thread: threading.Thread | None = None
         self._stop_thread: threading.Event | None = None
+
+    @property
+    def state(self) -> SourceState:
+        return self.supervisor.state
+
+    @property
+    def failures(self) -> int:
+        return self.supervisor.failures
+
+    @property
+    def reconnects(self) -> int:
+        return self.supervisor.reconnects
 
     # -- lifecycle ------------------------------------------------------------------------
 
     def open(self) -> None:
         """The first open; its exception is the caller's to report (the daemon must not start)."""
-        self.bus = self._factory()
-        self.state = "up"
+        self.bus = self.factory()
+        self.supervisor.state = SourceState.UP
 
-    async def run(self) -> None:
-        """Serve the bus; on failure close it and re-create it with backoff. Runs until cancelled."""
+    async def run(self) -> NoReturn:
+        """Serve the bus; on failure close and re-create it with backoff. Runs until cancelled."""
         if self.bus is None:
             raise RuntimeError("CanSource.run() before open()")
-        while True:
-            exc = await self._serve(self.bus)
-            self.failures += 1
-            self.state = "down"
-            down_since = time.monotonic()
-            self._log.warning("can_down", error=str(exc) or type(exc).__name__, errno=_errno(exc))
-            await self._teardown()
-            await self._reopen(down_since)
+        await self.supervisor.run()
 
     async def close(self) -> None:
-        await self._teardown()
-        self.state = "closed"
+        await self.drop()
+        self.supervisor.state = SourceState.CLOSED
 
-    # -- the supervisor's steps -----------------------------------------------------------
+    # -- the supervised link (supervisor.Link) --------------------------------------------
 
-    async def _serve(self, bus: can.BusABC) -> BaseException:
+    async def serve(self) -> BaseException:
         """Hand frames to on_frame until the bus fails; return what it failed with."""
+        bus = self.bus
+        if bus is None:
+            raise RuntimeError("CanSource.serve() without a bus")
         loop = asyncio.get_running_loop()
         failed: asyncio.Future[BaseException] = loop.create_future()
 
@@ -278,14 +300,40 @@ class CanSource:
             self._thread.start()
         return await failed
 
+    async def drop(self) -> None:
+        """Stop reading and shut the bus down (a dead interface may fail to: it is gone anyway)."""
+        bus, self.bus = self.bus, None
+        if self._fd is not None:
+            with contextlib.suppress(ValueError, OSError):
+                asyncio.get_running_loop().remove_reader(self._fd)
+            self._fd = None
+        if self._thread is not None and self._stop_thread is not None:
+            self._stop_thread.set()
+            # The thread wakes within thread_poll_s; join it off the loop so frames elsewhere
+            # keep flowing.
+            await asyncio.to_thread(self._thread.join, 2.0 * self._poll_s + 1.0)
+            self._thread = self._stop_thread = None
+        if bus is not None:
+            try:
+                bus.shutdown()
+            except Exception as exc:
+                self._log.debug("can_shutdown_failed", error=str(exc))
+
+    def reopen(self) -> Mapping[str, object]:
+        self.bus = self.factory()
+        # Bringing the link back up restarts its controller, and no error frame will say so.
+        self._set_bus_state(BusState.ERROR_ACTIVE, "reopened")
+        return {}
+
+    # -- reading --------------------------------------------------------------------------
+
     def _drain(self, bus: can.BusABC, fd: int, fail: Callable[[BaseException], None]) -> None:
         for _ in range(DRAIN_BATCH):
             try:
                 msg = bus.recv(0)
             except Exception as exc:  # any recv failure means this bus is done: re-create it
-                asyncio.get_running_loop().remove_reader(
-                    fd
-                )  # the fd stays readable: stop the callbacks
+                # The fd stays readable: stop the callbacks.
+                asyncio.get_running_loop().remove_reader(fd)
                 self._fd = None
                 fail(exc)
                 return
@@ -317,8 +365,7 @@ class CanSource:
     def _deliver(self, msg: can.Message) -> None:
         self.frames += 1
         self.last_frame_monotonic = time.monotonic()
-        if self._attempt:
-            self._attempt = 0  # frames flow again: the next outage starts from the short delay
+        self.supervisor.progressed()
         if msg.is_error_frame:
             self.error_frames += 1
             reported = bus_state_of(msg)
@@ -337,64 +384,6 @@ class CanSource:
         self.bus_state = state
         self.bus_state_changes[state] += 1
 
-    async def _teardown(self) -> None:
-        bus, self.bus = self.bus, None
-        if self._fd is not None:
-            try:
-                asyncio.get_running_loop().remove_reader(self._fd)
-            except (ValueError, OSError):
-                pass
-            self._fd = None
-        if self._thread is not None and self._stop_thread is not None:
-            self._stop_thread.set()
-            # The thread wakes within thread_poll_s; join it off the loop so frames elsewhere keep flowing.
-            await asyncio.to_thread(self._thread.join, 2.0 * self._poll_s + 1.0)
-            self._thread = self._stop_thread = None
-        if bus is not None:
-            try:
-                bus.shutdown()
-            except Exception as exc:  # a dead interface may fail to close; it is gone either way
-                self._log.debug("can_shutdown_failed", error=str(exc))
-
-    async def _reopen(self, down_since: float) -> None:
-        while True:
-            delay = self.backoff.delay_s(self._attempt)
-            self._attempt += 1
-            await self._wait(delay)
-            try:
-                bus = self._factory()
-            except (OSError, can.CanError) as exc:
-                self._log.info(
-                    "can_reopen_failed",
-                    attempt=self._attempt,
-                    error=str(exc),
-                    errno=_errno(exc),
-                    next_retry_s=self.backoff.delay_s(self._attempt),
-                )
-                continue
-            self.bus = bus
-            self.state = "up"
-            self.reconnects += 1
-            # Bringing the link back up restarts its controller, and no error frame will say so.
-            self._set_bus_state(BusState.ERROR_ACTIVE, "reopened")
-            self._log.warning(
-                "can_up", attempts=self._attempt, down_s=round(time.monotonic() - down_since, 3)
-            )
-            return
-
-    async def _wait(self, delay_s: float) -> None:
-        """Sleep ``delay_s``, or less if the link is seen coming (back) up meanwhile."""
-        if self._probe is None or self._probe():
-            await self._sleep(delay_s)  # up already: the bind itself failed, so back off fully
-            return
-        waited = 0.0
-        while waited < delay_s:
-            step = min(PROBE_PERIOD_S, delay_s - waited)
-            await self._sleep(step)
-            waited += step
-            if self._probe():
-                return
-
 
 def _fileno(bus: can.BusABC) -> int | None:
     try:
@@ -404,20 +393,13 @@ def _fileno(bus: can.BusABC) -> int | None:
     return fd if isinstance(fd, int) and fd >= 0 else None
 
 
-def _errno(exc: BaseException) -> int | None:
-    code = getattr(exc, "errno", None) or getattr(exc, "error_code", None)
-    if code is None and exc.__cause__ is not None:
-        code = getattr(exc.__cause__, "errno", None)
-    return code if isinstance(code, int) else None
-
-
 def open_can_source(
     iface: str,
     interface: str,
     on_frame: FrameHandler,
     *,
     filters: list[dict[str, Any]] | None,
-    backoff: Backoff = Backoff(),
+    backoff: Backoff = DEFAULT_BACKOFF,
     factory: BusFactory | None = None,
 ) -> CanSource:
     """Check and open the bus at start-up; a failure is a one-line SourceError."""
@@ -441,7 +423,7 @@ def open_can_source(
     except (OSError, can.CanError, ValueError) as exc:
         raise open_error(iface, interface, exc) from None
     # From now on a missing or down link is an outage to wait out, not a start-up error.
-    source._factory = factory or make_bus_factory(iface, interface, filters)
+    source.factory = factory or make_bus_factory(iface, interface, filters)
     if interface == "socketcan":
         try:
             _require_link_up(iface)

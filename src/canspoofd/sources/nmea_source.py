@@ -17,30 +17,32 @@ receiver's UTC in the sentence is not used as the engine's time live.
 An unplug shows up as a read error (EIO; a pty whose master closed), an end of
 file, or the device file vanishing or being replaced (checked every second,
 since some drivers go silent instead of failing). Then the port is closed and
-re-opened at the same path with exponential backoff.
+re-opened at the same path by the reconnect supervisor (supervisor.py), with
+exponential backoff that starts again from the shortest wait once lines flow.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import errno
 import os
 import re
 import stat
 import time
-from collections.abc import Awaitable, Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
+from typing import NoReturn
 
 import serial
 
 from canspoofd.errors import SourceError
 from canspoofd.log import get_logger
-from canspoofd.sources.can_bus import Backoff
 from canspoofd.sources.clock import ReceiveClock
 from canspoofd.sources.logs import SentenceRecord, read_nmea_file
+from canspoofd.sources.supervisor import DEFAULT_BACKOFF, Backoff, Sleep, SourceState, Supervisor
 
 LineHandler = Callable[[str, float], None]  # (line, receive time in UNIX seconds)
-Sleep = Callable[[float], Awaitable[None]]
 Stamp = Callable[[], float]  # the receive time now, in UNIX seconds (ReceiveClock.now)
 
 # An NMEA sentence is at most 82 characters; this much without a newline is noise (a wrong
@@ -140,6 +142,8 @@ def open_error(path: str, exc: BaseException) -> SourceError:
 
 
 class SerialNmeaSource:
+    """A supervised serial port: ``open()`` once (may raise), ``run()`` until cancelled."""
+
     kind = "serial"
 
     def __init__(
@@ -148,7 +152,7 @@ class SerialNmeaSource:
         baud: int,
         on_line: LineHandler,
         *,
-        backoff: Backoff = Backoff(),
+        backoff: Backoff = DEFAULT_BACKOFF,
         sleep: Sleep = asyncio.sleep,
         check_period_s: float = 1.0,
         stamp: Stamp | None = None,
@@ -157,20 +161,35 @@ class SerialNmeaSource:
         self.baud = baud
         self._on_line = on_line
         self._stamp: Stamp = stamp or ReceiveClock().now
-        self.backoff = backoff
-        self._sleep = sleep
         self._check_period_s = check_period_s
         self._log = get_logger("gps", port=path)
+        self.supervisor = Supervisor(
+            "gps",
+            self,
+            self._log,
+            retry_on=(OSError, serial.SerialException, ValueError),
+            backoff=backoff,
+            sleep=sleep,
+        )
         self._port: serial.Serial | None = None
         self._device: tuple[int, int] | None = None  # (st_dev, st_ino) of what we opened
         self._fd: int | None = None
         self._splitter = _LineSplitter()
-        self.state = "closed"  # closed | up | down
         self.lines = 0
-        self.failures = 0
-        self.reconnects = 0
         self.last_line_monotonic: float | None = None
         self._last_stamp = 0.0
+
+    @property
+    def state(self) -> SourceState:
+        return self.supervisor.state
+
+    @property
+    def failures(self) -> int:
+        return self.supervisor.failures
+
+    @property
+    def reconnects(self) -> int:
+        return self.supervisor.reconnects
 
     @property
     def noise_bytes(self) -> int:
@@ -196,48 +215,23 @@ class SerialNmeaSource:
         st = os.fstat(fd)
         self._port, self._fd, self._device = port, fd, (st.st_dev, st.st_ino)
         self._splitter.reset()
-        self.state = "up"
+        self.supervisor.state = SourceState.UP
 
-    async def run(self) -> None:
+    async def run(self) -> NoReturn:
+        """Serve the port; on failure close it and re-open it with backoff. Runs until cancelled."""
         if self._port is None:
             raise RuntimeError("SerialNmeaSource.run() before open()")
-        attempt = 0
-        while True:
-            exc = await self._serve()
-            self.failures += 1
-            self.state = "down"
-            down_since = time.monotonic()
-            self._log.warning("gps_down", error=str(exc) or type(exc).__name__)
-            self._close_port()
-            while True:
-                delay = self.backoff.delay_s(attempt)
-                attempt += 1
-                await self._sleep(delay)
-                try:
-                    self._open_port()
-                except (OSError, serial.SerialException, ValueError) as err:
-                    self._log.info(
-                        "gps_reopen_failed",
-                        attempt=attempt,
-                        error=str(err),
-                        next_retry_s=self.backoff.delay_s(attempt),
-                    )
-                    continue
-                break
-            self.reconnects += 1
-            self._log.warning(
-                "gps_up",
-                attempts=attempt,
-                down_s=round(time.monotonic() - down_since, 3),
-                device=os.path.realpath(self.path),
-            )
-            attempt = 0
+        await self.supervisor.run()
 
-    async def _serve(self) -> BaseException:
+    # -- the supervised link (supervisor.Link) --------------------------------------------
+
+    async def serve(self) -> BaseException:
+        """Hand lines to on_line until the port fails or its device goes; return why."""
+        fd = self._fd
+        if fd is None:
+            raise RuntimeError("SerialNmeaSource.serve() without a port")
         loop = asyncio.get_running_loop()
         failed: asyncio.Future[BaseException] = loop.create_future()
-        assert self._fd is not None
-        fd = self._fd
 
         def fail(exc: BaseException) -> None:
             loop.remove_reader(fd)  # a hung-up tty stays readable: stop the callbacks now
@@ -250,6 +244,15 @@ class SerialNmeaSource:
             if not failed.done() and (gone := self._device_gone()) is not None:
                 fail(gone)
         return failed.result()
+
+    async def drop(self) -> None:
+        self._close_port()
+
+    def reopen(self) -> Mapping[str, object]:
+        self._open_port()
+        return {"device": os.path.realpath(self.path)}
+
+    # -- reading --------------------------------------------------------------------------
 
     def _on_readable(self, fd: int, fail: Callable[[BaseException], None]) -> None:
         try:
@@ -271,6 +274,7 @@ class SerialNmeaSource:
         for line in self._splitter.feed(data):
             self.lines += 1
             self.last_line_monotonic = time.monotonic()
+            self.supervisor.progressed()
             try:
                 self._on_line(line, received)
             except Exception:  # a handler bug must not look like an unplug
@@ -292,23 +296,20 @@ class SerialNmeaSource:
     def _close_port(self) -> None:
         port, self._port, self._fd = self._port, None, None
         if port is not None:
-            try:
+            # Closing a vanished device can fail; the fd is released either way.
+            with contextlib.suppress(OSError, serial.SerialException):
                 port.close()
-            except (OSError, serial.SerialException):
-                pass  # closing a vanished device can fail; the fd is released either way
 
     async def close(self) -> None:
         if self._fd is not None:
-            try:
+            with contextlib.suppress(ValueError, OSError):
                 asyncio.get_running_loop().remove_reader(self._fd)
-            except (ValueError, OSError):
-                pass
         self._close_port()
-        self.state = "closed"
+        self.supervisor.state = SourceState.CLOSED
 
 
 class NmeaFileSource:
-    """An NMEA recording fed at its recorded rate, each line stamped with its (live) receive time."""
+    """An NMEA recording fed at its recorded rate, each line stamped with its live receive time."""
 
     kind = "file"
 
@@ -326,7 +327,7 @@ class NmeaFileSource:
         self._stamp: Stamp = stamp or ReceiveClock().now
         self._log = get_logger("gps", file=path)
         self._records: Iterator[SentenceRecord] | None = None
-        self.state = "closed"  # closed | up | finished
+        self.state = SourceState.CLOSED
         self.lines = 0
         self.failures = 0
         self.reconnects = 0
@@ -334,11 +335,12 @@ class NmeaFileSource:
 
     def open(self) -> None:
         self._records = read_nmea_file(self.path)  # SourceError if unreadable; read as it is played
-        self.state = "up"
+        self.state = SourceState.UP
         self._log.info("gps_file_open")
 
     async def run(self) -> None:
-        assert self._records is not None, "open() first"
+        if self._records is None:
+            raise RuntimeError("NmeaFileSource.run() before open()")
         previous: float | None = None
         due = time.monotonic()
         for record in self._records:
@@ -355,12 +357,12 @@ class NmeaFileSource:
                 self._on_line(record.line, self._stamp())
             except Exception:
                 self._log.exception("gps_line_handler_failed")
-        self.state = "finished"
+        self.state = SourceState.FINISHED
         self._log.warning("gps_file_finished", lines=self.lines)
 
     async def close(self) -> None:
-        if self.state != "finished":
-            self.state = "closed"
+        if self.state is not SourceState.FINISHED:
+            self.state = SourceState.CLOSED
 
 
 GpsSource = SerialNmeaSource | NmeaFileSource
@@ -371,10 +373,10 @@ def open_gps_source(
     baud: int,
     on_line: LineHandler,
     *,
-    backoff: Backoff = Backoff(),
+    backoff: Backoff = DEFAULT_BACKOFF,
     stamp: Stamp | None = None,
 ) -> GpsSource:
-    """A regular file is a recording to pace; anything else (a tty, a symlink to one) is a serial port.
+    """A regular file is a recording to pace; anything else (a tty, a link to one) a serial port.
 
     ``stamp`` gives each line its receive time (default: a ReceiveClock of its own)."""
     try:
