@@ -85,7 +85,7 @@ def test_one_absurd_future_stamp_costs_one_line(tmp_path):
 
 
 def test_an_absurd_stamp_in_a_drive_does_not_switch_the_drive_off(demo_profile, tmp_path):
-    """Issue 9: before, every frame after it was 'backwards' (18,018 of them) and the summary time inf."""
+    """One stamp a century ahead costs one line, not every frame after it (nor an infinite end)."""
     lines = _drive_lines(demo_profile, 600)
     lines.insert(200, "(99999999999.0) vcan0 1F4#0000000000000000")
     lines.insert(400, f"({'1' * 400}) vcan0 1F4#0000000000000000")
@@ -117,7 +117,8 @@ def test_a_confirmed_jump_is_honoured(tmp_path):
 
 
 def test_a_slow_bus_is_a_run_of_confirmed_jumps(tmp_path):
-    """Ignition off, one network-management frame every few seconds: each step is past the bound, and real.
+    """Ignition off, one network-management frame every few seconds: each step is past the bound,
+    and real.
 
     Only the last frame has no next one to confirm it, so it costs one line (a forged last stamp
     would otherwise be the summary's time).
@@ -129,11 +130,13 @@ def test_a_slow_bus_is_a_run_of_confirmed_jumps(tmp_path):
 
 
 def test_a_jump_is_judged_by_the_next_frame_not_the_next_line(tmp_path):
-    lines = (
-        _steady(2)
-        + ["garbage", f"({START + 100:.6f}) vcan0 123#11", "more garbage"]
-        + _steady(2, START + 0.02)
-    )
+    lines = [
+        *_steady(2),
+        "garbage",
+        f"({START + 100:.6f}) vcan0 123#11",
+        "more garbage",
+        *_steady(2, START + 0.02),
+    ]
     records = list(read_candump(_write(tmp_path / "x.log", lines)))
     assert [(r.line_no, r.reason) for r in records if isinstance(r, BadLine)] == [
         (3, "malformed_line"),
@@ -144,11 +147,14 @@ def test_a_jump_is_judged_by_the_next_frame_not_the_next_line(tmp_path):
 
 
 def test_a_jump_waits_behind_a_bounded_number_of_bad_lines(tmp_path):
-    """A jump followed by endless garbage is decided after CAN_LOOKAHEAD_LINES lines, not held in memory."""
+    """A jump followed by endless garbage is decided after CAN_LOOKAHEAD_LINES lines, not held."""
     garbage = ["garbage"] * (CAN_LOOKAHEAD_LINES + 10)
-    lines = (
-        _steady(2) + [f"({START + 100:.6f}) vcan0 123#11"] + garbage + _steady(2, START + 100.01)
-    )
+    lines = [
+        *_steady(2),
+        f"({START + 100:.6f}) vcan0 123#11",
+        *garbage,
+        *_steady(2, START + 100.01),
+    ]
     records = iter(read_candump(_write(tmp_path / "x.log", lines)))
     first = [
         next(records) for _ in range(3 + CAN_LOOKAHEAD_LINES)
@@ -288,3 +294,21 @@ def test_a_can_fd_frame_in_a_python_can_log_is_malformed_as_in_candump(tmp_path)
         read_candump(_write(tmp_path / "x.log", ["(1.000000) vcan0 1F4##0" + "00" * 64]))
     )
     assert isinstance(candump[0], BadLine) and candump[0].reason == "malformed_line"
+
+
+def test_malformed_lines_are_counted_as_lines_not_frames(demo_profile, tmp_path):
+    good = _drive_lines(demo_profile, 200)
+    malformed = ["garbage", "(1767225600.5) vcan0 12X#11", "(1767225600.6) vcan0 124#112", "#"]
+    lines = good[:50] + malformed[:2] + good[50:120] + malformed[2:] + good[120:]
+    lines.insert(0, "a line before any frame")
+    engine, summary = _replay(demo_profile, _write(tmp_path / "drive.log", lines), tmp_path)
+    assert summary.counts["frames"] == len(good)
+    assert summary.counts["can_malformed_line"] == len(malformed) + 1
+    assert summary.counts["bad_inputs"] == len(malformed) + 1
+    # A frame whose stamp is refused is still a frame, rejected: one of each, and the books balance.
+    jumped = _write(
+        tmp_path / "jump.log", [*good[:100], "(99999999999.0) vcan0 1F4#00", *good[100:]]
+    )
+    engine, summary = _replay(demo_profile, jumped, tmp_path)
+    assert summary.counts["frames"] == len(good) + 1 and summary.counts["can_time_jump"] == 1
+    assert not any(engine.unaccounted().values())

@@ -242,8 +242,14 @@ class Engine:
         return self.feed_sample(sample)
 
     def feed_bad_line(self, source: str, reason: str, detail: str) -> None:
-        """A log line its reader could not make an input of: one frame or sentence, rejected."""
-        if source == "can":
+        """A log line its reader could not make an input of: one frame or sentence, rejected.
+
+        A CAN line whose stamp was refused (time_invalid, time_jump) is a frame; a malformed line
+        is none, and is not counted in ``frames``.
+        """
+        if source == "can" and reason == "malformed_line":
+            self._reject_input("line", source, reason, detail)
+        elif source == "can":
             self.counts["frames"] += 1
             self._reject_input("frame", source, reason, detail)
         else:
