@@ -56,3 +56,18 @@ def test_nmea_file_lines_take_the_rmc_date(tmp_path):
     end_of_2026 = 1798761600.0  # 2027-01-01T00:00:00Z
     assert times[0] == pytest.approx(end_of_2026 - 0.2) and times[1] == times[0] == times[2]
     assert times[3] == pytest.approx(end_of_2026)  # rolled over midnight before the next RMC
+
+
+def test_nmea_lines_of_a_file_with_no_time_say_they_are_untimed(tmp_path):
+    garbage = tmp_path / "g.nmea"
+    garbage.write_bytes(
+        b"\xff\xfe\x00$GPRMC,garbage\n\x1b[2J\n$GPGGA,120000.00,,,,,0,00,,,M,,M,,*00\n"
+    )
+    records = list(read_nmea_file(garbage))
+    assert len(records) == 3 and not any(r.timed for r in records)
+    assert {r.time for r in records} == {0.0}
+    dated = tmp_path / "d.nmea"
+    dated.write_text(
+        "$GPRMC,235959.80,A,4217.5847,N,08313.8000,W,19.44,90.0,311226,,,A*7A\nnot nmea\n"
+    )
+    assert all(r.timed and r.time > 1.7e9 for r in read_nmea_file(dated))

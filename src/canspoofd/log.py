@@ -37,8 +37,22 @@ def get_logger(name: str, **context: object) -> structlog.typing.FilteringBoundL
     return logger
 
 
+# How much of a rejected input's text a log line shows: enough to recognise it, never a flood.
+DETAIL_CHARS = 80
+
+
+def printable(text: str, limit: int = DETAIL_CHARS) -> str:
+    """``text`` with every character outside printable ASCII escaped as Python writes it (\\x11,
+    \\ufffd) and cut to ``limit`` characters: bytes from a wrong baud rate stay one legible line."""
+    escaped = "".join(c if " " <= c <= "~" else ascii(c)[1:-1] for c in text[:limit])
+    return escaped if len(escaped) <= limit and len(text) <= limit else escaped[:limit] + "..."
+
+
 class RejectLogger:
-    """Logs the first rejections of each kind, then every power of ten, so floods stay readable."""
+    """Logs the first rejections of each kind, then every power of ten, so floods stay readable.
+
+    The detail is ``printable``: whatever the input held, the log line is short and plain ASCII.
+    """
 
     def __init__(
         self, logger: structlog.typing.FilteringBoundLogger, *, quiet: tuple[str, ...] = ()
@@ -51,7 +65,11 @@ class RejectLogger:
             return
         if worth_logging(count):
             self._log.warning(
-                "input_rejected", source=source, reason=reason, detail=detail, count=count
+                "input_rejected",
+                source=source,
+                reason=reason,
+                detail=printable(detail),
+                count=count,
             )
 
 

@@ -49,7 +49,9 @@ def replay(
     )
     started = False
     for n, (time, _, record) in enumerate(merged):
-        if not started:
+        # The drive starts at the first input with a time of its own; lines without one (garbage
+        # before the first frame, an NMEA file with no time in it) sort first and say nothing.
+        if not started and _has_time(record):
             started = True
             yield from engine.start(time)
         if isinstance(record, FrameRecord):
@@ -68,7 +70,10 @@ def replay(
             )
         if progress is not None and n % progress_every == 0:
             progress(time)
-    yield engine.finish()
+    summary = engine.finish()
+    if not started:
+        yield from engine.start(summary.time)
+    yield summary
 
 
 @dataclass(frozen=True, slots=True)
@@ -133,6 +138,12 @@ def replay_drive(engine: Engine, drive: Drive) -> list[Event]:
     for _, kind, item in merged:
         events.extend(engine.feed_sample(item) if kind == 0 else engine.feed_fix(item))  # type: ignore[arg-type]
     return events
+
+
+def _has_time(record: FrameRecord | SentenceRecord | BadLine) -> bool:
+    if isinstance(record, SentenceRecord):
+        return record.timed
+    return record.time is not None
 
 
 def _time(record: FrameRecord | BadLine) -> float:

@@ -32,9 +32,9 @@ CAN_ERR_FLAG = 0x20000000
 CAN_SFF_MASK = 0x000007FF
 CAN_EFF_MASK = 0x1FFFFFFF
 # A forward step of a log's clock longer than this must be confirmed by the next frame. It is the
-# profile's default max_can_gap_s: a shorter step is ordinary sampling to the integrator, a longer one
-# a gap or an outage, which one line alone must not cause. A forged stamp below it costs at most this
-# long of frames (dropped as can_time_backwards); a real gap of any length is honoured.
+# profile's default max_can_gap_s: a shorter step is ordinary sampling to the integrator, a longer
+# one a gap or an outage, which one line alone must not cause. A forged stamp below it costs at most
+# this long of frames (dropped as can_time_backwards); a real gap of any length is honoured.
 MAX_UNCONFIRMED_JUMP_S = 0.5
 # How many bad lines may wait behind an undecided jump before it is decided unconfirmed: a bound on
 # the memory one line costs (a jump followed by a gigabyte of garbage).
@@ -66,12 +66,20 @@ class BadLine:
 
 @dataclass(frozen=True, slots=True)
 class SentenceRecord:
+    """One NMEA line and the receiver's UTC it is ordered by.
+
+    ``timed`` is False when no line of the file carried a time the reader accepted (garbage, or a
+    GGA-only file with no date): ``time`` is then 0.0, which says nothing of when the line was.
+    """
+
     time: float
     line: str
+    timed: bool = True
 
 
 # candump -L (can-utils lib.c sprint_canframe): an 11-bit ID as 3 hex digits, a 29-bit ID or an
-# error frame's class as 8. The sign is let in so that a negative stamp is time_invalid, not malformed.
+# error frame's class as 8. The sign is let in so that a negative stamp is time_invalid, not
+# malformed.
 _CANDUMP = re.compile(
     r"^\((-?\d+(?:\.\d+)?)\)\s+(\S+)\s+([0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})#(R\d?|[0-9A-Fa-f]*)"
     r"(?:\s+[RT])?$"
@@ -112,7 +120,7 @@ def _parse_candump(text: str, line_no: int) -> FrameRecord | BadLine:
     can_id = int(id_text, 16)
     eight_digits = len(id_text) == 8
     is_error_frame = eight_digits and bool(can_id & CAN_ERR_FLAG)
-    # Bits candump never prints: above 11 bits in a standard ID, the EFF/RTR flags in an 8-digit one.
+    # Bits candump never prints: above 11 bits in a standard ID, the EFF/RTR flags in 8 digits.
     if len(data) > 8 or can_id > (CAN_ERR_FLAG | CAN_EFF_MASK if eight_digits else CAN_SFF_MASK):
         return BadLine(None, "can", line_no, text[:80])
     return FrameRecord(
@@ -178,7 +186,7 @@ def _checked_clock(records: Iterable[_Numbered]) -> Iterator[FrameRecord | BadLi
 
 
 def read_can_log(path: str | Path) -> Iterator[FrameRecord | BadLine]:
-    """Any log python-can reads (.asc, .blf, .trc, ...); candump .log/.candump through our own reader."""
+    """Any log python-can reads (.asc, .blf, .trc, ...); candump .log/.candump by our own reader."""
     path = Path(path)
     if not path.exists():
         raise SourceError(f"CAN log {path} does not exist")
@@ -221,7 +229,8 @@ MAX_UNCONFIRMED_NMEA_JUMP_S = MAX_UNCONFIRMED_TIME_JUMP_S
 # How many timed lines after a jump may be read to decide it. After an RMC with a new date, the
 # GGA of its epoch cannot tell (it has no date); the next RMC or ZDA can, one epoch on.
 NMEA_LOOKAHEAD_TIMED_LINES = 8
-# How many lines (timed or not) may wait behind an undecided jump: a bound on the memory one line costs.
+# How many lines (timed or not) may wait behind an undecided jump: a bound on the memory one line
+# costs.
 NMEA_LOOKAHEAD_LINES = 256
 
 _TIME_FIELD = re.compile(r"^\$..(RMC|GGA|GLL|ZDA|GNS),([^,*]*)")
@@ -353,14 +362,16 @@ def _ordered(handle: TextIO, start: tuple[DayClock, float] | None) -> Iterator[S
                 held.append(text)
                 continue
             if held is not None:
-                yield from (
-                    SentenceRecord(running if running is not None else 0.0, line) for line in held
-                )
+                yield from (_sentence(running, line) for line in held)
                 held = None
-            yield SentenceRecord(running if running is not None else 0.0, text)
-        yield from (
-            SentenceRecord(running if running is not None else 0.0, line) for line in held or ()
-        )
+            yield _sentence(running, text)
+        yield from (_sentence(running, line) for line in held or ())
+
+
+def _sentence(running: float | None, line: str) -> SentenceRecord:
+    return (
+        SentenceRecord(0.0, line, timed=False) if running is None else SentenceRecord(running, line)
+    )
 
 
 def _confirmed(
@@ -371,7 +382,7 @@ def _confirmed(
     ahead: deque[tuple[str, _Stamp | None]],
     entries: Iterator[tuple[str, _Stamp | None]],
 ) -> bool:
-    """Whether the first later line that tells the jump from the running time apart agrees with the jump.
+    """Whether the first later line telling the jump from the running time agrees with the jump.
 
     Each later line is read on both clocks: a GGA after an RMC with a new date says the same on
     both (it has no date) and decides nothing. Lines read ahead stay in ``ahead`` for the caller.
