@@ -74,7 +74,7 @@ class RejectLogger:
 
 
 def worth_logging(count: int) -> bool:
-    """The 1st, 2nd and 3rd of a kind, then every power of ten: floods stay readable, nothing is hidden."""
+    """The 1st, 2nd and 3rd of a kind, then each power of ten: floods stay readable, none hidden."""
     if count <= 3:
         return True
     while count >= 10 and count % 10 == 0:

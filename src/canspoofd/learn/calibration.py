@@ -120,14 +120,14 @@ class Spans:
         frame = LocalFrame(drive.fixes[0].lat_deg, drive.fixes[0].lon_deg)
         t = np.array([f.time for f in drive.fixes])
         xy = np.array([frame.to_xy(f.lat_deg, f.lon_deg) for f in drive.fixes])
-        rate_hz = (len(t) - 1) / max(t[-1] - t[0], 1e-9)
+        rate_hz = float((len(t) - 1) / max(t[-1] - t[0], 1e-9))
         # Chords about a second long: shorter ones turn receiver noise into degrees of heading.
-        h = max(1, int(round(CHORD_HALF_S * rate_hz)))
+        h = max(1, round(CHORD_HALF_S * rate_hz))
         chord = xy[2 * h :] - xy[: -2 * h]
         heading = np.unwrap(np.arctan2(chord[:, 1], chord[:, 0]))
         chord_ok = np.hypot(chord[:, 0], chord[:, 1]) > 2.0
         tc, xc = t[h:-h], xy[h:-h]
-        m = max(1, int(round(span_s * rate_hz)))
+        m = max(1, round(span_s * rate_hz))
         a, b = np.arange(len(tc) - m), np.arange(m, len(tc))
         self.start, self.end = tc[a], tc[b]
         self.heading_change_rad = heading[b] - heading[a]
@@ -137,7 +137,7 @@ class Spans:
         lo = np.searchsorted(grid, self.start)
         hi = np.searchsorted(grid, self.end, side="right")
         wheel_peak = np.array(
-            [np.max(np.abs(self._d[i:j])) if j > i else np.inf for i, j in zip(lo, hi)]
+            [np.max(np.abs(self._d[i:j])) if j > i else np.inf for i, j in zip(lo, hi, strict=True)]
         )
         with np.errstate(invalid="ignore", divide="ignore"):
             self.valid = (
@@ -154,7 +154,10 @@ class Spans:
         cumulative = np.concatenate(
             [[0.0], np.cumsum(self._v * (self._d - offset_rad) ** k * self._dt)]
         )[:-1]
-        return np.interp(self.end, self._t, cumulative) - np.interp(self.start, self._t, cumulative)
+        span: np.ndarray = np.interp(self.end, self._t, cumulative) - np.interp(
+            self.start, self._t, cumulative
+        )
+        return span
 
 
 def _robust_lstsq(features: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, float]:
@@ -170,7 +173,7 @@ def _robust_lstsq(features: np.ndarray, target: np.ndarray) -> tuple[np.ndarray,
 def reconstruction_error(
     profile: VehicleProfile, drive: Drive, method: str = "kinematic"
 ) -> ErrorFigures:
-    """Mean and max distance between each fix and the re-anchored reconstruction, nothing latched."""
+    """Mean and max distance between each fix and the re-anchored reconstruction, never latched."""
     engine = Engine(profile=profile, method=method, threshold_m=math.inf)
     replay_drive(engine, drive)
     stats = engine.errors
@@ -247,16 +250,18 @@ def calibrate(
     def best_of(values: np.ndarray, error: Callable[[float], float]) -> float:
         return float(min((float(v) for v in values), key=error))
 
-    ratio = best_of(np.arange(lo, hi + 1e-9, 0.5), lambda r: error_at(r, offset_deg))
-    offset_deg = best_of(
-        np.arange(offset_deg - 5.0, offset_deg + 5.0 + 1e-9, 0.5), lambda o: error_at(ratio, o)
-    )
+    def at_offset(offset: float) -> Callable[[float], float]:
+        return lambda r: error_at(r, offset)
+
+    def at_ratio(r: float) -> Callable[[float], float]:
+        return lambda offset: error_at(r, offset)
+
+    ratio = best_of(np.arange(lo, hi + 1e-9, 0.5), at_offset(offset_deg))
+    offset_deg = best_of(np.arange(offset_deg - 5.0, offset_deg + 5.0 + 1e-9, 0.5), at_ratio(ratio))
     for _ in range(2):
-        ratio = best_of(
-            np.arange(ratio - 0.5, ratio + 0.5 + 1e-9, 0.05), lambda r: error_at(r, offset_deg)
-        )
+        ratio = best_of(np.arange(ratio - 0.5, ratio + 0.5 + 1e-9, 0.05), at_offset(offset_deg))
         offset_deg = best_of(
-            np.arange(offset_deg - 0.5, offset_deg + 0.5 + 1e-9, 0.1), lambda o: error_at(ratio, o)
+            np.arange(offset_deg - 0.5, offset_deg + 0.5 + 1e-9, 0.1), at_ratio(ratio)
         )
     best, offset_deg = round(ratio, 3), round(offset_deg, 3)
     offset_rad = math.radians(offset_deg)

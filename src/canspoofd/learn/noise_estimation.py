@@ -1,4 +1,4 @@
-"""The noise figures the gates rest on, estimated from a drive where GPS is trusted: maximum likelihood.
+"""The noise figures the gates rest on, by maximum likelihood on a drive where GPS is trusted.
 
 The estimator's covariance comes from a few figures (canspoofd.core.estimator.ekf): the receiver's
 white noise (times HDOP) and wandering bias, and the model's error in turns (a fraction of
@@ -18,8 +18,8 @@ The figures are found by coordinate ascent of log L in factor-2 steps, then sqrt
 turns; a figure at the floor of its range is only bounded) is kept at the profile's value: one
 where halving or doubling it costs less than ``IDENTIFIED_LR`` (chi-square(1) at 95 %, halved)
 per fix's worth of evidence. This is how the gates' covariances come from data, as the paper
-fitted r = 12.4 on its drives, rather than from trying figures until a test passes. The mean NIS at the estimate checks it: 2 when S
-describes the innovations.
+fitted r = 12.4 on its drives, rather than from trying figures until a test passes. The mean
+NIS at the estimate checks it: 2 when S describes the innovations.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import Any
 
 from canspoofd.core.engine import Engine
 from canspoofd.core.estimator.ekf import Assessment
@@ -69,7 +70,9 @@ class NoiseEstimate:
 
 
 def with_figures(cfg: EstimatorConfig, figures: dict[str, float]) -> EstimatorConfig:
-    return replace(cfg, **{k: _round(v) for k, v in figures.items()})
+    # The figures are named at run time (FIGURES), so the fields are not known to the checker.
+    changes: dict[str, Any] = {k: _round(v) for k, v in figures.items()}
+    return replace(cfg, **changes)
 
 
 def with_default_figures(profile: VehicleProfile) -> VehicleProfile:
@@ -170,7 +173,7 @@ def estimate_noise(
         )
 
     def identified(best: dict[str, float], name: str) -> bool:
-        """The likelihood falls off both ways within a factor of 2: an estimate, not only a bound."""
+        """The likelihood falls off both ways within a factor of 2: an estimate, not a bound."""
         here = at(best)
         per_fix = here.innovations / here.fixes
         sides = [at(_scaled(best, name, f)).log_likelihood for f in (2.0, 0.5)]

@@ -15,6 +15,7 @@ not clamped, since a clamped one can still sit at a bound the car is not at.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -99,10 +100,8 @@ def save_state(
             os.fsync(out.fileno())
         os.replace(tmp, path)
     except BaseException:
-        try:
+        with contextlib.suppress(OSError):
             os.unlink(tmp)
-        except OSError:
-            pass
         raise
     try:  # the rename itself made durable
         dir_fd = os.open(path.parent, os.O_RDONLY)
@@ -124,7 +123,7 @@ def save_state(
 
 
 def _finite(value: Any) -> float | None:
-    """``value`` as a finite float, or None (not a number, a bool, or beyond a double: a 400-digit int)."""
+    """``value`` as a finite float, or None (a non-number, a bool, or beyond a double: 10**400)."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         return None
     try:

@@ -16,7 +16,7 @@ IMPORTANT_WAIT_S = 0.5
 
 
 class SdNotifier:
-    """Talks to the service manager; never raises, because a lost notification must not stop detection."""
+    """Talks to the service manager; never raises: a lost notification must not stop detection."""
 
     def __init__(self, address: str | None, *, watchdog_usec: int | None = None) -> None:
         self._address = _socket_address(address) if address else None
@@ -37,7 +37,7 @@ class SdNotifier:
 
     @property
     def watchdog_interval_s(self) -> float | None:
-        """How often to send WATCHDOG=1: half the manager's timeout, as sd_watchdog_enabled(3) advises."""
+        """How often to send WATCHDOG=1: half the manager's timeout (sd_watchdog_enabled(3))."""
         return None if not self.watchdog_usec else self.watchdog_usec / 2e6
 
     def notify(self, *fields: str, wait_s: float = 0.0) -> bool:

@@ -1,4 +1,4 @@
-"""The alert socket: a Unix stream socket that fans the JSON-lines event stream out to local clients.
+"""The alert socket: a Unix stream socket that fans the JSON-lines events out to local clients.
 
 Up to ``max_clients`` clients may connect (`socat - UNIX-CONNECT:/run/canspoofd/alerts.sock`)
 and each receives the running daemon's ``started`` event first (so it knows
@@ -23,6 +23,7 @@ are logged as JSON at a rate ``worth_logging`` keeps readable.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import errno
 import os
 import resource
@@ -113,7 +114,7 @@ class _Client:
             self.sent += 1
 
     async def watch_hangup(self) -> None:
-        # Clients only listen; reading tells us when they hang up (EOF). Anything they send is ignored.
+        # Clients only listen; reading tells us when they hang up (EOF). What they send is ignored.
         while await self.reader.read(4096):
             pass
 
@@ -289,10 +290,8 @@ class AlertSocketServer:
             while any(not c.queue.empty() for c in self._clients.values()):
                 await asyncio.sleep(0.01)
 
-        try:
+        with contextlib.suppress(TimeoutError):
             await asyncio.wait_for(drained(), timeout_s)
-        except TimeoutError:
-            pass
 
     async def close(self) -> None:
         if self._acceptor is not None:
@@ -313,7 +312,8 @@ class AlertSocketServer:
         self._clients.clear()
         try:
             if self._inode is not None and os.stat(self.path).st_ino == self._inode:
-                self.path.unlink()  # only our own socket: a successor may already have bound the path
+                # Only our own socket: a successor may already have bound the path.
+                self.path.unlink()
         except FileNotFoundError:
             pass
 
@@ -324,9 +324,9 @@ def _someone_listening(path: Path) -> bool:
     try:
         probe.connect(str(path))
     except OSError as exc:
-        if exc.errno in (errno.ECONNREFUSED, errno.ENOENT):
-            return False
-        return True  # e.g. EAGAIN: a listener with a full backlog is still a listener
+        # Refused or absent: nobody. Anything else (EAGAIN: a listener with a full backlog)
+        # is still a listener.
+        return exc.errno not in (errno.ECONNREFUSED, errno.ENOENT)
     else:
         return True
     finally:

@@ -34,6 +34,7 @@ first three times and then at every power of ten.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import os
@@ -42,6 +43,7 @@ import struct
 import termios
 import tty
 from pathlib import Path
+from typing import Literal
 
 from canspoofd.core.nmea import format_fix
 from canspoofd.errors import SourceError
@@ -50,11 +52,14 @@ from canspoofd.model.events import Event, Position
 
 # About a second of a chatty 10 Hz receiver; gpsd reads each line as it comes.
 DEFAULT_MAX_BACKLOG = 2048
+OutputKind = Literal["pty", "fifo"]
 PTY_PREFIX = "/dev/pts/"
 
 
 def _unread(fd: int) -> int:
-    return struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0\0\0\0"))[0]
+    """Bytes written to ``fd`` that its reader has not read yet (FIONREAD)."""
+    (count,) = struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0\0\0\0"))
+    return int(count)
 
 
 class NmeaOut:
@@ -62,7 +67,7 @@ class NmeaOut:
         self.path = path
         self.max_backlog = max_backlog
         self.log = get_logger("nmea_out", path=str(path))
-        self.kind: str | None = None  # pty | fifo
+        self.kind: OutputKind | None = None
         self.device: str | None = None  # the pty slave PATH points to
         self.trusted = True
         self.written = 0  # lines handed to the kernel
@@ -124,23 +129,22 @@ class NmeaOut:
         self.kind, self.device, self._master, self._slave = "pty", name, master, slave
         self.log.info("nmea_out_pty", device=name)
 
-    def _open_fifo(self) -> bool:
+    def _open_fifo(self) -> int | None:
+        """The FIFO's descriptor, or None while it has no reader."""
         try:
             self._fifo = os.open(self.path, os.O_WRONLY | os.O_NONBLOCK | os.O_CLOEXEC)
         except OSError as exc:
             if exc.errno != errno.ENXIO:  # ENXIO: nobody reading yet, the usual case
                 self._drop_log("open_failed", 0, error=exc.strerror)
-            return False
+            return None
         self._pending = b""
-        return True
+        return self._fifo
 
     def close(self) -> None:
         for fd in (self._master, self._slave, self._fifo):
             if fd is not None:
-                try:
+                with contextlib.suppress(OSError):
                     os.close(fd)
-                except OSError:
-                    pass
         self._master = self._slave = self._fifo = None
         if self.kind == "pty" and self.device is not None:
             try:
@@ -178,21 +182,24 @@ class NmeaOut:
     def _write(self, lines: list[str]) -> None:
         data = "".join(line + "\r\n" for line in lines).encode("ascii", errors="replace")
         if self.kind == "pty":
-            self._discard_replies()
-            self._trim_backlog()
+            if self._master is None:
+                self._drop("closed", len(lines))
+                return
             fd = self._master
+            self._discard_replies(fd)
+            self._trim_backlog()
         else:
-            if self._fifo is None and not self._open_fifo():
+            fifo = self._fifo if self._fifo is not None else self._open_fifo()
+            if fifo is None:
                 self._drop("no_reader", len(lines))
                 return
-            fd = self._fifo
+            fd = fifo
             try:
-                if _unread(fd) > self.max_backlog:  # type: ignore[arg-type]
+                if _unread(fd) > self.max_backlog:
                     self._drop("reader_slow", len(lines))
                     return
             except OSError:
                 pass
-        assert fd is not None
         try:
             if self._pending:
                 self._pending = self._pending[os.write(fd, self._pending) :]
@@ -215,10 +222,10 @@ class NmeaOut:
         self._pending = data[sent:]  # a short write: finish the line before anything new
         self.written += len(lines)
 
-    def _discard_replies(self) -> None:
+    def _discard_replies(self, master: int) -> None:
         while True:  # what a reader wrote to the pty (gpsd probing for a chipset)
             try:
-                if not os.read(self._master, 4096):  # type: ignore[arg-type]
+                if not os.read(master, 4096):
                     return
             except OSError:
                 return
@@ -240,19 +247,15 @@ class NmeaOut:
                 break
             stale += chunk
         # And what the kernel has not handed to the line discipline yet (a burst of writes).
-        try:
+        with contextlib.suppress(termios.error):
             termios.tcflush(self._slave, termios.TCIFLUSH)
-        except termios.error:
-            pass
         self._pending = b""  # its head went with the backlog
         self._drop("no_reader_or_slow", stale.count(b"\n"))
 
     def _close_fifo(self) -> None:
         if self._fifo is not None:
-            try:
+            with contextlib.suppress(OSError):
                 os.close(self._fifo)
-            except OSError:
-                pass
         self._fifo = None
         self._pending = b""
 
