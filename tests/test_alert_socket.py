@@ -31,7 +31,7 @@ def test_fan_out_and_slow_client(tmp_path):
             stuck.connect(str(path))
             await wait_for(lambda: server.clients == 2)
             total = 3000
-            got: list[dict] = []
+            got: list[dict[str, object]] = []
 
             async def read_fast() -> None:
                 while len(got) < total:

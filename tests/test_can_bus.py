@@ -25,7 +25,6 @@ from canspoofd.sources.can_bus import (
     CAN_ERR_BUSOFF,
     CAN_ERR_CRTL,
     CAN_ERR_RESTARTED,
-    Backoff,
     BusState,
     CanSource,
     bus_state_of,
@@ -33,6 +32,7 @@ from canspoofd.sources.can_bus import (
     missing_interface_hint,
     open_can_source,
 )
+from canspoofd.sources.supervisor import Backoff
 from conftest import PROFILES, wait_for
 
 _channels = itertools.count()
@@ -281,7 +281,7 @@ def test_unknown_interface_type_is_source_error():
 def test_link_coming_back_up_cuts_the_backoff_short():
     """A 10 s backoff, but the (socketcan) link probe sees the link up after ~0.5 s: re-open."""
     channel = f"test-can-{next(_channels)}"
-    link = {"up": True, "probes": 0}
+    link = {"up": True}
     made: list[can.BusABC] = []
 
     def factory() -> can.BusABC:
@@ -291,7 +291,6 @@ def test_link_coming_back_up_cuts_the_backoff_short():
         return made[-1]
 
     def probe() -> bool:
-        link["probes"] += 1
         return link["up"]
 
     slept: list[float] = []

@@ -107,13 +107,14 @@ def test_read_candump_gives_one_sound_record_per_line(lines):
     ahead_s=st.floats(min_value=MAX_UNCONFIRMED_JUMP_S * 4, max_value=1e12),
 )
 def test_one_absurd_stamp_costs_exactly_its_line(steps, where, ahead_s):
-    """A steady log with one line stamped far ahead reads as the log without it, plus that line as time_jump."""
+    """A steady log with one line stamped far ahead reads as the log without it, that line a
+    time_jump."""
     times = [1767225600.0]
     for step in steps:
         times.append(times[-1] + step)
     lines = [f"({t:.6f}) can0 123#11" for t in times]
     where %= len(lines) + 1
-    forged = lines[:where] + [f"({times[-1] + ahead_s:.6f}) can0 123#22"] + lines[where:]
+    forged = [*lines[:where], f"({times[-1] + ahead_s:.6f}) can0 123#22", *lines[where:]]
     clean, attacked = _read(lines), _read(forged)
     frames = [r for r in attacked if isinstance(r, FrameRecord)]
     bad = [r for r in attacked if isinstance(r, BadLine)]
@@ -150,7 +151,7 @@ def test_decode_raises_only_frame_rejected_and_returns_finite_samples(decoders, 
             st.tuples(st.integers(-1, 2**32), st.booleans()),
         )
     )
-    # Raw bytes, and bytes that are IEEE singles or a double, so that float signals meet NaN and inf.
+    # Raw bytes, and bytes that are IEEE singles or a double: float signals meet NaN and inf.
     payload = data.draw(
         st.one_of(
             st.binary(min_size=8, max_size=8),

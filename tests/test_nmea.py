@@ -176,8 +176,8 @@ def test_a_bad_hemisphere_or_minutes_of_60_is_no_position(line):
 
 def test_the_leap_second_is_later_than_23_59_59_and_before_midnight():
     parser = NmeaParser()
-    times = [
-        parser.feed(_rmc(time=t, date=d)).time  # type: ignore[union-attr]
+    fixes = [
+        parser.feed(_rmc(time=t, date=d))
         for t, d in [
             ("235959.00", "311216"),
             ("235959.80", "311216"),
@@ -187,6 +187,8 @@ def test_the_leap_second_is_later_than_23_59_59_and_before_midnight():
             ("000000.00", "010117"),
         ]
     ]
+    times = [fix.time for fix in fixes if fix is not None]
+    assert len(times) == len(fixes)  # every one is a fix
     assert times == sorted(set(times))  # strictly increasing
     midnight = 1483228800.0  # 2017-01-01T00:00:00Z, after the leap second of 2016-12-31
     assert midnight - 1e-3 < times[3] < times[4] < midnight == times[5]
@@ -216,7 +218,7 @@ def test_a_gga_only_receiver_gives_fixes_dated_by_zda():
     assert parser.consumed == {"zda": 1, "gga": 1} and parser.fixes == 2
 
 
-def test_a_gga_only_receiver_without_a_date_is_dated_by_the_receive_time_live_and_rejected_in_replay():
+def test_a_gga_only_receiver_without_a_date_is_dated_by_receive_time_live_rejected_in_replay():
     received = (
         1767225600.5  # 2026-01-01T00:00:00.5Z: the receiver's 00:00:00 is today's, not tomorrow's
     )

@@ -1,7 +1,8 @@
-"""NMEA files as the replay reads them: dated, ordered, streamed, one hostile line costing one line."""
+"""NMEA files as the replay reads them: dated, ordered, streamed, a hostile line costing one."""
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterator
 
@@ -42,7 +43,7 @@ def test_a_drive_across_midnight_is_stamped_continuously(tmp_path):
     utc = [fix.utc_time for fix in map(parser.feed, lines) if fix is not None]
     assert times[::2] == pytest.approx(utc, abs=1e-6)  # each RMC's record time is its own UTC
     assert times[1::2] == times[::2]  # the GGA of an epoch shares it
-    assert max(b - a for a, b in zip(times, times[1:])) == pytest.approx(0.2)
+    assert max(b - a for a, b in itertools.pairwise(times)) == pytest.approx(0.2)
     assert times[-1] == pytest.approx(MIDNIGHT + 4.8)
 
 
@@ -89,7 +90,7 @@ def test_one_absurd_line_keeps_the_running_time_and_costs_only_itself(tmp_path, 
 
 
 def test_a_jump_the_next_lines_confirm_is_honoured(tmp_path):
-    # A logger gap of a minute, and a receiver that comes back a day later (a restart on another date).
+    # A logger gap of a minute, and a receiver back a day later (a restart on another date).
     before = _drive(MIDNIGHT + 3600.0, 2.0)
     after_gap = _drive(MIDNIGHT + 3662.0, 2.0)
     next_day = _drive(MIDNIGHT + 3600.0 + 86400.0, 2.0)
@@ -142,7 +143,7 @@ def test_one_rmc_a_day_ahead_costs_a_replay_one_fix_not_the_drive(tmp_path):
     from canspoofd.core.decode import FrameDecoder
     from canspoofd.core.engine import Engine
     from canspoofd.data import find_fixture
-    from canspoofd.model.events import SpoofingDetected
+    from canspoofd.model.events import SpoofingDetected, Summary
     from canspoofd.model.profile import load_profile
     from canspoofd.offline.replay import replay
 
@@ -162,11 +163,14 @@ def test_one_rmc_a_day_ahead_costs_a_replay_one_fix_not_the_drive(tmp_path):
         detector_name="consistency",
     )
     events = list(replay(engine, fixture.can_log, hostile))
-    counts = events[-1].counts
+    summary = events[-1]
+    assert isinstance(summary, Summary)
+    counts = summary.counts
     rmc_lines = sum(line.startswith("$GPRMC") for line in lines)
     assert counts["gps_time_implausible"] == 1 and counts.get("gps_time_backwards", 0) == 0
     assert counts["fixes"] == rmc_lines - 1
     alarms = [e for e in events if isinstance(e, SpoofingDetected)]
+    assert fixture.attack_start is not None
     assert alarms and 0.0 <= alarms[0].time - fixture.attack_start <= 3.0
 
 
@@ -174,9 +178,7 @@ _LINE_BREAKS = (
     "\r\n\x0b\x0c\x1c\x1d\x1e\x85\u2028\u2029"  # what a text file or str.splitlines breaks at
 )
 _LINE = st.one_of(
-    st.text(
-        st.characters(exclude_categories=("Cs",), exclude_characters=_LINE_BREAKS), max_size=90
-    ),
+    st.text(st.characters(exclude_categories=["Cs"], exclude_characters=_LINE_BREAKS), max_size=90),
     st.sampled_from(_drive(MIDNIGHT - 1.0, 2.0)),
     st.builds(
         _redate,

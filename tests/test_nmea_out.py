@@ -103,7 +103,7 @@ def test_pty_passes_through_while_trusted_and_synthesises_otherwise(tmp_path):
         assert stat.S_ISCHR(os.stat(path).st_mode)
         reader = open_reader(path)
         try:
-            sent = fix_lines(0) + ["$GPGSA,A,3,04,05,,09,12,,,24,,,,,2.5,1.3,2.1*39"]
+            sent = [*fix_lines(0), "$GPGSA,A,3,04,05,,09,12,,,24,,,,,2.5,1.3,2.1*39"]
             for line in sent:
                 sink.forward(line)
             sink.publish(reconstructed(0))  # trusted: nothing synthesised
@@ -337,7 +337,7 @@ def test_daemon_switches_to_dead_reckoning_on_a_gps_jump(tmp_path, consecutive):
     assert not any(line in sent for line in synthesised)
     assert len(synthesised) % 2 == 0 and len(synthesised) >= 4
     parser = NmeaParser()
-    for rmc, gga in zip(synthesised[0::2], synthesised[1::2]):
+    for rmc, gga in zip(synthesised[0::2], synthesised[1::2], strict=True):
         assert rmc[3:6] == "RMC" and gga[3:6] == "GGA" and gga.split(",")[6] == "6"
         fix = parser.feed(rmc)
         assert parser.feed(gga) is None and fix is not None

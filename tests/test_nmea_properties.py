@@ -1,4 +1,4 @@
-"""Property tests of the NMEA parser: a spoofer writes every field, the parser still only counts or fixes."""
+"""Property tests of the NMEA parser: a spoofer writes every field; the parser counts or fixes."""
 
 from __future__ import annotations
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import itertools
 
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -14,8 +15,8 @@ from test_daemon_live import Pty
 
 
 def ubx(msg_class: int, msg_id: int, payload: bytes) -> bytes:
-    """A UBX frame: sync 0xB5 0x62, class, id, little-endian length, payload, 8-bit Fletcher checksum
-    over class..payload (u-blox 8 protocol specification, section 32.4)."""
+    """A UBX frame: sync 0xB5 0x62, class, id, little-endian length, payload, 8-bit Fletcher
+    checksum over class..payload (u-blox 8 protocol specification, section 32.4)."""
     body = bytes([msg_class, msg_id]) + len(payload).to_bytes(2, "little") + payload
     ck_a = ck_b = 0
     for byte in body:
@@ -39,10 +40,10 @@ PACKETS = [
     ),  # RXM-RAWX, 2500 bytes without '\n': past MAX_LINE_BYTES
     ubx(0x05, 0x01, b"\x06\x01"),  # ACK-ACK
 ]
-# Each packet follows a sentence's CR LF, as a receiver sends them: between sentences, never inside one.
-STREAM = b"".join(s.encode() + b"\r\n" + p for s, p in zip(SENTENCES, PACKETS * 2)) + b"".join(
-    s.encode() + b"\r\n" for s in SENTENCES[len(PACKETS) * 2 :]
-)
+# Each packet follows a sentence's CR LF, as a receiver sends them: between sentences, not in one.
+STREAM = b"".join(
+    s.encode() + b"\r\n" + p for s, p in zip(SENTENCES, PACKETS * 2, strict=False)
+) + b"".join(s.encode() + b"\r\n" for s in SENTENCES[len(PACKETS) * 2 :])
 UBX_BYTES = sum(map(len, PACKETS)) * 2
 
 
@@ -63,7 +64,7 @@ def test_any_split_of_the_stream_gives_the_same_sentences(cuts):
     splitter = _LineSplitter()
     lines: list[str] = []
     edges = [0, *sorted(cuts), len(STREAM)]
-    for start, end in zip(edges, edges[1:]):
+    for start, end in itertools.pairwise(edges):
         lines += splitter.feed(STREAM[start:end])
     assert lines == SENTENCES and splitter.noise_bytes == UBX_BYTES
 
@@ -80,7 +81,7 @@ def test_a_line_without_a_sentence_is_noise_and_a_bad_sentence_is_passed_on():
 
 
 def test_text_inside_a_packet_that_reads_as_a_line_is_handed_on_for_the_parser_to_reject():
-    # UBX-INF carries ASCII: "$x,1" then LF is a line to the splitter; its missing checksum rejects it.
+    # UBX-INF carries ASCII: "$x,1" then LF is a line to the splitter; no checksum rejects it.
     splitter = _LineSplitter()
     lines = splitter.feed(ubx(0x04, 0x02, b"$x,1\n") + SENTENCES[0].encode() + b"\r\n")
     assert lines[-1] == SENTENCES[0] and len(lines) == 2

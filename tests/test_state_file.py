@@ -1,4 +1,5 @@
-"""The learned-calibration state file: round trip, atomic writes, corrupt and foreign files, STATE_DIRECTORY."""
+"""The learned-calibration state file: round trip, atomic writes, corrupt and foreign files,
+STATE_DIRECTORY."""
 
 from __future__ import annotations
 
@@ -65,7 +66,7 @@ def test_crash_mid_write_leaves_the_old_file(tmp_path, demo_profile, monkeypatch
     def crash(*_args, **_kwargs):
         raise OSError("power cut")
 
-    monkeypatch.setattr(state_file.os, "replace", crash)
+    monkeypatch.setattr(os, "replace", crash)
     with pytest.raises(OSError, match="power cut"):
         save_state(replace(LEARNED, steering_ratio=11.0), demo_profile, tmp_path)
     assert [p.name for p in tmp_path.iterdir()] == [STATE_FILE_NAME]  # no temporary left behind
@@ -130,7 +131,7 @@ def _vehicle(profile) -> dict[str, str]:
     return {"name": profile.name, "dbc_path": str(profile.dbc_path)}
 
 
-def _body(profile, **values) -> dict:
+def _body(profile, **values) -> dict[str, object]:
     return {
         "schema": 1,
         "vehicle": _vehicle(profile),
@@ -154,30 +155,35 @@ def _body(profile, **values) -> dict:
             "corrupt",
         ),  # float() of it: OverflowError
         (
-            '{"schema": 1, "vehicle": VEHICLE, "steering_ratio": 12, "steering_offset_deg": 0, "speed_scale": 1, '
-            '"updated_time": ' + "9" * 400 + "}",
+            '{"schema": 1, "vehicle": VEHICLE, "steering_ratio": 12, "steering_offset_deg": 0, '
+            '"speed_scale": 1, "updated_time": ' + "9" * 400 + "}",
             "loaded",
         ),  # the time is only informative: dropped
         ("[" * 100_000 + "]" * 100_000, "corrupt"),  # RecursionError in the parser
         ('{"a": ' * 50_000 + "1" + "}" * 50_000, "corrupt"),
         (
-            '{"schema": 1, "vehicle": VEHICLE, "steering_ratio": 1e9, "steering_offset_deg": 0, "speed_scale": 1}',
+            '{"schema": 1, "vehicle": VEHICLE, "steering_ratio": 1e9, "steering_offset_deg": 0, '
+            '"speed_scale": 1}',
             "out_of_bounds",
-        ),  # was clamped to 2 x 12.4, applied, and false-alarmed a clean drive
+        ),  # not clamped to a bound and applied: that false-alarms a clean drive
         (
-            '{"schema": 1, "vehicle": VEHICLE, "steering_ratio": 12, "steering_offset_deg": -40, "speed_scale": 1}',
-            "out_of_bounds",
-        ),
-        (
-            '{"schema": 1, "vehicle": VEHICLE, "steering_ratio": 12, "steering_offset_deg": 0, "speed_scale": 1.5}',
+            '{"schema": 1, "vehicle": VEHICLE, "steering_ratio": 12, "steering_offset_deg": -40, '
+            '"speed_scale": 1}',
             "out_of_bounds",
         ),
         (
-            '{"schema": 1, "vehicle": VEHICLE, "steering_ratio": 12, "steering_offset_deg": 0, "speed_scale": 1e999}',
+            '{"schema": 1, "vehicle": VEHICLE, "steering_ratio": 12, "steering_offset_deg": 0, '
+            '"speed_scale": 1.5}',
+            "out_of_bounds",
+        ),
+        (
+            '{"schema": 1, "vehicle": VEHICLE, "steering_ratio": 12, "steering_offset_deg": 0, '
+            '"speed_scale": 1e999}',
             "corrupt",
         ),  # json reads 1e999 as inf
         (
-            '{"schema": 1, "vehicle": VEHICLE, "steering_ratio": 12, "steering_offset_deg": NaN, "speed_scale": 1}',
+            '{"schema": 1, "vehicle": VEHICLE, "steering_ratio": 12, "steering_offset_deg": NaN, '
+            '"speed_scale": 1}',
             "corrupt",
         ),
         (" " * (state_file.MAX_STATE_BYTES + 1), "corrupt"),  # not read whole

@@ -11,7 +11,7 @@ from daemon_harness import FIGURES, IFACE, DaemonProcess, Drive, Playback, PtyGp
 
 
 def pytest_terminal_summary(terminalreporter):
-    """The daemon tests' figures (throughput, delays, timings) in the summary of a passing run too."""
+    """The daemon tests' figures (throughput, delays, timings) in a passing run's summary too."""
     if FIGURES:
         terminalreporter.section("vcan daemon figures")
         for line in FIGURES:

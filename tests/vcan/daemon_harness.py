@@ -18,6 +18,7 @@ receive times, i.e. wall clock; `Playback.log_time` turns them back into log tim
 from __future__ import annotations
 
 import bisect
+import contextlib
 import functools
 import json
 import os
@@ -118,7 +119,7 @@ def link_stats(iface: str = IFACE) -> dict[str, dict[str, int]]:
 
 @dataclass(frozen=True)
 class Drive:
-    """A vcan_fixtures drive (or a window of one): candump lines and NMEA lines with their log times."""
+    """A vcan_fixtures drive (or a window of one): candump and NMEA lines with their log times."""
 
     name: str
     meta: dict[str, Any]
@@ -137,7 +138,7 @@ class Drive:
         return attack.get("start_time") if attack.get("kind") not in (None, "none") else None
 
     def window(self, lo_s: float, hi_s: float) -> Drive:
-        """The part of the drive from lo_s to hi_s seconds after its start (a 'prefix' when lo_s is 0)."""
+        """The drive from lo_s to hi_s seconds after its start (a 'prefix' when lo_s is 0)."""
         lo, hi = self.start + lo_s, self.start + hi_s
         f0, f1 = bisect.bisect_left(self.frame_times, lo), bisect.bisect_left(self.frame_times, hi)
         s0, s1 = (
@@ -184,7 +185,7 @@ def load_drive(name: str) -> Drive:
 
 @functools.cache
 def decoded_ids() -> dict[str, int]:
-    """{'speed': id, 'steering': id}: the IDs the daemon installs kernel filters for (demo profile)."""
+    """{'speed': id, 'steering': id}: the IDs the daemon sets kernel filters for (demo profile)."""
     from canspoofd.core.decode import load_dbc
     from canspoofd.model.profile import load_profile
 
@@ -229,7 +230,7 @@ class PtyGps:
         os.replace(tmp, self.link)  # atomic: the daemon never sees the path missing
 
     def write(self, data: bytes, *, patience_s: float = 1.0) -> bool:
-        """The whole line or nothing counted as sent: a short write would hand the daemon a torn sentence."""
+        """The whole line or nothing counted as sent: a short write would tear the sentence."""
         with self._lock:
             view = memoryview(data)
             deadline = time.monotonic() + patience_s
@@ -261,10 +262,8 @@ class PtyGps:
     def close(self) -> None:
         with self._lock:
             for fd in (self.master, self.slave):
-                try:
+                with contextlib.suppress(OSError):
                     os.close(fd)
-                except OSError:
-                    pass
 
 
 # -- readers --------------------------------------------------------------------------------------
@@ -307,10 +306,8 @@ class AlertClient(LineLog):
         super().__init__(self.sock.makefile("rb"), "alert socket reader")
 
     def close(self) -> None:
-        try:
+        with contextlib.suppress(OSError):
             self.sock.close()
-        except OSError:
-            pass
 
 
 STATUS_RE = re.compile(r"(\d+) fixes, (\d+) frames, can (\w+), gps port (\w+)")

@@ -1,9 +1,9 @@
-"""The live daemon as a real process on a kernel vcan0: detection, link and GPS faults, SIGTERM, throughput.
+"""The live daemon as a process on a kernel vcan0: detection, link and GPS faults, SIGTERM, load.
 
-`python -m canspoofd --iface vcan0 --gps $TMPDIR/.../gps --alert-socket $TMPDIR/.../alerts.sock` runs as a
-separate process with NOTIFY_SOCKET pointing at a datagram socket the test reads. Recorded drives
-from vcan_fixtures/ are played onto vcan0 by canplayer at their recorded pace, and their NMEA is
-written into a pty (behind a symlink) on the same clock; see daemon_harness.py.
+`python -m canspoofd --iface vcan0 --gps $TMPDIR/.../gps --alert-socket $TMPDIR/.../alerts.sock`
+runs as a separate process with NOTIFY_SOCKET pointing at a datagram socket the test reads.
+Recorded drives from vcan_fixtures/ are played onto vcan0 by canplayer at their recorded pace,
+and their NMEA is written into a pty (behind a symlink) on the same clock; see daemon_harness.py.
 
 Only inside tests/vcan/run (skipped otherwise, like test_vcan_smoke.py). In the TCG VM real time is
 real time, so the drives are windows of the fixtures: an attack from 25 s before its onset (the
@@ -110,8 +110,9 @@ def test_attack_detected_live(vcan_link, daemon, playback, name, method, detecto
     stopped = d.stop()
 
     figure(
-        f"{name} ({method}, {detector}): detected {delay:+.2f} s after onset (log time; replay {replay_delay:+.1f} s, "
-        f"bound {bound:.1f} s), distance {first['distance_m']:.1f} m; daemon ready in {d.ready_s:.1f} s, "
+        f"{name} ({method}, {detector}): detected {delay:+.2f} s after onset "
+        f"(log time; replay {replay_delay:+.1f} s, bound {bound:.1f} s), "
+        f"distance {first['distance_m']:.1f} m; daemon ready in {d.ready_s:.1f} s, "
         f"stop {stopped.stop_s:.1f} s, canplayer sync latency {pb.latency_s * 1e3:.0f} ms, "
         f"test {time.monotonic() - t_test:.0f} s"
     )
@@ -136,7 +137,7 @@ def test_clean_drive_survives_link_and_gps_faults(vcan_link, daemon, playback, d
     than max_can_gap_s after the last frame go untested, and after can_timeout_s the track is
     re-anchored. Under consistency the estimator restarts after can_timeout_s and keeps what it
     learned; here the played CAN lags the NMEA by a few hundred ms (TCG), which the filter's latency
-    state takes up (before it had one, this drive false-alarmed on the speed test after each outage).
+    state takes up (without it, this drive false-alarms on the speed test after each outage).
     """
     t_test = time.monotonic()
     full = load_drive("clean_urban")
@@ -209,15 +210,18 @@ def test_clean_drive_survives_link_and_gps_faults(vcan_link, daemon, playback, d
     sent_decoded = sent_speed + pb.sent[ids["steering"]]
     epochs = len(set(drive.sentence_times))
     figure(
-        f"clean_urban 10-80 s with faults ({detector}): can_down errno {can_down.get('errno')} (down) / "
-        f"{can_gone.get('errno')} (del); can_up after {can_up.get('down_s')} s / {can_back.get('down_s')} s; "
+        f"clean_urban 10-80 s with faults ({detector}): "
+        f"can_down errno {can_down.get('errno')} (down) / {can_gone.get('errno')} (del); "
+        f"can_up after {can_up.get('down_s')} s / {can_back.get('down_s')} s; "
         f"gps_up after {gps_up.get('down_s')} s"
     )
     figure(
-        f"  summary: frames {c.get('frames')} of {sent_decoded} decoded-ID frames sent, speed_samples "
-        f"{c.get('speed_samples')} of {sent_speed}, fixes {c.get('fixes')} of {epochs} epochs "
+        f"  summary: frames {c.get('frames')} of {sent_decoded} decoded-ID frames sent, "
+        f"speed_samples {c.get('speed_samples')} of {sent_speed}, "
+        f"fixes {c.get('fixes')} of {epochs} epochs "
         f"({pb.epochs_failed} writes failed), can_outages {c.get('can_outages', 0)}, "
-        f"fixes_without_can {c.get('fixes_without_can', 0)}, fixes_untested {c.get('fixes_untested', 0)}, "
+        f"fixes_without_can {c.get('fixes_without_can', 0)}, "
+        f"fixes_untested {c.get('fixes_untested', 0)}, "
         f"can_failures {c.get('can_failures')}, can_reconnects {c.get('can_reconnects')}, "
         f"gps_failures {c.get('gps_failures')}, gps_reconnects {c.get('gps_reconnects')}, "
         f"max error {stopped.summary.get('reconstruction_error_m', {}).get('max') or 0:.1f} m; "
@@ -250,7 +254,7 @@ def test_clean_drive_survives_link_and_gps_faults(vcan_link, daemon, playback, d
 
 
 def test_throughput_canplayer_flood(vcan_link, daemon, workdir):
-    """A whole drive as fast as canplayer can push it (-t): the daemon survives and decodes what it gets.
+    """A whole drive as fast as canplayer can push it (-t): the daemon survives and decodes it.
 
     Sent = the log's lines for the decoded IDs (the daemon's kernel filters pass only those).
     Offered = the kernel's matched-frames counter (RXMF; the daemon's socket is the only receiver).
@@ -303,7 +307,8 @@ def test_throughput_canplayer_flood(vcan_link, daemon, workdir):
         f"({total / push_s:,.0f} frames/s, kernel TXF {txf}); decoded IDs: {sent_decoded} sent, "
         f"{offered} offered to the daemon's socket (RXMF), {received} received "
         f"(speed {c.get('speed_samples')}, steering {c.get('steering_samples')}) = "
-        f"{100 * received / max(sent_decoded, 1):.1f} %; inferred socket-queue drops {offered - received}, "
+        f"{100 * received / max(sent_decoded, 1):.1f} %; "
+        f"inferred socket-queue drops {offered - received}, "
         f"vcan0 rx dropped {backlog_drops}; test {time.monotonic() - t_test:.0f} s"
     )
 
