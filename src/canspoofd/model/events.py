@@ -44,17 +44,23 @@ class Started(Event):
 
 @dataclass(frozen=True, slots=True)
 class SpoofingDetected(Event):
+    """GPS disagreed with the car: where each said it was, and the test that failed.
+
+    ``test`` is the paper's ``distance`` (``statistic`` and ``gate`` in metres), or one of the
+    consistency tests: ``position``, ``horizon``, ``speed``, ``course``, ``clock`` (a normalised
+    innovation squared against its chi-square gate), or ``position_window``, ``speed_window``,
+    ``course_window`` (their sum over the window, against the summed gate).
+    """
+
     kind: ClassVar[str] = "spoofing_detected"
     gps: LatLon = LatLon(0.0, 0.0)
     reconstructed: LatLon = LatLon(0.0, 0.0)
     distance_m: float = 0.0
     method: str = ""
     detector: str = ""
-    test: str = (
-        ""  # which test fired: "distance" (paper), or a consistency test ("course", "horizon", ...)
-    )
-    statistic: float = 0.0  # its value: metres for the paper's distance, a NIS for consistency
-    gate: float = 0.0  # what it crossed: the threshold, or the chi-square quantile
+    test: str = ""
+    statistic: float = 0.0
+    gate: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -102,7 +108,7 @@ ALERT_KINDS = frozenset(
 
 
 def _rounded(value: Any) -> Any:
-    """Round floats so that output is stable across platforms (1e-9 deg ~ 0.1 mm); non-finite is null."""
+    """Floats rounded for output stable across platforms (1e-9 deg ~ 0.1 mm); non-finite is null."""
     if isinstance(value, float):
         return round(value, 9) if math.isfinite(value) else None
     if isinstance(value, dict):
