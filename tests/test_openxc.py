@@ -94,7 +94,7 @@ def test_nmea_matches_the_trace_positions(encoded):
     lats, lons = trace_values("latitude"), trace_values("longitude")
     assert len(fixes) == len(lats) == 205
     speed = trace_values("vehicle_speed")
-    for fix, (t, lat), (_, lon) in zip(fixes, lats, lons):
+    for fix, (t, lat), (_, lon) in zip(fixes, lats, lons, strict=True):
         assert fix.time == pytest.approx(round(t, 2), abs=1e-6)
         assert (fix.lat_deg, fix.lon_deg) == pytest.approx((lat, lon), abs=2e-7)
         nearest = min(speed, key=lambda s: abs(s[0] - t))[1]

@@ -385,14 +385,26 @@ def _kind(msg: pynmea2.NMEASentence) -> str:
 
 
 def format_sentence(body: str) -> str:
-    """Wrap a sentence body (no '$', no checksum) with its NMEA checksum."""
-    checksum = 0
-    for ch in body:
-        checksum ^= ord(ch)
-    return f"${body}*{checksum:02X}"
+    """A sentence body (no '$', no checksum) framed as ``$body*hh``, hh pynmea2's XOR checksum."""
+    return f"${body}*{pynmea2.NMEASentence.checksum(body):02X}"
 
 
-def _ddmm(value_deg: float, is_lat: bool) -> tuple[str, str]:
+def format_time_of_day(utc: float) -> str:
+    """``hhmmss.ss`` of a UNIX time, the centiseconds truncated (``parse_time_of_day`` reads it)."""
+    stamp = dt.datetime.fromtimestamp(utc, tz=dt.UTC)
+    return stamp.strftime("%H%M%S") + f".{stamp.microsecond // 10000:02d}"
+
+
+def format_ddmmyy(utc: float) -> str:
+    """RMC's ``ddmmyy`` of a UNIX time (``parse_ddmmyy`` reads it)."""
+    return dt.datetime.fromtimestamp(utc, tz=dt.UTC).strftime("%d%m%y")
+
+
+def format_coordinate(value_deg: float, is_lat: bool) -> tuple[str, str]:
+    """Signed degrees to ``ddmm.mmmmm`` / ``dddmm.mmmmm`` and N/S or E/W (minutes = fraction * 60).
+
+    Five decimals of a minute are 2 cm of latitude; minutes that round to 60 carry to the degree.
+    """
     hemi = ("N" if value_deg >= 0 else "S") if is_lat else ("E" if value_deg >= 0 else "W")
     value = abs(value_deg)
     degrees = int(value)
@@ -415,17 +427,30 @@ def format_fix(
     mode: str = "A",
     talker: str = "GP",
 ) -> list[str]:
-    """One epoch as RMC + GGA lines. Mode 'E' marks dead reckoning (NMEA 2.3)."""
-    stamp = dt.datetime.fromtimestamp(utc, tz=dt.UTC)
-    hhmmss = stamp.strftime("%H%M%S") + f".{stamp.microsecond // 10000:02d}"
-    ddmmyy = stamp.strftime("%d%m%y")
-    lat, ns = _ddmm(lat_deg, True)
-    lon, ew = _ddmm(lon_deg, False)
+    """One epoch as RMC + GGA lines. Mode 'E' marks dead reckoning (NMEA 2.3), GGA quality 6."""
+    hhmmss = format_time_of_day(utc)
+    lat, ns = format_coordinate(lat_deg, True)
+    lon, ew = format_coordinate(lon_deg, False)
     knots = max(speed_mps, 0.0) / KNOTS_TO_MPS
     quality = 6 if mode == "E" else 1
-    rmc = (
-        f"{talker}RMC,{hhmmss},A,{lat},{ns},{lon},{ew},{knots:.2f},{course_deg % 360.0:.1f},"
-        f"{ddmmyy},,,{mode}"
-    )
-    gga = f"{talker}GGA,{hhmmss},{lat},{ns},{lon},{ew},{quality},{satellites:02d},{hdop:.1f},0.0,M,0.0,M,,"
-    return [format_sentence(rmc), format_sentence(gga)]
+    rmc = [hhmmss, "A", lat, ns, lon, ew, f"{knots:.2f}", f"{course_deg % 360.0:.1f}"]
+    rmc += [format_ddmmyy(utc), "", "", mode]
+    gga = [hhmmss, lat, ns, lon, ew, str(quality), f"{satellites:02d}", f"{hdop:.1f}"]
+    gga += ["0.0", "M", "0.0", "M", "", ""]
+    return _render(talker, rmc, gga)
+
+
+def format_no_fix(utc: float, talker: str = "GP") -> list[str]:
+    """What a receiver without a fix keeps sending: RMC status V, GGA quality 0 (u-blox style)."""
+    hhmmss = format_time_of_day(utc)
+    rmc = [hhmmss, "V", "", "", "", "", "", "", format_ddmmyy(utc), "", "", "N"]
+    gga = [hhmmss, "", "", "", "", "0", "00", "99.9", "", "", "", "", "", ""]
+    return _render(talker, rmc, gga)
+
+
+def _render(talker: str, rmc: list[str], gga: list[str]) -> list[str]:
+    """An epoch's RMC and GGA fields rendered by pynmea2, checksum included."""
+    return [
+        str(pynmea2.RMC(talker, "RMC", rmc).render()),
+        str(pynmea2.GGA(talker, "GGA", gga).render()),
+    ]

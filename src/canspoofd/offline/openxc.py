@@ -30,12 +30,14 @@ from pyproj import Geod
 from canspoofd.core.decode import encode_speed_and_steering, load_dbc
 from canspoofd.core.nmea import format_fix
 from canspoofd.model.profile import VehicleProfile
+from canspoofd.offline.candump import CanFrame, candump_line
 
 _LINE = re.compile(r"^\s*(\d+(?:\.\d*)?)\s*:\s*(\{.*\})\s*$")
 _WGS84 = Geod(ellps="WGS84")
 # A latitude and its longitude are logged within a few ms; further apart they are not one fix.
 PAIR_WINDOW_S = 0.5
-# Below this step between fixes the bearing is noise (the trace's 1e-6 deg is 0.1 m): keep the course.
+# Below this step between fixes the bearing is noise (the trace's 1e-6 deg is 0.1 m): keep the
+# course.
 COURSE_MIN_STEP_M = 1.0
 SPEED_NAME, STEERING_NAME = "vehicle_speed", "steering_wheel_angle"
 POSITION_NAMES = ("latitude", "longitude")
@@ -184,12 +186,6 @@ def _nearest(samples: tuple[Measurement, ...], times: list[float], t: float) -> 
     return samples[best].value
 
 
-def _stamp(time: float) -> tuple[int, str]:
-    micros = int(round(time * 1e6))
-    seconds, rest = divmod(micros, 1_000_000)
-    return micros, f"({seconds}.{rest:06d})"
-
-
 def encode(
     trace: OpenXcTrace, profile: VehicleProfile, *, interface: str = "vcan0"
 ) -> EncodedDrive:
@@ -198,24 +194,22 @@ def encode(
     steer_msg = db.get_message_by_name(profile.steering.message)
     speed_names = {s.name for s in speed_msg.signals}
     steer_names = {s.name for s in steer_msg.signals}
-    frames: list[tuple[int, int, str]] = []
+    frames: list[CanFrame] = []
 
     def add(time: float, frame_id: int, data: bytes) -> None:
-        micros, stamp = _stamp(time)
-        width = 8 if frame_id > 0x7FF else 3
-        frames.append(
-            (micros, len(frames), f"{stamp} {interface} {frame_id:0{width}X}#{data.hex().upper()}")
-        )
+        frames.append(CanFrame(round(time * 1e6), frame_id, data))
 
     for i, m in enumerate(trace.speed_kph):
-        extra = {k: v for k, v in (("COUNTER", i % 16), ("SPEED_VALID", 1)) if k in speed_names}
+        extra: dict[str, float] = {
+            k: v for k, v in (("COUNTER", i % 16), ("SPEED_VALID", 1)) if k in speed_names
+        }
         frame_id, data = encode_speed_and_steering(
             db, profile, speed_mps=_kph_to_mps(m.value), extra=extra
         )
         add(m.time, frame_id, data)
     previous: Measurement | None = None
     for i, m in enumerate(trace.steering_deg):
-        extra: dict[str, float] = {"COUNTER": i % 16} if "COUNTER" in steer_names else {}
+        extra = {"COUNTER": i % 16} if "COUNTER" in steer_names else {}
         if "STEER_RATE" in steer_names and previous is not None and m.time > previous.time:
             extra["STEER_RATE"] = round((m.value - previous.value) / (m.time - previous.time))
         # The trace's sign is the car's, which the profile's `positive` describes; the frame
@@ -227,7 +221,7 @@ def encode(
         )
         add(m.time, frame_id, data)
         previous = m
-    frames.sort()
+    frames.sort(key=lambda f: f.time_us)  # stable: frames of one microsecond keep their order
 
     speed_times = [m.time for m in trace.speed_kph]
     nmea: list[str] = []
@@ -236,7 +230,7 @@ def encode(
     course = 0.0
     fixes = trace.fixes
     for i, fix in enumerate(fixes):
-        centis = int(round(fix.time * 100.0))
+        centis = round(fix.time * 100.0)
         if centis in used:
             duplicates += 1
             continue
@@ -257,7 +251,7 @@ def encode(
             )
         )
     return EncodedDrive(
-        tuple(line for _, _, line in frames),
+        tuple(candump_line(frame, interface) for frame in frames),
         tuple(nmea),
         len(trace.speed_kph),
         len(trace.steering_deg),
