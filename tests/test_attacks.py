@@ -5,7 +5,19 @@ import pytest
 
 from canspoofd.model.geo import LocalFrame
 from canspoofd.model.samples import GpsFix
-from canspoofd.sim.attacks import RealTurn, find_turns, mirror_about_line, mirror_vector, spoof_turn
+from canspoofd.sim.attacks import (
+    AttackWindow,
+    RealTurn,
+    attack_window,
+    find_turns,
+    mirror_about_line,
+    mirror_vector,
+    reported_epochs,
+    spoof_turn,
+)
+from canspoofd.sim.config import AttackKind, AttackSpec
+from canspoofd.sim.driver import STEP_S, Truth
+from canspoofd.sim.roads import Piece, route_from_pieces
 
 
 def test_mirror_about_the_road_line():
@@ -48,7 +60,7 @@ def test_spoofed_track_turns_the_other_way():
     # Mirrored about the eastward road line through where the attack began.
     start = next(f for f in fixes if f.time >= turn.start_time)
     _, y0 = frame.to_xy(start.lat_deg, start.lon_deg)
-    for real, fake in zip(fixes[80:], spoofed[80:]):
+    for real, fake in zip(fixes[80:], spoofed[80:], strict=True):
         rx, ry = frame.to_xy(real.lat_deg, real.lon_deg)
         fx, fy = frame.to_xy(fake.lat_deg, fake.lon_deg)
         assert fx == pytest.approx(rx, abs=0.5) and fy == pytest.approx(2 * y0 - ry, abs=0.5)
@@ -58,3 +70,88 @@ def test_spoofed_track_turns_the_other_way():
 def test_turn_after_the_drive_changes_nothing():
     _, fixes = _l_shaped_track()
     assert spoof_turn(fixes, RealTurn(5000.0, 0.0, 90.0)) == fixes
+
+
+# -- attacks on a simulated drive: closed forms on a car driving east at 10 m/s -----------------
+
+
+def _east_then_north(turn_at_s: float = 1e9) -> Truth:
+    """10 m/s east along y = 0, then (from ``turn_at_s``) north, turning on the spot."""
+    t = np.arange(0.0, 60.0 + STEP_S / 2, STEP_S)
+    east = np.minimum(t, turn_at_s)
+    north = np.maximum(t - turn_at_s, 0.0)
+    heading = np.where(t < turn_at_s, 0.0, math.pi / 2)
+    zero = 0 * t
+    return Truth(t, 10 * east, 10 * north, heading, 10 + zero, zero, 10 * t, zero)
+
+
+EPOCHS = np.arange(0.0, 60.0, 0.2)
+
+
+def _window(kind: AttackKind, **detail: float) -> AttackWindow:
+    return AttackWindow(kind, 20.0, 50.0, dict(detail))
+
+
+def test_no_attack_reports_the_truth():
+    truth = _east_then_north()
+    r = reported_epochs(EPOCHS, truth, AttackSpec(), None)
+    assert r.x_m == pytest.approx(10 * EPOCHS) and r.y_m == pytest.approx(0 * EPOCHS)
+    assert r.east_mps == pytest.approx(10 + 0 * EPOCHS) and r.valid.all() and not r.frozen.any()
+
+
+def test_jump_and_drift_go_left_of_the_heading_at_onset():
+    truth, on = _east_then_north(), (EPOCHS >= 20.0) & (EPOCHS < 50.0)
+    jump = reported_epochs(
+        EPOCHS, truth, AttackSpec("jump", jump_m=30.0), _window("jump", heading_at_onset_rad=0.0)
+    )
+    assert jump.y_m == pytest.approx(np.where(on, 30.0, 0.0)) and jump.x_m == pytest.approx(
+        10 * EPOCHS
+    )
+    drift = reported_epochs(
+        EPOCHS,
+        truth,
+        AttackSpec("drift", drift_mps=2.0),
+        _window("drift", heading_at_onset_rad=0.0),
+    )
+    assert drift.y_m == pytest.approx(np.where(on, 2.0 * (EPOCHS - 20.0), 0.0))
+    assert drift.north_mps == pytest.approx(np.where(on, 2.0, 0.0))  # Doppler agrees
+
+
+def test_delay_and_push_report_the_truth_shifted_in_time():
+    truth, on = _east_then_north(), (EPOCHS >= 20.0) & (EPOCHS < 50.0)
+    delay = reported_epochs(EPOCHS, truth, AttackSpec("delay", delay_s=5.0), _window("delay"))
+    assert delay.x_m == pytest.approx(np.where(on, 10 * (EPOCHS - 5.0), 10 * EPOCHS))
+    push = reported_epochs(EPOCHS, truth, AttackSpec("push", delay_s=3.0), _window("push"))
+    assert push.x_m == pytest.approx(np.where(on, 10 * (EPOCHS + 3.0), 10 * EPOCHS))
+
+
+def test_turn_mirrors_the_true_turn_about_the_road_line():
+    truth, on = _east_then_north(turn_at_s=30.0), (EPOCHS >= 20.0) & (EPOCHS < 50.0)
+    r = reported_epochs(EPOCHS, truth, AttackSpec("turn"), _window("turn", line_heading_rad=0.0))
+    # The car turns left (north) at x = 300 m; the spoofed track turns right (south).
+    true_y = truth.at(EPOCHS, "y_m")
+    assert r.y_m == pytest.approx(np.where(on, -true_y, true_y))
+    assert r.x_m == pytest.approx(truth.at(EPOCHS, "x_m"))
+    after = on & (EPOCHS > 30.0)
+    assert r.north_mps[after] == pytest.approx(-10.0 + 0 * EPOCHS[after])
+
+
+def test_freeze_and_dropout_mark_their_epochs():
+    truth, on = _east_then_north(), (EPOCHS >= 20.0) & (EPOCHS < 50.0)
+    freeze = reported_epochs(EPOCHS, truth, AttackSpec("freeze"), _window("freeze"))
+    assert np.array_equal(freeze.frozen, on) and freeze.valid.all()
+    dropout = reported_epochs(EPOCHS, truth, AttackSpec("dropout"), _window("dropout"))
+    assert np.array_equal(dropout.valid, ~on) and not dropout.frozen.any()
+
+
+def test_attack_window_bounds():
+    truth = _east_then_north()
+    route = route_from_pieces([Piece(700.0, 0.0, 10.0)], [], [], 0.0, 2.5)
+    assert attack_window(AttackSpec(), truth, route, 60.0) is None
+    dropout = attack_window(AttackSpec("dropout", start_s=10.0, dropout_s=8.0), truth, route, 60.0)
+    assert dropout is not None and (dropout.start_s, dropout.end_s) == (10.0, 18.0)
+    jump = attack_window(AttackSpec("jump", start_s=40.0, duration_s=100.0), truth, route, 60.0)
+    assert jump is not None and jump.end_s == 60.0  # held to the drive
+    assert jump.detail == {"heading_at_onset_rad": 0.0}
+    with pytest.raises(ValueError, match="no turn"):
+        attack_window(AttackSpec("turn", start_s=5.0), truth, route, 60.0)  # a road without bends

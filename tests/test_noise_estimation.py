@@ -17,13 +17,8 @@ from canspoofd.learn.noise_estimation import (
 )
 from canspoofd.model.profile import EstimatorConfig, load_profile
 from canspoofd.offline.replay import load_drive
-from canspoofd.sim.simulate import (
-    GPS_BIAS_SIGMA_M,
-    GPS_WHITE_SIGMA_M,
-    SimConfig,
-    simulate,
-    write_drive,
-)
+from canspoofd.sim.receiver import GPS_BIAS_SIGMA_M, GPS_WHITE_SIGMA_M
+from canspoofd.sim.simulate import SimConfig, simulate, write_drive
 from conftest import FORD, PROFILES, RAV4, require_shared_data
 
 

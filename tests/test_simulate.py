@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from collections import Counter
@@ -17,7 +18,9 @@ from canspoofd.errors import NmeaRejected
 from canspoofd.model.geo import LocalFrame, course_to_heading_rad, wrap_pi
 from canspoofd.model.profile import load_profile
 from canspoofd.model.samples import GpsFix, SpeedSample
-from canspoofd.sim.simulate import SPEED_SENSOR_MIN_MPS, AttackSpec, Drive, SimConfig, simulate
+from canspoofd.offline.candump import write_candump
+from canspoofd.sim.can_traffic import SPEED_SENSOR_MIN_MPS
+from canspoofd.sim.simulate import AttackSpec, SimConfig, SimulatedDrive, simulate
 from canspoofd.sources.logs import FrameRecord, read_candump, read_nmea_file
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,7 +33,7 @@ def profile():
     return load_profile(PROFILE_PATH)
 
 
-def run(profile, **kwargs) -> Drive:
+def run(profile, **kwargs) -> SimulatedDrive:
     attack = kwargs.pop("attack", AttackSpec())
     return simulate(
         SimConfig(duration_s=kwargs.pop("duration_s", 40.0), attack=attack, **kwargs), profile
@@ -50,11 +53,11 @@ def parse_fixes(lines) -> tuple[list[GpsFix], Counter]:
     return fixes, parser.rejected
 
 
-def fix_xy(drive: Drive, fix: GpsFix) -> tuple[float, float]:
+def fix_xy(drive: SimulatedDrive, fix: GpsFix) -> tuple[float, float]:
     return drive.frame.to_xy(fix.lat_deg, fix.lon_deg)
 
 
-def truth_xy(drive: Drive, t_abs: float) -> tuple[float, float]:
+def truth_xy(drive: SimulatedDrive, t_abs: float) -> tuple[float, float]:
     rel = t_abs - drive.config.start_time
     return float(drive.truth.at(rel, "x_m")), float(drive.truth.at(rel, "y_m"))
 
@@ -164,7 +167,7 @@ def test_bad_arguments_are_one_line_errors(tmp_path, capsys):
 def test_frame_rates_and_log_format(profile, tmp_path):
     drive = run(profile, duration_s=20.0)
     path = tmp_path / "d.log"
-    path.write_text("\n".join(drive.can_lines()) + "\n")
+    write_candump(path, drive.frames, drive.config.interface)
     records = list(read_candump(path))
     assert all(isinstance(r, FrameRecord) for r in records)
     assert path.read_text().startswith("(17672256")
@@ -211,7 +214,7 @@ def test_speed_and_steering_decode_to_truth(profile, noise):
             assert abs(sample.steering_wheel_rad - true) <= steer_tol
     assert n > 4000
     for seq in counters.values():
-        assert all((b - a) % 16 == 1 for a, b in zip(seq, seq[1:]))
+        assert all((b - a) % 16 == 1 for a, b in itertools.pairwise(seq))
     # The true offset shows as the wheel reading on straight road.
     straight = np.abs(drive.truth.road_wheel_rad) < 1e-3
     assert np.degrees(np.median(drive.truth.steering_wheel_rad[straight])) == pytest.approx(
@@ -267,14 +270,16 @@ def test_dropout_sends_no_fix_sentences_only_in_the_window(profile):
 # -- attack geometry (exact receiver, so the numbers are the attack's) ---------------------------
 
 
-def exact(profile, attack: AttackSpec, **kwargs) -> tuple[Drive, list[GpsFix]]:
+def exact(profile, attack: AttackSpec, **kwargs) -> tuple[SimulatedDrive, list[GpsFix]]:
     drive = run(profile, gps_noise_scale=0.0, attack=attack, **kwargs)
     fixes, rejected = parse_fixes(drive.gps.lines)
     assert not rejected
     return drive, fixes
 
 
-def offsets(drive: Drive, fixes: list[GpsFix], delay_s: float = 0.0) -> list[tuple[float, float]]:
+def offsets(
+    drive: SimulatedDrive, fixes: list[GpsFix], delay_s: float = 0.0
+) -> list[tuple[float, float]]:
     return [
         (f.time - START, math.dist(fix_xy(drive, f), truth_xy(drive, f.time - delay_s)))
         for f in fixes
@@ -302,7 +307,7 @@ def test_drift_grows_at_drift_mps(profile):
 
 
 def test_freeze_repeats_the_last_fix_with_speed_zero(profile):
-    drive, fixes = exact(profile, AttackSpec("freeze", start_s=15.0))
+    _, fixes = exact(profile, AttackSpec("freeze", start_s=15.0))
     before = [f for f in fixes if f.time - START < 15.0][-1]
     frozen = [f for f in fixes if f.time - START >= 15.0]
     assert len(frozen) == 125
@@ -313,9 +318,9 @@ def test_freeze_repeats_the_last_fix_with_speed_zero(profile):
 
 def test_delay_reports_the_truth_delay_s_ago(profile):
     drive, fixes = exact(profile, AttackSpec("delay", start_s=12.0, delay_s=5.0))
-    for t, d in offsets(drive, [f for f in fixes if f.time - START >= 12.0], delay_s=5.0):
+    for _, d in offsets(drive, [f for f in fixes if f.time - START >= 12.0], delay_s=5.0):
         assert d < 0.05
-    for t, d in offsets(drive, [f for f in fixes if f.time - START < 12.0]):
+    for _, d in offsets(drive, [f for f in fixes if f.time - START < 12.0]):
         assert d < 0.05
     late = [f for f in fixes if f.time - START >= 12.0]
     ve, vn = drive.truth.ground_velocity(np.array([f.time - START - 5.0 for f in late]))

@@ -43,7 +43,7 @@ from canspoofd.model.profile import VehicleProfile, load_profile
 from canspoofd.model.samples import SpeedSample, SteeringSample
 from canspoofd.offline.replay import Drive, replay_drive
 from canspoofd.sim.simulate import AttackSpec, SimConfig, simulate
-from canspoofd.sim.simulate import Drive as SimDrive
+from canspoofd.sim.simulate import SimulatedDrive as SimDrive
 
 DEFAULT_PROFILE = Path(__file__).resolve().parents[3] / "dbc" / "demo.toml"
 ONSET_S = 90.0

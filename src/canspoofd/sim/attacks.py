@@ -1,10 +1,22 @@
-"""Spoofed GPS tracks: the geometry shared by the simulator and attacks on recorded drives.
+"""Spoofed GPS: what a spoofer makes the receiver compute, on simulated and on recorded drives.
 
-The paper's attack: at an intersection the car turns one way and the spoofed
+A spoofer controls what the receiver computes, not the receiver's own noise:
+the attacks here change the track at the receiver's epochs, before the
+receiver (``sim.receiver``) adds its noise. Within the window,
+
+    jump:    p + jump_m u_left              drift: p + drift_mps (t - t0) u_left (velocity too)
+    delay:   the truth delay_s ago          push:  the truth delay_s ahead
+    freeze:  the last fix before, speed 0   dropout: no fix at all
+
+u_left being the unit vector left of the true heading at onset. The paper's
+attack, ``turn``: at an intersection the car turns one way and the spoofed
 GPS the other, at the same speed. That is the true track mirrored about the
 road line through the car where the turn begins:
 
     p' = p0 + 2 ((p - p0) . u) u - (p - p0)         u = (cos h, sin h), h the road heading
+
+On a recorded drive (``find_turns``, ``spoof_turn``) the same mirror is applied
+to the recorded fixes from a turn found in the GPS track.
 """
 
 from __future__ import annotations
@@ -12,16 +24,21 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
 from canspoofd.model.geo import LocalFrame, course_to_heading_rad, heading_to_course_deg, wrap_pi
 from canspoofd.model.samples import GpsFix
+from canspoofd.sim.config import AttackKind, AttackSpec
+from canspoofd.sim.driver import Truth, lookahead_m
+from canspoofd.sim.roads import Route
 
 
 def mirror_about_line(
     x: np.ndarray, y: np.ndarray, x0: float, y0: float, heading_rad: float
 ) -> tuple[np.ndarray, np.ndarray]:
+    """Points mirrored about the line through (x0, y0) along ``heading_rad``."""
     ux, uy = math.cos(heading_rad), math.sin(heading_rad)
     dx, dy = x - x0, y - y0
     along = dx * ux + dy * uy
@@ -31,6 +48,7 @@ def mirror_about_line(
 def mirror_vector(
     vx: np.ndarray, vy: np.ndarray, heading_rad: float
 ) -> tuple[np.ndarray, np.ndarray]:
+    """Vectors (velocities) mirrored about the direction ``heading_rad``."""
     ux, uy = math.cos(heading_rad), math.sin(heading_rad)
     along = vx * ux + vy * uy
     return 2.0 * along * ux - vx, 2.0 * along * uy - vy
@@ -55,7 +73,7 @@ def find_turns(
     after_s: float = 20.0,
     before_end_s: float = 30.0,
 ) -> list[RealTurn]:
-    """Turns of a recorded GPS track: at least ``min_turn_deg`` of heading change within ``within_s``.
+    """Turns of a recorded GPS track: ``min_turn_deg`` or more of heading change in ``within_s``.
 
     Turns in the first ``after_s`` seconds (the reconstruction is still anchoring) and the last
     ``before_end_s`` (too little drive left to see the attack) are skipped.
@@ -120,3 +138,116 @@ def spoof_turn(fixes: Sequence[GpsFix], turn: RealTurn) -> list[GpsFix]:
             course = heading_to_course_deg(wrap_pi(mirrored))
         out.append(replace(fix, lat_deg=lat, lon_deg=lon, course_deg=course))
     return out
+
+
+# -- attacks on a simulated drive -------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class AttackWindow:
+    kind: AttackKind
+    start_s: float  # relative to the drive start; for `turn` when the mirrored turn begins
+    end_s: float
+    detail: dict[str, Any]
+
+
+def attack_window(
+    attack: AttackSpec, truth: Truth, route: Route, duration_s: float
+) -> AttackWindow | None:
+    """When the attack acts on this drive, and the geometry it fixed at onset."""
+    if attack.kind == "none":
+        return None
+    start = attack.start_s
+    detail: dict[str, Any] = {}
+    if attack.kind == "turn":
+        # The first bend whose approach starts after attack-start; mirror from just before
+        # the car starts steering into it (pure pursuit looks L_d ahead), on the straight.
+        for turn in route.turns:
+            approach = (
+                turn.s_start_m
+                - lookahead_m(float(np.interp(turn.s_start_m, route.s_m, route.planned_speed_mps)))
+                - 3.0
+            )
+            reached = np.nonzero(truth.progress_m >= approach)[0]
+            if len(reached) and truth.time_s[reached[0]] >= attack.start_s:
+                start = float(truth.time_s[reached[0]])
+                i = int(np.searchsorted(route.s_m, turn.s_start_m))
+                detail = {
+                    "line_heading_rad": float(route.heading_rad[max(i - 1, 0)]),
+                    "true_turn": "left" if turn.angle_rad > 0 else "right",
+                    "true_turn_deg": round(math.degrees(turn.angle_rad), 2),
+                }
+                break
+        else:
+            raise ValueError(
+                f"no turn of the route starts after --attack-start {attack.start_s} s: "
+                "start the attack earlier or make the drive longer"
+            )
+    duration = attack.duration_s
+    if attack.kind == "dropout" and duration is None:
+        duration = attack.dropout_s
+    end = duration_s if duration is None else min(start + duration, duration_s)
+    if attack.kind in ("jump", "drift"):
+        detail = {"heading_at_onset_rad": float(truth.at(start, "heading_rad"))}
+    return AttackWindow(attack.kind, start, end, detail)
+
+
+@dataclass(frozen=True)
+class ReportedEpochs:
+    """What the receiver computes at its epochs before its own noise: the truth, or the spoof."""
+
+    time_s: np.ndarray  # relative to the drive start
+    x_m: np.ndarray
+    y_m: np.ndarray
+    east_mps: np.ndarray
+    north_mps: np.ndarray
+    valid: np.ndarray  # False: no fix (dropout)
+    frozen: np.ndarray  # True: the last fix repeated (freeze)
+
+
+def _left_of(heading_rad: float) -> tuple[float, float]:
+    return -math.sin(heading_rad), math.cos(heading_rad)
+
+
+def reported_epochs(
+    t: np.ndarray, truth: Truth, attack: AttackSpec, window: AttackWindow | None
+) -> ReportedEpochs:
+    """The truth at the epochs ``t``, with the attack applied inside its window."""
+    x, y = truth.at(t, "x_m"), truth.at(t, "y_m")
+    ve, vn = truth.ground_velocity(t)
+    valid = np.ones(t.shape, dtype=bool)
+    frozen = np.zeros(t.shape, dtype=bool)
+    if window is not None:
+        on = (t >= window.start_s) & (t < window.end_s)
+        kind, t0 = window.kind, window.start_s
+        if kind in ("jump", "drift"):
+            ux, uy = _left_of(window.detail["heading_at_onset_rad"])
+            if kind == "jump":
+                x, y = x + on * attack.jump_m * ux, y + on * attack.jump_m * uy
+            else:
+                grow = on * attack.drift_mps * (t - t0)
+                x, y = x + grow * ux, y + grow * uy
+                # A careful spoofer keeps the Doppler velocity consistent with the drift.
+                ve, vn = ve + on * attack.drift_mps * ux, vn + on * attack.drift_mps * uy
+        elif kind in ("delay", "push"):
+            # delay: the truth delay_s ago; push (the receiver's clock pushed forward): where the
+            # car will be delay_s later.
+            shift = attack.delay_s if kind == "push" else -attack.delay_s
+            source = np.clip(t + shift, 0.0, truth.time_s[-1])
+            sve, svn = truth.ground_velocity(source)
+            x = np.where(on, truth.at(source, "x_m"), x)
+            y = np.where(on, truth.at(source, "y_m"), y)
+            ve, vn = np.where(on, sve, ve), np.where(on, svn, vn)
+        elif kind == "turn":
+            # Mirror about the road line through the car at onset.
+            h = window.detail["line_heading_rad"]
+            x0, y0 = float(truth.at(t0, "x_m")), float(truth.at(t0, "y_m"))
+            mx, my = mirror_about_line(x, y, x0, y0, h)
+            mve, mvn = mirror_vector(ve, vn, h)
+            x, y = np.where(on, mx, x), np.where(on, my, y)
+            ve, vn = np.where(on, mve, ve), np.where(on, mvn, vn)
+        elif kind == "freeze":
+            frozen = on
+        elif kind == "dropout":
+            valid = ~on
+    return ReportedEpochs(t, x, y, ve, vn, valid, frozen)
