@@ -1,10 +1,11 @@
 import math
 import struct
+from dataclasses import replace
 
 import pytest
 
 from canspoofd.core.decode import FrameDecoder, encode_speed_and_steering, load_dbc
-from canspoofd.errors import FrameRejected
+from canspoofd.errors import DbcError, FrameRejected
 from canspoofd.model.profile import load_profile
 from canspoofd.model.samples import SpeedSample, SteeringSample
 from conftest import PROFILES, RAV4, require_shared_data
@@ -185,3 +186,17 @@ def test_a_non_finite_stamp_is_time_invalid(demo_profile, time):
     with pytest.raises(FrameRejected) as info:
         FrameDecoder(demo_profile).decode(frame_id, data, time)
     assert info.value.reason == "time_invalid"
+
+
+def test_a_misspelt_message_or_signal_is_named_with_the_closest_in_the_dbc(demo_profile):
+    speed = replace(demo_profile.speed, message="VEHICLE_SPED")
+    with pytest.raises(DbcError, match=r"'VEHICLE_SPED' is not in the DBC, among its \d+ messages"):
+        FrameDecoder(replace(demo_profile, speed=speed))
+    with pytest.raises(DbcError, match="did you mean 'VEHICLE_SPEED'"):
+        FrameDecoder(replace(demo_profile, speed=speed))
+    steering = replace(demo_profile.steering, signal="STEER_ANGEL")
+    with pytest.raises(
+        DbcError,
+        match=r"'STEER_ANGEL' is not in message 'STEERING_WHEEL' \(did you mean 'STEER_ANGLE'",
+    ):
+        FrameDecoder(replace(demo_profile, steering=steering))

@@ -6,7 +6,9 @@ to the left. Calibration (offset, speed scale) is the estimator's business.
 
 from __future__ import annotations
 
+import difflib
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -66,16 +68,17 @@ class FrameDecoder:
         try:
             message = self._db.get_message_by_name(spec.message)
         except KeyError:
+            known = [m.name for m in self._db.messages]
             raise DbcError(
-                f"[{where}] message '{spec.message}' is not in the DBC "
-                f"{len(self._db.messages)} messages"
+                f"[{where}] message '{spec.message}' is not in the DBC, "
+                f"among its {len(known)} messages{_closest(spec.message, known)}"
             ) from None
         names = {s.name for s in message.signals}
         for signal in spec.signals:
             if signal not in names:
                 raise DbcError(
-                    f"[{where}] signal '{signal}' is not in message '{spec.message}' "
-                    f"(it has: {', '.join(sorted(names))})"
+                    f"[{where}] signal '{signal}' is not in message '{spec.message}'"
+                    f"{_closest(signal, names)} (it has: {', '.join(sorted(names))})"
                 )
         return _Binding(message.frame_id, message, spec.signals, spec.scale, is_speed)
 
@@ -129,6 +132,12 @@ class FrameDecoder:
         if binding.is_speed:
             return SpeedSample(time=time, speed_mps=si)
         return SteeringSample(time=time, steering_wheel_rad=si)
+
+
+def _closest(name: str, known: Iterable[str]) -> str:
+    """' (did you mean 'X'?)' for the known name most like ``name``, or nothing."""
+    close = difflib.get_close_matches(name, list(known), n=1)
+    return f" (did you mean '{close[0]}'?)" if close else ""
 
 
 def encode_speed_and_steering(
