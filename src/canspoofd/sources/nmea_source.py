@@ -144,8 +144,6 @@ def open_error(path: str, exc: BaseException) -> SourceError:
 class SerialNmeaSource:
     """A supervised serial port: ``open()`` once (may raise), ``run()`` until cancelled."""
 
-    kind = "serial"
-
     def __init__(
         self,
         path: str,
@@ -310,8 +308,6 @@ class SerialNmeaSource:
 
 class NmeaFileSource:
     """An NMEA recording fed at its recorded rate, each line stamped with its live receive time."""
-
-    kind = "file"
 
     def __init__(
         self,
