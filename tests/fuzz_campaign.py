@@ -51,6 +51,7 @@ import numpy as np
 
 from canspoofd.core.decode import FrameDecoder
 from canspoofd.core.engine import Engine
+from canspoofd.core.estimator.pipeline import EstimatorPipeline
 from canspoofd.core.nmea import format_sentence
 from canspoofd.model.events import Event, SpoofingDetected
 from canspoofd.model.profile import VehicleProfile, load_profile
@@ -610,9 +611,9 @@ def _strict_json(text: str) -> object:
 
 
 def _finite_state(engine: Engine) -> str | None:
-    estimator = engine.estimator
-    if estimator is None:
+    if not isinstance(engine.pipeline, EstimatorPipeline):
         return None
+    estimator = engine.pipeline.estimator
     runs = ([("filter", estimator.filter)] if estimator.filter is not None else []) + [
         (f"bank[{i}]", run) for i, run in enumerate(estimator.bank)
     ]

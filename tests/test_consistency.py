@@ -5,7 +5,7 @@ import pytest
 
 from canspoofd.core.estimator.consistency import ConsistencyDetector, chi2_gate
 from canspoofd.core.estimator.ekf import Assessment, Innovation
-from canspoofd.core.paper.detector import Verdict
+from canspoofd.core.pipeline import Verdict
 
 
 def fix(t, *, position=None, speed=None, course=None, horizon=None, looks=1):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -9,16 +10,19 @@ import pytest
 
 from canspoofd.core.decode import FrameDecoder, encode_speed_and_steering, load_dbc
 from canspoofd.core.engine import CLOCK_STEP_SAMPLES, Engine
+from canspoofd.core.estimator.pipeline import EstimatorPipeline
 from canspoofd.core.nmea import format_fix
 from canspoofd.model.events import (
     GpsLost,
     GpsRestored,
     Position,
+    SpoofingCleared,
     SpoofingDetected,
     Started,
     Summary,
 )
 from canspoofd.model.geo import LocalFrame
+from canspoofd.model.samples import GpsFix
 from conftest import FIXTURES
 
 T0 = 1767225600.0
@@ -29,7 +33,8 @@ SPEED_MPS = 10.0
 def straight_drive(
     profile, *, seconds=60.0, jump_at=None, jump_m=50.0, gps_gap=None, gps_rate=5.0, hdop=0.9
 ):
-    """East at 10 m/s: CAN speed 50 Hz, steering 100 Hz, RMC+GGA at gps_rate; optional jump or gap."""
+    """East at 10 m/s: CAN speed 50 Hz, steering 100 Hz, RMC+GGA at gps_rate; optional jump or
+    gap."""
     db = load_dbc(profile.dbc_path)
     frame = LocalFrame(LAT0, LON0)
     items = []
@@ -64,6 +69,13 @@ def run(engine, items):
 
 def make_engine(profile, **kw):
     return Engine(profile=profile, decoder=FrameDecoder(profile), **kw)
+
+
+def the_filter(engine):
+    """The EKF of an engine that runs the estimator's pipeline."""
+    assert isinstance(engine.pipeline, EstimatorPipeline)
+    assert engine.pipeline.estimator.filter is not None
+    return engine.pipeline.estimator.filter
 
 
 def test_clean_drive_gives_no_alert_and_small_error(demo_profile):
@@ -106,7 +118,7 @@ def test_outage_gives_lost_restored_and_reconstructed_positions(demo_profile):
     rec = [e for e in events if isinstance(e, Position) and e.source == "reconstructed"]
     # 1 Hz from the loss to the restore.
     assert 11 <= len(rec) <= 13
-    assert all(b.time - a.time == pytest.approx(1.0, abs=0.011) for a, b in zip(rec, rec[1:]))
+    assert all(b.time - a.time == pytest.approx(1.0, abs=0.011) for a, b in itertools.pairwise(rec))
     frame = LocalFrame(LAT0, LON0)
     for p in rec:  # dead reckoning keeps the car on its road
         x, y = frame.to_xy(p.lat, p.lon)
@@ -165,7 +177,8 @@ def test_can_outage_leaves_fixes_untested_then_re_anchors(demo_profile):
 
 @pytest.mark.parametrize("method", ["kinematic", "regression"])
 def test_short_can_outage_is_no_false_alarm(demo_profile, method):
-    # Shorter than can_timeout_s: no re-anchoring, but fixes must not meet a pose that stopped moving.
+    # Shorter than can_timeout_s: no re-anchoring, but fixes must not meet a pose that stopped
+    # moving.
     items = [
         i
         for i in straight_drive(demo_profile, seconds=40.0)
@@ -215,7 +228,8 @@ def test_online_learning_uses_only_vetted_fixes_and_freezes_on_an_alarm(demo_pro
 def live_drive(profile, *, push_at=None, push_s=2.0, degraded_after=None, jump_at=None):
     """straight_drive's car with live stamps: each sentence received 50 ms after its UTC epoch.
 
-    push_at: from then on the receiver's clock runs push_s ahead (a time push), positions still true.
+    push_at: from then on the receiver's clock runs push_s ahead (a time push), positions still
+    true.
     degraded_after: from then on GGA says 3 satellites, and GPS also jumps 50 m (jump_at).
     """
     db = load_dbc(profile.dbc_path)
@@ -267,7 +281,8 @@ def test_a_time_push_fires_the_clock_test(demo_profile):
         if isinstance(e, SpoofingDetected)
     ]
     assert len(alarms) == 1 and alarms[0].test == "clock"
-    # Two fixes in a row at 5 Hz (the second confirms), and the statistic is the 2 s jump over 0.25 s.
+    # Two fixes in a row at 5 Hz (the second confirms), and the statistic is the 2 s jump over
+    # 0.25 s.
     assert alarms[0].time - T0 == pytest.approx(40.2 + 0.05, abs=1e-6)
     assert (
         alarms[0].statistic == pytest.approx((2.0 / 0.25) ** 2, rel=0.05)
@@ -276,7 +291,8 @@ def test_a_time_push_fires_the_clock_test(demo_profile):
 
 
 def test_a_fix_the_receiver_calls_poor_teaches_nothing_but_is_still_tested(demo_profile):
-    """Satellites and quality are the spoofer's to write: flagging every spoofed fix poor hides nothing."""
+    """Satellites and quality are the spoofer's to write: flagging every spoofed fix poor hides
+    nothing."""
     engine = make_engine(demo_profile, detector_name="consistency", mode="live")
     events = run_live(engine, live_drive(demo_profile, degraded_after=40.0, jump_at=40.0))
     alarms = [e for e in events if isinstance(e, SpoofingDetected)]
@@ -293,15 +309,15 @@ def test_a_fix_the_receiver_calls_poor_does_not_teach_the_filter(demo_profile):
     assert not [e for e in events if isinstance(e, SpoofingDetected)]
     assert engine.counts["fixes_receiver_degraded"] == engine.counts["fixes"] - 101
     # Nothing since 20 s updated the filter: its position variance only grew from there.
-    assert engine.estimator.filter.P[0, 0] > 10 * demo_profile.estimator.gps_white_sigma_m**2
+    assert the_filter(engine).P[0, 0] > 10 * demo_profile.estimator.gps_white_sigma_m**2
     assert not engine.gps_usable
 
 
 def test_a_held_speed_goes_stale_while_can_is_late_under_consistency(demo_profile):
     """The car brakes at 4 m/s^2 and CAN pauses under max_can_gap_s: the fixes still test, no alarm.
 
-    The vcan tier found it: a link deleted under a braking car left the held speed over 1 m/s off
-    by the next fixes. A held speed's variance now grows with its age at a car's acceleration.
+    The vcan tier's case: a link deleted under a braking car leaves the held speed over 1 m/s off
+    by the next fixes, so a held speed's variance must grow with its age at a car's acceleration.
     """
     db = load_dbc(demo_profile.dbc_path)
     frame = LocalFrame(LAT0, LON0)
@@ -340,7 +356,8 @@ def test_a_held_speed_goes_stale_while_can_is_late_under_consistency(demo_profil
 
 
 def test_with_no_false_alarm_rate_every_fix_is_taken_and_reported(demo_profile):
-    """p_false = 0 (a drive known clean, for estimating noise): a 50 m jump updates the filter, no alarm."""
+    """p_false = 0 (a drive known clean, for estimating noise): a 50 m jump updates the filter, no
+    alarm."""
     seen = []
     engine = make_engine(
         demo_profile,
@@ -368,8 +385,9 @@ def test_with_no_false_alarm_rate_every_fix_is_taken_and_reported(demo_profile):
 @pytest.mark.parametrize("shift_s", [0.4, -0.4])
 def test_a_bus_back_with_other_timing_after_an_outage_is_no_false_alarm(demo_profile, shift_s):
     """The vcan tier's fault drive, offline: CAN is gone 40-43 s and comes back 0.4 s later or
-    earlier against the receiver (in the VM the player restarts). Before the restart forgot how well
-    the latency was known, the speed test false-alarmed at 44.4 s (0.4 s later) and 44.0 s (earlier)."""
+    earlier against the receiver (in the VM the player restarts). The restarted filter must hold
+    the latency as no better known than at the start: a latency kept as well known as before makes
+    the speed test false-alarm at 44.4 s (0.4 s later) and 44.0 s (earlier)."""
     from dataclasses import replace
 
     from canspoofd.offline.replay import load_drive, replay_drive
@@ -421,10 +439,8 @@ def test_a_non_finite_fix_is_refused_at_the_door_and_detection_goes_on(demo_prof
     summary = engine.finish()
     assert summary.counts["gps_non_finite"] == 1 and summary.counts["bad_inputs"] == 1
     assert [round(a.time - T0, 1) for a in _alarms(events)] == [40.2]
-    assert (
-        np.isfinite(engine.estimator.filter.s).all()
-        and np.isfinite(engine.estimator.filter.P).all()
-    )
+    ekf = the_filter(engine)
+    assert np.isfinite(ekf.s).all() and np.isfinite(ekf.P).all()
     assert "NaN" not in summary.to_json() and "Infinity" not in summary.to_json()
 
 
@@ -480,11 +496,12 @@ def test_a_live_time_push_of_a_day_is_seen_at_once_and_breaks_nothing(demo_profi
     assert len(alarms) == 1 and alarms[0].test == "clock"
     assert alarms[0].time - T0 == pytest.approx(40.25, abs=1e-6)
     assert not rejects
-    assert np.isfinite(engine.estimator.filter.s).all()
+    assert np.isfinite(the_filter(engine).s).all()
 
 
 def test_a_hostile_fix_does_not_poison_what_the_car_learns(demo_profile):
-    """The learner's figures after a drive with a NaN and an infinite fix equal those without them."""
+    """The learner's figures after a drive with a NaN and an infinite fix equal those without
+    them."""
     from dataclasses import replace
 
     from canspoofd.core.nmea import NmeaParser
@@ -515,7 +532,8 @@ def test_a_hostile_fix_does_not_poison_what_the_car_learns(demo_profile):
 def test_forged_can_stamps_that_confirm_each_other_cost_a_quarter_second_not_the_drive(
     demo_profile, ahead_s
 ):
-    """Two frames stamped far ahead confirm each other; the bus that goes on behind them wins back."""
+    """Two frames stamped far ahead confirm each other; the bus that goes on behind them wins
+    back."""
     items = straight_drive(demo_profile, jump_at=40.0)
     at = next(i for i, item in enumerate(items) if item[0] >= T0 + 20.0)
     items[at:at] = [
@@ -543,3 +561,69 @@ def test_a_lone_frame_from_the_past_is_one_time_backwards(demo_profile):
     assert (
         events[-1].counts["can_time_backwards"] == 1 and "can_clock_steps" not in events[-1].counts
     )
+
+
+def test_a_bus_clock_stepped_back_during_an_alarm_forwards_no_spoofed_fix(demo_profile):
+    """The paper's alarm is latched when the bus's clock steps 0.3 s back: the pose starts again,
+    and while the alarm holds no fix is passed on as a GPS position."""
+    items = [
+        (t - 0.3 if kind == 0 and t >= T0 + 50.0 else t, kind, payload)
+        for t, kind, payload in straight_drive(demo_profile, jump_at=40.0)
+    ]
+    engine = make_engine(demo_profile, positions=True)
+    events = run(engine, items)
+    alarm = _alarms(events)[0]
+    assert events[-1].counts["can_clock_steps"] == 1
+    assert engine.detector.latched and not engine.gps_trusted
+    assert not [e for e in events if isinstance(e, SpoofingCleared)]
+    forwarded = [e for e in events if isinstance(e, Position) and e.time > alarm.time]
+    assert forwarded and not [p for p in forwarded if p.source == "gps"]
+
+
+@pytest.mark.parametrize("detector", ["paper", "consistency"])
+def test_each_detector_name_builds_its_pipeline_behind_one_interface(demo_profile, detector):
+    from canspoofd.core.engine import DETECTORS, METHODS, build_pipeline
+    from canspoofd.core.paper.pipeline import PaperPipeline
+    from canspoofd.core.pipeline import FixTest, Verdict
+
+    assert METHODS == ("kinematic", "regression") and DETECTORS == ("paper", "consistency")
+    engine = make_engine(demo_profile, detector_name=detector)
+    kind = PaperPipeline if detector == "paper" else EstimatorPipeline
+    assert type(engine.pipeline) is kind and engine.detector is engine.pipeline.detector
+    # Nothing to test against before CAN and the first fixes: no verdict, nothing to predict.
+    assert engine.pipeline.test(GpsFix(T0, LAT0, LON0), 0.0, 0.0, 0.0) == FixTest(None)
+    assert engine.pipeline.pose_at(T0) is None
+    events = run(engine, straight_drive(demo_profile, jump_at=40.0))
+    assert _alarms(events) and engine.detector.latched
+    assert engine.detector.test == ("distance" if detector == "paper" else "position")
+    assert engine.detector.statistic > engine.detector.gate > 0.0
+    assert engine.pipeline.pose_at(T0 + 60.0) is not None
+    assert Verdict.CLEARED.trusted and not Verdict.SPOOFED.trusted
+    with pytest.raises(ValueError, match="unknown detector"):
+        build_pipeline(demo_profile, "kinematic", "nearest", engine.integrator)
+
+
+def test_an_assessment_hook_set_after_the_start_sees_every_tested_fix(demo_profile):
+    engine = make_engine(demo_profile, detector_name="consistency")
+    seen = []
+    engine.on_assessment = lambda assessment, verdict: seen.append(verdict)
+    events = run(engine, straight_drive(demo_profile, seconds=20.0))
+    assert seen and len(seen) == events[-1].counts["fixes_tested"]
+
+
+def test_a_reset_integrator_is_a_new_one(demo_profile):
+    from canspoofd.core.engine import build_model
+    from canspoofd.core.paper.integrator import StreamingIntegrator
+    from canspoofd.model.samples import SpeedSample, SteeringSample
+
+    def fed(integrator):
+        for k in range(100):
+            integrator.feed(SpeedSample(T0 + k * 0.02, 10.0))
+            integrator.feed(SteeringSample(T0 + k * 0.02 + 0.01, 0.3))
+        return integrator
+
+    used = fed(StreamingIntegrator(build_model(demo_profile, "kinematic")))
+    assert used.odometer_m > 0.0 and used.pose.heading_rad != 0.0
+    used.reset()
+    fresh = StreamingIntegrator(build_model(demo_profile, "kinematic"))
+    assert used == fresh and fed(used) == fed(fresh)

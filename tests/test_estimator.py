@@ -12,8 +12,8 @@ from canspoofd.core.estimator.ekf import (
     DeadReckoner,
     Estimator,
     G,
+    GpsMeasurement,
     K,
-    Measurement,
     X,
     Y,
     initial_covariance,
@@ -34,7 +34,7 @@ def drive(
     t0: float = 0.0,
     step_s: float = 0.01,
 ) -> float:
-    n = int(round(seconds / step_s))
+    n = round(seconds / step_s)
     for i in range(1, n + 1):
         t = t0 + i * step_s
         run.set_speed(t, speed_mps)
@@ -113,7 +113,8 @@ def straight_fixes(
     latency_s: float = 0.0,
     rng=None,
 ):
-    """A car going east at v with its steering sensor reading offset_rad; GPS at 5 Hz, noise-free."""
+    """A car going east at v with its steering sensor reading offset_rad; GPS at 5 Hz,
+    noise-free."""
     nis = []
     t, next_fix, last_fix = 0.0, 0.2, None
     while t < seconds:
@@ -123,7 +124,7 @@ def straight_fixes(
         if t >= next_fix - 1e-9:
             x = v * (t - latency_s)
             noise = rng.normal(0.0, 0.4, 2) if rng is not None else (0.0, 0.0)
-            m = Measurement(t, x + noise[0], noise[1], v, 90.0, 1.0, 0.2 if last_fix else 0.0)
+            m = GpsMeasurement(t, x + noise[0], noise[1], v, 90.0, 1.0, 0.2 if last_fix else 0.0)
             a = est.assess(m)
             if a is not None:
                 nis.append(a.innovations["position"].nis)
@@ -170,7 +171,8 @@ def test_without_gps_the_covariance_only_grows():
 
 
 def test_a_restart_keeps_what_was_learned_but_not_how_well_the_latency_was_known():
-    """After a CAN outage the car is the same, but a re-created bus may stamp its frames differently."""
+    """After a CAN outage the car is the same, but a re-created bus may stamp its frames
+    differently."""
     from canspoofd.core.estimator.ekf import CALIBRATION, LAT
 
     est = Estimator(MODEL, CFG)

@@ -11,23 +11,30 @@ import math
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Literal
 
 from canspoofd import __version__
 from canspoofd.core.decode import FrameDecoder
 from canspoofd.core.estimator.consistency import P_FALSE, ConsistencyDetector
-from canspoofd.core.estimator.ekf import Assessment, Estimator, Innovation, Measurement
+from canspoofd.core.estimator.ekf import Assessment
+from canspoofd.core.estimator.pipeline import AssessmentHook, EstimatorPipeline
 from canspoofd.core.kinematics import KinematicModel, Pose
-from canspoofd.core.nmea import (
-    MAX_UNCONFIRMED_TIME_JUMP_S,
-    NmeaParser,
-    is_leap_second,
-    unsqueezed_leap_second,
-)
+from canspoofd.core.nmea import MAX_UNCONFIRMED_TIME_JUMP_S, NmeaParser
 from canspoofd.core.online_calibration import OnlineCalibrator
-from canspoofd.core.paper.detector import Evidence, PaperDetector, Verdict
+from canspoofd.core.paper.detector import PaperDetector
 from canspoofd.core.paper.integrator import StepOutcome, StreamingIntegrator
-from canspoofd.core.paper.reconstruction import Epoch, Reconstructor
+from canspoofd.core.paper.pipeline import PaperPipeline
 from canspoofd.core.paper.regression import RegressionModel, default_coeffs
+from canspoofd.core.pipeline import (
+    DEFAULT_DETECTOR,
+    DETECTORS,
+    METHODS,
+    Detector,
+    DetectorName,
+    Method,
+    Pipeline,
+    Verdict,
+)
 from canspoofd.errors import FrameRejected, NmeaRejected
 from canspoofd.model.events import (
     Event,
@@ -44,18 +51,25 @@ from canspoofd.model.geo import LocalFrame, heading_to_course_deg
 from canspoofd.model.profile import VehicleProfile
 from canspoofd.model.samples import CanSample, GpsFix, SpeedSample
 
-METHODS = ("kinematic", "regression")
-DETECTORS = ("paper", "consistency")
-# What the command line and the daemon run. The core's own default stays the paper's rule, the baseline.
-DEFAULT_DETECTOR = "consistency"
+# The methods' and detectors' names are canspoofd.core.pipeline's: offered here too, beside the
+# engine that takes them.
+__all__ = [
+    "DEFAULT_DETECTOR",
+    "DETECTORS",
+    "METHODS",
+    "DetectorName",
+    "Engine",
+    "Method",
+    "Mode",
+    "RejectHook",
+    "TracePoint",
+    "build_model",
+    "build_pipeline",
+]
+
+# Where the inputs come from, as Started reports it: the live shell (receive-stamped) or a replay.
+Mode = Literal["replay", "live"]
 POSITION_PERIOD_S = 1.0
-# GGA fix quality the receiver itself vouches for (1 GPS, 2 DGPS, 4/5 RTK); 6 is its own dead reckoning.
-GOOD_QUALITY = frozenset({1, 2, 4, 5})
-MIN_SATELLITES = 4
-# How late a receive stamp may be: a 9600-baud epoch takes ~0.15 s to arrive, and a loaded box
-# may schedule the reader late by as much again. The gate (5.3 sigma) is then a 1.3 s clock jump.
-CLOCK_SIGMA_S = 0.25
-CLOCK_REF_GAIN = 0.05
 # Rejections that are not wrong input, merely input of no use (other IDs, no-fix epochs, bus
 # error frames): every other rejection is a bad input.
 NOT_BAD = frozenset(
@@ -65,20 +79,16 @@ NOT_BAD = frozenset(
 # day ahead, a spoofer's clock, a bus clock gone elsewhere): the NMEA reader's own bound on an
 # unconfirmed jump. A real pause of both logs costs one fix; a push of less is tested like any fix.
 MAX_FIX_LEAD_S = MAX_UNCONFIRMED_TIME_JUMP_S
-# A live fix's epoch is before its receive time, by the serial line and the scheduler: never
-# after it, nor longer before than this. The clock test sees any larger jump of the receiver's UTC.
-MAX_EPOCH_LAG_S = 2.0
-# Samples in a row, each in order, behind the bus's clock that make it the bus's clock: a quarter of a
-# second of one 100 Hz signal, and more than a forger's few lines (each alone is time_backwards).
+# Samples in a row, each in order, behind the bus's clock that make it the bus's clock: a quarter
+# of a second of one 100 Hz signal, and more than a forger's few lines (each alone is
+# time_backwards).
 CLOCK_STEP_SAMPLES = 25
 
 # (source, reason, detail, count so far): the shell decides how to log it.
 RejectHook = Callable[[str, str, str, int], None]
-# Every fix the estimator tested, with its verdict: what the noise figures are estimated from.
-AssessmentHook = Callable[[Assessment, Verdict], None]
 
 
-def build_model(profile: VehicleProfile, method: str) -> KinematicModel | RegressionModel:
+def build_model(profile: VehicleProfile, method: Method) -> KinematicModel | RegressionModel:
     if method == "kinematic":
         return KinematicModel(
             profile.wheelbase_m, profile.steering_ratio, profile.steering_offset_rad
@@ -91,29 +101,40 @@ def build_model(profile: VehicleProfile, method: str) -> KinematicModel | Regres
     raise ValueError(f"unknown method {method!r}: choose one of {', '.join(METHODS)}")
 
 
-def build_detector(
+def build_pipeline(
     profile: VehicleProfile,
-    method: str,
-    detector: str = "paper",
+    method: Method,
+    detector: DetectorName,
+    integrator: StreamingIntegrator,
     *,
     threshold_m: float | None = None,
     consecutive: int | None = None,
     p_false: float | None = None,
-) -> PaperDetector | ConsistencyDetector:
+    on_assessment: AssessmentHook | None = None,
+) -> Pipeline:
+    """The pipeline ``detector`` names, on the integrator's model and time base.
+
+    ``threshold_m`` and ``consecutive`` override the paper's rule, ``p_false`` the consistency
+    tests' false-alarm rate (0 trusts every fix); ``on_assessment`` sees every fix the estimator
+    tested.
+    """
     if detector == "consistency":
-        return ConsistencyDetector(
+        consistency = ConsistencyDetector(
             p_false=P_FALSE if p_false is None else p_false,
             spacing_s=profile.estimator.gps_noise_tau_s,
         )
+        model = build_model(profile, method)
+        return EstimatorPipeline(model, profile, consistency, on_assessment)
     if detector != "paper":
         raise ValueError(f"unknown detector {detector!r}: choose one of {', '.join(DETECTORS)}")
     cfg = profile.paper
     default_run = cfg.consecutive_kinematic if method == "kinematic" else cfg.consecutive_regression
-    return PaperDetector(
+    paper = PaperDetector(
         threshold_m=cfg.threshold_m if threshold_m is None else threshold_m,
         consecutive=default_run if consecutive is None else consecutive,
         clear_consecutive=cfg.clear_consecutive,
     )
+    return PaperPipeline(integrator, profile.reconstruction, paper)
 
 
 @dataclass(frozen=True, slots=True)
@@ -150,12 +171,15 @@ class _ErrorStats:
 
 @dataclass
 class Engine:
+    """Frames, sentences and samples in, in time order; events out. One pipeline tests the fixes
+    (``build_pipeline``); the engine keeps the books, the clocks and the integrity state."""
+
     profile: VehicleProfile
     decoder: FrameDecoder | None = None  # None: samples are fed already decoded (calibration)
-    method: str = "kinematic"
-    detector_name: str = "paper"
+    method: Method = "kinematic"
+    detector_name: DetectorName = "paper"
     positions: bool = False
-    mode: str = "replay"
+    mode: Mode = "replay"
     threshold_m: float | None = None
     consecutive: int | None = None
     p_false: float | None = None  # the consistency tests' false-alarm rate; 0 trusts every fix
@@ -168,21 +192,21 @@ class Engine:
     trace: list[TracePoint] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        self.integrator = self._new_integrator()
-        self.detector = build_detector(
+        # The CAN time base and dead reckoning: every pipeline's clock, the paper's track.
+        self.integrator = StreamingIntegrator(
+            build_model(self.profile, self.method),
+            speed_scale=self.profile.speed_scale,
+            max_gap_s=self.profile.reconstruction.max_can_gap_s,
+        )
+        self.pipeline = build_pipeline(
             self.profile,
             self.method,
             self.detector_name,
+            self.integrator,
             threshold_m=self.threshold_m,
             consecutive=self.consecutive,
             p_false=self.p_false,
-        )
-        self.reconstructor = Reconstructor(self.profile.reconstruction)
-        # The statistical detector tests against the EKF; the paper's against the re-anchored track.
-        self.estimator = (
-            Estimator(self.integrator.model, self.profile.estimator)  # type: ignore[arg-type]
-            if isinstance(self.detector, ConsistencyDetector)
-            else None
+            on_assessment=self._assessed,
         )
         self.parser = NmeaParser()
         self.frame: LocalFrame | None = None
@@ -190,19 +214,24 @@ class Engine:
         self.last_fix: GpsFix | None = None
         self.gps_lost = False
         self.last_fix_suspect = False  # over the threshold, not (yet) an alarm
-        self._clock_ref: float | None = None  # receiver UTC - receive time, over trusted fixes
-        self._clock_offset: float | None = None
-        self._leap_second = False  # the last fix was labelled 23:59:60
         self._last_position_time = -math.inf
         self._latest_input = -math.inf  # the latest time any accepted input carried
         self._held: CanSample | None = None  # a sample far ahead, until the next one confirms it
-        self._behind_run, self._behind_last = (
-            0,
-            -math.inf,
-        )  # samples in a row behind the bus's clock
+        # Samples in a row behind the bus's clock, and the latest of them.
+        self._behind_run, self._behind_last = 0, -math.inf
         # Each input's one outcome, by stage, so that unaccounted() can prove none went uncounted.
         self._ledger: Counter[str] = Counter()
         self._rejected_keys: set[str] = set()
+
+    @property
+    def detector(self) -> Detector:
+        """The pipeline's alarm: latched or not, and what raised it."""
+        return self.pipeline.detector
+
+    def _assessed(self, assessment: Assessment, verdict: Verdict) -> None:
+        """The estimator tested a fix: to the hook, whenever it was set."""
+        if self.on_assessment is not None:
+            self.on_assessment(assessment, verdict)
 
     # -- inputs ---------------------------------------------------------------------------
 
@@ -297,18 +326,15 @@ class Engine:
         self._latest_input = max(self._latest_input, sample.time)
         silent_s = sample.time - self.integrator.time if self.integrator.time is not None else 0.0
         if silent_s > self.profile.reconstruction.can_timeout_s and not self.detector.latched:
-            # Nobody knows how the car moved meanwhile; while latched, the frozen anchor is all we have.
+            # Nobody knows how the car moved meanwhile; while latched, the frozen anchor is all we
+            # have.
             self.counts["can_outages"] += 1
             self._restart_pose(keep_integrator=True)
         outcome = self.integrator.feed(sample)
-        assert outcome is not StepOutcome.BACKWARDS  # refused above, before anything saw the sample
+        assert outcome is not StepOutcome.BACKWARDS  # refused above, before anything saw it
         if outcome is StepOutcome.GAP:
             self.counts["can_gaps"] += 1
-        if self.estimator is not None:
-            if isinstance(sample, SpeedSample):
-                self.estimator.feed_speed(sample.time, sample.speed_mps * self.profile.speed_scale)
-            else:
-                self.estimator.feed_steering(sample.time, sample.steering_wheel_rad)
+        self.pipeline.feed_sample(sample)
         if self.learner is not None:
             self.learner.feed_sample(sample)
         return self._on_clock(sample.time)
@@ -325,21 +351,12 @@ class Engine:
         return self._behind_run >= CLOCK_STEP_SAMPLES
 
     def _restart_pose(self, *, keep_integrator: bool = False) -> None:
-        """Nobody knows how the car moved meanwhile: the reconstruction and the filter start again."""
+        """Nobody knows how the car moved meanwhile: the pipeline starts again (and the dead
+        reckoning too, unless only the bus fell silent)."""
         if not keep_integrator:
-            self.integrator = self._new_integrator()
+            self.integrator.reset()
         self._behind_run = 0
-        self.reconstructor.reset()
-        if self.estimator is not None:
-            self.estimator.reset()
-            self.detector.reset_windows()  # type: ignore[union-attr]
-
-    def _new_integrator(self) -> StreamingIntegrator:
-        return StreamingIntegrator(
-            build_model(self.profile, self.method),
-            speed_scale=self.profile.speed_scale,
-            max_gap_s=self.profile.reconstruction.max_can_gap_s,
-        )
+        self.pipeline.restart()
 
     def feed_sentence(self, line: str, time: float | None = None) -> list[Event]:
         """One NMEA line; ``time`` is its receive time live (None: use the receiver's UTC)."""
@@ -377,94 +394,41 @@ class Engine:
         interval_s = fix.time - self.last_fix.time if self.last_fix is not None else 0.0
         self.counts["fixes"] += 1
         events: list[Event] = []
-        if self.gps_lost:
+        if self.gps_lost and self.last_fix is not None:
             self.gps_lost = False
-            events.append(GpsRestored(time=fix.time, outage_s=fix.time - self.last_fix.time))  # type: ignore[union-attr]
+            events.append(GpsRestored(time=fix.time, outage_s=fix.time - self.last_fix.time))
         self.last_fix = fix
         if self.frame is None:
             self.frame = LocalFrame(fix.lat_deg, fix.lon_deg)
         gps_x, gps_y = self.frame.to_xy(fix.lat_deg, fix.lon_deg)
-        dr = self.integrator.pose_at(fix.time)
-        # A pose held past one CAN gap stops moving with the car: testing against it is a false alarm.
+        # A pose held past one CAN gap stops moving with the car: testing against it is a false
+        # alarm.
+        can_time = self.integrator.time
         if (
-            not self.integrator.ready
-            or fix.time - self.integrator.time > self.profile.reconstruction.max_can_gap_s
-        ):  # type: ignore[operator]
+            can_time is None
+            or not self.integrator.ready
+            or fix.time - can_time > self.profile.reconstruction.max_can_gap_s
+        ):
             self.counts["fixes_without_can"] += 1
             self._learn(fix, None)
             if self.positions and not self.detector.latched:
                 events.append(self._gps_position(fix))
             return events
-        if self.estimator is not None:
-            return events + self._test_against_estimator(fix, gps_x, gps_y, interval_s)
-        self.reconstructor.align(fix.time)
-        predicted = self.reconstructor.predict(dr)
-        if predicted is None:  # warming up: nothing to test against yet
+        result = self.pipeline.test(fix, gps_x, gps_y, interval_s)
+        if not result.vouched:
+            self.counts["fixes_receiver_degraded"] += 1
+        if result.verdict is None or result.predicted is None:  # nothing to test against yet
+            if not result.vouched:
+                self.last_fix_suspect = True
+                return events
             self.counts["fixes_untested"] += 1
             self.last_fix_suspect = False
             self._learn(fix, None)
-            self.reconstructor.add_trusted(
-                Epoch(fix.time, dr.x_m, dr.y_m, self.integrator.odometer_m, gps_x, gps_y)
-            )
-            if self.positions:
+            if self.positions and not self.detector.latched:
                 events.append(self._gps_position(fix))
             return events
-        distance = math.hypot(predicted.x_m - gps_x, predicted.y_m - gps_y)
-        verdict = self.detector.update(Evidence(fix.time, distance))  # type: ignore[arg-type]
-        if verdict is Verdict.DETECTED:
-            self.reconstructor.freeze(fix.time)
-        elif verdict is Verdict.CLEARED:
-            self.reconstructor.thaw()
-        if verdict.trusted:
-            self.reconstructor.add_trusted(
-                Epoch(fix.time, dr.x_m, dr.y_m, self.integrator.odometer_m, gps_x, gps_y)
-            )
-        return events + self._conclude(fix, verdict, predicted, gps_x, gps_y)
-
-    def _test_against_estimator(
-        self, fix: GpsFix, gps_x: float, gps_y: float, interval_s: float
-    ) -> list[Event]:
-        assert self.estimator is not None
-        # The receiver saying a fix is poor (quality, satellites) narrows trust: such a fix never
-        # teaches. It cannot widen the gates: the spoofer writes those fields, so it is still tested.
-        vouched = self._receiver_vouches(fix)
-        if not vouched:
-            self.counts["fixes_receiver_degraded"] += 1
-        assessment = self.estimator.assess(
-            Measurement(
-                self._epoch_time(fix),
-                gps_x,
-                gps_y,
-                fix.speed_mps,
-                fix.course_deg,
-                fix.hdop,
-                interval_s,
-            )
-        )
-        if assessment is None and not vouched:
-            self.last_fix_suspect = True
-            return []
-        if assessment is None:  # the filter is still starting
-            self.counts["fixes_untested"] += 1
-            self.last_fix_suspect = False
-            self._learn(fix, None)
-            return [self._gps_position(fix)] if self.positions and not self.detector.latched else []
-        self._add_clock_test(fix, assessment)
-        verdict = self.detector.update(assessment)  # type: ignore[arg-type]
-        if self.on_assessment is not None:
-            self.on_assessment(assessment, verdict)
-        if verdict.trusted and vouched:
-            self.estimator.accept(fix.time)
-            self._trust_clock()
-        else:
-            self.estimator.reject()
-        return self._conclude(
-            fix,
-            verdict,
-            Pose(assessment.x_m, assessment.y_m, assessment.heading_rad),
-            gps_x,
-            gps_y,
-            vouched=vouched,
+        return events + self._conclude(
+            fix, result.verdict, result.predicted, gps_x, gps_y, vouched=result.vouched
         )
 
     def _conclude(
@@ -477,7 +441,7 @@ class Engine:
         *,
         vouched: bool = True,
     ) -> list[Event]:
-        """What a tested fix leaves behind, for either detector: counts, trace, alert, learning, position.
+        """What a tested fix leaves behind: counts, trace, alert, learning, position.
 
         A fix its receiver does not vouch for is tested like any other, but teaches nothing and is
         not one to steer by: its epoch's position is the reconstruction.
@@ -501,59 +465,10 @@ class Engine:
         if self.positions and verdict.trusted and vouched:
             events.append(self._gps_position(fix))
         elif self.positions and (verdict is Verdict.SUSPECT or (verdict.trusted and not vouched)):
-            # Not yet an alarm, but not a fix to steer by: this epoch's position is the reconstruction.
+            # Not yet an alarm, but not a fix to steer by: this epoch's position is the
+            # reconstruction.
             events.append(self._reconstructed_position(fix.time, predicted))
         return events
-
-    def _receiver_vouches(self, fix: GpsFix) -> bool:
-        if fix.quality is not None and fix.quality not in GOOD_QUALITY:
-            return False
-        return fix.satellites is None or fix.satellites >= MIN_SATELLITES
-
-    def _epoch_time(self, fix: GpsFix) -> float:
-        """Live, when the epoch was, on the system clock: the receiver's UTC less the smoothed offset.
-
-        A line is stamped when it is read, late by the serial line and the scheduler, and by a
-        varying amount; the receiver's own UTC steps exactly. In replay the fix is its UTC already.
-        """
-        if fix.utc_time is None or fix.utc_time == fix.time:
-            self._clock_offset = None
-            return fix.time
-        utc = fix.utc_time
-        if is_leap_second(utc):
-            # 23:59:60 on the receive clock, which does not leap: a second past 23:59:59.
-            self._leap_second = True
-            utc = unsqueezed_leap_second(utc)
-        elif self._leap_second:
-            # From here the receiver's labels run a second behind the receive clock: the reference
-            # takes the second at once (only a 23:59:60 label earns it).
-            self._leap_second = False
-            if self._clock_ref is not None:
-                self._clock_ref -= 1.0
-        self._clock_offset = utc - fix.time
-        if self._clock_ref is None:
-            self._clock_ref = self._clock_offset
-        # A receiver's UTC pushed or pulled (by a spoofer, by a day) moves the epoch only this far.
-        return min(max(utc - self._clock_ref, fix.time - MAX_EPOCH_LAG_S), fix.time)
-
-    def _add_clock_test(self, fix: GpsFix, assessment: Assessment) -> None:
-        """The offset between the receiver's UTC and the receive time must hold still.
-
-        The reference is a slow average of the offset over trusted fixes, so a time push (the
-        receiver's clock jumped) stays visible for as long as it lasts, not only at the step.
-        """
-        if self._clock_offset is None or self._clock_ref is None:
-            return
-        jump_s = self._clock_offset - self._clock_ref
-        assessment.innovations["clock"] = Innovation(
-            (jump_s / CLOCK_SIGMA_S) ** 2, 1, (jump_s,), 2.0 * math.log(CLOCK_SIGMA_S)
-        )
-        assessment.looks["clock"] = 1
-
-    def _trust_clock(self) -> None:
-        if self._clock_offset is not None and self._clock_ref is not None:
-            self._clock_ref += CLOCK_REF_GAIN * (self._clock_offset - self._clock_ref)
-        self._clock_offset = None
 
     def finish(self, time: float | None = None) -> Summary:
         if self._held is not None:  # nothing came to confirm it
@@ -566,7 +481,8 @@ class Engine:
             if time is not None
             else max(self.integrator.time or 0.0, self.last_fix.time if self.last_fix else 0.0)
         )
-        # The sentences the parser took without a fix (GGA, GSA, GSV ...), by type: counted, not silent.
+        # The sentences the parser took without a fix (GGA, GSA, GSV ...), by type: counted, not
+        # silent.
         consumed = {f"nmea_consumed_{kind}": n for kind, n in self.parser.consumed.items()}
         counts = dict(sorted({**self.counts, **consumed}.items()))
         counts["bad_inputs"] = self.bad_inputs
@@ -608,7 +524,8 @@ class Engine:
         return self.gps_trusted and not self.last_fix_suspect
 
     def _learn(self, fix: GpsFix, verdict: Verdict | None) -> None:
-        """Only fixes that passed a test teach; anything suspicious freezes learning (no poisoning)."""
+        """Only fixes that passed a test teach; anything suspicious freezes learning (no
+        poisoning)."""
         if self.learner is None:
             return
         passed = verdict is Verdict.TRUSTED and not self.gps_lost
@@ -663,11 +580,8 @@ class Engine:
         return events
 
     def reconstruction_at(self, time: float) -> Pose | None:
-        """The backup position: the estimator's, or the re-anchored dead reckoning's."""
-        if self.estimator is not None:
-            pose = self.estimator.pose(time)
-            return None if pose is None else Pose(*pose)
-        return self.reconstructor.predict(self.integrator.pose_at(time))
+        """The backup position: the pipeline's reconstruction."""
+        return self.pipeline.pose_at(time)
 
     def _alert(
         self, verdict: Verdict, fix: GpsFix, predicted: Pose, distance: float
@@ -675,27 +589,35 @@ class Engine:
         if verdict not in (Verdict.DETECTED, Verdict.CLEARED):
             return []
         assert self.frame is not None
-        common = dict(
-            time=fix.time,
-            gps=LatLon(fix.lat_deg, fix.lon_deg),
-            reconstructed=LatLon(*self.frame.to_latlon(predicted.x_m, predicted.y_m)),
-            distance_m=distance,
-            method=self.method,
-            detector=self.detector_name,
-        )
+        gps = LatLon(fix.lat_deg, fix.lon_deg)
+        reconstructed = LatLon(*self.frame.to_latlon(predicted.x_m, predicted.y_m))
         self.counts["alerts"] += 1
         if verdict is Verdict.DETECTED:
             self.counts["spoofing_detected"] += 1
             return [
                 SpoofingDetected(
-                    **common,
+                    time=fix.time,
+                    gps=gps,
+                    reconstructed=reconstructed,
+                    distance_m=distance,
+                    method=self.method,
+                    detector=self.detector_name,
                     test=self.detector.test,
                     statistic=self.detector.statistic,
                     gate=self.detector.gate,
                 )
             ]
         self.counts["spoofing_cleared"] += 1
-        return [SpoofingCleared(**common)]
+        return [
+            SpoofingCleared(
+                time=fix.time,
+                gps=gps,
+                reconstructed=reconstructed,
+                distance_m=distance,
+                method=self.method,
+                detector=self.detector_name,
+            )
+        ]
 
     def _reject_input(self, stage: str, source: str, reason: str, detail: str) -> None:
         """An input's outcome is this rejection: counted once, under its stage for the books."""
@@ -703,7 +625,8 @@ class Engine:
         self.reject(source, reason, detail)
 
     def reject(self, source: str, reason: str, detail: str) -> None:
-        """Count (and hand to the shell) a rejection; the shell's own, such as internal errors, too."""
+        """Count (and hand to the shell) a rejection; the shell's own, such as internal errors,
+        too."""
         key = f"{source}_{reason}"
         self.counts[key] += 1
         self._rejected_keys.add(key)
@@ -712,7 +635,8 @@ class Engine:
 
 
 def _fix_is_finite(fix: GpsFix) -> bool:
-    """Nothing non-finite enters the core: the parsers refuse it, and this holds the door for any caller."""
+    """Nothing non-finite enters the core: the parsers refuse it, and this holds the door for any
+    caller."""
     values = (
         fix.time,
         fix.lat_deg,

@@ -27,7 +27,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from canspoofd.core.engine import Engine
+from canspoofd.core.engine import Engine, Method
 
 # One span definition for offline and online calibration; a turn is a radius under 200 m.
 from canspoofd.core.online_calibration import (
@@ -171,7 +171,7 @@ def _robust_lstsq(features: np.ndarray, target: np.ndarray) -> tuple[np.ndarray,
 
 
 def reconstruction_error(
-    profile: VehicleProfile, drive: Drive, method: str = "kinematic"
+    profile: VehicleProfile, drive: Drive, method: Method = "kinematic"
 ) -> ErrorFigures:
     """Mean and max distance between each fix and the re-anchored reconstruction, never latched."""
     engine = Engine(profile=profile, method=method, threshold_m=math.inf)

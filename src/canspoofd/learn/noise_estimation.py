@@ -29,9 +29,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
-from canspoofd.core.engine import Engine
+from canspoofd.core.engine import Engine, Method
 from canspoofd.core.estimator.ekf import Assessment
-from canspoofd.core.paper.detector import Verdict
+from canspoofd.core.pipeline import Verdict
 from canspoofd.errors import CalibrationError
 from canspoofd.model.profile import EstimatorConfig, VehicleProfile
 from canspoofd.model.samples import GpsFix
@@ -103,7 +103,7 @@ def one_per_correlation_time(drive: Drive, tau_s: float) -> Drive:
     return replace(drive, fixes=kept)
 
 
-def likelihood(profile: VehicleProfile, drive: Drive, method: str = "kinematic") -> Likelihood:
+def likelihood(profile: VehicleProfile, drive: Drive, method: Method = "kinematic") -> Likelihood:
     """The composite log-likelihood of the drive's innovations, every fix trusted."""
     total, nis_sum, fixes, n = 0.0, 0.0, 0, 0
 
@@ -131,7 +131,7 @@ def likelihood(profile: VehicleProfile, drive: Drive, method: str = "kinematic")
 def estimate_noise(
     profile: VehicleProfile,
     drive: Drive,
-    method: str = "kinematic",
+    method: Method = "kinematic",
     *,
     figures: tuple[str, ...] = tuple(FIGURES),
     progress: Callable[[int], None] = lambda evaluations: None,

@@ -30,7 +30,7 @@ from typing import Protocol
 import can
 
 from canspoofd.core.decode import FrameDecoder
-from canspoofd.core.engine import DEFAULT_DETECTOR, Engine
+from canspoofd.core.engine import DEFAULT_DETECTOR, DetectorName, Engine, Method
 from canspoofd.core.online_calibration import OnlineCalibrator
 from canspoofd.learn.state_file import apply_learned, load_state, save_state
 from canspoofd.live.sdnotify import SdNotifier
@@ -70,8 +70,8 @@ class DaemonConfig:
     gps_baud: int = 9600
     alert_socket: Path | None = DEFAULT_ALERT_SOCKET
     events_path: Path | None = None
-    method: str = "kinematic"
-    detector: str = DEFAULT_DETECTOR
+    method: Method = "kinematic"
+    detector: DetectorName = DEFAULT_DETECTOR
     threshold_m: float | None = None
     consecutive: int | None = None
     positions: bool = False  # position events to the JSON sinks

@@ -16,9 +16,9 @@ probability of ``P_FALSE`` per test and fix (canspoofd.core.estimator.ekf):
 - the windowed tests (``position_window``, ``speed_window``,
   ``course_window``): the sum of the last ``window_s`` seconds of one test's
   NIS, each sample at most its single-fix gate (a lone outlier is the
-  single-fix test's to judge), chi-square with the summed degrees of freedom. A consistent filter's
-  innovations are white (one per receiver correlation time), so a slow drift well under the single-fix gate adds
-  up here.
+  single-fix test's to judge), chi-square with the summed degrees of freedom.
+  A consistent filter's innovations are white (one per receiver correlation
+  time), so a slow drift well under the single-fix gate adds up here.
 
 A test must fail on ``confirm`` (2) fixes in a row to raise the alarm: a
 real receiver's isolated outlier (the RAV4's u-blox speed has one) is not an
@@ -41,7 +41,7 @@ from functools import lru_cache
 from statistics import NormalDist
 
 from canspoofd.core.estimator.ekf import Assessment
-from canspoofd.core.paper.detector import Verdict
+from canspoofd.core.pipeline import Verdict
 
 P_FALSE = 1e-7
 WINDOWED = ("position", "speed", "course")
@@ -96,9 +96,9 @@ class ConsistencyDetector:
                 while hist and hist[0][0] <= a.time - self.window_s:
                     hist.popleft()
                 if len(hist) >= 2:
-                    # Each sample counts at most its single-fix gate: what is over it is the single-fix
-                    # test's to judge (and to confirm, or not), and would otherwise fail the window
-                    # for window_s on its own. A drift's samples are all under it.
+                    # Each sample counts at most its single-fix gate: what is over it is the
+                    # single-fix test's to judge (and to confirm, or not), and would otherwise fail
+                    # the window for window_s on its own. A drift's samples are all under it.
                     dof = sum(d for _, _, d in hist)
                     total = sum(min(v, chi2_gate(d, self.p_false)) for _, v, d in hist)
                     out[f"{name}_window"] = (total, chi2_gate(dof, self.p_false))

@@ -83,7 +83,7 @@ class Innovation:
 
 
 @dataclass(frozen=True, slots=True)
-class Measurement:
+class GpsMeasurement:
     """One receiver epoch in the local frame, with what its noise should be."""
 
     time: float
@@ -138,7 +138,8 @@ class DeadReckoner:
             hold = (speed_raw_mps - self.v_raw) * self.s[K] * self.speed_interval_s / 2.0
             self._q_along += hold * hold / 3.0
             if self.speed_interval_s > 0.0:
-                # Smoothed over about ACCEL_TAU_S: a wheel-speed signal's quantisation is noisy per sample.
+                # Smoothed over about ACCEL_TAU_S: a wheel-speed signal's quantisation is noisy
+                # per sample.
                 w = min(1.0, self.speed_interval_s / ACCEL_TAU_S)
                 self.accel_mps2 += w * (
                     (speed_raw_mps - self.v_raw) / self.speed_interval_s - self.accel_mps2
@@ -265,11 +266,11 @@ class DeadReckoner:
 
     @property
     def speed_mps(self) -> float:
-        return self.s[K] * self.v_raw * self._along
+        return float(self.s[K] * self.v_raw * self._along)
 
     @property
     def yaw_rate_rps(self) -> float:
-        return self.s[G] * self.s[K] * self.v_raw * self._curv
+        return float(self.s[G] * self.s[K] * self.v_raw * self._curv)
 
     def predicted_at(self, time: float) -> tuple[float, float, float]:
         """(x, y, heading) carried on the held inputs to ``time`` (not committed)."""
@@ -283,9 +284,10 @@ class DeadReckoner:
         )
 
     def position_innovation(
-        self, m: Measurement
+        self, m: GpsMeasurement
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Residual, H, R of the position at the fix's epoch (walked back along the velocity), and S."""
+        """Residual, H, R of the position at the fix's epoch (walked back along the velocity),
+        and S."""
         # Up to the fix, but never far past the bus: a receiver clock pushed forward must not drag
         # the filter ahead (the clock test sees the push).
         self.advance(min(m.time, self.time + MAX_AHEAD_S))
@@ -301,8 +303,8 @@ class DeadReckoner:
         H[0, LAT], H[1, LAT] = -v * c, -v * sn
         if s[K]:
             H[0, K], H[1, K] = -lat * v / s[K] * c, -lat * v / s[K] * sn
-        # The profile's figure, whatever the receiver reports: an HDOP is the spoofer's to write, and
-        # may narrow trust (``teaching_noise``) but never widen a gate.
+        # The profile's figure, whatever the receiver reports: an HDOP is the spoofer's to write,
+        # and may narrow trust (``teaching_noise``) but never widen a gate.
         sigma = cfg.gps_white_sigma_m
         R = np.eye(2) * sigma * sigma
         # A speed held since its last sample: the car may have sped up or braked meanwhile.
@@ -311,8 +313,9 @@ class DeadReckoner:
         r = np.array([m.x_m, m.y_m]) - h
         return r, H, R, H @ self.P @ H.T + R
 
-    def motion_innovations(self, m: Measurement) -> list[tuple[str, float, np.ndarray, float]]:
-        """(test, residual, H row, R) for the receiver's speed and course, where they mean something."""
+    def motion_innovations(self, m: GpsMeasurement) -> list[tuple[str, float, np.ndarray, float]]:
+        """(test, residual, H row, R) for the receiver's speed and course, where they mean
+        something."""
         s, cfg = self.s, self.cfg
         out: list[tuple[str, float, np.ndarray, float]] = []
         v = self.speed_mps
@@ -321,7 +324,8 @@ class DeadReckoner:
             if s[K]:
                 H[K] = v / s[K]
             H[B] = -s[K] * self.v_raw * self._dalong_db
-            # The receiver's speed is the car's latency ago: while the car speeds up or brakes, it lags.
+            # The receiver's speed is the car's latency ago: while the car speeds up or brakes,
+            # it lags.
             H[LAT] = -self.accel_mps2
             stale = cfg.accel_sigma_mps2 * self._speed_age(m.time)
             out.append(
@@ -333,7 +337,8 @@ class DeadReckoner:
                 )
             )
         moving = min(v, m.speed_mps if m.speed_mps is not None else v) > COURSE_MIN_SPEED_MPS
-        # A course derived from the bearing between fixes is not a measurement: its positions already are.
+        # A course derived from the bearing between fixes is not a measurement: its positions
+        # already are.
         if cfg.gps_course == "doppler" and m.course_deg is not None and moving:
             H = np.zeros(N_STATES)
             H[TH], H[LAT] = 1.0, -self.yaw_rate_rps
@@ -353,8 +358,9 @@ class DeadReckoner:
         return abs(time - self.s[LAT] - self._speed_time) if self._speed_time is not None else 0.0
 
     def _back_s(self, time: float) -> float:
-        """How far the state is ahead of the fix's epoch: the receiver's latency (a state), plus any
-        CAN sample already taken after the epoch (a fix stamped by its epoch can be older than the bus)."""
+        """How far the state is ahead of the fix's epoch: the receiver's latency (a state), plus
+        any CAN sample already taken after the epoch (a fix stamped by its epoch can be older than
+        the bus)."""
         return float(self.s[LAT]) + max(self.time - time, 0.0)
 
     def update(self, residual: np.ndarray, H: np.ndarray, R: np.ndarray) -> None:
@@ -447,7 +453,7 @@ class Estimator:
         self.filter: DeadReckoner | None = None
         self.bank: list[DeadReckoner] = []
         self._spawned: list[float] = []
-        self._first: Measurement | None = None
+        self._first: GpsMeasurement | None = None
         self._pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._inputs: tuple[float | None, float | None, float | None, float | None] = (
             None,
@@ -487,7 +493,7 @@ class Estimator:
     def _runs(self) -> list[DeadReckoner]:
         return ([self.filter] if self.filter is not None else []) + self.bank
 
-    def assess(self, m: Measurement) -> Assessment | None:
+    def assess(self, m: GpsMeasurement) -> Assessment | None:
         """Test a fix against the filter and the bank; None while the filter is still starting."""
         if self.filter is None:
             self._try_start(m)
@@ -506,7 +512,7 @@ class Estimator:
             noise.append(np.array([[var]]))
         bank: list[Innovation] = []
         tested: list[Innovation] = []
-        for run, born in zip(self.bank, self._spawned):
+        for run, born in zip(self.bank, self._spawned, strict=True):
             if m.time - born < BANK_MIN_AGE_S:
                 continue
             rr, _, _, ss = run.position_innovation(m)
@@ -538,7 +544,7 @@ class Estimator:
         self._pending = None
         keep = [
             (run, born)
-            for run, born in zip(self.bank, self._spawned)
+            for run, born in zip(self.bank, self._spawned, strict=True)
             if time - born <= BANK_MAX_AGE_S
         ]
         self.bank = [run for run, _ in keep]
@@ -554,20 +560,22 @@ class Estimator:
         """The reconstruction (receiver bias left out) at ``time``."""
         return None if self.filter is None else self.filter.predicted_at(time)
 
-    def _try_start(self, m: Measurement) -> None:
+    def _try_start(self, m: GpsMeasurement) -> None:
         t_speed, v, t_steer, delta = self._inputs
         if v is None or delta is None:
             return
         cfg = self.cfg
+        speed_mps = m.speed_mps or 0.0
         if (
             cfg.gps_course == "doppler"
             and m.course_deg is not None
-            and (m.speed_mps or 0.0) > COURSE_MIN_SPEED_MPS
+            and speed_mps > COURSE_MIN_SPEED_MPS
         ):
             heading = course_to_heading_rad(m.course_deg)
-            sigma = 3.0 * cfg.gps_velocity_sigma_mps / m.speed_mps  # type: ignore[operator]
+            sigma = 3.0 * cfg.gps_velocity_sigma_mps / speed_mps
         else:
-            # No Doppler course: the bearing between two fixes INIT_CHORD_M apart within INIT_CHORD_S.
+            # No Doppler course: the bearing between two fixes INIT_CHORD_M apart within
+            # INIT_CHORD_S.
             if self._first is None or m.time - self._first.time > INIT_CHORD_S:
                 self._first = m
                 return
@@ -576,7 +584,8 @@ class Estimator:
             if chord < INIT_CHORD_M:
                 return
             heading = math.atan2(dy, dx)
-            # Two fixes' white noise across the chord (the bias cancels), and 3 deg for a car turning meanwhile.
+            # Two fixes' white noise across the chord (the bias cancels), and 3 deg for a car
+            # turning meanwhile.
             sigma = 3.0 * math.sqrt(2.0) * cfg.gps_white_sigma_m / chord + math.radians(3.0)
         P = initial_covariance(cfg, sigma)
         state = initial_state(m.x_m, m.y_m, heading, cfg.gps_latency_s)

@@ -10,7 +10,8 @@ threshold.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import Enum
+
+from canspoofd.core.pipeline import Verdict
 
 
 @dataclass(frozen=True, slots=True)
@@ -19,18 +20,6 @@ class Evidence:
 
     time: float
     distance_m: float
-
-
-class Verdict(Enum):
-    TRUSTED = "trusted"  # passed: may re-anchor the reconstruction
-    SUSPECT = "suspect"  # over the threshold (or a gate), not yet enough in a row: held back
-    DETECTED = "detected"  # this fix raised the alarm
-    SPOOFED = "spoofed"  # alarm latched
-    CLEARED = "cleared"  # this fix ended the alarm
-
-    @property
-    def trusted(self) -> bool:
-        return self in (Verdict.TRUSTED, Verdict.CLEARED)
 
 
 @dataclass(slots=True)

@@ -8,7 +8,7 @@ only by the samples' own timestamps.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import Enum
 from typing import Protocol
 
@@ -36,7 +36,7 @@ class StreamingIntegrator:
     model: Model
     speed_scale: float = 1.0
     max_gap_s: float = 0.5
-    pose: Pose = Pose()
+    pose: Pose = field(default_factory=Pose)
     time: float | None = None
     speed_mps: float | None = None
     steering_wheel_rad: float | None = None
@@ -62,13 +62,19 @@ class StreamingIntegrator:
             self.steering_wheel_rad = sample.steering_wheel_rad
         return outcome
 
+    def reset(self) -> None:
+        """Start again at the origin, with no sample seen (the bus's clock was the wrong one)."""
+        self.pose, self.time, self.odometer_m = Pose(), None, 0.0
+        self.speed_mps = self.steering_wheel_rad = None
+
     @property
     def ready(self) -> bool:
         return self.speed_mps is not None and self.steering_wheel_rad is not None
 
     def pose_at(self, time: float) -> Pose:
         """The pose carried (or, for a slightly older time, walked back) to ``time``."""
-        if self.time is None or not self.ready:
+        speed, steering = self.speed_mps, self.steering_wheel_rad
+        if self.time is None or speed is None or steering is None:
             return self.pose
         dt = max(min(time - self.time, self.max_gap_s), -self.max_gap_s)
-        return self.model.step(self.pose, self.speed_mps, self.steering_wheel_rad, dt)  # type: ignore[arg-type]
+        return self.model.step(self.pose, speed, steering, dt)

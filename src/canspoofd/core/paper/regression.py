@@ -26,8 +26,8 @@ DEGREE = 3
 
 def default_coeffs(wheelbase_m: float, steering_ratio: float) -> tuple[float, ...]:
     """sin(d/r)/l = d/(r l) - d^3/(6 r^3 l) + O(d^5): Method I's heading change per metre of v."""
-    r, l = steering_ratio, wheelbase_m
-    return (0.0, 1.0 / (r * l), 0.0, -1.0 / (6.0 * r**3 * l))
+    r, wb = steering_ratio, wheelbase_m
+    return (0.0, 1.0 / (r * wb), 0.0, -1.0 / (6.0 * r**3 * wb))
 
 
 @dataclass(frozen=True, slots=True)
@@ -49,9 +49,9 @@ class RegressionModel:
         return 1.0, self.curvature_per_m(steering_wheel_rad)
 
     def step(self, pose: Pose, speed_mps: float, steering_wheel_rad: float, dt_s: float) -> Pose:
-        l = speed_mps * dt_s
+        ds = speed_mps * dt_s  # the arc length l of the module's equations
         return Pose(
-            pose.x_m + l * math.cos(pose.heading_rad),
-            pose.y_m + l * math.sin(pose.heading_rad),
-            pose.heading_rad + self.curvature_per_m(steering_wheel_rad) * l,
+            pose.x_m + ds * math.cos(pose.heading_rad),
+            pose.y_m + ds * math.sin(pose.heading_rad),
+            pose.heading_rad + self.curvature_per_m(steering_wheel_rad) * ds,
         )

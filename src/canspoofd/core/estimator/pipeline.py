@@ -1,0 +1,155 @@
+"""The estimator's pipeline: the EKF and its bank (``Estimator``), the receive-clock test, and the
+consistency tests on their innovations (``ConsistencyDetector``)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+from canspoofd.core.estimator.consistency import ConsistencyDetector
+from canspoofd.core.estimator.ekf import Assessment, Estimator, GpsMeasurement, Innovation, Motion
+from canspoofd.core.kinematics import Pose
+from canspoofd.core.nmea import is_leap_second, unsqueezed_leap_second
+from canspoofd.core.pipeline import FixTest, Verdict
+from canspoofd.model.profile import VehicleProfile
+from canspoofd.model.samples import CanSample, GpsFix, SpeedSample, SteeringSample
+
+# GGA fix quality the receiver itself vouches for (1 GPS, 2 DGPS, 4/5 RTK); 6 is its own dead
+# reckoning.
+GOOD_QUALITY = frozenset({1, 2, 4, 5})
+MIN_SATELLITES = 4
+# How late a receive stamp may be: a 9600-baud epoch takes ~0.15 s to arrive, and a loaded box
+# may schedule the reader late by as much again. The gate (5.3 sigma) is then a 1.3 s clock jump.
+CLOCK_SIGMA_S = 0.25
+CLOCK_REF_GAIN = 0.05
+# A live fix's epoch is before its receive time, by the serial line and the scheduler: never
+# after it, nor longer before than this. The clock test sees any larger jump of the receiver's UTC.
+MAX_EPOCH_LAG_S = 2.0
+
+# Every fix the estimator tested, with its verdict: what the noise figures are estimated from.
+AssessmentHook = Callable[[Assessment, Verdict], None]
+
+
+def receiver_vouches(fix: GpsFix) -> bool:
+    """Whether the receiver's own cues (fix quality, satellites in use) call the fix good."""
+    if fix.quality is not None and fix.quality not in GOOD_QUALITY:
+        return False
+    return fix.satellites is None or fix.satellites >= MIN_SATELLITES
+
+
+class ReceiveClock:
+    """The receiver's UTC against the receive time: each fix's epoch, and the clock test.
+
+    Live, a line is stamped when it is read, late by the serial line and the scheduler, and by a
+    varying amount; the receiver's own UTC steps exactly. The offset between the two must hold
+    still. Its reference is a slow average over trusted fixes, so a time push (the receiver's
+    clock jumped) stays visible for as long as it lasts, not only at the step. In replay a fix's
+    time is its UTC already, and there is nothing to test.
+    """
+
+    def __init__(self) -> None:
+        self._ref: float | None = None  # receiver UTC - receive time, over trusted fixes
+        self._offset: float | None = None  # the latest fix's
+        self._leap_second = False  # the last fix was labelled 23:59:60
+
+    def epoch_time(self, fix: GpsFix) -> float:
+        """When the fix's epoch was, on the receive clock: the receiver's UTC less the reference."""
+        if fix.utc_time is None or fix.utc_time == fix.time:
+            self._offset = None
+            return fix.time
+        utc = fix.utc_time
+        if is_leap_second(utc):
+            # 23:59:60 on the receive clock, which does not leap: a second past 23:59:59.
+            self._leap_second = True
+            utc = unsqueezed_leap_second(utc)
+        elif self._leap_second:
+            # From here the receiver's labels run a second behind the receive clock: the reference
+            # takes the second at once (only a 23:59:60 label earns it).
+            self._leap_second = False
+            if self._ref is not None:
+                self._ref -= 1.0
+        self._offset = utc - fix.time
+        if self._ref is None:
+            self._ref = self._offset
+        # A receiver's UTC pushed or pulled (by a spoofer, by a day) moves the epoch only this far.
+        return min(max(utc - self._ref, fix.time - MAX_EPOCH_LAG_S), fix.time)
+
+    def add_test(self, assessment: Assessment) -> None:
+        """The latest fix's offset from the reference, as one more innovation (1 dof)."""
+        if self._offset is None or self._ref is None:
+            return
+        jump_s = self._offset - self._ref
+        assessment.innovations["clock"] = Innovation(
+            (jump_s / CLOCK_SIGMA_S) ** 2, 1, (jump_s,), 2.0 * math.log(CLOCK_SIGMA_S)
+        )
+        assessment.looks["clock"] = 1
+
+    def trust(self) -> None:
+        """The latest fix passed: its offset moves the reference."""
+        if self._offset is not None and self._ref is not None:
+            self._ref += CLOCK_REF_GAIN * (self._offset - self._ref)
+        self._offset = None
+
+
+class EstimatorPipeline:
+    """Each fix against the filter, the bank and the receive clock; only fixes that pass, and
+    that the receiver vouches for, update the filter."""
+
+    def __init__(
+        self,
+        model: Motion,
+        profile: VehicleProfile,
+        detector: ConsistencyDetector,
+        on_assessment: AssessmentHook | None = None,
+    ) -> None:
+        self.estimator = Estimator(model, profile.estimator)
+        self.detector = detector
+        self.clock = ReceiveClock()
+        self.speed_scale = profile.speed_scale
+        self.on_assessment = on_assessment
+
+    def feed_sample(self, sample: CanSample) -> None:
+        match sample:
+            case SpeedSample():
+                self.estimator.feed_speed(sample.time, sample.speed_mps * self.speed_scale)
+            case SteeringSample():
+                self.estimator.feed_steering(sample.time, sample.steering_wheel_rad)
+
+    def test(self, fix: GpsFix, gps_x_m: float, gps_y_m: float, interval_s: float) -> FixTest:
+        # The receiver saying a fix is poor (quality, satellites) narrows trust: such a fix never
+        # teaches. It cannot widen the gates: the spoofer writes those fields, so it is still
+        # tested.
+        vouched = receiver_vouches(fix)
+        assessment = self.estimator.assess(
+            GpsMeasurement(
+                self.clock.epoch_time(fix),
+                gps_x_m,
+                gps_y_m,
+                fix.speed_mps,
+                fix.course_deg,
+                fix.hdop,
+                interval_s,
+            )
+        )
+        if assessment is None:  # the filter is still starting
+            return FixTest(None, vouched=vouched)
+        self.clock.add_test(assessment)
+        verdict = self.detector.update(assessment)
+        if self.on_assessment is not None:
+            self.on_assessment(assessment, verdict)
+        if verdict.trusted and vouched:
+            self.estimator.accept(fix.time)
+            self.clock.trust()
+        else:
+            self.estimator.reject()
+        predicted = Pose(assessment.x_m, assessment.y_m, assessment.heading_rad)
+        return FixTest(verdict, predicted, vouched)
+
+    def pose_at(self, time: float) -> Pose | None:
+        pose = self.estimator.pose(time)
+        return None if pose is None else Pose(*pose)
+
+    def restart(self) -> None:
+        """The filter starts again from the next fixes; its windows' innovations were another's."""
+        self.estimator.reset()
+        self.detector.reset_windows()

@@ -1,0 +1,55 @@
+"""The paper's pipeline: the integrator's dead reckoning, re-anchored on trusted fixes, tested by
+distance (``Reconstructor``, ``PaperDetector``)."""
+
+from __future__ import annotations
+
+import math
+
+from canspoofd.core.kinematics import Pose
+from canspoofd.core.paper.detector import Evidence, PaperDetector
+from canspoofd.core.paper.integrator import StreamingIntegrator
+from canspoofd.core.paper.reconstruction import Epoch, Reconstructor
+from canspoofd.core.pipeline import FixTest, Verdict
+from canspoofd.model.profile import Reconstruction as ReconstructionConfig
+from canspoofd.model.samples import CanSample, GpsFix
+
+
+class PaperPipeline:
+    """Each fix against the re-anchored track; only fixes that pass anchor it again."""
+
+    def __init__(
+        self,
+        integrator: StreamingIntegrator,
+        config: ReconstructionConfig,
+        detector: PaperDetector,
+    ) -> None:
+        self.integrator = integrator  # the engine's: it feeds it, this reads its pose
+        self.reconstructor = Reconstructor(config)
+        self.detector = detector
+
+    def feed_sample(self, sample: CanSample) -> None:
+        """Nothing more: the dead reckoning is the integrator, which took the sample already."""
+
+    def test(self, fix: GpsFix, gps_x_m: float, gps_y_m: float, interval_s: float) -> FixTest:
+        dr = self.integrator.pose_at(fix.time)
+        epoch = Epoch(fix.time, dr.x_m, dr.y_m, self.integrator.odometer_m, gps_x_m, gps_y_m)
+        self.reconstructor.align(fix.time)
+        predicted = self.reconstructor.predict(dr)
+        if predicted is None:  # warming up: nothing to test against yet, every fix anchors
+            self.reconstructor.add_trusted(epoch)
+            return FixTest(None)
+        distance = math.hypot(predicted.x_m - gps_x_m, predicted.y_m - gps_y_m)
+        verdict = self.detector.update(Evidence(fix.time, distance))
+        if verdict is Verdict.DETECTED:
+            self.reconstructor.freeze(fix.time)
+        elif verdict is Verdict.CLEARED:
+            self.reconstructor.thaw()
+        if verdict.trusted:
+            self.reconstructor.add_trusted(epoch)
+        return FixTest(verdict, predicted)
+
+    def pose_at(self, time: float) -> Pose | None:
+        return self.reconstructor.predict(self.integrator.pose_at(time))
+
+    def restart(self) -> None:
+        self.reconstructor.reset()
