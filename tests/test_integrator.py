@@ -1,4 +1,5 @@
-"""The integrator against closed-form tracks: a straight line and a circle of radius l / tan(phi)."""
+"""The integrator against closed-form tracks: a straight line and a circle of radius
+l / tan(phi)."""
 
 import math
 

@@ -1,4 +1,5 @@
-"""The online learner recovers a known ratio, offset and speed scale while GPS is trusted, and nothing else."""
+"""The online learner recovers a known ratio, offset and speed scale while GPS is trusted, and
+nothing else."""
 
 from __future__ import annotations
 

@@ -22,14 +22,14 @@ Where the model is valid, and only there:
 - heading spans: mean CAN speed over ``MIN_HEADING_SPEED_MPS`` (3 m/s, as
   calibration.py: below it a 1 s GPS chord is a few metres long and its
   heading is mostly receiver noise);
-- speed-scale spans: mean speed over ``MIN_SPEED_MPS`` (the issue's "about
-  1 m/s": the model itself holds there, and the CAN-distance weighting
-  already makes such slow spans count little), heading change under 5 deg;
+- speed-scale spans: mean speed over ``MIN_SPEED_MPS`` (about 1 m/s: the
+  model itself holds there, and the CAN-distance weighting already makes
+  such slow spans count little), heading change under 5 deg;
 - a wheel angle within ``MAX_WHEEL_DEG`` (360 deg, one turn) of centre all
-  along the span: moderate steering. 90 deg was tried first: on the simulated
-  urban grid it leaves too little turning (corners take 200-400 deg of wheel),
-  and the ratio was still 12.3 instead of 15 after 4 minutes. Up to one turn
-  the small-angle error (3 % at 360 deg, r = 15) is taken off each span's
+  along the span: moderate steering. A tighter bound leaves too little
+  turning on an urban grid, whose corners take 200-400 deg of wheel (at
+  90 deg a simulated ratio of 15 still reads 12.3 after 4 minutes). Up to one
+  turn the small-angle error (3 % at 360 deg, r = 15) is taken off each span's
   target with the current estimate (sin x = x - x^3/6).
 
 Anti-poisoning: a span is learned only if every fix it touches was fed as
@@ -145,10 +145,16 @@ def _delta_m(a: _FixRecord, b: _FixRecord) -> tuple[float, float]:
     return b.x_m - a.x_m, b.y_m - a.y_m
 
 
+def _moments_over(speed: float, wheel: float, dt: float) -> tuple[float, float, float, float]:
+    """(v, v delta, v delta^2, v delta^3) dt over a hold of ``dt`` at speed v and wheel delta."""
+    v, d = speed * dt, wheel
+    return v, v * d, v * d * d, v * d * d * d
+
+
 class OnlineCalibrator:
     def __init__(self, profile: VehicleProfile, *, prior: LearnedCalibration | None = None) -> None:
-        """``profile`` is the profile as configured (the bounds are relative to it); ``prior`` what a
-        state file restored, reported until this run's own estimate is valid."""
+        """``profile`` is the profile as configured (the bounds are relative to it); ``prior``
+        what a state file restored, reported until this run's own estimate is valid."""
         self.profile = profile
         self.bounds = CalibrationBounds.around(profile)
         self._ratio_bounds = self.bounds.steering_ratio
@@ -193,7 +199,7 @@ class OnlineCalibrator:
             if sample.time < self._can_time:
                 self.counts["can_time_backwards"] += 1
                 return
-            self._advance(sample.time)
+            self._advance(sample.time - self._can_time)
         self._can_time = sample.time
         if isinstance(sample, SpeedSample):
             self._speed = sample.speed_mps
@@ -210,22 +216,19 @@ class OnlineCalibrator:
             self.counts["fix_time_backwards"] += 1
             self._break()
             return
-        if (
-            self._can_time is None
-            or self._speed is None
-            or self._wheel is None
-            or fix.time < self._can_time
-        ):
+        can_time, speed, wheel = self._can_time, self._speed, self._wheel
+        if can_time is None or speed is None or wheel is None or fix.time < can_time:
             self.counts["fixes_without_can"] += 1
             self._break()
             return
-        m = self._moments_at(fix.time)
-        can_ok = self._can_ok and fix.time - self._can_time <= MAX_CAN_GAP_S
+        # The running integrals carried on the held values to the fix.
+        held = _moments_over(speed, wheel, fix.time - can_time)
+        m0, m1, m2, m3 = (m + x for m, x in zip(self._m, held, strict=True))
+        can_ok = self._can_ok and fix.time - can_time <= MAX_CAN_GAP_S
         if self._frame is None:
             self._frame = LocalFrame(fix.lat_deg, fix.lon_deg)
-        record = _FixRecord(
-            fix.time, *self._frame.to_xy(fix.lat_deg, fix.lon_deg), *m, self._peak, can_ok
-        )
+        x_m, y_m = self._frame.to_xy(fix.lat_deg, fix.lon_deg)
+        record = _FixRecord(fix.time, x_m, y_m, m0, m1, m2, m3, self._peak, can_ok)
         if self._fixes:
             period = self._period()
             if (
@@ -236,12 +239,13 @@ class OnlineCalibrator:
                 self._fixes.clear()
         self._fixes.append(record)
         # The next interval starts with the held values.
-        self._peak = abs(self._wheel)
+        self._peak = abs(wheel)
         self._can_ok = True
         self._on_fix()
 
     def freeze(self, reason: str) -> None:
-        """Stop learning (something looks suspicious): spans touching anything before thaw() are dropped."""
+        """Stop learning (something looks suspicious): spans touching anything before thaw() are
+        dropped."""
         if not self.frozen:
             self.counts["freezes"] += 1
         self.frozen = True
@@ -317,21 +321,14 @@ class OnlineCalibrator:
             else self.profile.speed_scale
         )
 
-    def _advance(self, time: float) -> None:
-        dt = time - self._can_time  # type: ignore[operator]
+    def _advance(self, dt: float) -> None:
+        """The held values integrated over the ``dt`` since the last CAN sample."""
         if self._speed is not None and self._wheel is not None:
-            for k, value in enumerate(self._moments_over(dt)):
+            for k, value in enumerate(_moments_over(self._speed, self._wheel, dt)):
                 self._m[k] += value
         if dt > MAX_CAN_GAP_S:
             self.counts["can_gaps"] += 1
             self._can_ok = False
-
-    def _moments_over(self, dt: float) -> tuple[float, float, float, float]:
-        v, d = self._speed * dt, self._wheel  # type: ignore[operator]
-        return v, v * d, v * d * d, v * d * d * d  # type: ignore[operator]
-
-    def _moments_at(self, time: float) -> list[float]:
-        return [m + x for m, x in zip(self._m, self._moments_over(time - self._can_time))]  # type: ignore[operator]
 
     def _break(self) -> None:
         self._fixes.clear()
@@ -382,8 +379,9 @@ class OnlineCalibrator:
             self.counts["spans_slow"] += 1
             return
         dtheta = wrap_pi(end.heading_rad - start.heading_rad)
-        # The linear model's small-angle error, sin(x) = x - x^3/6, taken off the target with the current
-        # estimate (a fixed-point iteration): at a 360 deg wheel and r = 15 it is 3 %, a ratio bias.
+        # The linear model's small-angle error, sin(x) = x - x^3/6, taken off the target with the
+        # current estimate (a fixed-point iteration): at a 360 deg wheel and r = 15 it is 3 %, a
+        # ratio bias.
         now = self.current()
         r, d0 = now.steering_ratio, math.radians(now.steering_offset_deg)
         m2, m3 = end.m2 - start.m2, end.m3 - start.m3
@@ -411,8 +409,8 @@ class OnlineCalibrator:
     def _heading_update(
         self, m0: float, m1: float, dtheta: float, forget: float, weight_s: float
     ) -> bool:
-        if self.steering_valid:
-            a, b = self._solve()  # type: ignore[misc]
+        if self._turning_s >= MIN_TURNING_S and (ab := self._solve()) is not None:
+            a, b = ab
             resid = dtheta - (a * m1 + b * m0)
             # The weighted residual sum of squares of the least-squares fit itself.
             sse = max(self._syy - a * self._say - b * self._sby, 0.0)
