@@ -1,10 +1,11 @@
 """How far dead reckoning runs open-loop before it meets the 15 m threshold: the re-anchoring lag.
 
-For each (anchor_lag_s, align_window_s) it replays the real drives (when
-../shared/data is present) and the bundled fixtures with the paper's detector,
-and prints the mean/max distance on clean fixes and the false alarms. This
-is the measurement behind the 3 s / 6 s defaults in profile.Reconstruction.
-Run: .venv/bin/python bench/lag_sweep.py
+For each (anchor_lag_s, align_window_s) it replays the real drives (of the
+folder given, else $CANSPOOFD_REAL_DATA, when either is) and the bundled
+fixtures with the paper's detector, and prints the mean/max distance on
+clean fixes and the false alarms. This is the measurement behind the
+3 s / 6 s defaults in profile.Reconstruction.
+Run: .venv/bin/python bench/lag_sweep.py [../shared/data]
 """
 
 from __future__ import annotations
@@ -13,9 +14,9 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from canspoofd import data
 from canspoofd.core.engine import METHODS
-from canspoofd.data import DEFAULT_DIR
-from canspoofd.evaluation.real_drives import DEFAULT_SHARED_DATA, real_cases
+from canspoofd.evaluation.real_drives import real_cases, real_data_dir
 from canspoofd.evaluation.scoring import evaluate_case, fixture_cases
 
 SETTINGS = [(2.0, 4.0), (3.0, 6.0), (4.0, 6.0), (6.0, 10.0), (8.0, 10.0)]
@@ -23,8 +24,9 @@ SETTINGS = [(2.0, 4.0), (3.0, 6.0), (4.0, 6.0), (6.0, 10.0), (8.0, 10.0)]
 
 def main() -> int:
     out = Path("out/lag_sweep")
-    cases = [c for c in real_cases(DEFAULT_SHARED_DATA, out) if c.attack == "none"]
-    cases += fixture_cases(DEFAULT_DIR)
+    real_data = real_data_dir(Path(sys.argv[1]) if len(sys.argv) > 1 else None)
+    cases = [c for c in real_cases(real_data, out) if c.attack == "none"]
+    cases += fixture_cases(data.fixtures_dir())
     print(
         "| lag s | window s | drive | method | mean m | max m | false alarms | detection delay s |"
     )

@@ -1,4 +1,4 @@
-"""canspoofd calibrate: fit steering, speed, Method II and the noise figures from a trusted drive."""
+"""canspoofd calibrate: fit steering, speed, Method II and the noise figures on a trusted drive."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from canspoofd.model.profile import VehicleProfile, load_profile, render_profile
 from canspoofd.offline.replay import load_drive
 
 
-def add_subparser(sub: argparse._SubParsersAction) -> None:
+def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     parser = sub.add_parser(
         "calibrate",
         help="fit the profile's steering, speed and noise figures from a trusted drive",
@@ -57,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
     profile = load_profile(args.profile)
     drive = load_drive(profile, args.can, args.gps)
     out = Path(args.out) if args.out else Path(args.profile).with_suffix(".calibrated.toml")
+    noise: NoiseEstimate | None
     if args.noise_only:
         noise = estimate_noise(profile, drive, progress=_progress)
         calibrated = noise.apply(profile)
@@ -76,8 +77,8 @@ def _print_car(result: CalibrationResult, profile: VehicleProfile) -> None:
     b, k, r = result.before_kinematic, result.after_kinematic, result.after_regression
     print(f"spans used             {result.spans} ({result.turning_s:.0f} s turning)")
     print(
-        f"steering ratio         {result.steering_ratio:.2f} (sweep; least squares {result.steering_ratio_least_squares:.2f};"
-        f" profile had {profile.steering_ratio:.2f})"
+        f"steering ratio         {result.steering_ratio:.2f} (sweep; least squares "
+        f"{result.steering_ratio_least_squares:.2f}; profile had {profile.steering_ratio:.2f})"
     )
     print(
         f"steering offset        {result.steering_offset_deg:+.2f} deg (least squares "
@@ -96,15 +97,17 @@ def _print_car(result: CalibrationResult, profile: VehicleProfile) -> None:
 def _print_noise(noise: NoiseEstimate, profile: VehicleProfile) -> None:
     best, was = noise.at_estimate, noise.at_profile
     print(
-        f"noise figures          maximum likelihood over {best.fixes} fixes, {best.innovations} innovations "
-        f"({noise.evaluations} replays)"
+        f"noise figures          maximum likelihood over {best.fixes} fixes, "
+        f"{best.innovations} innovations ({noise.evaluations} replays)"
     )
     for name, value in noise.figures.items():
         note = "estimated" if name in noise.identified else "not identified by this drive: kept"
         print(f"  {name:<22} {value:<8g} {note} (profile had {getattr(profile.estimator, name):g})")
     print(
-        f"  mean NIS               {best.mean_nis:.2f} (2 if consistent; the profile's figures gave {was.mean_nis:.2f})"
+        f"  mean NIS               {best.mean_nis:.2f} (2 if consistent; "
+        f"the profile's figures gave {was.mean_nis:.2f})"
     )
     print(
-        f"  log-likelihood         {best.log_likelihood:.1f} (the profile's figures: {was.log_likelihood:.1f})"
+        f"  log-likelihood         {best.log_likelihood:.1f} "
+        f"(the profile's figures: {was.log_likelihood:.1f})"
     )

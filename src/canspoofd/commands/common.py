@@ -45,13 +45,32 @@ def add_core_options(
         "--consecutive",
         type=int,
         default=None,
-        help="paper detector: fixes over the threshold in a row (default 10 for Method I, 1 for II)",
+        help="paper detector: fixes over the threshold in a row "
+        "(default 10 for Method I, 1 for II)",
     )
     parser.add_argument(
         "--positions",
         action="store_true",
-        help="also emit position events (GPS, or the reconstruction while GPS is lost or distrusted)",
+        help="also emit position events "
+        "(GPS, or the reconstruction while GPS is lost or distrusted)",
     )
+
+
+def can_plot(what: str) -> bool:
+    """Whether matplotlib imports; if not, say on stderr that ``what`` is skipped and how to get it.
+
+    Checked before a replay, so that a missing extra costs a warning, not the replay's time.
+    """
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        print(
+            f"canspoofd: warning: matplotlib is not installed, so no {what}: "
+            "pip install 'canspoofd[plot]'",
+            file=sys.stderr,
+        )
+        return False
+    return True
 
 
 def make_engine(

@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import argparse
 
+from canspoofd import data
 from canspoofd.errors import SourceError
 from canspoofd.model.profile import load_profile
 from canspoofd.offline.openxc import encode, read_trace, write_encoded
 
-DEFAULT_PROFILE = "dbc/ford_openxc.toml"
+DEFAULT_PROFILE = "ford_openxc.toml"
 
 
-def add_subparser(sub: argparse._SubParsersAction) -> None:
+def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     parser = sub.add_parser(
         "encode-openxc",
         help="turn an OpenXC trace into a candump log + NMEA file",
@@ -26,8 +27,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--profile",
-        default=DEFAULT_PROFILE,
-        help=f"profile naming the messages and the steering sign (default {DEFAULT_PROFILE})",
+        default=None,
+        help="profile naming the messages and the steering sign "
+        f"(default: the bundled {DEFAULT_PROFILE})",
     )
     parser.add_argument(
         "--interface", default="vcan0", help="interface name written in the log (default vcan0)"
@@ -36,7 +38,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    profile = load_profile(args.profile)
+    profile = load_profile(
+        data.profile_path(DEFAULT_PROFILE) if args.profile is None else args.profile
+    )
     try:
         trace = read_trace(args.trace)
     except OSError as exc:

@@ -1,4 +1,4 @@
-"""canspoofd evaluate: the results table, on the bundled fixtures and the real drives when present."""
+"""canspoofd evaluate: the results table, on the bundled fixtures and the real drives if given."""
 
 from __future__ import annotations
 
@@ -9,11 +9,13 @@ import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
+from canspoofd import data
+from canspoofd.commands.common import can_plot
 from canspoofd.core.engine import DETECTORS, METHODS
-from canspoofd.data import DEFAULT_DIR
 from canspoofd.errors import CanspoofdError
-from canspoofd.evaluation.real_drives import DEFAULT_SHARED_DATA, real_cases
+from canspoofd.evaluation.real_drives import REAL_DATA_ENV, real_cases, real_data_dir
 from canspoofd.evaluation.scoring import (
     PAPER,
     Case,
@@ -27,22 +29,32 @@ from canspoofd.evaluation.scoring import (
 )
 from canspoofd.model.profile import load_profile
 
+if TYPE_CHECKING:
+    from canspoofd.evaluation.matrix import Scenario
 
-def add_subparser(sub: argparse._SubParsersAction) -> None:
+
+def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     parser = sub.add_parser(
         "evaluate",
         help="reconstruction error, detection delay and false alarms, side by side",
-        description="Replay every bundled fixture, and the real drives in the shared data "
-        "folder when present, with both methods; write a Markdown table, JSON "
+        description="Replay every bundled fixture, and the real drives of --real-data when "
+        "given, with both methods and both detectors; write a Markdown table, JSON "
         "and one track plot per drive. With --matrix: the simulated "
         "scenario matrix instead.",
     )
-    parser.add_argument("--fixtures-dir", type=Path, default=DEFAULT_DIR)
     parser.add_argument(
-        "--shared-data",
+        "--fixtures-dir",
         type=Path,
-        default=DEFAULT_SHARED_DATA,
-        help=f"folder with real/ and dbc/ (default {DEFAULT_SHARED_DATA}); skipped when absent",
+        default=None,
+        help="folder of drives made by `canspoofd simulate` (default: the bundled drives)",
+    )
+    parser.add_argument(
+        "--real-data",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="folder holding real/comma2k19_rav4_highway/ and real/openxc_ford_dearborn/ "
+        f"(default ${REAL_DATA_ENV}; without either, no real drives)",
     )
     parser.add_argument(
         "--out", type=Path, default=None, help="default out/results (out/matrix with --matrix)"
@@ -73,11 +85,19 @@ def run(args: argparse.Namespace) -> int:
     if args.matrix:
         return run_matrix(args)
     args.out = args.out or Path("out/results")
-    cases = fixture_cases(args.fixtures_dir)
-    cases.extend(
-        real_cases(args.shared_data, args.out / "real", log=lambda m: print(m, file=sys.stderr))
-    )
-    results, fallbacks = evaluate_cases(cases, None if args.no_plots else args.out / "plots")
+    fixtures = data.fixtures_dir() if args.fixtures_dir is None else args.fixtures_dir
+    real_data = real_data_dir(args.real_data)
+    cases = fixture_cases(fixtures)
+    cases.extend(real_cases(real_data, args.out / "real", log=lambda m: print(m, file=sys.stderr)))
+    if not cases:
+        raise CanspoofdError(
+            f"nothing to evaluate: no drives in {fixtures}"
+            + (f" nor under {real_data}" if real_data is not None else "")
+            + "; pass --fixtures-dir DIR (drives made by `canspoofd simulate`) "
+            f"or --real-data DIR (or set ${REAL_DATA_ENV})"
+        )
+    plots = not args.no_plots and can_plot("plots")
+    results, fallbacks = evaluate_cases(cases, args.out / "plots" if plots else None)
     args.out.mkdir(parents=True, exist_ok=True)
     table = cases_report(results, fallbacks)
     (args.out / "results.md").write_text(
@@ -104,10 +124,8 @@ def evaluate_cases(cases: list[Case], plots: Path | None) -> tuple[list[Result],
     for n, case in enumerate(cases, 1):
         for method in METHODS:
             for detector in DETECTORS:
-                print(
-                    f"[{n}/{len(cases)}] {case.name} ({case.source}, {case.attack}), {method}, {detector}",
-                    file=sys.stderr,
-                )
+                what = f"{case.name} ({case.source}, {case.attack}), {method}, {detector}"
+                print(f"[{n}/{len(cases)}] {what}", file=sys.stderr)
                 result, engine, events = evaluate_case(case, method, detector)
                 results.append(result)
                 if plots is not None and engine.trace:
@@ -134,9 +152,9 @@ def cases_report(results: list[Result], fallbacks: list[Fallback]) -> str:
     table = markdown_table(results)
     if fallbacks:
         table += (
-            "\n\nFallback: 30 s GPS dropouts cut into the real drives every 5 s (from 15 s in); the "
-            "last reconstructed position before GPS is back, against the real fixes withheld.\n\n"
-            + fallback_table(fallbacks)
+            "\n\nFallback: 30 s GPS dropouts cut into the real drives every 5 s (from 15 s in); "
+            "the last reconstructed position before GPS is back, against the real fixes "
+            "withheld.\n\n" + fallback_table(fallbacks)
         )
     return table
 
@@ -151,6 +169,8 @@ def run_matrix(args: argparse.Namespace) -> int:
             f"--matrix needs --seeds >= 1 and --duration >= {matrix.ONSET_S + 30.0:g} s"
         )
     out = args.out or Path("out/matrix")
+    real_data = real_data_dir(args.real_data)
+    plots = not args.no_plots and can_plot("plots")
     command = shlex.join(
         [
             "canspoofd",
@@ -178,12 +198,12 @@ def run_matrix(args: argparse.Namespace) -> int:
 
     raw = matrix.run_matrix(items, workers=args.workers, on_done=done)
     summary = matrix.summarise(raw)
-    real = real_cases(args.shared_data, out / "real", log=lambda m: print(m, file=sys.stderr))
+    real = real_cases(real_data, out / "real", log=lambda m: print(m, file=sys.stderr))
     real_results, real_fallbacks = evaluate_cases(real, None)
     elapsed = time.monotonic() - began
-    plots = [] if args.no_plots else write_matrix_plots(raw, items, out)
+    plot_files = write_matrix_plots(raw, items, out) if plots else []
     out.mkdir(parents=True, exist_ok=True)
-    profile = load_profile(matrix.DEFAULT_PROFILE)
+    profile = load_profile(data.profile_path())
     (out / "matrix.md").write_text(
         matrix.markdown_report(
             raw,
@@ -193,11 +213,11 @@ def run_matrix(args: argparse.Namespace) -> int:
             duration_s=args.duration,
             elapsed_s=elapsed,
             profile=profile,
-            plots=plots,
+            plots=plot_files,
         )
         + (
             "\n## The real drives\n\nThe same detectors and methods on the drives in "
-            f"`{args.shared_data}` (`canspoofd evaluate` without `--matrix` adds the "
+            f"`{real_data}` (`canspoofd evaluate` without `--matrix` adds the "
             "fixtures).\n\n" + cases_report(real_results, real_fallbacks) + "\n"
             if real
             else ""
@@ -211,16 +231,18 @@ def run_matrix(args: argparse.Namespace) -> int:
         json.dumps(matrix_json(raw, summary, command, args, extra), indent=1) + "\n"
     )
     print(matrix.summary_table(summary))
-    print(
-        f"\n{len(items)} drives in {elapsed:.0f} s; wrote {out / 'matrix.md'}, {out / 'matrix.json'}",
-        file=sys.stderr,
-    )
+    wrote = f"wrote {out / 'matrix.md'}, {out / 'matrix.json'}"
+    print(f"\n{len(items)} drives in {elapsed:.0f} s; {wrote}", file=sys.stderr)
     return 0
 
 
 def matrix_json(
-    raw: dict, summary: dict, command: str, args: argparse.Namespace, extra: dict
-) -> dict:
+    raw: dict[str, list[dict[str, Any]]],
+    summary: dict[str, Any],
+    command: str,
+    args: argparse.Namespace,
+    extra: dict[str, list[dict[str, Any]]],
+) -> dict[str, Any]:
     """Everything but the run time, so two runs of the same command give the same file."""
     return {
         "command": command,
@@ -233,8 +255,10 @@ def matrix_json(
     }
 
 
-def write_matrix_plots(raw: dict, items: list, out: Path) -> list[str]:
-    from canspoofd.core.engine import DEFAULT_DETECTOR, METHODS
+def write_matrix_plots(
+    raw: dict[str, list[dict[str, Any]]], items: list[Scenario], out: Path
+) -> list[str]:
+    from canspoofd.core.engine import DEFAULT_DETECTOR
     from canspoofd.evaluation import matrix as matrix
     from canspoofd.evaluation.plot import plot_delay_vs_drift, plot_error_vs_outage, plot_track
 

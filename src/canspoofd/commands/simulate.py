@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from canspoofd import data
 from canspoofd.errors import CanspoofdError
 from canspoofd.model.profile import load_profile
 from canspoofd.sim.simulate import (
@@ -19,8 +20,6 @@ from canspoofd.sim.simulate import (
     write_drive,
 )
 
-DEFAULT_PROFILE = "dbc/demo.toml"
-
 
 def _origin(text: str) -> tuple[float, float]:
     try:
@@ -32,7 +31,7 @@ def _origin(text: str) -> tuple[float, float]:
     return lat, lon
 
 
-def add_subparser(sub: argparse._SubParsersAction) -> None:
+def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     parser = sub.add_parser(
         "simulate",
         help="generate a synthetic drive (candump log + NMEA + truth JSON)",
@@ -44,7 +43,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         "--out", required=True, metavar="PREFIX", help="output prefix: PREFIX.log/.nmea/.json"
     )
     parser.add_argument(
-        "--profile", default=DEFAULT_PROFILE, help=f"vehicle profile (default {DEFAULT_PROFILE})"
+        "--profile",
+        default=None,
+        help=f"vehicle profile TOML (default: the bundled {data.DEMO_PROFILE}, the demo car)",
     )
     parser.add_argument(
         "--scenario",
@@ -143,7 +144,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    profile = load_profile(args.profile)
+    profile_path = str(data.profile_path() if args.profile is None else args.profile)
+    profile = load_profile(profile_path)
     cfg = SimConfig(
         scenario=args.scenario,
         duration_s=args.duration,
@@ -178,8 +180,8 @@ def run(args: argparse.Namespace) -> int:
         drive = simulate(cfg, profile, progress=progress)
     except ValueError as exc:
         raise CanspoofdError(str(exc)) from None
-    command = reproduce_command(cfg, profile_path=args.profile, out=args.out)
-    log, nmea, meta = write_drive(drive, args.out, command=command, profile_path=args.profile)
+    command = reproduce_command(cfg, profile_path=profile_path, out=args.out)
+    log, nmea, meta = write_drive(drive, args.out, command=command, profile_path=profile_path)
     attack = "no attack"
     if drive.attack is not None:
         attack = (

@@ -30,22 +30,21 @@ from typing import Any
 
 import numpy as np
 
+from canspoofd import data
 from canspoofd.core import engine as engine_module
-from canspoofd.core.decode import FrameDecoder
 from canspoofd.core.engine import Engine, TracePoint, build_model
 from canspoofd.core.kinematics import Pose
-from canspoofd.core.nmea import NmeaParser
 from canspoofd.core.paper.integrator import StreamingIntegrator
-from canspoofd.errors import FrameRejected, NmeaRejected
 from canspoofd.evaluation.scoring import Case, evaluate_case
 from canspoofd.model.events import Event, GpsRestored, Position
 from canspoofd.model.profile import VehicleProfile, load_profile
 from canspoofd.model.samples import SpeedSample, SteeringSample
-from canspoofd.offline.replay import Drive, replay_drive
+from canspoofd.offline.replay import Drive, decode_drive, replay_drive
+from canspoofd.sim.roads import SCENARIOS, RoadKind
 from canspoofd.sim.simulate import AttackSpec, SimConfig, simulate
 from canspoofd.sim.simulate import SimulatedDrive as SimDrive
+from canspoofd.sources.logs import FrameRecord
 
-DEFAULT_PROFILE = Path(__file__).resolve().parents[3] / "dbc" / "demo.toml"
 ONSET_S = 90.0
 OPEN_LOOP_HORIZONS_S = (10.0, 30.0, 60.0)
 OPEN_LOOP_FIRST_S = 30.0
@@ -60,7 +59,7 @@ NO_DETECTION = frozenset({"none", "dropout"})
 class Scenario:
     """One drive of the matrix: a road, a seed (the car and the route) and an attack."""
 
-    scenario: str
+    scenario: RoadKind
     seed: int
     label: str  # e.g. "drift 0.3 m/s"
     attack: AttackSpec
@@ -71,8 +70,8 @@ class Scenario:
         return self.attack.kind
 
 
-def attack_grid(scenario: str, *, quick: bool = False) -> list[tuple[str, AttackSpec]]:
-    """The attacks of one scenario. The paper's turn only in town: a highway has no intersections."""
+def attack_grid(scenario: RoadKind, *, quick: bool = False) -> list[tuple[str, AttackSpec]]:
+    """The attacks of one scenario; the paper's turn only in town (a highway has no junctions)."""
     at = ONSET_S
     grid = [("none", AttackSpec("none"))]
     if scenario == "urban":
@@ -110,7 +109,7 @@ def attack_grid(scenario: str, *, quick: bool = False) -> list[tuple[str, Attack
 def scenarios(seeds: int, duration_s: float, *, quick: bool = False) -> list[Scenario]:
     return [
         Scenario(road, seed, label, spec, duration_s)
-        for road in ("urban", "highway")
+        for road in SCENARIOS  # urban, then highway
         for seed in range(seeds)
         for label, spec in attack_grid(road, quick=quick)
     ]
@@ -127,34 +126,22 @@ def car_errors(seed: int, profile: VehicleProfile) -> dict[str, float]:
 
 
 def sim_config(sc: Scenario, profile: VehicleProfile) -> SimConfig:
+    car = car_errors(sc.seed, profile)
     return SimConfig(
         scenario=sc.scenario,
         duration_s=sc.duration_s,
         seed=sc.seed,
         attack=sc.attack,
-        **car_errors(sc.seed, profile),
+        true_steering_ratio=car["true_steering_ratio"],
+        true_steering_offset_deg=car["true_steering_offset_deg"],
+        speed_scale_error=car["speed_scale_error"],
     )
 
 
 def decoded(sim: SimDrive, profile: VehicleProfile) -> Drive:
     """The simulated frames and sentences decoded in memory, as load_drive decodes the files."""
-    decoder = FrameDecoder(profile)
-    samples = []
-    for frame in sim.frames:
-        try:
-            samples.append(decoder.decode(frame.frame_id, frame.data, frame.time_us / 1e6))
-        except FrameRejected:
-            pass  # the traffic the detector ignores
-    parser = NmeaParser()
-    fixes = []
-    for line in sim.gps.lines:
-        try:
-            fix = parser.feed(line)
-        except NmeaRejected:
-            continue  # no-fix epochs
-        if fix is not None:
-            fixes.append(fix)
-    return Drive(samples, fixes, len(sim.frames), {})
+    frames = (FrameRecord(f.time_us / 1e6, f.frame_id, f.data) for f in sim.frames)
+    return decode_drive(profile, frames, sim.gps.lines)
 
 
 def case_of(sc: Scenario, profile: VehicleProfile, sim: SimDrive, drive: Drive) -> Case:
@@ -173,10 +160,13 @@ def case_of(sc: Scenario, profile: VehicleProfile, sim: SimDrive, drive: Drive) 
 
 
 def run_scenario(
-    sc: Scenario, profile_path: str | Path = DEFAULT_PROFILE
+    sc: Scenario, profile_path: str | Path | None = None
 ) -> dict[str, list[dict[str, Any]]]:
-    """Every measurement of one drive: detection rows, open-loop errors (clean), fallback errors (dropout)."""
-    profile = _profile(str(profile_path))
+    """Every measurement of one drive.
+
+    Detection rows, open-loop errors (a clean drive) and fallback errors (a dropout).
+    """
+    profile = _profile(profile_path)
     sim = simulate(sim_config(sc, profile), profile)
     drive = decoded(sim, profile)
     case = case_of(sc, profile, sim, drive)
@@ -228,8 +218,17 @@ def run_scenario(
     return {"runs": runs, "open_loop": open_loop, "fallback": fallback}
 
 
+def _path(profile_path: str | Path | None) -> Path:
+    """The profile the detector uses: the given one, else the shipped demo car's."""
+    return data.profile_path() if profile_path is None else Path(profile_path)
+
+
+def _profile(profile_path: str | Path | None) -> VehicleProfile:
+    return _load_profile(str(_path(profile_path)))
+
+
 @lru_cache(maxsize=4)
-def _profile(path: str) -> VehicleProfile:
+def _load_profile(path: str) -> VehicleProfile:
     return load_profile(path)
 
 
@@ -268,7 +267,8 @@ def open_loop_errors(
     method: str,
     horizons: Sequence[float] = OPEN_LOOP_HORIZONS_S,
 ) -> list[dict[str, Any]]:
-    """Dead reckoning anchored on the truth every OPEN_LOOP_EVERY_S, then CAN only: error at each horizon."""
+    """The error at each horizon of dead reckoning on CAN alone, anchored on the truth every
+    OPEN_LOOP_EVERY_S."""
     times = [s.time for s in drive.samples]
     t0_abs = sim.config.start_time
     rows = []
@@ -322,7 +322,7 @@ Done = Callable[[int, int, Scenario], None]
 def run_matrix(
     items: Sequence[Scenario],
     *,
-    profile_path: str | Path = DEFAULT_PROFILE,
+    profile_path: str | Path | None = None,
     workers: int = 1,
     on_done: Done | None = None,
 ) -> dict[str, list[dict[str, Any]]]:
@@ -331,7 +331,7 @@ def run_matrix(
     if workers > 1:
         with ProcessPoolExecutor(max_workers=workers) as pool:
             results: Iterable[dict[str, list[dict[str, Any]]]] = pool.map(
-                run_scenario, items, [str(profile_path)] * len(items)
+                run_scenario, items, [str(_path(profile_path))] * len(items)
             )
             _collect(out, results, items, on_done)
     else:
@@ -345,7 +345,7 @@ def _collect(
     items: Sequence[Scenario],
     on_done: Done | None,
 ) -> None:
-    for n, (sc, result) in enumerate(zip(items, results), 1):
+    for n, (sc, result) in enumerate(zip(items, results, strict=True), 1):
         for key, rows in result.items():
             out[key].extend(rows)
         if on_done is not None:
@@ -353,10 +353,13 @@ def _collect(
 
 
 def example(
-    sc: Scenario, method: str, detector: str, profile_path: str | Path = DEFAULT_PROFILE
-) -> tuple[list[TracePoint], list[Event], float, float | None, float]:
-    """One drive's trace and events for a track plot: (trace, events, threshold, attack start, drive start)."""
-    profile = _profile(str(profile_path))
+    sc: Scenario, method: str, detector: str, profile_path: str | Path | None = None
+) -> tuple[list[TracePoint], list[Event], float | None, float | None, float]:
+    """One drive's trace and events for a track plot.
+
+    Returns (trace, events, threshold, attack start, drive start).
+    """
+    profile = _profile(profile_path)
     sim = simulate(sim_config(sc, profile), profile)
     case = case_of(sc, profile, sim, decoded(sim, profile))
     _, engine, events = evaluate_case(case, method, detector)
@@ -380,7 +383,7 @@ def detection_summary(
     runs: Sequence[dict[str, Any]], *, by_scenario: bool = True
 ) -> list[dict[str, Any]]:
     """Per attack label (and scenario), method and detector: rate, median and max delay."""
-    groups: dict[tuple, list[dict[str, Any]]] = {}
+    groups: dict[tuple[str, str, str, str], list[dict[str, Any]]] = {}
     for r in runs:
         if r["attack"] in NO_DETECTION:
             continue
@@ -408,7 +411,8 @@ def detection_summary(
 
 
 def false_alarm_summary(runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """False alarms per hour: on the clean drives, and over all clean time (before onsets, dropouts)."""
+    """False alarms per hour: on the clean drives, and over all clean time (before the onsets,
+    and the dropouts)."""
     out = []
     for method, detector in _pairs(runs):
         mine = [r for r in runs if r["method"] == method and r["detector"] == detector]
@@ -466,7 +470,7 @@ def open_loop_summary(open_loop: Sequence[dict[str, Any]]) -> list[dict[str, Any
 
 
 def fallback_summary(fallback: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    groups: dict[tuple, list[float]] = {}
+    groups: dict[tuple[str, str, str], list[float]] = {}
     for r in fallback:
         groups.setdefault((r["label"], r["method"], r["detector"]), [])
         if r["error_m"] is not None:
@@ -516,7 +520,8 @@ def _who(method: str, detector: str) -> str:
 
 
 def summary_table(summary: dict[str, Any]) -> str:
-    """One line per attack, pooled over both scenarios: rate, median / max delay per method x detector."""
+    """One line per attack, pooled over both scenarios: rate, median and max delay per method and
+    detector."""
     rows = summary["detection_both"]
     pairs = _pairs(rows)
     lines = [
@@ -553,15 +558,17 @@ def markdown_report(
         "",
         f"Made by `{command}`" + (f" in {elapsed_s:.0f} s." if elapsed_s is not None else "."),
         "",
-        f"- {drives} simulated drives: urban and highway, {seeds} seed(s), {duration_s:g} s each, every "
-        f"attack from {ONSET_S:g} s to the end (dropouts: their length). The paper's turn is urban only: "
-        "a highway has no intersections; it starts at the first intersection after the onset.",
-        f"- Each seed is a car whose profile ({profile.name}) is slightly wrong: true steering ratio within "
-        f"+-{RATIO_ERROR:.0%} of {profile.steering_ratio:g}, steering offset within +-{OFFSET_ERROR_DEG:g} deg, "
-        f"speed scale within +-{SPEED_SCALE_ERROR:.0%}; sensor noise and DBC quantisation as the simulator has "
-        "them. Every method and detector runs on every drive.",
-        "- Detection delay: from the onset to `spoofing_detected`. False alarms: alarms before the onset, or "
-        "any on a clean or dropout drive.",
+        f"- {drives} simulated drives: urban and highway, {seeds} seed(s), {duration_s:g} s each, "
+        f"every attack from {ONSET_S:g} s to the end (dropouts: their length). The paper's turn is "
+        "urban only: a highway has no intersections; it starts at the first intersection after the "
+        "onset.",
+        f"- Each seed is a car whose profile ({profile.name}) is slightly wrong: true steering "
+        f"ratio within +-{RATIO_ERROR:.0%} of {profile.steering_ratio:g}, steering offset within "
+        f"+-{OFFSET_ERROR_DEG:g} deg, speed scale within +-{SPEED_SCALE_ERROR:.0%}; sensor noise "
+        "and DBC quantisation as the simulator has them. Every method and detector runs on every "
+        "drive.",
+        "- Detection delay: from the onset to `spoofing_detected`. False alarms: alarms before the "
+        "onset, or any on a clean or dropout drive.",
         "",
         "| seed | true steering ratio | steering offset | speed scale error |",
         "|---|---|---|---|",
@@ -569,8 +576,8 @@ def markdown_report(
     for seed in sorted({r["seed"] for r in raw["runs"]}):
         e = car_errors(seed, profile)
         out.append(
-            f"| {seed} | {e['true_steering_ratio']:.3f} | {e['true_steering_offset_deg']:+.2f} deg | "
-            f"{e['speed_scale_error']:+.2%} |"
+            f"| {seed} | {e['true_steering_ratio']:.3f} | "
+            f"{e['true_steering_offset_deg']:+.2f} deg | {e['speed_scale_error']:+.2%} |"
         )
     out += [
         "",
@@ -587,25 +594,26 @@ def markdown_report(
         out += [
             f"### {kind}",
             "",
-            "| attack | scenario | method | detector | detected | rate | median delay | max delay | "
-            "false alarms before onset |",
+            "| attack | scenario | method | detector | detected | rate | median delay "
+            "| max delay | false alarms before onset |",
             "|---|---|---|---|---|---|---|---|---|",
         ]
         for r in (x for x in summary["detection"] if x["attack"] == kind):
             out.append(
-                f"| {r['label']} | {r['scenario']} | {r['method']} | {r['detector']} | {r['detected']}/"
-                f"{r['runs']} | {r['rate']:.0%} | {_s(r['median_delay_s'])} | {_s(r['max_delay_s'])} | "
-                f"{r['false_alarms_before_onset']} |"
+                f"| {r['label']} | {r['scenario']} | {r['method']} | {r['detector']} | "
+                f"{r['detected']}/{r['runs']} | {r['rate']:.0%} | {_s(r['median_delay_s'])} | "
+                f"{_s(r['max_delay_s'])} | {r['false_alarms_before_onset']} |"
             )
         out.append("")
     out += [
         "## False alarms",
         "",
-        "All clean time: the clean drives, the dropout drives and every attacked drive before its onset. "
-        "An alarm on a dropout drive is raised when the fix comes back and the reconstruction has drifted.",
+        "All clean time: the clean drives, the dropout drives and every attacked drive before its "
+        "onset. An alarm on a dropout drive is raised when the fix comes back and the "
+        "reconstruction has drifted.",
         "",
-        "| method | detector | clean drives: alarms / hours | per hour | dropout drives: alarms / hours | "
-        "per hour | all clean time: alarms / hours | per hour |",
+        "| method | detector | clean drives: alarms / hours | per hour "
+        "| dropout drives: alarms / hours | per hour | all clean time: alarms / hours | per hour |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in summary["false_alarms"]:
@@ -618,8 +626,9 @@ def markdown_report(
         "",
         "## Open-loop reconstruction error",
         "",
-        f"On the clean drives, from every {OPEN_LOOP_EVERY_S:g} s after {OPEN_LOOP_FIRST_S:g} s: dead reckoning "
-        "anchored on the truth, then CAN only with the (slightly wrong) profile; distance to the truth.",
+        f"On the clean drives, from every {OPEN_LOOP_EVERY_S:g} s after {OPEN_LOOP_FIRST_S:g} s: "
+        "dead reckoning anchored on the truth, then CAN only with the (slightly wrong) profile; "
+        "distance to the truth.",
         "",
         "| method | scenario | after | starts | median | p95 |",
         "|---|---|---|---|---|---|",
@@ -641,7 +650,8 @@ def markdown_report(
     for r in summary["fallback"]:
         out.append(
             f"| {r['label']} | {r['method']} | {r['detector']} | {r['measured']}/{r['n']} | "
-            f"{_s(r['median_m'], ' m', 2)} | {_s(r['p95_m'], ' m', 2)} | {_s(r['max_m'], ' m', 2)} |"
+            f"{_s(r['median_m'], ' m', 2)} | {_s(r['p95_m'], ' m', 2)} | "
+            f"{_s(r['max_m'], ' m', 2)} |"
         )
     if plots:
         out += ["", "## Plots", ""] + [f"![{p}]({p})" for p in plots]

@@ -1,4 +1,7 @@
-"""The real drives of the shared data folder, as evaluation cases (skipped when absent).
+"""Real drives, as evaluation cases, from a folder named by ``--real-data`` or $CANSPOOFD_REAL_DATA.
+
+The folder holds ``real/comma2k19_rav4_highway/`` and ``real/openxc_ford_dearborn/``; each drive
+that is there becomes cases, one that is not is left out.
 
 - comma2k19 RAV4: real CAN frames and u-blox fixes, decoded with opendbc's DBC.
 - OpenXC Ford: decoded measurements, re-encoded onto the demo DBC first
@@ -13,10 +16,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import os
+from collections.abc import Callable, Mapping
 from dataclasses import replace
 from pathlib import Path
 
+from canspoofd.data import profile_path
+from canspoofd.errors import CanspoofdError
 from canspoofd.evaluation.scoring import Case
 from canspoofd.learn.calibration import calibrate
 from canspoofd.learn.noise_estimation import FIGURES, estimate_noise, with_default_figures
@@ -25,19 +31,37 @@ from canspoofd.offline.openxc import encode, read_trace, write_encoded
 from canspoofd.offline.replay import Drive, load_drive
 from canspoofd.sim.attacks import find_turns, spoof_turn
 
-DEFAULT_SHARED_DATA = Path(__file__).resolve().parents[4] / "shared" / "data"
-PROFILES = Path(__file__).resolve().parents[3] / "dbc"
+REAL_DATA_ENV = "CANSPOOFD_REAL_DATA"
 RAV4 = Path("real") / "comma2k19_rav4_highway"
 FORD = Path("real") / "openxc_ford_dearborn" / "drivingnew.trace"
 
 
+def real_data_dir(option: Path | None, environ: Mapping[str, str] = os.environ) -> Path | None:
+    """The real-data folder: the option, else $CANSPOOFD_REAL_DATA, else none (fixtures only).
+
+    A folder that is named but does not exist is an error, not an evaluation without it.
+    """
+    if option is not None:
+        folder, named_by = option, "--real-data"
+    elif environ.get(REAL_DATA_ENV):
+        folder, named_by = Path(environ[REAL_DATA_ENV]), f"${REAL_DATA_ENV}"
+    else:
+        return None
+    if not folder.is_dir():
+        raise CanspoofdError(f"real-data folder {folder} (from {named_by}) does not exist")
+    return folder
+
+
 def real_cases(
-    shared: Path, work_dir: Path, *, log: Callable[[str], None] = lambda _: None
+    real_data: Path | None, work_dir: Path, *, log: Callable[[str], None] = lambda _: None
 ) -> list[Case]:
+    """Every real drive under ``real_data`` as cases; none when ``real_data`` is None."""
     cases: list[Case] = []
-    rav4 = shared / RAV4
+    if real_data is None:
+        return cases
+    rav4 = real_data / RAV4
     if (rav4 / "can0.log").exists():
-        profile = load_profile(PROFILES / "toyota_rav4_2018.toml")
+        profile = load_profile(profile_path("toyota_rav4_2018.toml"))
         cases.append(
             Case(
                 "comma2k19_rav4_highway",
@@ -47,15 +71,15 @@ def real_cases(
                 dropouts=True,
             )
         )
-    if (shared / FORD).exists():
-        profile = load_profile(PROFILES / "ford_openxc.toml")
-        can_log, nmea = encoded_ford(shared, work_dir)
+    if (real_data / FORD).exists():
+        profile = load_profile(profile_path("ford_openxc.toml"))
+        can_log, nmea = encoded_ford(real_data, work_dir)
         drive = load_drive(profile, can_log, nmea)
         cases.append(Case("openxc_ford_dearborn", profile, drive, source="real", dropouts=True))
         fitted = calibrate(profile, drive).apply(profile)
         log(
-            f"Ford calibrated on itself: ratio {fitted.steering_ratio}, offset {fitted.steering_offset_deg} deg, "
-            f"speed scale {fitted.speed_scale}, "
+            f"Ford calibrated on itself: ratio {fitted.steering_ratio}, "
+            f"offset {fitted.steering_offset_deg} deg, speed scale {fitted.speed_scale}, "
             + ", ".join(f"{k} {getattr(fitted.estimator, k):g}" for k in FIGURES)
         )
         cases.append(
@@ -76,14 +100,15 @@ def real_cases(
             cases.append(Case(name, other, halves[tested], source="real"))
             cases += turn_attacks(name, other, halves[tested], since=start)
     if not cases:
-        log(f"real drives not found under {shared}: evaluating the fixtures only")
+        log(f"real drives not found under {real_data}: evaluating the fixtures only")
     return cases
 
 
 def turn_attacks(
     name: str, profile: VehicleProfile, drive: Drive, *, since: float | None = None
 ) -> list[Case]:
-    """The paper's attack at each real turn of the drive, one case each (named by seconds from ``since``)."""
+    """The paper's attack at each real turn of the drive, one case each, named by its seconds
+    from ``since``."""
     turns = find_turns(drive.fixes)
     group = f"{name}: the paper's attack at each of its {len(turns)} real turns"
     origin = drive.fixes[0].time if since is None else since
@@ -101,9 +126,9 @@ def turn_attacks(
     ]
 
 
-def encoded_ford(shared: Path, work_dir: Path) -> tuple[Path, Path]:
+def encoded_ford(real_data: Path, work_dir: Path) -> tuple[Path, Path]:
     """The Ford trace as a candump log and NMEA, encoded once into ``work_dir``."""
-    profile = load_profile(PROFILES / "ford_openxc.toml")
+    profile = load_profile(profile_path("ford_openxc.toml"))
     return write_encoded(
-        encode(read_trace(shared / FORD), profile), work_dir / "openxc_ford_dearborn"
+        encode(read_trace(real_data / FORD), profile), work_dir / "openxc_ford_dearborn"
     )

@@ -3,9 +3,9 @@
 Reconstruction error is measured on fixes before the attack starts (the
 whole drive when there is none): how far trusted GPS is from the
 reconstruction it is tested against (the paper's re-anchored dead
-reckoning, or the estimator's prediction before the fix updates it). A false alarm is a spoofing_detected raised
-before the attack starts, or anywhere on a drive without one (a GPS dropout
-is not an attack).
+reckoning, or the estimator's prediction before the fix updates it). A
+false alarm is a spoofing_detected raised before the attack starts, or
+anywhere on a drive without one (a GPS dropout is not an attack).
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ from statistics import mean, median
 
 from canspoofd.core.engine import Engine
 from canspoofd.core.estimator.ekf import LAT
-from canspoofd.core.estimator.pipeline import EstimatorPipeline
 from canspoofd.data import list_fixtures
 from canspoofd.model.events import Event, GpsRestored, Position, SpoofingDetected
 from canspoofd.model.profile import VehicleProfile, load_profile
@@ -41,12 +40,10 @@ class Case:
     attack: str = "none"
     attack_start: float | None = None
     source: str = "fixture"  # fixture | real
-    group: str | None = (
-        None  # cases summarised as one row (the same attack at each turn of a drive)
-    )
-    dropouts: bool = (
-        False  # cut 30 s dropouts into it for the fallback table (the real drives as shipped)
-    )
+    # Cases summarised as one row (the same attack at each turn of a drive).
+    group: str | None = None
+    # Cut 30 s dropouts into it for the fallback table (the real drives as shipped).
+    dropouts: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -66,8 +63,8 @@ class Result:
     group: str | None = None
 
 
-def fixture_cases(directory: Path) -> list[Case]:
-    """Every bundled drive in ``directory`` (vcan_fixtures/), decoded with the profile that made it."""
+def fixture_cases(directory: Path | None = None) -> list[Case]:
+    """Every drive in ``directory`` (default: the bundled ones), with the profile that made it."""
     cases = []
     for fixture in list_fixtures(directory):
         profile = load_profile(fixture.profile_path)
@@ -89,7 +86,8 @@ def evaluate_case(
     engine = Engine(profile=case.profile, method=method, detector_name=detector, record_trace=True)
     events = replay_drive(engine, case.drive)
     start = case.attack_start if case.attack in SPOOFING_ATTACKS else None
-    # Tested while GPS was trusted: after a (false) alarm the frozen reconstruction says nothing about accuracy.
+    # Tested while GPS was trusted: after a (false) alarm the frozen reconstruction says nothing
+    # about accuracy.
     clean = [
         p.distance_m
         for p in engine.trace
@@ -126,8 +124,8 @@ def markdown_table(results: list[Result]) -> str:
     ]
     for method, fig in PAPER.items():
         lines.append(
-            f"| the paper's OpenXC drives | paper | turn | {_method(method)} | paper | {fig['mean_m']:.2f} m | "
-            f"{fig['max_m']:.2f} m | {fig['delay_s']:.0f} s | — |"
+            f"| the paper's OpenXC drives | paper | turn | {_method(method)} | paper | "
+            f"{fig['mean_m']:.2f} m | {fig['max_m']:.2f} m | {fig['delay_s']:.0f} s | — |"
         )
     done: set[tuple[str, str, str]] = set()
     for r in results:
@@ -146,16 +144,16 @@ def markdown_table(results: list[Result]) -> str:
 
 @dataclass(frozen=True, slots=True)
 class Fallback:
-    """The backup position at the end of a GPS dropout cut into a real drive, against the withheld fixes."""
+    """The backup position at the end of a GPS dropout cut into a real drive, against the fixes
+    withheld."""
 
     case: str
     method: str
     detector: str
     dropout_s: float
     errors_m: tuple[float, ...]  # one per start point
-    lag_s: float = (
-        0.0  # how much later the receiver's track was read (its latency, for the estimator)
-    )
+    # How much later the receiver's track was read (its latency, for the estimator).
+    lag_s: float = 0.0
 
 
 def dropout_fallback(
@@ -179,9 +177,8 @@ def dropout_fallback(
     lag_s = 0.0
     if detector != "paper":
         _, clean, _ = evaluate_case(case, method, detector)
-        pipeline = clean.pipeline
-        if isinstance(pipeline, EstimatorPipeline) and pipeline.estimator.filter is not None:
-            lag_s = float(pipeline.estimator.filter.s[LAT])
+        if clean.estimator is not None and clean.estimator.filter is not None:
+            lag_s = float(clean.estimator.filter.s[LAT])
     errors: list[float] = []
     start = fixes[0].time + warmup_s
     while start + dropout_s < fixes[-1].time - 1.0:
@@ -202,7 +199,8 @@ def dropout_fallback(
 def _distance_to_track(
     engine: Engine, pos: Position, fixes: list[GpsFix], lag_s: float = 0.0
 ) -> float:
-    """Distance from a position to the real track, interpolated between its fixes ``lag_s`` later."""
+    """Distance from a position to the real track, interpolated between its fixes, ``lag_s``
+    later."""
     assert engine.frame is not None
     when = pos.time + lag_s
     i = max(1, min(bisect.bisect_left([f.time for f in fixes], when), len(fixes) - 1))
@@ -216,14 +214,16 @@ def _distance_to_track(
 
 def fallback_table(rows: list[Fallback]) -> str:
     lines = [
-        "| drive | method | detector | dropouts | track read later by | mean error at the end | max |",
+        "| drive | method | detector | dropouts | track read later by | mean error at the end "
+        "| max |",
         "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         if r.errors_m:
             lines.append(
-                f"| {r.case} | {_method(r.method)} | {r.detector} | {len(r.errors_m)} x {r.dropout_s:g} s | "
-                f"{r.lag_s:.2f} s | {mean(r.errors_m):.1f} m | {max(r.errors_m):.1f} m |"
+                f"| {r.case} | {_method(r.method)} | {r.detector} | "
+                f"{len(r.errors_m)} x {r.dropout_s:g} s | {r.lag_s:.2f} s | "
+                f"{mean(r.errors_m):.1f} m | {max(r.errors_m):.1f} m |"
             )
     return "\n".join(lines)
 
@@ -236,7 +236,7 @@ def _row(
 
     errors = [m.mean_error_m for m in members if m.mean_error_m is not None]
     peaks = [m.max_error_m for m in members if m.max_error_m is not None]
-    delays = [m.detection_delay_s for m in members if m.detected]
+    delays = [m.detection_delay_s for m in members if m.detection_delay_s is not None]
     expected = [m for m in members if m.detected is not None]
     if not expected:
         delay = "—"

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import heapq
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -82,7 +82,7 @@ class Drive:
 
     samples: list[CanSample]
     fixes: list[GpsFix]
-    frames: int
+    frames: int  # frames read; a line that is not a frame is counted in ``rejected`` only
     rejected: dict[str, int]
 
     def between(self, start: float, end: float) -> Drive:
@@ -96,16 +96,29 @@ class Drive:
 
 def load_drive(profile: VehicleProfile, can_log: str | Path, nmea_file: str | Path) -> Drive:
     """Decode a drive's CAN log and NMEA file into time-ordered samples and fixes."""
+    return decode_drive(
+        profile, read_can_log(can_log), (sentence.line for sentence in read_nmea_file(nmea_file))
+    )
+
+
+def decode_drive(
+    profile: VehicleProfile, frames: Iterable[FrameRecord | BadLine], sentences: Iterable[str]
+) -> Drive:
+    """Decode frame records and NMEA lines (from files, or made in memory) into a Drive.
+
+    Samples are sorted by time (stable: equal times keep their order); fixes keep the order of
+    the sentences. Every rejection is counted in ``Drive.rejected`` under its counter's name.
+    """
     decoder = FrameDecoder(profile)
     parser = NmeaParser()
     rejected: Counter[str] = Counter()
     samples: list[CanSample] = []
-    frames = 0
-    for record in read_can_log(can_log):
-        frames += 1
+    count = 0
+    for record in frames:
         if isinstance(record, BadLine):
             rejected[f"{record.source}_{record.reason}"] += 1
             continue
+        count += 1
         try:
             samples.append(
                 decoder.decode(
@@ -115,16 +128,16 @@ def load_drive(profile: VehicleProfile, can_log: str | Path, nmea_file: str | Pa
         except FrameRejected as exc:
             rejected[f"can_{exc.reason}"] += 1
     fixes: list[GpsFix] = []
-    for sentence in read_nmea_file(nmea_file):
+    for line in sentences:
         try:
-            fix = parser.feed(sentence.line)
+            fix = parser.feed(line)
         except NmeaRejected as exc:
             rejected[f"nmea_{exc.reason}"] += 1
             continue
         if fix is not None:
             fixes.append(fix)
     samples.sort(key=lambda s: s.time)
-    return Drive(samples, fixes, frames, dict(rejected))
+    return Drive(samples, fixes, count, dict(rejected))
 
 
 def replay_drive(engine: Engine, drive: Drive) -> list[Event]:
