@@ -1,4 +1,4 @@
-"""The scenario matrix on a tiny grid: aggregates agree with the rows, the report and plots are complete."""
+"""The scenario matrix on a tiny grid: aggregates agree with the rows; report and plots whole."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import json
 import pytest
 
 from canspoofd.core import engine as engine
+from canspoofd.data import profile_path
 from canspoofd.evaluation import matrix as matrix
 from canspoofd.model.profile import load_profile
 
@@ -94,7 +95,7 @@ def test_aggregates_agree_with_the_rows(raw):
 
 
 def test_the_car_is_slightly_wrong_and_the_drives_make_sense(raw):
-    profile = load_profile(matrix.DEFAULT_PROFILE)
+    profile = load_profile(profile_path())
     for seed in range(5):
         e = matrix.car_errors(seed, profile)
         assert abs(e["true_steering_ratio"] / profile.steering_ratio - 1.0) <= matrix.RATIO_ERROR
@@ -131,7 +132,7 @@ def test_report_has_every_attack_and_plots_are_png(raw, items, tmp_path):
         seeds=1,
         duration_s=150.0,
         elapsed_s=1.0,
-        profile=load_profile(matrix.DEFAULT_PROFILE),
+        profile=load_profile(profile_path()),
         plots=plots,
     )
     for label in ("turn", "jump 30 m", "drift 3 m/s"):
@@ -149,3 +150,22 @@ def test_two_runs_give_the_same_json_whatever_the_workers(raw, items):
     again = matrix.run_matrix(items, workers=2)
     assert json.dumps(again, sort_keys=True) == json.dumps(raw, sort_keys=True)
     assert json.dumps(matrix.summarise(again)) == json.dumps(matrix.summarise(raw))
+
+
+def test_a_simulated_drive_decodes_in_memory_as_its_files_do(tmp_path):
+    """The matrix decodes in memory what ``load_drive`` reads from the written files: the same
+    samples and fixes, through the one decoder (``offline.replay.decode_drive``)."""
+    from canspoofd.offline.replay import load_drive
+    from canspoofd.sim.simulate import write_drive
+
+    profile = load_profile(profile_path())
+    sc = next(s for s in matrix.scenarios(1, 120.0) if s.label == "dropout 30 s")
+    sim = matrix.simulate(matrix.sim_config(sc, profile), profile)
+    in_memory = matrix.decoded(sim, profile)
+    log, nmea, _ = write_drive(sim, tmp_path / "drive", command=["test"], profile_path="demo")
+    from_files = load_drive(profile, log, nmea)
+    assert in_memory.frames == from_files.frames == len(sim.frames)
+    assert in_memory.samples == from_files.samples and len(in_memory.samples) > 10_000
+    assert in_memory.fixes == from_files.fixes and len(in_memory.fixes) > 300
+    assert in_memory.rejected == from_files.rejected
+    assert in_memory.rejected["can_unknown_id"] > 0  # the traffic the detector ignores

@@ -1,4 +1,5 @@
-"""The real drives in ../shared/data (skipped when absent): no false alarm, and the paper's attack on real turns."""
+"""The real drives in ../shared/data (skipped when absent): no false alarm, and the paper's
+attack on real turns; and where the real-data folder may come from."""
 
 from __future__ import annotations
 
@@ -70,7 +71,7 @@ def test_paper_attack_on_every_real_ford_turn_is_detected(cases, method):
     results = [evaluate_case(c, method)[0] for c in attacked]
     assert all(r.false_alarms == 0 for r in results)
     assert all(r.detected for r in results), [r.case for r in results if not r.detected]
-    # The paper: 18 s (Method I) and 15 s (Method II) to detect; every turn here is at least as quick.
+    # The paper: 18 s (Method I) and 15 s (Method II) to detect; no turn here is slower.
     assert max(r.detection_delay_s for r in results) <= PAPER[method]["delay_s"]
 
 
@@ -95,3 +96,22 @@ def test_each_ford_half_is_also_run_with_figures_estimated_on_the_other(cases):
             for k in FIGURES
         )
         assert case.profile.steering_ratio == shipped.profile.steering_ratio  # the car as shipped
+
+
+def test_real_data_comes_only_from_the_option_or_the_environment(tmp_path):
+    from canspoofd.errors import CanspoofdError
+    from canspoofd.evaluation.real_drives import REAL_DATA_ENV, real_data_dir
+
+    other = tmp_path / "other"
+    other.mkdir()
+    assert real_data_dir(None, environ={}) is None
+    assert real_cases(None, tmp_path) == []
+    assert real_data_dir(None, environ={REAL_DATA_ENV: str(tmp_path)}) == tmp_path
+    assert real_data_dir(other, environ={REAL_DATA_ENV: str(tmp_path)}) == other  # option first
+    with pytest.raises(CanspoofdError, match=r"real-data folder .*nope \(from --real-data\)"):
+        real_data_dir(tmp_path / "nope", environ={})
+    with pytest.raises(CanspoofdError, match=rf"\(from \${REAL_DATA_ENV}\) does not exist"):
+        real_data_dir(None, environ={REAL_DATA_ENV: str(tmp_path / "nope")})
+    messages: list[str] = []
+    assert real_cases(other, tmp_path, log=messages.append) == []  # a folder without drives
+    assert messages == [f"real drives not found under {other}: evaluating the fixtures only"]
