@@ -164,3 +164,88 @@ def test_calibrate_writes_a_profile_that_loads(tmp_path):
     profile = load_profile(out)
     assert profile.dbc_path == (REPO / "dbc" / "canspoofd_demo.dbc").resolve()
     assert 11.0 <= profile.steering_ratio <= 14.0 and len(profile.regression_coeffs) == 4
+
+
+def without_matplotlib(*args: str, cwd) -> subprocess.CompletedProcess:
+    """canspoofd in a Python where ``import matplotlib`` fails (as without the plot extra);
+    stderr merged into stdout, unbuffered, so the order of the lines is the order they were
+    written."""
+    code = (
+        "import sys; sys.modules['matplotlib'] = None; from canspoofd.cli import main; "
+        "sys.exit(main(sys.argv[1:]))"
+    )
+    return subprocess.run(
+        [sys.executable, "-u", "-c", code, *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        cwd=cwd,
+        timeout=300,
+    )
+
+
+def test_demo_without_matplotlib_warns_first_then_prints_the_alerts(tmp_path):
+    png = tmp_path / "demo.png"
+    done = without_matplotlib("demo", "--out", str(png), cwd=tmp_path)
+    assert done.returncode == 0, done.stdout
+    lines = done.stdout.splitlines()
+    warning = next(i for i, line in enumerate(lines) if "matplotlib is not installed" in line)
+    first_alert = next(i for i, line in enumerate(lines) if "SPOOFING DETECTED" in line)
+    assert warning < first_alert  # checked before the replay, not after it
+    assert "pip install 'canspoofd[plot]'" in lines[warning]
+    assert "after the attack began" in done.stdout and not png.exists()
+
+
+def test_evaluate_with_plots_without_matplotlib_warns_and_scores(tmp_path):
+    one = tmp_path / "one"
+    one.mkdir()
+    for suffix in (".log", ".nmea", ".json"):
+        (one / f"attack_jump{suffix}").write_bytes((FIXTURES / f"attack_jump{suffix}").read_bytes())
+    (tmp_path / "dbc").symlink_to(PROFILES)  # the fixture names dbc/demo.toml beside its folder
+    done = without_matplotlib("evaluate", "--fixtures-dir", "one", "--out", "res", cwd=tmp_path)
+    assert done.returncode == 0, done.stdout
+    assert "matplotlib is not installed, so no plots" in done.stdout
+    assert done.stdout.count("| attack_jump |") == 4 and not (tmp_path / "res" / "plots").exists()
+
+
+def test_evaluate_of_nothing_is_an_error_that_says_what_to_pass(tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    done = canspoofd(
+        "evaluate", "--no-plots", "--fixtures-dir", str(empty), "--out", str(tmp_path / "out")
+    )
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("canspoofd: error: nothing to evaluate")
+    assert "--fixtures-dir DIR" in lines[0] and "--real-data DIR" in lines[0]
+    assert not (tmp_path / "out").exists()
+
+
+def test_evaluate_refuses_a_real_data_folder_that_does_not_exist(tmp_path):
+    done = canspoofd("evaluate", "--no-plots", "--real-data", str(tmp_path / "nope"))
+    assert done.returncode == 2
+    assert f"real-data folder {tmp_path / 'nope'} (from --real-data) does not exist" in done.stderr
+
+
+def test_simulate_and_encode_openxc_default_to_the_bundled_profiles(tmp_path):
+    from canspoofd.data import profile_path
+
+    done = subprocess.run(
+        [sys.executable, "-m", "canspoofd", "simulate", "--out", "d", "--duration", "15"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr
+    meta = json.loads((tmp_path / "d.json").read_text())
+    assert meta["profile"] == str(profile_path("demo.toml"))
+    assert f"--profile {profile_path('demo.toml')}" in meta["command"]
+    trace = tmp_path / "t.trace"
+    trace.write_text(
+        '1400000000.0: {"name": "vehicle_speed", "value": 36.0}\n'
+        '1400000000.1: {"name": "steering_wheel_angle", "value": 2.0}\n'
+    )
+    done = canspoofd("encode-openxc", str(trace), "--out", str(tmp_path / "e"))
+    assert done.returncode == 0, done.stderr
+    assert "1 speed + 1 steering frames" in done.stdout
