@@ -18,6 +18,7 @@ from statistics import mean, median
 
 from canspoofd.core.engine import Engine
 from canspoofd.core.estimator.ekf import LAT
+from canspoofd.core.estimator.pipeline import EstimatorPipeline
 from canspoofd.data import list_fixtures
 from canspoofd.model.events import Event, GpsRestored, Position, SpoofingDetected
 from canspoofd.model.profile import VehicleProfile, load_profile
@@ -177,8 +178,9 @@ def dropout_fallback(
     lag_s = 0.0
     if detector != "paper":
         _, clean, _ = evaluate_case(case, method, detector)
-        if clean.estimator is not None and clean.estimator.filter is not None:
-            lag_s = float(clean.estimator.filter.s[LAT])
+        pipeline = clean.pipeline
+        if isinstance(pipeline, EstimatorPipeline) and pipeline.estimator.filter is not None:
+            lag_s = float(pipeline.estimator.filter.s[LAT])
     errors: list[float] = []
     start = fixes[0].time + warmup_s
     while start + dropout_s < fixes[-1].time - 1.0:
