@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import TextIO
 
 from canspoofd.core.decode import FrameDecoder
-from canspoofd.core.engine import DEFAULT_DETECTOR, DETECTORS, METHODS, Engine, RejectHook
+from canspoofd.core.engine import DEFAULT_DETECTOR, DETECTORS, METHODS, Engine, Mode, RejectHook
 from canspoofd.model.profile import VehicleProfile, load_profile
 
 
@@ -76,7 +76,7 @@ def can_plot(what: str) -> bool:
 def make_engine(
     args: argparse.Namespace,
     *,
-    mode: str,
+    mode: Mode,
     profile: VehicleProfile | None = None,
     on_reject: RejectHook | None = None,
 ) -> Engine:
