@@ -32,7 +32,7 @@ import numpy as np
 
 from canspoofd import data
 from canspoofd.core import engine as engine_module
-from canspoofd.core.engine import Engine, TracePoint, build_model
+from canspoofd.core.engine import DetectorName, Engine, Method, TracePoint, build_model
 from canspoofd.core.kinematics import Pose
 from canspoofd.core.paper.integrator import StreamingIntegrator
 from canspoofd.evaluation.scoring import Case, evaluate_case
@@ -242,7 +242,7 @@ def _truth_xy(sim: SimDrive, t_abs: float) -> tuple[float, float]:
 
 
 def fallback_error(
-    sim: SimDrive, profile: VehicleProfile, drive: Drive, method: str, detector: str
+    sim: SimDrive, profile: VehicleProfile, drive: Drive, method: Method, detector: DetectorName
 ) -> tuple[float | None, float | None]:
     """Distance from the last reconstructed position before ``gps_restored`` to the truth then."""
     events = replay_drive(
@@ -264,7 +264,7 @@ def open_loop_errors(
     sim: SimDrive,
     drive: Drive,
     profile: VehicleProfile,
-    method: str,
+    method: Method,
     horizons: Sequence[float] = OPEN_LOOP_HORIZONS_S,
 ) -> list[dict[str, Any]]:
     """The error at each horizon of dead reckoning on CAN alone, anchored on the truth every
@@ -353,7 +353,7 @@ def _collect(
 
 
 def example(
-    sc: Scenario, method: str, detector: str, profile_path: str | Path | None = None
+    sc: Scenario, method: Method, detector: DetectorName, profile_path: str | Path | None = None
 ) -> tuple[list[TracePoint], list[Event], float | None, float | None, float]:
     """One drive's trace and events for a track plot.
 

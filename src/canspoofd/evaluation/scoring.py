@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from statistics import mean, median
 
-from canspoofd.core.engine import Engine
+from canspoofd.core.engine import DetectorName, Engine, Method
 from canspoofd.core.estimator.ekf import LAT
 from canspoofd.core.estimator.pipeline import EstimatorPipeline
 from canspoofd.data import list_fixtures
@@ -82,7 +82,7 @@ def fixture_cases(directory: Path | None = None) -> list[Case]:
 
 
 def evaluate_case(
-    case: Case, method: str, detector: str = "paper"
+    case: Case, method: Method, detector: DetectorName = "paper"
 ) -> tuple[Result, Engine, list[Event]]:
     engine = Engine(profile=case.profile, method=method, detector_name=detector, record_trace=True)
     events = replay_drive(engine, case.drive)
@@ -159,8 +159,8 @@ class Fallback:
 
 def dropout_fallback(
     case: Case,
-    method: str,
-    detector: str,
+    method: Method,
+    detector: DetectorName,
     *,
     dropout_s: float = 30.0,
     every_s: float = 5.0,
