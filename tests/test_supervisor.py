@@ -97,9 +97,10 @@ def test_an_error_not_retried_ends_the_loop() -> None:
             "can", link, get_logger("can"), retry_on=(FileNotFoundError,), sleep=no_sleep
         )
         await link.failure.put(OSError(errno.ENETDOWN, "down"))
-        with pytest.raises(PermissionError):
+        with capture_logs() as logs, pytest.raises(PermissionError):
             await supervisor.run()
         assert supervisor.state is SourceState.DOWN and supervisor.reconnects == 0
+        assert [entry["event"] for entry in logs] == ["can_down"]
 
     asyncio.run(asyncio.wait_for(main(), 10))
 
