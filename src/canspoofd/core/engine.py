@@ -112,7 +112,8 @@ def build_pipeline(
     p_false: float | None = None,
     on_assessment: AssessmentHook | None = None,
 ) -> Pipeline:
-    """The pipeline ``detector`` names, on the integrator's model and time base.
+    """The pipeline ``detector`` names, on ``method``'s motion model; the paper's reads its dead
+    reckoning from ``integrator``, which the engine feeds.
 
     ``threshold_m`` and ``consecutive`` override the paper's rule, ``p_false`` the consistency
     tests' false-alarm rate (0 trusts every fix); ``on_assessment`` sees every fix the estimator
