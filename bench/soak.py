@@ -70,7 +70,7 @@ CLEAR_TIME_TOLERANCE_S = 2.0
 
 
 class DriveClock:
-    """``canspoofd.sources.clock.Clock`` reading the drive's time, set by the feeder: monotonic() == wall()."""
+    """A ``sources.clock.Clock`` on the drive's time, set by the feeder: monotonic() == wall()."""
 
     def __init__(self, start_s: float) -> None:
         self.now_s = start_s
@@ -229,7 +229,8 @@ class Feeder:
             print(
                 f"  sim {(self.clock.now_s - START_TIME) / 3600.0:6.3f} h  real {elapsed:7.1f} s  "
                 f"x{(self.clock.now_s - self._sim0) / max(elapsed, 1e-9):5.1f}  "
-                f"rss {s.rss_kb / 1024 if s else 0:5.1f} MB  fds {s.fds if s else 0}  tasks {s.tasks if s else 0}",
+                f"rss {s.rss_kb / 1024 if s else 0:5.1f} MB  fds {s.fds if s else 0}  "
+                f"tasks {s.tasks if s else 0}",
                 file=sys.stderr,
                 flush=True,
             )
@@ -424,7 +425,9 @@ def same_alarms(live: list[tuple[str, float, str]], offline: list[tuple[str, flo
         )
         return a[0] == b[0] and a[2] == b[2] and abs(a[1] - b[1]) <= tolerance
 
-    return len(live) == len(offline) and all(close(a, b) for a, b in zip(live, offline))
+    return len(live) == len(offline) and all(
+        close(a, b) for a, b in zip(live, offline, strict=True)
+    )
 
 
 def report(result: SoakResult, *, max_rss_mb: float, speedup: float) -> list[str]:
@@ -435,12 +438,14 @@ def report(result: SoakResult, *, max_rss_mb: float, speedup: float) -> list[str
     rss = [s.rss_kb for s in samples]
     print(
         f"soak: {result.sim_s / 3600.0:.2f} h simulated in {result.real_s:.0f} s real "
-        f"(x{result.sim_s / max(result.real_s, 1e-9):.1f}, asked x{speedup:g}), {result.inputs} inputs, "
+        f"(x{result.sim_s / max(result.real_s, 1e-9):.1f}, asked x{speedup:g}), "
+        f"{result.inputs} inputs, "
         f"{len(samples)} samples"
     )
     print(
         f"  RSS: start {rss[0] / 1024:.1f} MB, after warm-up {steady[0].rss_kb / 1024:.1f} MB, "
-        f"max {max(rss) / 1024:.1f} MB, end {rss[-1] / 1024:.1f} MB (anonymous: {steady[0].anon_kb / 1024:.1f} "
+        f"max {max(rss) / 1024:.1f} MB, end {rss[-1] / 1024:.1f} MB "
+        f"(anonymous: {steady[0].anon_kb / 1024:.1f} "
         f"-> {samples[-1].anon_kb / 1024:.1f} MB)"
     )
     print(
@@ -449,9 +454,10 @@ def report(result: SoakResult, *, max_rss_mb: float, speedup: float) -> list[str
         f"{min(s.tasks for s in samples)}..{max(s.tasks for s in samples)}"
     )
     print(f"  alarms: live {len(result.live_alarms)}, offline replay {len(result.offline_alarms)}")
-    for live, offline in zip(result.live_alarms, result.offline_alarms):
+    for live, offline in zip(result.live_alarms, result.offline_alarms, strict=False):
         print(
-            f"    live {live[0]:18} {live[1] - START_TIME:10.2f} s {live[2]:15} | offline {offline[0]:18} "
+            f"    live {live[0]:18} {live[1] - START_TIME:10.2f} s {live[2]:15} "
+            f"| offline {offline[0]:18} "
             f"{offline[1] - START_TIME:10.2f} s {offline[2]:15} | {live[1] - offline[1]:+6.2f} s"
         )
     for extra in result.live_alarms[len(result.offline_alarms) :]:

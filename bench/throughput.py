@@ -1,7 +1,8 @@
 """Replay throughput and memory: how many candump frames per second the full pipeline takes.
 
 Figures are ratios within one run (this machine is noisy): the full replay
-(parse + DBC decode + integrate or filter + test), per method and detector, against parsing the log alone.
+(parse + DBC decode + integrate or filter + test), per method and detector, against
+parsing the log alone.
 Run: make bench   (or .venv/bin/python bench/throughput.py [CAN_LOG NMEA PROFILE])
 """
 
@@ -65,7 +66,7 @@ def main(argv: list[str]) -> int:
     print(f"parse only:            {frames / t_parse:10.0f} frames/s")
     for detector in DETECTORS:
         for method in METHODS:
-            t_full = best_of(3, lambda: full(method, detector))
+            t_full = best_of(3, lambda m=method, d=detector: full(m, d))
             print(
                 f"full replay, {method:10s} {detector:11s} {frames / t_full:10.0f} frames/s  "
                 f"({t_full / t_parse:.2f}x the parse time)"

@@ -122,7 +122,7 @@ def parse_ddmmyy(text: str) -> dt.date:
 
 
 def parse_zda_date(day: str, month: str, year: str) -> dt.date:
-    """ZDA's day, month and four-digit year, held to the years RMC's ``ddmmyy`` can write (2000-2099)."""
+    """ZDA's day, month and four-digit year, within what RMC's ``ddmmyy`` writes (2000-2099)."""
     for text, name in ((day, "day"), (month, "month"), (year, "year")):
         _require(text.isascii() and text.isdigit(), "parse_error", f"ZDA {name} {text!r}")
     try:
@@ -213,7 +213,7 @@ class DayClock:
 
 
 def _nearest_day(tod: TimeOfDay, received: float) -> float:
-    """The UTC of ``tod`` on the day (yesterday, today, tomorrow) that puts it nearest ``received``."""
+    """The UTC of ``tod`` on the day (yesterday, today or tomorrow) nearest ``received``."""
     midnight = math.floor(received / SECONDS_PER_DAY) * SECONDS_PER_DAY
     candidates = (midnight + day * SECONDS_PER_DAY + tod.seconds for day in (-1, 0, 1))
     return min(candidates, key=lambda utc: abs(utc - received))
@@ -376,7 +376,7 @@ class _Fields:
 
 
 def _kind(msg: pynmea2.NMEASentence) -> str:
-    """The counter key of a sentence taken without a fix: ``gsa``, ``pubx`` (proprietary), ``query``."""
+    """The counter key of a sentence taken without a fix: ``gsa``, ``pubx``, ``query``."""
     if isinstance(msg, pynmea2.TalkerSentence):
         return str(msg.sentence_type).lower()
     if isinstance(msg, pynmea2.ProprietarySentence):
