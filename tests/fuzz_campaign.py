@@ -370,7 +370,7 @@ def demo_profile() -> VehicleProfile:
     return load_profile(PROFILE_PATH)
 
 
-# Drives beside the bundled fixtures (simulated ones): name -> path prefix of PREFIX.log / PREFIX.nmea.
+# Drives beside the bundled fixtures (simulated ones): name -> prefix of PREFIX.log / PREFIX.nmea.
 _PREFIXES: dict[str, Path] = {}
 
 
@@ -404,7 +404,8 @@ def simulated_drive(
     switch_s: float = 20.0,
     **config: object,
 ) -> str:
-    """A clean drive from ``canspoofd.sim.simulate``, written under ``directory`` and registered as ``name``.
+    """A clean drive from ``canspoofd.sim.simulate``, written under ``directory``, registered as
+    ``name``.
 
     With several rates the receiver switches between them every ``switch_s`` seconds: the same
     car (a seed gives one route and one drive whatever the rate), each span's epochs from the
@@ -497,7 +498,7 @@ def _merged(
     )
 
 
-# -- sentences --------------------------------------------------------------------------------------
+# -- sentences -------------------------------------------------------------------------------------
 
 
 def fields_of(line: str) -> list[str]:
@@ -551,7 +552,8 @@ def nmea_clock(utc: float) -> tuple[str, str]:
 
 
 def hostile_lines(hostile: Hostile, line: str, utc: float) -> list[str]:
-    """What the spoofer sends instead of ``line`` (one epoch's RMC or GGA at receiver time ``utc``)."""
+    """What the spoofer sends instead of ``line`` (one epoch's RMC or GGA at receiver time
+    ``utc``)."""
     kind, value, stype = hostile.kind, hostile.value, sentence_type(line)
     idx = RMC_FIELDS if stype == "RMC" else GGA_FIELDS
     hhmmss, ddmmyy = nmea_clock(utc)
@@ -581,7 +583,8 @@ def hostile_lines(hostile: Hostile, line: str, utc: float) -> list[str]:
         return [with_fields(line, {idx["status"]: value})] if stype == "RMC" else [line]
     if kind == "leap_second":
         # A receiver's UTC over a leap second: one more second, 23:59:60, then every label a second
-        # behind the time that does not leap (GPS time, the monotonic clock a live daemon stamps by).
+        # behind the time that does not leap (GPS time, the monotonic clock a live daemon stamps
+        # by).
         before = dt.datetime.fromtimestamp(round(utc - 1.0, 2), tz=dt.UTC)
         label, date = nmea_clock(utc - 1.0)
         if (before.hour, before.minute, before.second) == (23, 59, 59):
@@ -600,7 +603,7 @@ def hostile_lines(hostile: Hostile, line: str, utc: float) -> list[str]:
     return [line]
 
 
-# -- one case ---------------------------------------------------------------------------------------
+# -- one case --------------------------------------------------------------------------------------
 
 
 def _strict_json(text: str) -> object:
@@ -642,7 +645,8 @@ class _Input:
 
 
 def case_inputs(case: Case) -> tuple[list[_Input], list[str]]:
-    """The case's inputs from start_s to stop_s, in arrival order, and the hostile lines among them."""
+    """The case's inputs from start_s to stop_s, in arrival order, and the hostile lines among
+    them."""
     base = base_drive(case.drive)
     start, stop = base.t0 + case.start_s, base.t0 + case.stop_s
     hostile_at, attack_at = base.t0 + case.hostile_at_s, base.t0 + case.attack_at_s
@@ -953,14 +957,14 @@ def _interesting_counts(engine: Engine) -> dict[str, int]:
     }
 
 
-# -- the campaign -----------------------------------------------------------------------------------
+# -- the campaign ----------------------------------------------------------------------------------
 
 DRIVES = ("clean_urban", "clean_highway")
 START_TIMES_S = (40.0, 70.0, 100.0)
 
 
 def hostile_space() -> list[Hostile]:
-    """Every (kind, target, value) the campaign knows, once each (persistence is chosen per case)."""
+    """Every (kind, target, value) the campaign knows, once each (the persistence is per case)."""
     space: list[Hostile] = []
     for target in ("speed", "course", "mode"):
         space += [Hostile("rmc_field", v, target=target) for v in FIELD_VALUES[target]]
@@ -994,7 +998,7 @@ def _persistence_for(h: Hostile, rng: random.Random) -> Persistence:
 
 
 def hostile_cycle(rng: random.Random) -> Iterator[Hostile]:
-    """The whole space in a shuffled order, again and again, each with a persistence drawn for it."""
+    """The whole space in a shuffled order, again and again, each with a persistence drawn."""
     space = hostile_space()
     while True:
         rng.shuffle(space)
@@ -1028,7 +1032,8 @@ def random_case(rng: random.Random, hostile: Hostile) -> Case:
 
 
 def shrink(failure: Failure) -> Failure:
-    """A smaller case that fails the same way: one hostile epoch, a clean start, a 111 m jump, replay."""
+    """A smaller case that fails the same way: one hostile epoch, a clean start, a 111 m jump,
+    replay."""
     case = failure.case
     candidates = []
     if case.hostile is not None and case.hostile.persistence != "once":
@@ -1130,7 +1135,8 @@ def print_report(
         if shrink_failures:
             failure = shrink(failure)
         print(
-            f"\n[{key[0]}] x{count}: {failure.case.hostile.describe() if failure.case.hostile else '-'}",
+            f"\n[{key[0]}] x{count}: "
+            f"{failure.case.hostile.describe() if failure.case.hostile else '-'}",
             file=out,
         )
         print(f"  {failure.detail.splitlines()[0][:300]}", file=out)

@@ -12,6 +12,7 @@ real time (the engine's time is the receive time), about 4 s.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import errno
 import json
@@ -108,10 +109,9 @@ class Pty:
         self.name = os.ttyname(self.slave)
 
     def write(self, text: str) -> None:
-        try:
+        # The daemon may be between ports: a real receiver's bytes would be lost too.
+        with contextlib.suppress(OSError):
             os.write(self.master, text.encode())
-        except (BlockingIOError, OSError):
-            pass  # the daemon is between ports: a real receiver's bytes would be lost too
 
     def write_bytes(self, data: bytes) -> None:
         """All of ``data``, or an error: for tests that must know every byte was sent."""
@@ -121,10 +121,8 @@ class Pty:
 
     def close(self) -> None:
         for fd in (self.master, self.slave):
-            try:
+            with contextlib.suppress(OSError):
                 os.close(fd)
-            except OSError:
-                pass
 
 
 def point_link(link: Path, target: str) -> None:
@@ -302,7 +300,7 @@ def test_live_drive_detects_jump_and_survives_faults(tmp_path):
         return daemon, summary, first, second
 
     try:
-        daemon, summary, first, second = asyncio.run(asyncio.wait_for(main(), 45))
+        _, summary, first, second = asyncio.run(asyncio.wait_for(main(), 45))
     finally:
         for p in ptys:
             p.close()
@@ -449,8 +447,8 @@ def test_startup_errors_are_one_line(args, expected):
 
 
 def test_process_sigterm_exit_zero(tmp_path):
-    """The real entry point: READY over $NOTIFY_SOCKET, SIGHUP after a rotation of --events, SIGTERM,
-    summary on stdout, status 0."""
+    """The real entry point: READY over $NOTIFY_SOCKET, SIGHUP after a rotation of --events,
+    SIGTERM, summary on stdout, status 0."""
     pty = Pty()
     notify = NotifySocket(tmp_path / "notify.sock")
     events = tmp_path / "events.jsonl"

@@ -80,16 +80,16 @@ def test_an_unwritable_state_dir_is_logged_not_fatal(demo_profile, tmp_path):
 def test_a_hostile_state_file_is_refused_counted_and_not_saved_back(
     demo_profile, tmp_path, ratio, status
 ):
-    """A ratio no learning could reach: the configured car stands, the summary says why, the file stays."""
+    """A ratio no learning could reach: the configured car stands, the summary says why, the file
+    stays."""
     vehicle = json.dumps({"name": demo_profile.name, "dbc_path": str(demo_profile.dbc_path)})
     text = (
-        f'{{"schema": 1, "vehicle": {vehicle}, "steering_ratio": {ratio}, "steering_offset_deg": 0, '
-        '"speed_scale": 1, "spans_used": 5}'
+        f'{{"schema": 1, "vehicle": {vehicle}, "steering_ratio": {ratio}, '
+        '"steering_offset_deg": 0, "speed_scale": 1, "spans_used": 5}'
     )
     state_path(tmp_path).write_text(text)
-    daemon = _daemon(
-        demo_profile, tmp_path
-    )  # used to raise OverflowError: exit 1, restarted forever
+    # Neither stops the daemon (an exit 1 that systemd would restart forever).
+    daemon = _daemon(demo_profile, tmp_path)
     assert daemon.engine.profile.steering_ratio == demo_profile.steering_ratio
     assert daemon.summary().counts[status] == 1
     daemon.save_learned()  # nothing learned this run: the refused file is not rewritten either
@@ -98,7 +98,7 @@ def test_a_hostile_state_file_is_refused_counted_and_not_saved_back(
 
 @pytest.fixture
 def tiny_tmpfs(tmp_path):
-    """A 16 KiB tmpfs: a disk that really fills up (needs mount rights: root, or a user namespace)."""
+    """A 16 KiB tmpfs: a disk that really fills up (mount rights: root or a user namespace)."""
     mountpoint = tmp_path / "tiny"
     mountpoint.mkdir()
     if shutil.which("mount") is None:

@@ -54,7 +54,7 @@ BOOT_S = 1000.0  # the monotonic clock at the drive's start: any value, it only 
 
 
 class SteppingClock:
-    """The daemon's clock in these tests: monotonic() follows the drive, wall() adds the steps so far."""
+    """The daemon's clock in these tests: monotonic() follows the drive, wall() adds the steps."""
 
     def __init__(self, start_s: float) -> None:
         self._start_s = start_s
@@ -123,7 +123,8 @@ def as_received(lines: list[str]) -> bytes:
 
 
 class FixturePlayer:
-    """Plays epochs into a running daemon, one at a time, each taken whole before the clock moves."""
+    """Plays epochs into a running daemon, one at a time, each taken whole before the clock
+    moves."""
 
     def __init__(self, daemon: Daemon, clock: SteppingClock, sender: can.BusABC, pty: Pty) -> None:
         self.daemon, self.clock, self.sender, self.pty = daemon, clock, sender, pty
@@ -171,15 +172,15 @@ class FixturePlayer:
 
 
 def fixture_config(tmp_path: Path, clock: SteppingClock, **overrides) -> DaemonConfig:
-    settings = dict(
-        profile=load_profile(DEMO),
-        iface=f"faults-{uuid.uuid4().hex[:8]}",
-        gps=str(tmp_path / "gps"),
-        can_interface="virtual",
-        alert_socket=None,
-        log_events=False,
-        clock=clock,
-    )
+    settings = {
+        "profile": load_profile(DEMO),
+        "iface": f"faults-{uuid.uuid4().hex[:8]}",
+        "gps": str(tmp_path / "gps"),
+        "can_interface": "virtual",
+        "alert_socket": None,
+        "log_events": False,
+        "clock": clock,
+    }
     settings.update(overrides)
     return DaemonConfig(**settings)  # type: ignore[arg-type]
 
@@ -257,7 +258,7 @@ sys.stdin.readline()  # go
 held = []
 for _ in range(int(sys.argv[2])):
     s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    s.connect(sys.argv[1])  # blocking: a full backlog waits for the daemon (non-blocking gets EAGAIN)
+    s.connect(sys.argv[1])  # blocking: a full backlog waits (a non-blocking one gets EAGAIN)
     held.append(s)
 print(len(held), flush=True)
 sys.stdin.readline()  # done
@@ -401,7 +402,8 @@ def test_an_accept_without_descriptors_is_counted_and_retried(tmp_path):
 
 
 def test_library_logs_are_counted_json_not_a_flood():
-    """asyncio's (and any library's) stdlib logging comes out as structlog JSON, rate-limited per message."""
+    """asyncio's (and any library's) stdlib logging comes out as structlog JSON, rate-limited per
+    message."""
     logs = io.StringIO()
     configure(json=True, stream=logs)
     root = logging.getLogger()
@@ -475,7 +477,8 @@ def test_sighup_reopens_the_events_file_after_a_rotation(tmp_path):
 
 
 def test_events_on_a_full_disk_are_counted_and_detection_goes_on(tmp_path):
-    """/dev/full fails every write with ENOSPC: the jump is still detected, each lost event counted."""
+    """/dev/full fails every write with ENOSPC: the jump is still detected, each lost event
+    counted."""
     pty = Pty()
     (tmp_path / "gps").symlink_to(pty.name)
     epochs = load_epochs("attack_jump", demo_frame_ids(), until_s=62.0)
@@ -496,7 +499,7 @@ def test_events_on_a_full_disk_are_counted_and_detection_goes_on(tmp_path):
         return await asyncio.wait_for(run, 10), collector
 
     try:
-        summary, collector = asyncio.run(asyncio.wait_for(main(), 60))
+        summary, _ = asyncio.run(asyncio.wait_for(main(), 60))
     finally:
         structlog.reset_defaults()
         pty.close()
@@ -537,7 +540,8 @@ def play_until_detected(
     on_epoch: OnEpoch = lambda _s: None,
     encode: Callable[[list[str]], bytes] | None = None,
 ) -> Summary:
-    """An attack fixture through the daemon (CAN on a virtual bus, NMEA on the pty) until it is detected."""
+    """An attack fixture through the daemon (CAN on a virtual bus, NMEA on the pty) until it is
+    detected."""
 
     async def main() -> Summary:
         daemon, stop, run, collector = await start_daemon(config)
@@ -582,7 +586,8 @@ def test_ubx_between_sentences_costs_no_sentence_and_the_attack_is_detected(tmp_
 
 
 def can_error_frame(error_class: int, controller: int = 0) -> can.Message:
-    """What SocketCAN delivers (linux/can/error.h): the class in the ID, the controller's detail in data[1]."""
+    """What SocketCAN delivers (linux/can/error.h): the class in the ID, the controller's detail in
+    data[1]."""
     return can.Message(
         is_error_frame=True,
         arbitration_id=error_class,
@@ -600,7 +605,7 @@ def test_error_passive_and_bus_off_mid_drive_are_reported_and_detection_goes_on(
     epochs = load_epochs("attack_jump", demo_frame_ids(), until_s=62.0)
     clock = SteppingClock(epochs[0].time_s)
     # No ID filter on the daemon's virtual bus: on SocketCAN the ID filters do not apply to error
-    # frames (CAN_RAW_ERR_FILTER does), but python-can's software filter for virtual would drop them.
+    # frames (CAN_RAW_ERR_FILTER does), but python-can's software filter for virtual drops them.
     channel = f"faults-{uuid.uuid4().hex[:8]}"
     config = fixture_config(
         tmp_path,
