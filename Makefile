@@ -1,6 +1,7 @@
 # Two commands do all the set-up on a fresh machine:
 #   make demo   - build the venv, replay a bundled attacked drive, print alerts, write out/demo.png
 #   make test   - build the venv, run every test tier (unit, golden replay, real data, live, vcan)
+# and, while developing, make test-fast: the host tests not marked slow, about a minute.
 PYTHON ?= python3
 VENV   ?= .venv
 PY      = $(VENV)/bin/python
@@ -16,13 +17,20 @@ $(VENV)/.stamp: pyproject.toml
 demo: $(VENV)/.stamp
 	$(VENV)/bin/canspoofd demo
 
+# pytest-xdist workers for the host tiers: one per core (PYTEST_WORKERS=0 runs in this process).
+# loadgroup keeps the tests that share a computation on one worker (tests/conftest.py).
+PYTEST_WORKERS ?= auto
+PYTEST_XDIST    = -n $(PYTEST_WORKERS) --dist loadgroup
+
+# Every tier: all host tests, the slow ones included, then the vcan tier.
 test: $(VENV)/.stamp
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q $(PYTEST_XDIST)
 	$(MAKE) test-vcan
 
-# Everything but the vcan tier: the quick loop while developing.
+# The quick loop while developing: the host tests not marked slow. --every-module fails the run
+# unless these tests imported every module of the package (tests/conftest.py).
 test-fast: $(VENV)/.stamp
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q $(PYTEST_XDIST) -m "not slow" --every-module
 
 test-vcan: $(VENV)/.stamp
 	tests/vcan/run $(PY) -m pytest -q tests/vcan

@@ -1,6 +1,6 @@
 """The adversarial tier: hostile receiver and CAN input must not switch detection off.
 
-Each named case is one defect of issue 9 on a bundled drive (``vcan_fixtures``)
+Each named case is one hostile input on a bundled drive (``vcan_fixtures``)
 or a simulated one, run by ``fuzz_campaign.run_case``: the hostile input, then
 a GPS jump (or drift) that must latch the detector, with every invariant
 checked after every input (no exception, every input counted once, a finite
@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 import fuzz_campaign as fc
 from fuzz_campaign import Case, Hostile
 
-# The issue's repro: clean_urban, the hostile sentence at 60 s, the latitude +0.06' (111 m) from 120 s.
+# The repro: clean_urban, the hostile sentence at 60 s, the latitude +0.06' (111 m) from 120 s.
 REPRO = Case(drive="clean_urban", start_s=55.0, hostile_at_s=60.0, attack_at_s=120.0, jump_m=111.0)
 SHORT = dataclasses.replace(REPRO, attack_at_s=65.0)
 
@@ -90,7 +90,7 @@ def test_one_non_finite_field_leaves_a_later_jump_detected(kind, target, value):
     assert_caught(run(SHORT, kind=kind, target=target, value=value))
 
 
-# -- receiver cues narrow trust, never widen a gate -------------------------------------------------
+# -- receiver cues narrow trust, never widen a gate ------------------------------------------------
 
 
 @pytest.mark.parametrize("hdop,jump_m", [("20", 30.0), ("50", 111.0)])
@@ -228,7 +228,7 @@ def test_the_leap_second_23_59_60_is_no_alarm_and_no_way_past(midnight_drive):
     assert_caught(result)
 
 
-# -- fields a parser must refuse --------------------------------------------------------------------
+# -- fields a parser must refuse -------------------------------------------------------------------
 
 
 @pytest.mark.parametrize(
@@ -256,24 +256,39 @@ def test_latitude_minutes_of_60_or_more_are_refused(minutes):
 # -- a receiver that changes its rate -------------------------------------------------------------
 
 
+RATES_HZ = {"1": (1.0,), "5": (5.0,), "10": (10.0,), "1-10": (1.0, 10.0)}
+
+
 @pytest.fixture(scope="module")
-def rate_drives(tmp_path_factory):
+def rate_drive(tmp_path_factory):
+    """One 100 s drive per receiver rate, simulated when a test first asks for it."""
     directory = tmp_path_factory.mktemp("rates")
-    return {
-        label: fc.simulated_drive(
-            f"rate_{label}", directory, rates_hz=rates, switch_s=7.0, duration_s=100.0, seed=1
-        )
-        for label, rates in (("1", (1.0,)), ("5", (5.0,)), ("10", (10.0,)), ("1-10", (1.0, 10.0)))
-    }
+    drives: dict[str, str] = {}
+
+    def get(label: str) -> str:
+        if label not in drives:
+            drives[label] = fc.simulated_drive(
+                f"rate_{label}",
+                directory,
+                rates_hz=RATES_HZ[label],
+                switch_s=7.0,
+                duration_s=100.0,
+                seed=1,
+            )
+        return drives[label]
+
+    return get
 
 
-@pytest.mark.parametrize("label", ["1", "5", "10", "1-10"])
-def test_a_1_mps_drift_is_detected_whatever_the_receiver_rate(rate_drives, label):
-    """The position creeps north at 1 m/s while speed and course stay true. At e4d0b8b the windows
-    never fired above 1 Hz (the fixes between their one-a-second samples reset "in a row"); now they
-    do at 10 Hz and across the 1/10 Hz switch. Every rate must meet the target, 15 s; at 5 Hz on
-    this drive the filter follows the drift closely enough that the horizon test is the one."""
-    case = Case(drive=rate_drives[label], start_s=40.0, attack_at_s=60.0, drift_mps=1.0, end_s=75.0)
+@pytest.mark.parametrize(
+    "label", [pytest.param(r, marks=pytest.mark.slow) for r in ("1", "5", "10")] + ["1-10"]
+)
+def test_a_1_mps_drift_is_detected_whatever_the_receiver_rate(rate_drive, label):
+    """The position creeps north at 1 m/s while speed and course stay true. Every rate must meet
+    the target, 15 s, and so must a receiver switching between 1 and 10 Hz: the fixes between the
+    windows' one-a-second samples must not reset "in a row". At 5 Hz on this drive the filter
+    follows the drift closely enough that the horizon test is the one."""
+    case = Case(drive=rate_drive(label), start_s=40.0, attack_at_s=60.0, drift_mps=1.0, end_s=75.0)
     result = fc.run_case(case)
     t0 = fc.base_drive(case.drive).t0
     first = min((a.time for a in result.alarms), default=math.inf) - t0
@@ -284,6 +299,7 @@ def test_a_1_mps_drift_is_detected_whatever_the_receiver_rate(rate_drives, label
 # -- the campaign ---------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_a_seeded_slice_of_the_campaign_finds_nothing(capsys):
     report = fc.run_campaign(seed=20261215, max_inputs=40_000)
     if report.failures:

@@ -1,4 +1,5 @@
-"""Calibration recovers a known steering ratio and offset from a simulated drive, and refuses bad drives."""
+"""Calibration recovers a known steering ratio and offset from a simulated drive, and refuses
+bad drives."""
 
 from __future__ import annotations
 
@@ -17,27 +18,46 @@ from conftest import FORD, PROFILES, RAV4, require_shared_data
 TRUE_RATIO, TRUE_OFFSET_DEG = 15.0, 2.0
 
 
-@pytest.fixture(scope="module")
-def simulated(tmp_path_factory):
-    """A 4-minute urban drive of a car whose real ratio and offset differ from its profile's."""
+def simulated_drive(directory, duration_s: float):
+    """An urban drive of a car whose real ratio and offset differ from its profile's."""
     profile = load_profile(PROFILES / "demo.toml")
     cfg = SimConfig(
-        duration_s=240.0,
+        duration_s=duration_s,
         seed=11,
         true_steering_ratio=TRUE_RATIO,
         true_steering_offset_deg=TRUE_OFFSET_DEG,
     )
-    prefix = tmp_path_factory.mktemp("cal") / "drive"
+    prefix = directory / "drive"
     write_drive(
         simulate(cfg, profile), prefix, command=["test"], profile_path=str(PROFILES / "demo.toml")
     )
     return profile, load_drive(profile, f"{prefix}.log", f"{prefix}.nmea")
 
 
-def test_recovers_a_known_ratio_and_offset(simulated):
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory):
+    """Four minutes: enough turning for Method II's curvature fit to be within 12 % of the truth."""
+    return simulated_drive(tmp_path_factory.mktemp("cal"), 240.0)
+
+
+@pytest.fixture(scope="module")
+def calibrated(simulated):
+    """The calibration of the four-minute drive, shared: it replays the drive for each trial."""
+    profile, drive = simulated
+    return calibrate(profile, drive, noise=False)
+
+
+@pytest.fixture(scope="module")
+def short_drive(tmp_path_factory):
+    """90 s: past the refusals' first checks (60 s moving, 10 s turning), quick to simulate."""
+    return simulated_drive(tmp_path_factory.mktemp("cal_short"), 90.0)
+
+
+@pytest.mark.slow
+def test_recovers_a_known_ratio_and_offset(simulated, calibrated):
     profile, drive = simulated
     assert profile.steering_ratio == 12.4  # what the profile wrongly believes
-    result = calibrate(profile, drive, noise=False)
+    result = calibrated
     assert result.steering_ratio == pytest.approx(TRUE_RATIO, abs=0.4)
     assert result.steering_offset_deg == pytest.approx(TRUE_OFFSET_DEG, abs=0.5)
     assert result.speed_scale == pytest.approx(1.0, abs=0.02)
@@ -53,12 +73,11 @@ def test_recovers_a_known_ratio_and_offset(simulated):
     assert reconstruction_error(fitted, drive, "regression").mean_m < 2.0
 
 
-def test_calibrated_profile_is_written_and_loads(simulated, tmp_path):
-    profile, drive = simulated
+@pytest.mark.slow
+def test_calibrated_profile_is_written_and_loads(simulated, calibrated, tmp_path):
+    profile, _ = simulated
     out = tmp_path / "cal.toml"
-    out.write_text(
-        render_profile(calibrate(profile, drive, noise=False).apply(profile), relative_to=tmp_path)
-    )
+    out.write_text(render_profile(calibrated.apply(profile), relative_to=tmp_path))
     again = load_profile(out)
     assert (
         again.steering_ratio == pytest.approx(TRUE_RATIO, abs=0.4)
@@ -66,15 +85,15 @@ def test_calibrated_profile_is_written_and_loads(simulated, tmp_path):
     )
 
 
-def test_too_short_a_drive_is_refused(simulated):
-    profile, drive = simulated
+def test_too_short_a_drive_is_refused(short_drive):
+    profile, drive = short_drive
     short = replace(drive, fixes=drive.fixes[:200])  # 40 s at 5 Hz
     with pytest.raises(CalibrationError, match="drive too short"):
         calibrate(profile, short)
 
 
-def test_inverted_sign_is_named(simulated):
-    profile, drive = simulated
+def test_inverted_sign_is_named(short_drive):
+    profile, drive = short_drive
     flipped = replace(profile, steering=replace(profile.steering, positive="right"))
     from canspoofd.model.samples import SteeringSample
 
@@ -95,10 +114,11 @@ def test_straight_highway_is_refused_on_real_data():
     require_shared_data()
     profile = load_profile(PROFILES / "toyota_rav4_2018.toml")
     drive = load_drive(profile, RAV4 / "can0.log", RAV4 / "gps.nmea")
-    with pytest.raises(CalibrationError, match="too short|too straight"):
+    with pytest.raises(CalibrationError, match=r"too short|too straight"):
         calibrate(profile, drive)
 
 
+@pytest.mark.slow
 def test_calibrates_the_real_ford(tmp_path):
     require_shared_data()
     from canspoofd.evaluation.real_drives import encoded_ford

@@ -16,44 +16,55 @@ from canspoofd.learn.noise_estimation import (
     with_default_figures,
 )
 from canspoofd.model.profile import EstimatorConfig, load_profile
-from canspoofd.offline.replay import load_drive
+from canspoofd.offline.replay import Drive, load_drive
 from canspoofd.sim.receiver import GPS_BIAS_SIGMA_M, GPS_WHITE_SIGMA_M
 from canspoofd.sim.simulate import SimConfig, simulate, write_drive
 from conftest import FORD, PROFILES, RAV4, require_shared_data
 
 
 @pytest.fixture(scope="module")
-def simulated(tmp_path_factory):
-    """3-minute urban drives with the simulator's receiver noise, and with three times it."""
-    profile = load_profile(PROFILES / "demo.toml")
-    drives = {}
-    for scale in (1.0, 3.0):
-        prefix = tmp_path_factory.mktemp("noise") / "drive"
-        cfg = SimConfig(duration_s=180.0, seed=5, gps_noise_scale=scale)
-        write_drive(
-            simulate(cfg, profile),
-            prefix,
-            command=["test"],
-            profile_path=str(PROFILES / "demo.toml"),
-        )
-        drives[scale] = load_drive(profile, f"{prefix}.log", f"{prefix}.nmea")
-    return profile, drives
+def profile():
+    return load_profile(PROFILES / "demo.toml")
 
 
-def test_fixes_are_thinned_to_one_per_correlation_time(simulated):
-    drive = simulated[1][1.0]
+@pytest.fixture(scope="module")
+def drive_at(profile, tmp_path_factory):
+    """3-minute urban drives with the simulator's receiver noise times ``scale``, each simulated
+    when a test first asks for it."""
+    drives: dict[float, Drive] = {}
+
+    def get(scale: float) -> Drive:
+        if scale not in drives:
+            prefix = tmp_path_factory.mktemp("noise") / "drive"
+            cfg = SimConfig(duration_s=180.0, seed=5, gps_noise_scale=scale)
+            write_drive(
+                simulate(cfg, profile),
+                prefix,
+                command=["test"],
+                profile_path=str(PROFILES / "demo.toml"),
+            )
+            drives[scale] = load_drive(profile, f"{prefix}.log", f"{prefix}.nmea")
+        return drives[scale]
+
+    return get
+
+
+def test_fixes_are_thinned_to_one_per_correlation_time(drive_at):
+    drive = drive_at(3.0)  # the drive test_the_likelihood_is_lower_away_from_the_truth takes
     thinned = one_per_correlation_time(drive, 1.0)
-    gaps = [b.time - a.time for a, b in zip(thinned.fixes, thinned.fixes[1:])]
+    gaps = [b.time - a.time for a, b in zip(thinned.fixes, thinned.fixes[1:], strict=False)]
     assert min(gaps) >= 1.0 - 1e-3 and len(thinned.fixes) == pytest.approx(
         len(drive.fixes) / 5, rel=0.02
     )
 
 
-def test_the_estimate_follows_a_known_receiver_noise(simulated):
-    """The simulator's white noise is 0.4 m; three times that must give about three times the estimate."""
+@pytest.mark.slow
+def test_the_estimate_follows_a_known_receiver_noise(profile, drive_at):
+    """The simulator's white noise is 0.4 m; three times it must give about three times the
+    estimate."""
     estimates = {}
     for scale in (1.0, 3.0):
-        profile, drive = simulated[0], simulated[1][scale]
+        drive = drive_at(scale)
         # Both receiver figures: one held wrong makes the other absorb it.
         result = estimate_noise(profile, drive, figures=("gps_white_sigma_m", "gps_bias_sigma_m"))
         assert result.at_estimate.log_likelihood >= result.at_profile.log_likelihood
@@ -63,8 +74,8 @@ def test_the_estimate_follows_a_known_receiver_noise(simulated):
     assert 2.0 <= estimates[3.0] / estimates[1.0] <= 6.0
 
 
-def test_the_likelihood_is_lower_away_from_the_truth(simulated):
-    profile, drive = simulated[0], simulated[1][3.0]
+def test_the_likelihood_is_lower_away_from_the_truth(profile, drive_at):
+    drive = drive_at(3.0)
     truth = replace(profile.estimator, gps_bias_sigma_m=3.0 * GPS_BIAS_SIGMA_M)
     at = {
         s: likelihood(replace(profile, estimator=replace(truth, gps_white_sigma_m=s)), drive)
@@ -74,6 +85,7 @@ def test_the_likelihood_is_lower_away_from_the_truth(simulated):
     assert at[1.2].fixes == at[0.3].fixes  # the same innovations at every figure: comparable sums
 
 
+@pytest.mark.slow
 def test_the_shipped_ford_figures_are_the_estimate_on_its_drive(tmp_path):
     require_shared_data()
     from canspoofd.evaluation.real_drives import encoded_ford
@@ -91,6 +103,7 @@ def test_the_shipped_ford_figures_are_the_estimate_on_its_drive(tmp_path):
     assert result.at_estimate.log_likelihood > result.at_profile.log_likelihood
 
 
+@pytest.mark.slow
 def test_a_minute_of_straight_highway_pins_no_figure_down():
     require_shared_data()
     profile = load_profile(PROFILES / "toyota_rav4_2018.toml")
