@@ -100,6 +100,9 @@ def test_jump_is_detected_by_the_paper_rule(demo_profile, method, fixes_needed):
     assert alarm.time - T0 == pytest.approx(40.0 + (fixes_needed - 1) / 5.0, abs=1e-6)
     assert alarm.distance_m == pytest.approx(50.0, abs=2.0)
     assert alarm.method == method and alarm.detector == "paper" and alarm.test == "distance"
+    # What disagreed, in metres, and what the car did: it drove straight on.
+    assert alarm.disagreement.position_offset_m == pytest.approx(alarm.distance_m, abs=1e-9)
+    assert alarm.disagreement.manoeuvre == "straight"
     # The reconstruction stayed on the road (y = 0) while GPS jumped north.
     frame = LocalFrame(LAT0, LON0)
     x, y = frame.to_xy(alarm.reconstructed.lat, alarm.reconstructed.lon)
@@ -288,6 +291,8 @@ def test_a_time_push_fires_the_clock_test(demo_profile):
         alarms[0].statistic == pytest.approx((2.0 / 0.25) ** 2, rel=0.05)
         and alarms[0].gate < alarms[0].statistic
     )
+    assert alarms[0].disagreement.clock_offset_s == pytest.approx(2.0, abs=0.1)
+    assert alarms[0].disagreement.gps_course_deg is None
 
 
 def test_a_fix_the_receiver_calls_poor_teaches_nothing_but_is_still_tested(demo_profile):
@@ -627,3 +632,31 @@ def test_a_reset_integrator_is_a_new_one(demo_profile):
     used.reset()
     fresh = StreamingIntegrator(build_model(demo_profile, "kinematic"))
     assert used == fresh and fed(used) == fed(fresh)
+
+
+@pytest.mark.parametrize(
+    "speed_mps,steering_wheel_rad,doing",
+    [
+        (10.0, 0.3, "turning left"),  # counter-clockwise: yaw rate 10 sin(0.3 / r) / l, 5 deg/s
+        (10.0, -0.3, "turning right"),
+        (10.0, 0.05, "straight"),  # 0.9 deg/s: under the 2 deg/s of a turn
+        (0.2, 0.3, "stopped"),
+    ],
+)
+def test_what_the_car_is_doing_is_its_yaw_rate_and_speed(
+    demo_profile, speed_mps, steering_wheel_rad, doing
+):
+    from canspoofd.core.engine import build_model
+    from canspoofd.core.paper.integrator import StreamingIntegrator
+    from canspoofd.core.pipeline import manoeuvre
+    from canspoofd.model.samples import SpeedSample, SteeringSample
+
+    integrator = StreamingIntegrator(build_model(demo_profile, "kinematic"))
+    assert integrator.yaw_rate_rad_per_s is None
+    assert manoeuvre(integrator.speed_mps, integrator.yaw_rate_rad_per_s) is None
+    integrator.feed(SpeedSample(T0, speed_mps))
+    integrator.feed(SteeringSample(T0 + 0.01, steering_wheel_rad))
+    yaw_rate = integrator.yaw_rate_rad_per_s
+    phi = steering_wheel_rad / demo_profile.steering_ratio
+    assert yaw_rate == pytest.approx(speed_mps * math.sin(phi) / demo_profile.wheelbase_m)
+    assert manoeuvre(integrator.speed_mps, yaw_rate) == doing

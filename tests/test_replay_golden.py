@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import os
 
 import numpy as np
@@ -21,9 +22,10 @@ from canspoofd.core.decode import FrameDecoder
 from canspoofd.core.engine import Engine
 from canspoofd.data import find_fixture, list_fixtures
 from canspoofd.model.events import ALERT_KINDS, SpoofingDetected
-from canspoofd.model.geo import geodesic_distance_m
+from canspoofd.model.geo import geodesic_distance_m, heading_to_course_deg
 from canspoofd.model.profile import load_profile
 from canspoofd.offline.replay import replay
+from canspoofd.sinks.human import explain
 from conftest import FIXTURES, REPO
 
 GOLDEN = REPO / "tests" / "golden"
@@ -37,8 +39,8 @@ BOUNDS_S = {
     "attack_freeze": (12.0, 10.0),  # the gap grows at the car's speed, from a stop sign
     "attack_drift": (20.0, 18.0),  # 3 m/s against a 3 s lag + 6 s window
 }
-# The consistency detector, same methods: the issue's targets (turn <= 5 s; jump, freeze, delay <= 3 s;
-# the 3 m/s drift well inside the 1 m/s target of 15 s).
+# The consistency detector, same methods: turn <= 5 s; jump, freeze, delay <= 3 s; the 3 m/s drift
+# within 15 s.
 CONSISTENCY_BOUNDS_S = {
     "attack_turn": 5.0,
     "attack_jump": 3.0,
@@ -106,6 +108,99 @@ def test_consistency_detector_meets_the_targets(name, method):
     assert alarms and alarms[0].time >= fixture.attack_start
     assert alarms[0].time - fixture.attack_start <= CONSISTENCY_BOUNDS_S[name]
     assert alarms[0].detector == "consistency" and alarms[0].test
+
+
+def _truth(fixture, column: str, time: float) -> float:
+    """The simulator's truth (1 Hz rows), linearly interpolated to ``time``; courses unwrapped."""
+    truth = fixture.meta["truth"]
+    rows = np.array(truth["rows"])
+    values = rows[:, truth["fields"].index(column)]
+    if column == "course_deg":
+        return float(np.interp(time, rows[:, 0], np.degrees(np.unwrap(np.radians(values))))) % 360
+    return float(np.interp(time, rows[:, 0], values))
+
+
+def _wrap_deg(angle_deg: float) -> float:
+    return (angle_deg + 180.0) % 360.0 - 180.0
+
+
+def _first_alarm(name: str, method: str, detector: str = "consistency") -> SpoofingDetected:
+    return next(e for e in _run(name, method, detector) if isinstance(e, SpoofingDetected))
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("name", ["attack_turn"])
+def test_a_turn_alarm_under_consistency_says_the_car_turns_and_by_how_much(name, method):
+    """GPS shows the car's turn mirrored about the road line: it turns the other way, by as much."""
+    fixture = find_fixture(name, FIXTURES)
+    params = fixture.meta["attack"]["params"]
+    alarm = _first_alarm(name, method)
+    what = alarm.disagreement
+    assert alarm.test == "course" and what.manoeuvre == f"turning {params['true_turn']}"
+    assert what.gps_course_deg is not None and what.car_course_deg is not None
+    # The 1 Hz truth, interpolated through a tightening turn, runs ahead of it by a degree or so;
+    # the receiver's course has noise of about 1 deg at this speed (0.08 m/s of Doppler velocity
+    # across 5-6 m/s).
+    truth_deg = _truth(fixture, "course_deg", alarm.time)
+    assert abs(_wrap_deg(what.car_course_deg - truth_deg)) < 3.0
+    road_deg = heading_to_course_deg(params["line_heading_rad"])
+    mirrored_by_deg = _wrap_deg(2.0 * (road_deg - truth_deg))  # GPS's course less the car's
+    assert what.course_difference_deg == pytest.approx(mirrored_by_deg, abs=4.0)
+    assert what.course_difference_deg == pytest.approx(
+        _wrap_deg(what.gps_course_deg - what.car_course_deg), abs=1e-9
+    )
+    text = explain(alarm)
+    assert f"by {abs(what.course_difference_deg):.0f}° to the left" in text
+    assert text.endswith(
+        f"while the car turns right (course test: {alarm.statistic:.1f} against "
+        f"a gate of {alarm.gate:.1f})"
+    )
+
+
+@pytest.mark.parametrize("detector", ["paper", "consistency"])
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("name", ["attack_jump"])
+def test_a_jump_alarm_is_the_jump_in_metres(name, method, detector):
+    fixture = find_fixture(name, FIXTURES)
+    alarm = _first_alarm(name, method, detector)
+    what = alarm.disagreement
+    assert alarm.test in ("distance", "position") and what.manoeuvre == "straight"
+    # The receiver's noise and the reconstruction's error are each well under a metre here.
+    assert what.position_offset_m == pytest.approx(
+        fixture.meta["attack"]["params"]["jump_m"], abs=2.0
+    )
+    assert (what.gps_course_deg, what.gps_speed_mps, what.clock_offset_s) == (None, None, None)
+    assert f"GPS is {what.position_offset_m:.1f} m from " in explain(alarm)
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("name", ["attack_freeze"])
+def test_a_frozen_gps_under_consistency_is_a_speed_in_m_s(name, method):
+    """The freeze repeats the last fix with speed 0: the car's speed is the truth's."""
+    fixture = find_fixture(name, FIXTURES)
+    alarm = _first_alarm(name, method)
+    what = alarm.disagreement
+    assert alarm.test == "speed" and what.gps_speed_mps == 0.0
+    assert what.car_speed_mps == pytest.approx(_truth(fixture, "speed_mps", alarm.time), abs=0.3)
+    assert what.speed_difference_mps == pytest.approx(-what.car_speed_mps, abs=1e-9)
+    assert f"the GPS speed (0.0 m/s) differs from the car's ({what.car_speed_mps:.1f} m/s)" in (
+        explain(alarm)
+    )
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("name", ["attack_drift"])
+def test_a_drift_under_consistency_is_a_course_to_the_left(name, method):
+    """GPS drifts at 3 m/s to the left of the car: its course is atan(3 / v) to the left."""
+    fixture = find_fixture(name, FIXTURES)
+    params = fixture.meta["attack"]["params"]
+    alarm = _first_alarm(name, method)
+    what = alarm.disagreement
+    speed_mps = _truth(fixture, "speed_mps", alarm.time)
+    expected_deg = -math.degrees(math.atan2(params["drift_mps"], speed_mps))
+    assert alarm.test == "course" and what.manoeuvre == "straight"
+    assert what.course_difference_deg == pytest.approx(expected_deg, abs=2.0)
+    assert "° to the left while the car drives straight" in explain(alarm)
 
 
 @pytest.mark.parametrize("detector", ["paper", "consistency"])

@@ -606,6 +606,7 @@ class Engine:
                     test=self.detector.test,
                     statistic=self.detector.statistic,
                     gate=self.detector.gate,
+                    disagreement=self.pipeline.disagreement(fix),
                 )
             ]
         self.counts["spoofing_cleared"] += 1

@@ -14,11 +14,13 @@ methods, detectors and verdicts, is defined once, for the pipelines and the comm
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import Enum
 from typing import Literal, Protocol, get_args
 
 from canspoofd.core.kinematics import Pose
+from canspoofd.model.events import Disagreement, Manoeuvre
 from canspoofd.model.samples import CanSample, GpsFix
 
 # The motion model driven by CAN: the paper's Method I (kinematic) or Method II (regression).
@@ -30,6 +32,26 @@ DETECTORS: tuple[DetectorName, ...] = get_args(DetectorName)
 # What the command line and the daemon run; the Engine's own default is the paper's rule, the
 # baseline.
 DEFAULT_DETECTOR: DetectorName = "consistency"
+
+# Below this CAN speed the car is stopped: a wheel-speed sensor's floor is about 0.5 m/s
+# (1.8 km/h), where its pulses come too far apart to measure.
+STOPPED_MPS = 0.5
+# Past this yaw rate the car is turning: a bend of about 290 m radius at 10 m/s, well over the
+# steering noise of holding a straight lane.
+TURNING_RAD_PER_S = math.radians(2.0)
+
+
+def manoeuvre(speed_mps: float | None, yaw_rate_rad_per_s: float | None) -> Manoeuvre | None:
+    """What the car is doing, from its speed and yaw rate (counter-clockwise positive: left)."""
+    if speed_mps is None or yaw_rate_rad_per_s is None:
+        return None
+    if abs(speed_mps) < STOPPED_MPS:
+        return "stopped"
+    if yaw_rate_rad_per_s > TURNING_RAD_PER_S:
+        return "turning left"
+    if yaw_rate_rad_per_s < -TURNING_RAD_PER_S:
+        return "turning right"
+    return "straight"
 
 
 class Verdict(Enum):
@@ -92,6 +114,11 @@ class Pipeline(Protocol):
 
     def pose_at(self, time: float) -> Pose | None:
         """The reconstruction at ``time``: the backup position, None before there is one."""
+        ...
+
+    def disagreement(self, fix: GpsFix) -> Disagreement:
+        """What the test that raised the alarm on ``fix``, the fix just tested, compared, in
+        physical units, and what the car was doing; it changes nothing."""
         ...
 
     def restart(self) -> None:

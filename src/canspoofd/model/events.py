@@ -9,7 +9,10 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import asdict, dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
+
+# What the car was doing, from CAN (its speed and yaw rate), as an alarm reports it.
+Manoeuvre = Literal["stopped", "straight", "turning left", "turning right"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -43,13 +46,41 @@ class Started(Event):
 
 
 @dataclass(frozen=True, slots=True)
+class Disagreement:
+    """What the test that raised an alarm compared, in physical units, and what the car was doing.
+
+    A figure the test does not compare is None. Differences are GPS's less the car's; a course
+    difference is wrapped to [-180, 180), positive where GPS points clockwise of the car.
+
+    - ``position_offset_m``: a position test's (``distance``, ``position``, ``horizon``,
+      ``position_window``) distance from GPS to the position it tested against: the re-anchored
+      track, the filter (with the receiver's bias and latency), or the oldest dead-reckoning run;
+    - ``gps_speed_mps``, ``car_speed_mps``: the speed tests' receiver speed and CAN's;
+    - ``gps_course_deg``, ``car_course_deg``: the course tests' course over ground and the car's
+      heading, clockwise from north;
+    - ``clock_offset_s``: the clock test's step of the receiver's UTC against the receive clock.
+    """
+
+    manoeuvre: Manoeuvre | None = None
+    position_offset_m: float | None = None
+    gps_speed_mps: float | None = None
+    car_speed_mps: float | None = None
+    speed_difference_mps: float | None = None
+    gps_course_deg: float | None = None
+    car_course_deg: float | None = None
+    course_difference_deg: float | None = None
+    clock_offset_s: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
 class SpoofingDetected(Event):
     """GPS disagreed with the car: where each said it was, and the test that failed.
 
     ``test`` is the paper's ``distance`` (``statistic`` and ``gate`` in metres), or one of the
     consistency tests: ``position``, ``horizon``, ``speed``, ``course``, ``clock`` (a normalised
     innovation squared against its chi-square gate), or ``position_window``, ``speed_window``,
-    ``course_window`` (their sum over the window, against the summed gate).
+    ``course_window`` (their sum over the window, against the summed gate). ``disagreement``
+    says what the test compared in metres, m/s, degrees or seconds, and what the car was doing.
     """
 
     kind: ClassVar[str] = "spoofing_detected"
@@ -61,6 +92,7 @@ class SpoofingDetected(Event):
     test: str = ""
     statistic: float = 0.0
     gate: float = 0.0
+    disagreement: Disagreement = Disagreement()
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,20 +1,21 @@
-"""Events as one readable line each, for the demo and a terminal.
+"""Events as one readable line each, for the demo and a terminal; times are UTC.
 
-An alarm says in words which test failed and by how much. The consistency tests' statistics are
-normalised innovations squared (NIS): for one test on one fix, its square root is how many
-standard deviations (sigma) of the expected error GPS is off by; a window's statistic is the sum
-of its fixes' NIS. The paper's rule compares the distance itself, in metres.
+An alarm is one sentence: what disagreed, in metres, m/s, degrees or seconds (the event's
+``disagreement``), what the car was doing, then the test's own figures. The consistency tests'
+figures are normalised innovations squared (NIS) against a chi-square gate, a window's the sum of
+its fixes' NIS; the paper's rule compares the distance itself, in metres.
 """
 
 from __future__ import annotations
 
 import datetime as dt
-import math
 
 from canspoofd.model.events import (
+    Disagreement,
     Event,
     GpsLost,
     GpsRestored,
+    Manoeuvre,
     Position,
     SpoofingCleared,
     SpoofingDetected,
@@ -22,24 +23,25 @@ from canspoofd.model.events import (
     Summary,
 )
 
-# What each single-fix test compares GPS with, as the alarm says it.
-SINGLE_FIX_TESTS = {
-    "position": "GPS position is away from where the car's motion puts it",
-    "horizon": "GPS position is away from dead reckoning from an anchor 10-60 s back",
-    "speed": "GPS speed differs from the car's wheel speed",
-    "course": "GPS course differs from the car's heading (steering and speed)",
-    "clock": "the receiver's clock stepped unlike the system clock",
+DOING: dict[Manoeuvre, str] = {
+    "stopped": "while the car is stopped",
+    "straight": "while the car drives straight",
+    "turning left": "while the car turns left",
+    "turning right": "while the car turns right",
 }
-# The windowed tests add one test's NIS up over its window: a slow drift under the single gate.
-WINDOW_TESTS = {
-    "position_window": "GPS position kept drifting from the car's estimate",
-    "speed_window": "GPS speed kept differing from the car's wheel speed",
-    "course_window": "GPS course kept differing from the car's heading",
+# Each position test's reference point, as the alarm names it.
+POSITION_TESTS = {
+    "distance": "the car's dead-reckoned position",
+    "position": "where the car's motion puts it",
+    "horizon": "the car's dead reckoning from an anchor 10-60 s back",
+    "position_window": "where the car's motion puts it",
 }
+# The tests whose figures are a sum over a window, not one fix's.
+WINDOW_TESTS = frozenset({"position_window", "speed_window", "course_window"})
 
 
 def _clock(t: float) -> str:
-    return dt.datetime.fromtimestamp(t, tz=dt.UTC).strftime("%H:%M:%S.%f")[:-4]
+    return dt.datetime.fromtimestamp(t, tz=dt.UTC).strftime("%H:%M:%S.%f")[:-4] + " UTC"
 
 
 def plural(n: int, noun: str, nouns: str | None = None) -> str:
@@ -47,30 +49,62 @@ def plural(n: int, noun: str, nouns: str | None = None) -> str:
     return f"{n} {noun if n == 1 else nouns or noun + 's'}"
 
 
-def _sigma(nis: float) -> str:
-    return f"{math.sqrt(nis):.1f} sigma" if nis >= 0.0 and math.isfinite(nis) else "n/a"
+def _side(difference_deg: float) -> str:
+    """Which way GPS's course points from the car's: clockwise is to the right."""
+    return "to the right" if difference_deg > 0.0 else "to the left"
+
+
+def _what(test: str, d: Disagreement, distance_m: float) -> str:
+    """What disagreed, in the units of what the test compared."""
+    windowed = test in WINDOW_TESTS
+    verb = "kept differing" if windowed else "differs"
+    base = test.removesuffix("_window")
+    if test in POSITION_TESTS:
+        offset_m = distance_m if d.position_offset_m is None else d.position_offset_m
+        if windowed:
+            return f"GPS kept drifting from {POSITION_TESTS[test]}, {offset_m:.1f} m away now"
+        return f"GPS is {offset_m:.1f} m from {POSITION_TESTS[test]}"
+    if (
+        base == "speed"
+        and d.gps_speed_mps is not None
+        and d.car_speed_mps is not None
+        and d.speed_difference_mps is not None
+    ):
+        return (
+            f"the GPS speed ({d.gps_speed_mps:.1f} m/s) {verb} from the car's "
+            f"({d.car_speed_mps:.1f} m/s) by {abs(d.speed_difference_mps):.1f} m/s"
+        )
+    if (
+        base == "course"
+        and d.gps_course_deg is not None
+        and d.car_course_deg is not None
+        and d.course_difference_deg is not None
+    ):
+        return (
+            f"the GPS course ({d.gps_course_deg:.0f}°) {verb} from the car's "
+            f"({d.car_course_deg:.0f}°) by {abs(d.course_difference_deg):.0f}° "
+            f"{_side(d.course_difference_deg)}"
+        )
+    if test == "clock" and d.clock_offset_s is not None:
+        way = "ahead of" if d.clock_offset_s > 0.0 else "behind"
+        return f"the receiver's clock jumped {abs(d.clock_offset_s):.1f} s {way} the receive clock"
+    # A test this sink has no words for, or a window whose test had no residual on this fix.
+    return f"GPS failed the {test or 'unnamed'} test, {distance_m:.1f} m from the car's estimate"
+
+
+def _figures(event: SpoofingDetected) -> str:
+    if event.test == "distance":
+        return f"distance test: {event.statistic:.1f} m against a threshold of {event.gate:.1f} m"
+    summed = "a sum of " if event.test in WINDOW_TESTS else ""
+    return f"{event.test} test: {summed}{event.statistic:.1f} against a gate of {event.gate:.1f}"
 
 
 def explain(event: SpoofingDetected) -> str:
-    """What disagreed, in words and units, then the test's own figures."""
-    if event.test == "distance":  # the paper's rule: both figures are metres
-        return (
-            f"GPS is {event.statistic:.1f} m from the car's dead-reckoned position, "
-            f"over the {event.gate:.1f} m threshold"
-        )
-    figures = f"(test {event.test}: {event.statistic:.1f} against a gate of {event.gate:.1f})"
-    away = f"GPS is {event.distance_m:.1f} m from the car's estimate"
-    if event.test in SINGLE_FIX_TESTS:
-        return (
-            f"{SINGLE_FIX_TESTS[event.test]} by {_sigma(event.statistic)} of the expected error, "
-            f"over the gate of {_sigma(event.gate)}; {away} {figures}"
-        )
-    if event.test in WINDOW_TESTS and event.gate > 0.0:
-        return (
-            f"{WINDOW_TESTS[event.test]}: over the test's window, "
-            f"{event.statistic / event.gate:.1f} times what the noise allows; {away} {figures}"
-        )
-    return f"GPS failed the {event.test or 'unnamed'} test; {away} {figures}"
+    """What disagreed, in words and units, what the car was doing, then the test's own figures."""
+    d = event.disagreement
+    what = _what(event.test, d, event.distance_m)
+    doing = f" {DOING[d.manoeuvre]}" if d.manoeuvre is not None else ""
+    return f"{what}{doing} ({_figures(event)})"
 
 
 def format_event(event: Event, *, start_time: float | None = None) -> str:
@@ -79,12 +113,7 @@ def format_event(event: Event, *, start_time: float | None = None) -> str:
     if isinstance(event, Started):
         return f"{head}started: {event.vehicle}, method {event.method}, detector {event.detector}"
     if isinstance(event, SpoofingDetected):
-        return (
-            f"{head}SPOOFING DETECTED: {explain(event)} "
-            f"[GPS {event.gps.lat:.6f},{event.gps.lon:.6f}, "
-            f"car {event.reconstructed.lat:.6f},{event.reconstructed.lon:.6f}; "
-            f"{event.method}/{event.detector}]"
-        )
+        return f"{head}SPOOFING DETECTED: {explain(event)}"
     if isinstance(event, SpoofingCleared):
         return (
             f"{head}spoofing cleared: GPS agrees with the car again "

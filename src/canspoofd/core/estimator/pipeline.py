@@ -10,7 +10,9 @@ from canspoofd.core.estimator.consistency import ConsistencyDetector
 from canspoofd.core.estimator.ekf import Assessment, Estimator, GpsMeasurement, Innovation, Motion
 from canspoofd.core.kinematics import Pose
 from canspoofd.core.nmea import is_leap_second, unsqueezed_leap_second
-from canspoofd.core.pipeline import FixTest, Verdict
+from canspoofd.core.pipeline import FixTest, Verdict, manoeuvre
+from canspoofd.model.events import Disagreement
+from canspoofd.model.geo import course_to_heading_rad, heading_to_course_deg, wrap_pi
 from canspoofd.model.profile import VehicleProfile
 from canspoofd.model.samples import CanSample, GpsFix, SpeedSample, SteeringSample
 
@@ -107,6 +109,7 @@ class EstimatorPipeline:
         self.clock = ReceiveClock()
         self.speed_scale = profile.speed_scale
         self.on_assessment = on_assessment
+        self._assessment: Assessment | None = None  # the latest tested fix's
 
     def feed_sample(self, sample: CanSample) -> None:
         match sample:
@@ -131,6 +134,7 @@ class EstimatorPipeline:
                 interval_s,
             )
         )
+        self._assessment = assessment
         if assessment is None:  # the filter is still starting
             return FixTest(None, vouched=vouched)
         self.clock.add_test(assessment)
@@ -148,6 +152,40 @@ class EstimatorPipeline:
     def pose_at(self, time: float) -> Pose | None:
         pose = self.estimator.pose(time)
         return None if pose is None else Pose(*pose)
+
+    def disagreement(self, fix: GpsFix) -> Disagreement:
+        """The residual of the test that raised the alarm, in its units: a window's is its test's
+        on this fix (None when this fix had none, as a course at a crawl)."""
+        run = self.estimator.filter
+        doing = manoeuvre(run.speed_mps, run.yaw_rate_rps) if run is not None else None
+        test = self.detector.test.removesuffix("_window")
+        innovation = None if self._assessment is None else self._assessment.innovations.get(test)
+        if innovation is None:
+            return Disagreement(manoeuvre=doing)
+        residual = innovation.residual
+        match test:
+            case "position" | "horizon":
+                return Disagreement(manoeuvre=doing, position_offset_m=math.hypot(*residual))
+            case "speed" if fix.speed_mps is not None:
+                return Disagreement(
+                    manoeuvre=doing,
+                    gps_speed_mps=fix.speed_mps,
+                    car_speed_mps=fix.speed_mps - residual[0],
+                    speed_difference_mps=residual[0],
+                )
+            case "course" if fix.course_deg is not None:
+                # The residual is a heading's (counter-clockwise): GPS's course less the car's is
+                # its opposite.
+                car_heading_rad = course_to_heading_rad(fix.course_deg) - residual[0]
+                return Disagreement(
+                    manoeuvre=doing,
+                    gps_course_deg=fix.course_deg,
+                    car_course_deg=heading_to_course_deg(car_heading_rad),
+                    course_difference_deg=math.degrees(wrap_pi(-residual[0])),
+                )
+            case "clock":
+                return Disagreement(manoeuvre=doing, clock_offset_s=residual[0])
+        return Disagreement(manoeuvre=doing)
 
     def restart(self) -> None:
         """The filter starts again from the next fixes; its windows' innovations were another's."""

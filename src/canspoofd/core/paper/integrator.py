@@ -23,6 +23,10 @@ class Model(Protocol):
         self, pose: Pose, speed_mps: float, steering_wheel_rad: float, dt_s: float
     ) -> Pose: ...
 
+    def motion(self, steering_wheel_rad: float) -> tuple[float, float]:
+        """(along factor, radians turned per metre of v dt)."""
+        ...
+
 
 class StepOutcome(Enum):
     OK = "ok"
@@ -70,6 +74,13 @@ class StreamingIntegrator:
     @property
     def ready(self) -> bool:
         return self.speed_mps is not None and self.steering_wheel_rad is not None
+
+    @property
+    def yaw_rate_rad_per_s(self) -> float | None:
+        """The held speed times the held steering's curvature; None before both are seen."""
+        if self.speed_mps is None or self.steering_wheel_rad is None:
+            return None
+        return self.speed_mps * self.model.motion(self.steering_wheel_rad)[1]
 
     def pose_at(self, time: float) -> Pose:
         """The pose carried (or, for a slightly older time, walked back) to ``time``."""

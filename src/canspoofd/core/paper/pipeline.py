@@ -9,7 +9,8 @@ from canspoofd.core.kinematics import Pose
 from canspoofd.core.paper.detector import Evidence, PaperDetector
 from canspoofd.core.paper.integrator import StreamingIntegrator
 from canspoofd.core.paper.reconstruction import Epoch, Reconstructor
-from canspoofd.core.pipeline import FixTest, Verdict
+from canspoofd.core.pipeline import FixTest, Verdict, manoeuvre
+from canspoofd.model.events import Disagreement
 from canspoofd.model.profile import Reconstruction as ReconstructionConfig
 from canspoofd.model.samples import CanSample, GpsFix
 
@@ -26,6 +27,7 @@ class PaperPipeline:
         self.integrator = integrator  # the engine's: it feeds it, this reads its pose
         self.reconstructor = Reconstructor(config)
         self.detector = detector
+        self._distance_m: float | None = None  # the latest tested fix's
 
     def feed_sample(self, sample: CanSample) -> None:
         """Nothing more: the dead reckoning is the integrator, which took the sample already."""
@@ -38,7 +40,7 @@ class PaperPipeline:
         if predicted is None:  # warming up: nothing to test against yet, every fix anchors
             self.reconstructor.add_trusted(epoch)
             return FixTest(None)
-        distance = math.hypot(predicted.x_m - gps_x_m, predicted.y_m - gps_y_m)
+        distance = self._distance_m = math.hypot(predicted.x_m - gps_x_m, predicted.y_m - gps_y_m)
         verdict = self.detector.update(Evidence(fix.time, distance))
         if verdict is Verdict.DETECTED:
             self.reconstructor.freeze(fix.time)
@@ -50,6 +52,14 @@ class PaperPipeline:
 
     def pose_at(self, time: float) -> Pose | None:
         return self.reconstructor.predict(self.integrator.pose_at(time))
+
+    def disagreement(self, fix: GpsFix) -> Disagreement:
+        """The distance rule compares positions only: how far, and what the car was doing."""
+        integrator = self.integrator
+        return Disagreement(
+            manoeuvre=manoeuvre(integrator.speed_mps, integrator.yaw_rate_rad_per_s),
+            position_offset_m=self._distance_m,
+        )
 
     def restart(self) -> None:
         self.reconstructor.reset()
