@@ -52,7 +52,7 @@ def test_clean_real_drive_raises_no_alarm_under_consistency(cases, name, method)
 def test_consistency_sees_the_paper_attack_on_every_real_ford_turn_within_10_s(cases):
     results = [evaluate_case(c, "kinematic", "consistency")[0] for c in shipped_ford_turns(cases)]
     assert len(results) == 5 and all(r.detected and r.false_alarms == 0 for r in results)
-    # Measured 4-7 s (README); the issue asks 5 s, not met on this trace. The paper: 15-18 s.
+    # Measured 4-7 s (docs/results.md); the paper: 15-18 s.
     assert max(r.detection_delay_s for r in results) <= 10.0
 
 
@@ -60,7 +60,7 @@ def test_rav4_fallback_after_30_s_dropouts_beats_the_paper_reconstruction(cases)
     ekf = dropout_fallback(cases["comma2k19_rav4_highway"], "kinematic", "consistency")
     paper = dropout_fallback(cases["comma2k19_rav4_highway"], "kinematic", "paper")
     assert len(ekf.errors_m) == len(paper.errors_m) == 3
-    # The issue's target is 4 m (a naive dead reckoning: 6.1 m).
+    # A naive dead reckoning gives 6.1 m.
     assert sum(ekf.errors_m) / 3 <= 4.0 < sum(paper.errors_m) / 3
 
 

@@ -20,8 +20,8 @@ sim --out "$OUT/attack_turn"   --scenario urban --seed 1 --attack turn   --attac
 
 # Spoofing that starts at 60 s and lasts to the end of the drive.
 sim --out "$OUT/attack_jump"   --scenario urban --seed 9 --attack jump   --attack-start 60 --jump-m 50
-# 3 m/s: the paper's rule with the default 8 s re-anchoring lag only sees a drift
-# faster than about 15 m / 8 s = 1.9 m/s; slower drift is a later issue.
+# 3 m/s: within what the paper's 15 m rule sees behind its re-anchoring lag; the
+# slow drifts are the scenario matrix's (canspoofd evaluate --matrix).
 sim --out "$OUT/attack_drift"  --scenario urban --seed 4 --attack drift  --attack-start 60 --drift-mps 3
 sim --out "$OUT/attack_freeze" --scenario urban --seed 5 --attack freeze --attack-start 60
 sim --out "$OUT/attack_delay"  --scenario urban --seed 6 --attack delay  --attack-start 60 --delay-s 5

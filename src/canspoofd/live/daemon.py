@@ -5,8 +5,8 @@ engine as input arrives, and the events the engine returns go straight to the
 sinks, none of which can block. Every input is stamped on one ``ReceiveClock``
 (clock.py: monotonic, shifted once to read as UNIX seconds), and so are the
 start and summary times: a step of the system clock (NTP, an RTC set late)
-moves no stamp, where it used to read as a time push or a CAN clock going
-backwards. A CAN frame keeps the precision of its kernel stamp without its
+moves no stamp (a wall-clock stamp would read it as a time push or a CAN clock
+going backwards). A CAN frame keeps the precision of its kernel stamp without its
 steps (``Daemon.can_stamp``).
 
 ``run_daemon(config, stop_event=...)`` is the whole daemon, in-process, so

@@ -48,7 +48,7 @@ class SignalSpec:
 
 @dataclass(frozen=True, slots=True)
 class Reconstruction:
-    """How the dead-reckoned track is kept aligned to trusted GPS (README: re-anchoring).
+    """How the dead-reckoned track is kept aligned to trusted GPS (docs/design.md: re-anchoring).
 
     The horizon a fix is predicted over is about anchor_lag_s + align_window_s / 2.
     Open-loop error on the urban Ford trace grows to the 15 m threshold within
@@ -69,7 +69,7 @@ GPS_MOTION_SOURCES = ("doppler", "derived", "none")
 
 @dataclass(frozen=True, slots=True)
 class EstimatorConfig:
-    """The noise the estimator assumes (README: the estimator), by source.
+    """The noise the estimator assumes (docs/design.md: the estimator), by source.
 
     Receiver: a u-blox-class single-frequency receiver under open sky, as
     the simulator's (a bias wandering over tens of seconds plus white
