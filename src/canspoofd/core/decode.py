@@ -151,8 +151,12 @@ def encode_speed_and_steering(
     """The inverse of FrameDecoder.decode for the simulator and encoders: one frame."""
     if (speed_mps is None) == (steering_wheel_rad is None):
         raise ValueError("encode exactly one of speed_mps, steering_wheel_rad")
-    spec = profile.speed if speed_mps is not None else profile.steering
-    value = (speed_mps if speed_mps is not None else steering_wheel_rad) / spec.scale  # type: ignore[operator]
+    if speed_mps is not None:
+        spec, physical = profile.speed, speed_mps
+    else:
+        assert steering_wheel_rad is not None  # exactly one was given
+        spec, physical = profile.steering, steering_wheel_rad
+    value = physical / spec.scale
     message = db.get_message_by_name(spec.message)
     signal = message.get_signal_by_name(spec.signal)
     lo = signal.minimum if signal.minimum is not None else -float("inf")

@@ -186,7 +186,6 @@ def _label_alarms(
     from matplotlib.transforms import Bbox
 
     fig.canvas.draw()  # fixes the map's limits (equal aspect) and so where each marker is
-    renderer = fig.canvas.get_renderer()  # type: ignore[attr-defined]
     px_per_pt = fig.dpi / 72.0
     taken = [
         Bbox.from_bounds(x - 6 * px_per_pt, y - 6 * px_per_pt, 12 * px_per_pt, 12 * px_per_pt)
@@ -210,7 +209,7 @@ def _label_alarms(
         )
         for place in LABEL_PLACES_PT:
             label.xyann = place
-            box = Text.get_window_extent(label, renderer).expanded(1.15, 1.4)
+            box = Text.get_window_extent(label).expanded(1.15, 1.4)
             if not any(box.overlaps(other) for other in taken):
                 break
         taken.append(box)

@@ -6,6 +6,7 @@ the same input always gives the same events.
 
 from __future__ import annotations
 
+import functools
 import heapq
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
@@ -142,14 +143,15 @@ def decode_drive(
 
 def replay_drive(engine: Engine, drive: Drive) -> list[Event]:
     """Replay already decoded samples and fixes (same ordering rule as ``replay``)."""
-    merged = heapq.merge(
-        ((s.time, 0, s) for s in drive.samples),
-        ((f.time, 1, f) for f in drive.fixes),
+    # Each input carries the engine method that takes it; a sample sorts before a fix at one time.
+    feeds: Iterable[tuple[float, int, Callable[[], list[Event]]]] = heapq.merge(
+        ((s.time, 0, functools.partial(engine.feed_sample, s)) for s in drive.samples),
+        ((f.time, 1, functools.partial(engine.feed_fix, f)) for f in drive.fixes),
         key=lambda item: (item[0], item[1]),
     )
     events: list[Event] = []
-    for _, kind, item in merged:
-        events.extend(engine.feed_sample(item) if kind == 0 else engine.feed_fix(item))  # type: ignore[arg-type]
+    for _, _, feed in feeds:
+        events.extend(feed())
     return events
 
 

@@ -39,7 +39,7 @@ def receiver_vouches(fix: GpsFix) -> bool:
     return fix.satellites is None or fix.satellites >= MIN_SATELLITES
 
 
-class ReceiveClock:
+class ReceiverClockTest:
     """The receiver's UTC against the receive time: each fix's epoch, and the clock test.
 
     Live, a line is stamped when it is read, late by the serial line and the scheduler, and by a
@@ -106,7 +106,7 @@ class EstimatorPipeline:
     ) -> None:
         self.estimator = Estimator(model, profile.estimator)
         self.detector = detector
-        self.clock = ReceiveClock()
+        self.clock = ReceiverClockTest()
         self.speed_scale = profile.speed_scale
         self.on_assessment = on_assessment
         self._assessment: Assessment | None = None  # the latest tested fix's
