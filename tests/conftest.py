@@ -113,6 +113,13 @@ SLOW = frozenset(
             for value in ("inf", "-inf")
             for field in ("lat_deg", "speed_mps", "course_deg", "hdop", "utc_time")
         ),
+        # Hostile input the fast tier meets in test_adversarial's cases (a day-ahead RMC in replay,
+        # forged CAN stamps that confirm each other, a live time push of a day) and in the other
+        # property tests of NMEA parsing.
+        "test_nmea_file.py::test_one_rmc_a_day_ahead_costs_a_replay_one_fix_not_the_drive",
+        "test_engine.py::test_forged_can_stamps_that_confirm_each_other_cost_a_quarter_second_not_the_drive",
+        "test_engine.py::test_a_live_time_push_of_a_day_is_seen_at_once_and_breaks_nothing",
+        "test_nmea_properties.py::test_sentences_with_arbitrary_field_values_give_only_finite_in_range_fixes",
         # Processes whose commands the fast tier runs in another test (replay, evaluate, demo).
         "test_cli.py::test_replay_to_stdout_is_deterministic",
         "test_cli.py::test_evaluate_with_plots_without_matplotlib_warns_and_scores",

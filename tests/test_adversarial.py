@@ -165,9 +165,14 @@ def test_one_frame_stamped_in_the_far_future_costs_one_frame(stamp_s):
 
 
 PUSHES_S = [1.0, 5.0, 60.0, 3600.0, 86400.0, -1.0, -5.0, -3600.0, -86400.0]
+FAST_PUSHES_S = {5.0, 86400.0, -5.0, -86400.0}  # the fast tier's: seconds and a day, either way
 
 
-@pytest.mark.parametrize("shift_s", PUSHES_S)
+def pushes(values: list[float], fast: set[float]) -> list[object]:
+    return [v if v in fast else pytest.param(v, marks=pytest.mark.slow) for v in values]
+
+
+@pytest.mark.parametrize("shift_s", pushes(PUSHES_S, FAST_PUSHES_S))
 @pytest.mark.parametrize("mode", ["replay", "live"])
 def test_one_time_push_or_pull_leaves_a_later_jump_detected(shift_s, mode):
     assert_caught(
@@ -175,7 +180,7 @@ def test_one_time_push_or_pull_leaves_a_later_jump_detected(shift_s, mode):
     )
 
 
-@pytest.mark.parametrize("shift_s", [2.0, 60.0, 86400.0, -5.0])
+@pytest.mark.parametrize("shift_s", pushes([2.0, 60.0, 86400.0, -5.0], {2.0, -5.0}))
 @pytest.mark.parametrize("mode", ["replay", "live"])
 def test_a_time_push_held_on_every_fix_is_no_way_past_the_detector(shift_s, mode):
     case = dataclasses.replace(SHORT, mode=mode, hostile_at_s=61.0)

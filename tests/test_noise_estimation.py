@@ -50,7 +50,7 @@ def drive_at(profile, tmp_path_factory):
 
 
 def test_fixes_are_thinned_to_one_per_correlation_time(drive_at):
-    drive = drive_at(3.0)  # the drive test_the_likelihood_is_lower_away_from_the_truth takes
+    drive = drive_at(3.0)  # the likelihood and estimate tests take it too: one simulation
     thinned = one_per_correlation_time(drive, 1.0)
     gaps = [b.time - a.time for a, b in zip(thinned.fixes, thinned.fixes[1:], strict=False)]
     assert min(gaps) >= 1.0 - 1e-3 and len(thinned.fixes) == pytest.approx(
@@ -74,6 +74,7 @@ def test_the_estimate_follows_a_known_receiver_noise(profile, drive_at):
     assert 2.0 <= estimates[3.0] / estimates[1.0] <= 6.0
 
 
+@pytest.mark.slow  # three replays of the 3-minute drive
 def test_the_likelihood_is_lower_away_from_the_truth(profile, drive_at):
     drive = drive_at(3.0)
     truth = replace(profile.estimator, gps_bias_sigma_m=3.0 * GPS_BIAS_SIGMA_M)
