@@ -28,7 +28,9 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         "steering sample from the CAN log).",
     )
     parser.add_argument(
-        "--can", required=True, help="CAN log: candump -L .log, or any python-can format"
+        "--can",
+        required=True,
+        help="CAN log: candump -L .log (or .log.gz), or any python-can format",
     )
     parser.add_argument("--gps", required=True, help="NMEA file (RMC + GGA)")
     add_core_options(parser)

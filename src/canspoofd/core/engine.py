@@ -275,9 +275,10 @@ class Engine:
         """A log line its reader could not make an input of: one frame or sentence, rejected.
 
         A CAN line whose stamp was refused (time_invalid, time_jump) is a frame; a malformed line
-        is none, and is not counted in ``frames``.
+        is none, nor is the end of a compressed log cut short (truncated), and neither is counted
+        in ``frames``.
         """
-        if source == "can" and reason == "malformed_line":
+        if source == "can" and reason in ("malformed_line", "truncated"):
             self._reject_input("line", source, reason, detail)
         elif source == "can":
             self.counts["frames"] += 1

@@ -7,6 +7,7 @@ an exception, so one bad line in a 10-hour log does not end a replay.
 from __future__ import annotations
 
 import datetime as dt
+import gzip
 import math
 import re
 from collections import deque
@@ -89,13 +90,21 @@ _CANDUMP = re.compile(
 _Numbered = tuple[int, str, FrameRecord | BadLine]
 
 
+def open_text_log(path: Path) -> TextIO:
+    """A log file as text; gzip'd when its name ends in ``.gz``, as fleet loggers store them."""
+    if path.suffix == ".gz":
+        return gzip.open(path, "rt", errors="replace")
+    return path.open("r", errors="replace")
+
+
 def read_candump(path: Path) -> Iterator[FrameRecord | BadLine]:
     """candump -L lines: ``(time) iface ID#DATA``. CAN FD (``##``) is reported as malformed.
 
-    One record per non-empty line, in file order; see ``_checked_clock`` for the stamps.
+    One record per non-empty line, in file order; see ``_checked_clock`` for the stamps. A
+    compressed log cut short (a logger that lost power) ends with one ``truncated`` line.
     """
     try:
-        handle = path.open("r", errors="replace")
+        handle = open_text_log(path)
     except OSError as exc:
         raise SourceError(f"cannot open CAN log {path}: {exc.strerror}") from None
     with handle:
@@ -103,10 +112,15 @@ def read_candump(path: Path) -> Iterator[FrameRecord | BadLine]:
 
 
 def _numbered_lines(lines: Iterable[str]) -> Iterator[_Numbered]:
-    for line_no, line in enumerate(lines, 1):
-        text = line.strip()
-        if text:
-            yield line_no, text[:80], _parse_candump(text, line_no)
+    line_no = 0
+    try:
+        for line_no, line in enumerate(lines, 1):
+            text = line.strip()
+            if text:
+                yield line_no, text[:80], _parse_candump(text, line_no)
+    except (OSError, EOFError) as exc:  # gzip: a bad or cut-short stream, found as it is read
+        text = f"compressed log ends early: {exc}"[:80]
+        yield line_no + 1, text, BadLine(None, "can", line_no + 1, text, "truncated")
 
 
 def _parse_candump(text: str, line_no: int) -> FrameRecord | BadLine:
@@ -190,7 +204,8 @@ def read_can_log(path: str | Path) -> Iterator[FrameRecord | BadLine]:
     path = Path(path)
     if not path.exists():
         raise SourceError(f"CAN log {path} does not exist")
-    if path.suffix in (".log", ".candump", ".txt"):
+    plain = path.with_suffix("") if path.suffix == ".gz" else path
+    if plain.suffix in (".log", ".candump", ".txt"):
         return read_candump(path)
     return _read_python_can(path)
 
@@ -273,7 +288,7 @@ def read_nmea_file(path: str | Path) -> Iterator[SentenceRecord]:
     """
     path = Path(path)
     try:
-        handle = path.open("r", errors="replace")
+        handle = open_text_log(path)
     except FileNotFoundError:
         raise SourceError(f"NMEA file {path} does not exist") from None
     except OSError as exc:
@@ -281,10 +296,24 @@ def read_nmea_file(path: str | Path) -> Iterator[SentenceRecord]:
     try:
         start = _first_agreed_time(handle)
         handle.seek(0)
-    except OSError as exc:
+    except (OSError, EOFError) as exc:
         handle.close()
-        raise SourceError(f"cannot read NMEA file {path}: {exc.strerror}") from None
-    return _ordered(handle, start)
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
+        raise SourceError(f"cannot read NMEA file {path}: {reason}") from None
+    return _cut_short_is_an_error(_ordered(handle, start), path)
+
+
+def _cut_short_is_an_error(
+    records: Iterator[SentenceRecord], path: Path
+) -> Iterator[SentenceRecord]:
+    """A compressed NMEA file that ends early stops the replay with what to do, not a traceback."""
+    try:
+        yield from records
+    except (OSError, EOFError) as exc:
+        raise SourceError(
+            f"NMEA file {path} ends early ({exc}): the compressed stream is cut short or corrupt; "
+            f"replay what it holds with: zcat {path} > PLAIN.nmea (zcat stops at the cut)"
+        ) from None
 
 
 def _stamp(text: str) -> _Stamp | None:
