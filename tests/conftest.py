@@ -23,6 +23,7 @@ FIXTURES = REPO / "vcan_fixtures"
 SHARED_DATA = REPO.parent / "shared" / "data"
 RAV4 = SHARED_DATA / "real" / "comma2k19_rav4_highway"
 FORD = SHARED_DATA / "real" / "openxc_ford_dearborn"
+IDF = SHARED_DATA / "real" / "idf_nl_commute"
 
 
 def require_shared_data() -> None:

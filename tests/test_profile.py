@@ -126,9 +126,9 @@ def test_estimator_section_is_validated():
             "unknown key 'wheelbase' in [vehicle] (did you mean 'wheelbase_m'?)",
         ),
         (
-            "can.steering.sign",
+            "can.steering.sigal",
             "LWI_VZ_Lenkradwinkel",
-            "unknown key 'sign' in [can.steering] (did you mean 'signal'?)",
+            "unknown key 'sigal' in [can.steering] (did you mean 'signal'?)",
         ),
         ("can.speed.positive", "left", "unknown key 'positive' in [can.speed]"),
         ("reconstruction", {"anchor_lag": 3.0}, "'anchor_lag' in [reconstruction]"),
@@ -145,7 +145,7 @@ def test_an_unknown_key_is_named_with_its_table_and_the_closest_key(path, value,
 def test_every_unknown_key_is_named_at_once(tmp_path):
     text = (PROFILES / "demo.toml").read_text()
     text = text.replace("wheelbase_m = 2.7", "wheelbase = 2.7")
-    text = text.replace('positive = "left"', 'positive = "left"\nsign = "STEER_SIGN"')
+    text = text.replace('positive = "left"', 'positive = "left"\nsigal = "STEER_SIGN"')
     (tmp_path / "canspoofd_demo.dbc").write_bytes((PROFILES / "canspoofd_demo.dbc").read_bytes())
     (tmp_path / "p.toml").write_text(text)
     with pytest.raises(ProfileError) as info:
@@ -153,7 +153,7 @@ def test_every_unknown_key_is_named_at_once(tmp_path):
     assert str(info.value).startswith(
         f"{tmp_path / 'p.toml'}: unknown key 'wheelbase' in [vehicle]"
     )
-    assert "unknown key 'sign' in [can.steering]" in str(info.value)
+    assert "unknown key 'sigal' in [can.steering]" in str(info.value)
 
 
 def test_a_rendered_profile_holds_only_known_keys(tmp_path):
@@ -161,3 +161,41 @@ def test_a_rendered_profile_holds_only_known_keys(tmp_path):
         out = tmp_path / path.name
         out.write_text(render_profile(load_profile(path), relative_to=tmp_path))
         assert load_profile(out).name == load_profile(path).name
+
+
+@pytest.mark.parametrize(
+    "value,figures",
+    [
+        (True, {"steering_ratio", "steering_offset_deg", "speed_scale"}),
+        (False, set()),
+        (["speed_scale", "steering_offset_deg"], {"speed_scale", "steering_offset_deg"}),
+    ],
+)
+def test_calibrated_says_which_figures_were_measured(value, figures):
+    profile = parse_profile(_raw(**{"vehicle.calibrated": value}), base_dir=Path("."))
+    assert profile.calibrated == figures
+
+
+def test_a_profile_that_does_not_say_is_uncalibrated_and_gets_the_wide_priors():
+    profile = parse_profile(_raw(), base_dir=Path("."))
+    cfg = profile.estimator
+    assert profile.calibrated == frozenset()
+    assert profile.priors.gain_sigma == cfg.uncalibrated_gain_sigma > cfg.gain_sigma
+    assert profile.priors.offset_sigma_deg == cfg.uncalibrated_offset_sigma_deg
+    assert profile.priors.speed_scale_sigma == cfg.uncalibrated_speed_scale_sigma
+    partly = parse_profile(_raw(**{"vehicle.calibrated": ["speed_scale"]}), base_dir=Path("."))
+    assert partly.priors.speed_scale_sigma == cfg.speed_scale_sigma
+    assert partly.priors.gain_sigma == cfg.uncalibrated_gain_sigma
+
+
+@pytest.mark.parametrize("value", ["yes", ["steering_rato"], 1])
+def test_a_bad_calibrated_is_a_profile_error(value):
+    with pytest.raises(ProfileError, match="calibrated"):
+        parse_profile(_raw(**{"vehicle.calibrated": value}), base_dir=Path("."))
+
+
+@pytest.mark.parametrize("value", [True, False, ["speed_scale"]])
+def test_calibrated_survives_a_render(tmp_path, value):
+    profile = parse_profile(_raw(**{"vehicle.calibrated": value}), base_dir=Path("."))
+    (tmp_path / "p.toml").write_text(render_profile(profile, relative_to=tmp_path))
+    assert load_profile(tmp_path / "p.toml").calibrated == profile.calibrated

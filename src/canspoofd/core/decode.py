@@ -43,6 +43,7 @@ class _Binding:
     signals: tuple[str, ...]
     scale: float
     is_speed: bool
+    sign: str | None = None
 
 
 class FrameDecoder:
@@ -74,13 +75,13 @@ class FrameDecoder:
                 f"among its {len(known)} messages{_closest(spec.message, known)}"
             ) from None
         names = {s.name for s in message.signals}
-        for signal in spec.signals:
+        for signal in (*spec.signals, *((spec.sign,) if spec.sign else ())):
             if signal not in names:
                 raise DbcError(
                     f"[{where}] signal '{signal}' is not in message '{spec.message}'"
                     f"{_closest(signal, names)} (it has: {', '.join(sorted(names))})"
                 )
-        return _Binding(message.frame_id, message, spec.signals, spec.scale, is_speed)
+        return _Binding(message.frame_id, message, spec.signals, spec.scale, is_speed, spec.sign)
 
     def can_filters(self) -> list[dict[str, int | bool]]:
         """Kernel receive filters for exactly the profile's messages."""
@@ -126,6 +127,14 @@ class FrameDecoder:
             if not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise FrameRejected("undecodable", f"{binding.message.name}.{name} = {value!r}")
             raw += float(value)
+        if binding.sign is not None:
+            flag = values.get(binding.sign)
+            if flag not in (0, 1):
+                raise FrameRejected(
+                    "undecodable", f"{binding.message.name}.{binding.sign} = {flag!r}, not 0 or 1"
+                )
+            if flag == 1:
+                raw = -raw
         si = raw * binding.scale
         if not math.isfinite(si):
             raise FrameRejected("undecodable", f"{binding.message.name} = {si!r} after scaling")
@@ -163,6 +172,10 @@ def encode_speed_and_steering(
     hi = signal.maximum if signal.maximum is not None else float("inf")
     fields = {s.name: (s.minimum or 0) if (s.minimum or 0) > 0 else 0 for s in message.signals}
     fields.update(extra or {})
+    if spec.sign is not None:
+        # Sign-magnitude: the magnitude in the signal, its sign in a bit of its own.
+        fields[spec.sign] = 1 if value < 0 else 0
+        value = abs(value)
     value = min(max(value, lo), hi)
     if spec.add:
         # A coarse part plus a fine part (Toyota: 1.5 deg + 0.1 deg): the coarse signal takes

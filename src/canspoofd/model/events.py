@@ -96,6 +96,25 @@ class SpoofingDetected(Event):
 
 
 @dataclass(frozen=True, slots=True)
+class ClearReason:
+    """Why GPS is trusted again: the tests that passed, for how long, and how far apart.
+
+    - ``tests``: every test that judged the fixes of the clearing stretch, all under their gates;
+    - ``consistent_s``: how long they all passed, the fixes in a row (``fixes``);
+    - ``offset_m``: GPS's distance from the reconstruction at the clearing fix;
+    - ``reconstruction_sigma_m``: the reconstruction's own 1-sigma position uncertainty then, the
+      most the car vouches for (a clearing needs it under ``vouch_sigma_m``).
+    """
+
+    tests: tuple[str, ...] = ()
+    consistent_s: float = 0.0
+    fixes: int = 0
+    offset_m: float | None = None
+    reconstruction_sigma_m: float | None = None
+    vouch_sigma_m: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
 class SpoofingCleared(Event):
     kind: ClassVar[str] = "spoofing_cleared"
     gps: LatLon = LatLon(0.0, 0.0)
@@ -103,6 +122,43 @@ class SpoofingCleared(Event):
     distance_m: float = 0.0
     method: str = ""
     detector: str = ""
+    reason: ClearReason = ClearReason()
+
+
+@dataclass(frozen=True, slots=True)
+class Figure:
+    """One learned figure of the car or the receiver: its value and 1-sigma uncertainty."""
+
+    value: float
+    sigma: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Calibration(Event):
+    """What the car's figures are learned to be, as they converge (and once more at the end).
+
+    ``figures`` by name (``steering_ratio``, ``steering_offset_deg``, ``speed_scale``,
+    ``gps_latency_s``, ``curvature_coeffs``); ``source`` the learner: the estimator's states
+    (``estimator``) or the span learner (``online``); ``converged`` the figures whose uncertainty
+    is down to a calibrated profile's.
+    """
+
+    kind: ClassVar[str] = "calibration"
+    source: str = ""
+    figures: dict[str, Figure] = field(default_factory=dict)
+    converged: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True, slots=True)
+class GpsOffset(Event):
+    """Replay only: the constant offset of the GPS log's clock against the CAN log's, as estimated
+    and applied (fix times moved by ``-offset_s``), with its 1-sigma and how it was found."""
+
+    kind: ClassVar[str] = "gps_offset"
+    offset_s: float = 0.0
+    sigma_s: float | None = None
+    method: str = ""  # auto | given
+    samples: int = 0
 
 
 @dataclass(frozen=True, slots=True)

@@ -13,7 +13,7 @@ import math
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 from canspoofd.errors import ProfileError
 
@@ -32,6 +32,9 @@ class SignalSpec:
     add: tuple[str, ...] = ()
     # Steering only: the way a positive reading turns the car.
     positive: str = "left"
+    # Steering only, sign-magnitude buses (VW MQB's LWI_VZ_Lenkradwinkel): a one-bit signal of the
+    # same message; where it is 1 the reading's sign flips.
+    sign: str | None = None
 
     @property
     def scale(self) -> float:
@@ -43,6 +46,7 @@ class SignalSpec:
 
     @property
     def signals(self) -> tuple[str, ...]:
+        """The signals summed into the reading (the sign signal is not among them)."""
         return (self.signal, *self.add)
 
 
@@ -65,6 +69,9 @@ class Reconstruction:
 
 
 GPS_MOTION_SOURCES = ("doppler", "derived", "none")
+# The car's figures a calibration measures; a profile lists those it was calibrated for.
+CalibratedFigure = Literal["steering_ratio", "steering_offset_deg", "speed_scale"]
+CALIBRATED_FIGURES: tuple[CalibratedFigure, ...] = get_args(CalibratedFigure)
 
 
 @dataclass(frozen=True, slots=True)
@@ -94,9 +101,15 @@ class EstimatorConfig:
     gps_noise_tau_s: float = 1.0
     gps_speed: str = "doppler"
     gps_course: str = "doppler"
+    # Priors of a calibrated figure: what is left after `canspoofd calibrate` ...
     offset_sigma_deg: float = 1.5
     gain_sigma: float = 0.05
     speed_scale_sigma: float = 0.03
+    # ... and of one from a spec sheet (docs/design.md: uncalibrated priors, measured on the real
+    # drives).
+    uncalibrated_offset_sigma_deg: float = 4.0
+    uncalibrated_gain_sigma: float = 0.25
+    uncalibrated_speed_scale_sigma: float = 0.05
     yaw_model_rel: float = 0.05
     yaw_model_tau_s: float = 1.0
     slip_m2_per_m: float = 0.01
@@ -148,10 +161,30 @@ class VehicleProfile:
     paper: PaperDetectorConfig = field(default_factory=PaperDetectorConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     source_path: Path | None = None
+    # The figures a calibration measured; a profile that does not say is a spec sheet's (safe).
+    calibrated: frozenset[CalibratedFigure] = frozenset()
 
     @property
     def steering_offset_rad(self) -> float:
         return math.radians(self.steering_offset_deg)
+
+    @property
+    def priors(self) -> EstimatorConfig:
+        """The estimator's figures with each calibration prior the one this profile earns: a
+        calibrated figure's, or a spec sheet's where the profile was not calibrated for it."""
+        cfg = self.estimator
+        return replace(
+            cfg,
+            offset_sigma_deg=cfg.offset_sigma_deg
+            if "steering_offset_deg" in self.calibrated
+            else cfg.uncalibrated_offset_sigma_deg,
+            gain_sigma=cfg.gain_sigma
+            if "steering_ratio" in self.calibrated
+            else cfg.uncalibrated_gain_sigma,
+            speed_scale_sigma=cfg.speed_scale_sigma
+            if "speed_scale" in self.calibrated
+            else cfg.uncalibrated_speed_scale_sigma,
+        )
 
     def with_calibration(
         self,
@@ -177,10 +210,17 @@ _SIGNAL_KEYS = ("message", "signal", "unit", "add")
 # that a typo (wheelbase for wheelbase_m) cannot silently leave a default in force.
 PROFILE_KEYS: dict[str, tuple[str, ...]] = {
     "": ("vehicle", "can", "regression", "reconstruction", "detector", "estimator"),
-    "vehicle": ("name", "wheelbase_m", "steering_ratio", "steering_offset_deg", "speed_scale"),
+    "vehicle": (
+        "name",
+        "wheelbase_m",
+        "steering_ratio",
+        "steering_offset_deg",
+        "speed_scale",
+        "calibrated",
+    ),
     "can": ("dbc", "strict", "speed", "steering"),
     "can.speed": _SIGNAL_KEYS,
-    "can.steering": (*_SIGNAL_KEYS, "positive"),
+    "can.steering": (*_SIGNAL_KEYS, "positive", "sign"),
     "regression": ("curvature_coeffs",),
     "reconstruction": _field_names(Reconstruction),
     "detector": ("paper",),
@@ -261,6 +301,7 @@ def parse_profile(
             paper=PaperDetectorConfig(**paper_raw),
             estimator=EstimatorConfig(**estimator),
             source_path=source,
+            calibrated=_calibrated(vehicle.get("calibrated", False), where),
         )
     except (TypeError, ValueError, OverflowError) as exc:  # a bad value in [estimator] ...
         raise ProfileError(f"{where}: {exc}") from None
@@ -304,6 +345,35 @@ def _require_finite(value: Any, where: str, path: str = "") -> None:
             _require_finite(item, where, f"{path}[{i}]")
 
 
+def _calibrated(value: Any, where: str) -> frozenset[CalibratedFigure]:
+    """``calibrated = true`` (every figure), ``false``, or the list of figures calibrated."""
+    if value is True:
+        return frozenset(CALIBRATED_FIGURES)
+    if value is False:
+        return frozenset()
+    if isinstance(value, list):
+        figures: set[CalibratedFigure] = set()
+        for item in value:
+            if item not in CALIBRATED_FIGURES:
+                raise ProfileError(
+                    f"{where}: [vehicle] calibrated lists {item!r}; it may list "
+                    f"{', '.join(CALIBRATED_FIGURES)}"
+                )
+            figures.add(item)
+        return frozenset(figures)
+    raise ProfileError(
+        f"{where}: [vehicle] calibrated must be true, false or a list of figures, got {value!r}"
+    )
+
+
+def render_calibrated(calibrated: frozenset[CalibratedFigure]) -> str:
+    if calibrated == frozenset(CALIBRATED_FIGURES):
+        return "true"
+    if not calibrated:
+        return "false"
+    return "[" + ", ".join(f'"{f}"' for f in CALIBRATED_FIGURES if f in calibrated) + "]"
+
+
 def _table(raw: dict[str, Any], key: str, where: str) -> dict[str, Any]:
     value = raw.get(key)
     if not isinstance(value, dict):
@@ -333,12 +403,16 @@ def _signal(table: dict[str, Any], key: str, where: str, units: dict[str, float]
     positive = table.get("positive", "left")
     if positive not in ("left", "right"):
         raise ProfileError(f"{where}: [{key}] positive must be 'left' or 'right', got '{positive}'")
+    sign = table.get("sign")
+    if sign is not None and not isinstance(sign, str):
+        raise ProfileError(f"{where}: [{key}] sign must name a signal, got {sign!r}")
     return SignalSpec(
         message=_get(table, "message", str, f"{where}: [{key}]"),
         signal=_get(table, "signal", str, f"{where}: [{key}]"),
         unit=unit,
         add=tuple(table.get("add", ())),
         positive=positive,
+        sign=sign,
     )
 
 
@@ -356,6 +430,8 @@ def render_profile(profile: VehicleProfile, *, relative_to: Path) -> str:
         ]
         if spec.add:
             lines.append("add = [" + ", ".join(f'"{s}"' for s in spec.add) + "]")
+        if spec.sign is not None:
+            lines.append(f'sign = "{spec.sign}"')
         if steering:
             lines.append(f'positive = "{spec.positive}"')
         return "\n".join(lines)
@@ -368,6 +444,7 @@ wheelbase_m = {profile.wheelbase_m!r}
 steering_ratio = {profile.steering_ratio!r}
 steering_offset_deg = {profile.steering_offset_deg!r}
 speed_scale = {profile.speed_scale!r}
+calibrated = {render_calibrated(profile.calibrated)}
 
 [can]
 dbc = "{dbc}"

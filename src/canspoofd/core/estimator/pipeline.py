@@ -104,7 +104,7 @@ class EstimatorPipeline:
         detector: ConsistencyDetector,
         on_assessment: AssessmentHook | None = None,
     ) -> None:
-        self.estimator = Estimator(model, profile.estimator)
+        self.estimator = Estimator(model, profile.priors)
         self.detector = detector
         self.clock = ReceiverClockTest()
         self.speed_scale = profile.speed_scale
