@@ -78,7 +78,7 @@ def test_without_sign_the_bit_is_ignored(tmp_path):
 
 
 def test_a_sign_signal_not_in_the_message_is_named(tmp_path):
-    with pytest.raises(DbcError, match="LWI_VZ_Lenkradwinkl.*did you mean 'LWI_VZ_Lenkradwinkel'"):
+    with pytest.raises(DbcError, match=r"LWI_VZ_Lenkradwinkl.*did you mean 'LWI_VZ_Lenkradwinkel'"):
         FrameDecoder(_profile(tmp_path, sign='sign = "LWI_VZ_Lenkradwinkl"\n'))
 
 
