@@ -14,6 +14,7 @@ from canspoofd.sim.simulate import (
     DEFAULT_START_TIME,
     SCENARIOS,
     AttackSpec,
+    LoggerGap,
     SimConfig,
     reproduce_command,
     simulate,
@@ -29,6 +30,16 @@ def _origin(text: str) -> tuple[float, float]:
     if not (-80.0 <= lat <= 80.0 and -180.0 <= lon <= 180.0):
         raise argparse.ArgumentTypeError(f"origin {lat},{lon} is out of range")
     return lat, lon
+
+
+def _logger_gap(text: str) -> LoggerGap:
+    try:
+        start_s, duration_s = (float(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected START,SECONDS (e.g. 60,7), got {text!r}"
+        ) from None
+    return LoggerGap(start_s, duration_s)
 
 
 def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -57,7 +68,29 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     parser.add_argument("--duration", type=float, default=180.0, help="seconds (default 180)")
     parser.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
     parser.add_argument(
-        "--gps-rate", type=float, default=5.0, help="GPS epochs per second, 1-10 (default 5)"
+        "--gps-rate", type=float, default=5.0, help="GPS epochs per second, 1-20 (default 5)"
+    )
+    parser.add_argument(
+        "--gps-update-rate",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="new positions per second, 1 to --gps-rate; between them the receiver prints the "
+        "last one again (default: a new one every epoch)",
+    )
+    parser.add_argument(
+        "--gps-position-only",
+        action="store_true",
+        help="the receiver reports no speed or course (RMC fields empty)",
+    )
+    parser.add_argument(
+        "--logger-gap",
+        type=_logger_gap,
+        action="append",
+        default=[],
+        metavar="START,SECONDS",
+        help="the logger records nothing (CAN or NMEA) for SECONDS from START s into the drive, "
+        "while the car drives on; repeatable",
     )
     parser.add_argument(
         "--start-time",
@@ -151,6 +184,9 @@ def run(args: argparse.Namespace) -> int:
         duration_s=args.duration,
         seed=args.seed,
         gps_rate_hz=args.gps_rate,
+        gps_update_hz=args.gps_update_rate,
+        gps_position_only=args.gps_position_only,
+        logger_gaps=tuple(args.logger_gap),
         start_time=args.start_time,
         origin_lat_deg=args.origin[0],
         origin_lon_deg=args.origin[1],

@@ -420,20 +420,22 @@ def format_fix(
     lat_deg: float,
     lon_deg: float,
     *,
-    speed_mps: float,
-    course_deg: float,
+    speed_mps: float | None,
+    course_deg: float | None,
     satellites: int = 9,
     hdop: float = 0.9,
     mode: str = "A",
     talker: str = "GP",
 ) -> list[str]:
-    """One epoch as RMC + GGA lines. Mode 'E' marks dead reckoning (NMEA 2.3), GGA quality 6."""
+    """One epoch as RMC + GGA lines. Mode 'E' marks dead reckoning (NMEA 2.3), GGA quality 6.
+    A speed or course of None leaves its RMC field empty (a receiver reporting position only)."""
     hhmmss = format_time_of_day(utc)
     lat, ns = format_coordinate(lat_deg, True)
     lon, ew = format_coordinate(lon_deg, False)
-    knots = max(speed_mps, 0.0) / KNOTS_TO_MPS
+    knots = "" if speed_mps is None else f"{max(speed_mps, 0.0) / KNOTS_TO_MPS:.2f}"
+    course = "" if course_deg is None else f"{course_deg % 360.0:.1f}"
     quality = 6 if mode == "E" else 1
-    rmc = [hhmmss, "A", lat, ns, lon, ew, f"{knots:.2f}", f"{course_deg % 360.0:.1f}"]
+    rmc = [hhmmss, "A", lat, ns, lon, ew, knots, course]
     rmc += [format_ddmmyy(utc), "", "", mode]
     gga = [hhmmss, lat, ns, lon, ew, str(quality), f"{satellites:02d}", f"{hdop:.1f}"]
     gga += ["0.0", "M", "0.0", "M", "", ""]

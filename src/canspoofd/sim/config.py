@@ -52,12 +52,34 @@ class AttackSpec:
         return {**common, **extra.get(self.kind, {})}
 
 
+# The receiver rates a simulated drive may have: its output (epochs printed), and its solution.
+MIN_GPS_RATE_HZ, MAX_GPS_RATE_HZ = 1.0, 20.0
+
+
+@dataclass(frozen=True, slots=True)
+class LoggerGap:
+    """The logger records nothing (no frame, no sentence) from ``start_s`` for ``duration_s``,
+    while the car drives on: the gaps of a fleet logger's recordings."""
+
+    start_s: float
+    duration_s: float
+
+    def covers(self, time_s: float) -> bool:
+        return self.start_s <= time_s < self.start_s + self.duration_s
+
+
 @dataclass(frozen=True, slots=True)
 class SimConfig:
     scenario: RoadKind = "urban"
     duration_s: float = 180.0
     seed: int = 1
     gps_rate_hz: float = 5.0
+    # How often the receiver computes a new position (None: every epoch); between updates it
+    # prints the last one again with the epoch's time, as a 10 Hz output of a 1 Hz engine does.
+    gps_update_hz: float | None = None
+    # The receiver reports position only: RMC speed and course fields empty.
+    gps_position_only: bool = False
+    logger_gaps: tuple[LoggerGap, ...] = ()
     start_time: float = DEFAULT_START_TIME
     origin_lat_deg: float = DEFAULT_ORIGIN[0]
     origin_lon_deg: float = DEFAULT_ORIGIN[1]
@@ -71,6 +93,10 @@ class SimConfig:
     interface: str = "vcan0"
     attack: AttackSpec = field(default_factory=AttackSpec)
 
+    def logged(self, time_s: float) -> bool:
+        """Whether the logger recorded at ``time_s`` (from the drive start): outside every gap."""
+        return not any(gap.covers(time_s) for gap in self.logger_gaps)
+
     def validate(self) -> None:
         if self.scenario not in SCENARIOS:
             raise ValueError(
@@ -80,8 +106,20 @@ class SimConfig:
             raise ValueError(
                 f"attack must be one of {', '.join(ATTACKS)}, got {self.attack.kind!r}"
             )
-        if not 1.0 <= self.gps_rate_hz <= 10.0:
-            raise ValueError(f"--gps-rate must be within 1-10 Hz, got {self.gps_rate_hz}")
+        lo, hi = MIN_GPS_RATE_HZ, MAX_GPS_RATE_HZ
+        if not lo <= self.gps_rate_hz <= hi:
+            raise ValueError(f"--gps-rate must be within {lo:g}-{hi:g} Hz, got {self.gps_rate_hz}")
+        if self.gps_update_hz is not None and not lo <= self.gps_update_hz <= self.gps_rate_hz:
+            raise ValueError(
+                f"--gps-update-rate must be within {lo:g} Hz and --gps-rate "
+                f"({self.gps_rate_hz:g} Hz), got {self.gps_update_hz}"
+            )
+        for gap in self.logger_gaps:
+            if not (gap.duration_s > 0.0 and 0.0 <= gap.start_s < self.duration_s):
+                raise ValueError(
+                    f"--logger-gap {gap.start_s:g},{gap.duration_s:g}: the gap must start inside "
+                    f"the {self.duration_s:g} s drive and last more than 0 s"
+                )
         if not self.duration_s >= 5.0:
             raise ValueError(f"--duration must be at least 5 s, got {self.duration_s}")
         if self.attack.kind != "none" and not 0.0 <= self.attack.start_s < self.duration_s:
@@ -113,6 +151,15 @@ def reproduce_command(cfg: SimConfig, *, profile_path: str, out: str) -> list[st
         str(cfg.seed),
         "--gps-rate",
         f"{cfg.gps_rate_hz:g}",
+        # Spelled out only when set: off, they change nothing, and the bundled drives' recorded
+        # commands stay byte-identical.
+        *(["--gps-update-rate", repr(cfg.gps_update_hz)] if cfg.gps_update_hz else []),
+        *(["--gps-position-only"] if cfg.gps_position_only else []),
+        *(
+            arg
+            for gap in cfg.logger_gaps
+            for arg in ("--logger-gap", f"{gap.start_s!r},{gap.duration_s!r}")
+        ),
         "--start-time",
         repr(cfg.start_time),
         "--origin",

@@ -76,6 +76,17 @@ def drive_metadata(
                     "angle_deg": round(math.degrees(turn.angle_rad), 2),
                 }
             )
+    # The receiver's and logger's options, where set (a drive without them records none).
+    receiver: dict[str, Any] = {}
+    if cfg.gps_update_hz is not None:
+        receiver["update_hz"] = cfg.gps_update_hz
+    if cfg.gps_position_only:
+        receiver["position_only"] = True
+    if cfg.logger_gaps:
+        receiver["logger_gaps"] = [
+            {"start_time": round(cfg.start_time + g.start_s, 3), "duration_s": g.duration_s}
+            for g in cfg.logger_gaps
+        ]
     stopped = truth.speed_mps == 0.0
     starts = np.nonzero(stopped[1:] & ~stopped[:-1])[0] + 1
     return {
@@ -104,6 +115,7 @@ def drive_metadata(
             "rate_hz": cfg.gps_rate_hz,
             "epochs": len(drive.gps.time_s),
             "no_fix_epochs": int((~drive.gps.valid).sum()),
+            **receiver,
         },
         "route": {
             "length_m": round(float(truth.progress_m[-1]), 1),

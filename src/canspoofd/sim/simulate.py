@@ -27,6 +27,7 @@ from canspoofd.sim.config import (
     DEFAULT_ORIGIN,
     DEFAULT_START_TIME,
     AttackSpec,
+    LoggerGap,
     SimConfig,
     reproduce_command,
 )
@@ -41,6 +42,7 @@ __all__ = [
     "DEFAULT_START_TIME",
     "SCENARIOS",
     "AttackSpec",
+    "LoggerGap",
     "SimConfig",
     "SimulatedDrive",
     "StageProgress",
@@ -100,6 +102,8 @@ def simulate(
         speed_scale_error=cfg.speed_scale_error,
         sensor_noise_scale=cfg.sensor_noise_scale,
     )
+    if cfg.logger_gaps:
+        frames = [f for f in frames if cfg.logged(f.time_us / 1e6 - cfg.start_time)]
     say("writing GPS epochs")
     t = epochs(cfg.start_time, cfg.duration_s, cfg.gps_rate_hz)
     gps = receive(
@@ -109,5 +113,8 @@ def simulate(
         start_time=cfg.start_time,
         rate_hz=cfg.gps_rate_hz,
         noise_scale=cfg.gps_noise_scale,
+        update_hz=cfg.gps_update_hz,
+        position_only=cfg.gps_position_only,
+        logged=np.array([cfg.logged(float(ti)) for ti in t]) if cfg.logger_gaps else None,
     )
     return SimulatedDrive(cfg, profile, route, truth, frame, tuple(frames), gps, window)
