@@ -21,6 +21,10 @@ class SourceError(CanspoofdError):
     """An input (CAN interface, serial port, log file) cannot be opened."""
 
 
+class GpsOffsetError(CanspoofdError):
+    """A replayed drive does not show the offset between its GPS and CAN clocks."""
+
+
 class NmeaRejected(Exception):
     """One NMEA sentence was rejected; ``reason`` is the counter it goes to."""
 

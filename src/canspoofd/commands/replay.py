@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Mapping
+from typing import Literal
 
 from canspoofd.commands.common import add_core_options, make_engine, open_output
 from canspoofd.log import RejectLogger, configure, get_logger
-from canspoofd.model.events import Summary
-from canspoofd.offline.replay import replay
+from canspoofd.model.events import GpsOffset, Summary
+from canspoofd.model.profile import VehicleProfile
+from canspoofd.offline.gps_offset import estimate_gps_offset
+from canspoofd.offline.replay import load_drive, replay
 
 # Exit status of a replay that ran but had nothing to test: no GPS fix, or no speed or steering.
 NOTHING_TESTED = 1
@@ -35,6 +39,17 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     parser.add_argument("--gps", required=True, help="NMEA file (RMC + GGA)")
     add_core_options(parser)
     parser.add_argument(
+        "--gps-offset",
+        type=parse_gps_offset,
+        default=None,
+        metavar="auto|SECONDS",
+        help="the GPS log's clock less the CAN log's, for logs stamped by two clocks: fixes are "
+        "moved by minus this onto the CAN clock. Negative where GPS runs ahead of the wheels "
+        "(shows a brake before CAN does). 'auto' estimates it from the drive's speeds (a second "
+        "decoding pass), robust to an attack on a minority of the drive; a step of the offset "
+        "mid-drive is still an alarm. Default 0: the logs as stamped",
+    )
+    parser.add_argument(
         "--events", default="-", help="where to write JSON-lines events ('-' = stdout)"
     )
     parser.add_argument(
@@ -52,9 +67,12 @@ def run(args: argparse.Namespace) -> int:
         on_reject=None if args.quiet else RejectLogger(log, quiet=("can_unknown_id",)),
     )
     progress = None if args.quiet else (lambda t: log.info("progress", log_time=round(t, 1)))
+    gps_offset = _gps_offset(args.gps_offset, engine.profile, args.can, args.gps)
+    if gps_offset is not None and not args.quiet:
+        log.info("gps_offset", **_offset_line(gps_offset))
     counts: dict[str, int] = {}
     with open_output(args.events) as out:
-        for event in replay(engine, args.can, args.gps, progress=progress):
+        for event in replay(engine, args.can, args.gps, progress=progress, gps_offset=gps_offset):
             if out is not None:
                 out.write(event.to_json() + "\n")
             if isinstance(event, Summary):
@@ -65,6 +83,47 @@ def run(args: argparse.Namespace) -> int:
     for problem in problems:
         log.warning(problem)
     return NOTHING_TESTED if problems else 0
+
+
+def parse_gps_offset(text: str) -> float | Literal["auto"]:
+    """``--gps-offset``: 'auto', or a finite number of seconds."""
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        seconds = float(text)
+    except ValueError:
+        seconds = math.nan
+    if not math.isfinite(seconds):
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is neither auto nor a number of seconds (e.g. -0.8: the GPS log's clock "
+            "less the CAN log's)"
+        )
+    return seconds
+
+
+def _gps_offset(
+    choice: float | Literal["auto"] | None, profile: VehicleProfile, can_log: str, nmea_file: str
+) -> GpsOffset | None:
+    """The offset to apply, as its event (timed at the drive's start by the replay)."""
+    if choice is None:
+        return None
+    if choice != "auto":
+        return GpsOffset(time=0.0, offset_s=choice, method="given")
+    drive = load_drive(profile, can_log, nmea_file)
+    estimate = estimate_gps_offset(
+        drive.samples, drive.fixes, max_can_gap_s=profile.reconstruction.max_can_gap_s
+    )
+    return estimate.event(0.0)
+
+
+def _offset_line(offset: GpsOffset) -> dict[str, object]:
+    """What the log line says: the offset, how it was found, and which way the fixes move."""
+    line: dict[str, object] = {"offset_s": round(offset.offset_s, 3), "method": offset.method}
+    if offset.sigma_s is not None:
+        line["sigma_s"] = round(offset.sigma_s, 3)
+        line["chords"] = offset.samples
+    line["fixes_moved_s"] = round(-offset.offset_s, 3)
+    return line
 
 
 def nothing_tested(counts: Mapping[str, int], *, can_log: str, nmea_file: str) -> list[str]:

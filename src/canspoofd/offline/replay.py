@@ -1,7 +1,8 @@
 """Replay: a CAN log and an NMEA file through the same Engine as live mode.
 
 Inputs are merged by their own timestamps and fed as fast as the CPU allows;
-the same input always gives the same events.
+the same input always gives the same events. A GPS log stamped by another clock than the CAN
+log's has its fixes moved onto the CAN clock by a given offset (``offline.gps_offset``).
 """
 
 from __future__ import annotations
@@ -17,9 +18,10 @@ from canspoofd.core.decode import FrameDecoder
 from canspoofd.core.engine import Engine
 from canspoofd.core.nmea import NmeaParser
 from canspoofd.errors import FrameRejected, NmeaRejected
-from canspoofd.model.events import Event
+from canspoofd.model.events import Event, GpsOffset
 from canspoofd.model.profile import VehicleProfile
 from canspoofd.model.samples import CanSample, GpsFix
+from canspoofd.offline.gps_offset import shift_fix
 from canspoofd.sources.logs import (
     BadLine,
     FrameRecord,
@@ -38,14 +40,23 @@ def replay(
     *,
     progress: Progress | None = None,
     progress_every: int = 200_000,
+    gps_offset: GpsOffset | None = None,
 ) -> Iterator[Event]:
-    """Yield every event of the drive, ending with the summary."""
+    """Yield every event of the drive, ending with the summary.
+
+    With ``gps_offset``, every fix is moved by its -``offset_s`` (``shift_fix``) and the event
+    goes out right after ``started``, its time the drive's start.
+    """
+    offset_s = gps_offset.offset_s if gps_offset is not None else 0.0
+    if offset_s:
+        # The engine makes its fixes with its parser; this one makes them on the CAN clock.
+        engine.parser = ShiftedParser(offset_s)
     sentences = read_nmea_file(nmea_file)
     frames = read_can_log(can_log)
     # CAN before NMEA at equal times: the fix is then tested against the freshest pose.
     merged = heapq.merge(
         ((_time(r), 0, r) for r in frames),
-        ((r.time, 1, r) for r in sentences),
+        ((r.time - offset_s, 1, r) for r in sentences),
         key=lambda item: (item[0], item[1]),
     )
     started = False
@@ -54,7 +65,7 @@ def replay(
         # before the first frame, an NMEA file with no time in it) sort first and say nothing.
         if not started and _has_time(record):
             started = True
-            yield from engine.start(time)
+            yield from _start(engine, time, gps_offset)
         if isinstance(record, FrameRecord):
             yield from engine.feed_frame(
                 record.frame_id,
@@ -73,8 +84,25 @@ def replay(
             progress(time)
     summary = engine.finish()
     if not started:
-        yield from engine.start(summary.time)
+        yield from _start(engine, summary.time, gps_offset)
     yield summary
+
+
+def _start(engine: Engine, time: float, gps_offset: GpsOffset | None) -> list[Event]:
+    offset = [] if gps_offset is None else [replace(gps_offset, time=time)]
+    return [*engine.start(time), *offset]
+
+
+class ShiftedParser(NmeaParser):
+    """The NMEA parser whose fixes are on the CAN log's clock: moved by -``offset_s``."""
+
+    def __init__(self, offset_s: float) -> None:
+        super().__init__()
+        self.offset_s = offset_s
+
+    def feed(self, line: str, received: float | None = None) -> GpsFix | None:
+        fix = super().feed(line, received)
+        return None if fix is None else shift_fix(fix, self.offset_s)
 
 
 @dataclass(frozen=True, slots=True)
@@ -85,6 +113,10 @@ class Drive:
     fixes: list[GpsFix]
     frames: int  # frames read; a line that is not a frame is counted in ``rejected`` only
     rejected: dict[str, int]
+
+    def with_gps_offset(self, offset_s: float) -> Drive:
+        """The drive with its fixes on the CAN log's clock: moved by -``offset_s``."""
+        return replace(self, fixes=[shift_fix(f, offset_s) for f in self.fixes])
 
     def between(self, start: float, end: float) -> Drive:
         """The part of the drive from ``start`` to before ``end`` (for out-of-sample checks)."""
