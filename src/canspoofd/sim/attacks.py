@@ -16,15 +16,18 @@ road line through the car where the turn begins:
     p' = p0 + 2 ((p - p0) . u) u - (p - p0)         u = (cos h, sin h), h the road heading
 
 On a recorded drive (``find_turns``, ``spoof_turn``) the same mirror is applied
-to the recorded fixes from a turn found in the GPS track.
+to the recorded fixes from a turn found in the GPS track, and jump, drift,
+freeze, delay and dropout (``spoof_fixes``) to the recorded fixes, the
+recorded track standing in for the truth and its heading at onset for u_left.
 """
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 
@@ -251,3 +254,157 @@ def reported_epochs(
         elif kind == "dropout":
             valid = ~on
     return ReportedEpochs(t, x, y, ve, vn, valid, frozen)
+
+
+# -- attacks on recorded fixes ----------------------------------------------------------------
+
+# The attacks the cross-drive evaluation cuts into a recorded drive's fixes (``turn`` is
+# ``spoof_turn`` at a turn ``find_turns`` found).
+RecordedAttack = Literal["jump", "drift", "freeze", "delay", "dropout"]
+RECORDED_ATTACKS: tuple[RecordedAttack, ...] = get_args(RecordedAttack)
+# Below this the chord between two fixes points wherever the receiver's noise does.
+MIN_HEADING_CHORD_M = 2.0
+
+
+def track_heading_rad(fixes: Sequence[GpsFix], at: float, frame: LocalFrame) -> float:
+    """The recorded track's heading at ``at``: the bearing from the last fix before it to the
+    first one from it on, widened a fix each way until the chord is ``MIN_HEADING_CHORD_M`` long
+    (a recorded course is not used: on many logs it is this very bearing)."""
+    times = [f.time for f in fixes]
+    after = min(bisect.bisect_left(times, at), len(fixes) - 1)
+    before = max(after - 1, 0)
+    while True:
+        x0, y0 = frame.to_xy(fixes[before].lat_deg, fixes[before].lon_deg)
+        x1, y1 = frame.to_xy(fixes[after].lat_deg, fixes[after].lon_deg)
+        if math.hypot(x1 - x0, y1 - y0) >= MIN_HEADING_CHORD_M or (
+            before == 0 and after == len(fixes) - 1
+        ):
+            return math.atan2(y1 - y0, x1 - x0)
+        before, after = max(before - 1, 0), min(after + 1, len(fixes) - 1)
+
+
+def _attacked(fix: GpsFix, onset: float, end: float | None) -> bool:
+    return fix.time >= onset and (end is None or fix.time < end)
+
+
+def _shifted(fix: GpsFix, frame: LocalFrame, dx_m: float, dy_m: float) -> GpsFix:
+    x, y = frame.to_xy(fix.lat_deg, fix.lon_deg)
+    lat, lon = frame.to_latlon(x + dx_m, y + dy_m)
+    return replace(fix, lat_deg=lat, lon_deg=lon)
+
+
+def jump_fixes(
+    fixes: Sequence[GpsFix], onset: float, *, jump_m: float = 30.0, end: float | None = None
+) -> list[GpsFix]:
+    """Every fix from ``onset`` (to before ``end``) moved ``jump_m`` left of the track's heading
+    at onset: p + jump_m u_left."""
+    if not fixes:
+        return []
+    frame = LocalFrame(fixes[0].lat_deg, fixes[0].lon_deg)
+    ux, uy = _left_of(track_heading_rad(fixes, onset, frame))
+    return [
+        _shifted(f, frame, jump_m * ux, jump_m * uy) if _attacked(f, onset, end) else f
+        for f in fixes
+    ]
+
+
+def drift_fixes(
+    fixes: Sequence[GpsFix], onset: float, *, drift_mps: float = 1.0, end: float | None = None
+) -> list[GpsFix]:
+    """From ``onset``, p + drift_mps (t - onset) u_left, u_left left of the heading at onset; a
+    recorded speed and course get the drift's velocity added, as a careful spoofer's would."""
+    if not fixes:
+        return []
+    frame = LocalFrame(fixes[0].lat_deg, fixes[0].lon_deg)
+    ux, uy = _left_of(track_heading_rad(fixes, onset, frame))
+    out: list[GpsFix] = []
+    for fix in fixes:
+        if not _attacked(fix, onset, end):
+            out.append(fix)
+            continue
+        grow = drift_mps * (fix.time - onset)
+        moved = _shifted(fix, frame, grow * ux, grow * uy)
+        if fix.speed_mps is not None and fix.course_deg is not None:
+            heading = course_to_heading_rad(fix.course_deg)
+            ve = fix.speed_mps * math.cos(heading) + drift_mps * ux
+            vn = fix.speed_mps * math.sin(heading) + drift_mps * uy
+            moved = replace(
+                moved,
+                speed_mps=math.hypot(ve, vn),
+                course_deg=heading_to_course_deg(math.atan2(vn, ve)),
+            )
+        out.append(moved)
+    return out
+
+
+def freeze_fixes(
+    fixes: Sequence[GpsFix], onset: float, *, end: float | None = None
+) -> list[GpsFix]:
+    """From ``onset``, the last fix before it repeated at every epoch (its own time and UTC kept),
+    a recorded speed as 0, as the simulator's freeze."""
+    last = next((f for f in reversed(fixes) if f.time < onset), None)
+    if last is None:
+        return list(fixes)
+    still = replace(last, speed_mps=None if last.speed_mps is None else 0.0)
+    return [
+        replace(still, time=f.time, utc_time=f.utc_time) if _attacked(f, onset, end) else f
+        for f in fixes
+    ]
+
+
+def delay_fixes(
+    fixes: Sequence[GpsFix], onset: float, *, delay_s: float = 3.0, end: float | None = None
+) -> list[GpsFix]:
+    """From ``onset``, each epoch reports where the recorded track was ``delay_s`` earlier: the
+    fixes bracketing t - delay_s interpolated linearly (exactly the earlier fix when one is
+    there), its speed likewise and the earlier fix's course; before the first fix, the first."""
+    times = [f.time for f in fixes]
+    out: list[GpsFix] = []
+    for fix in fixes:
+        if not _attacked(fix, onset, end):
+            out.append(fix)
+            continue
+        when = fix.time - delay_s
+        i = bisect.bisect_right(times, when)
+        if i == 0:
+            a = b = fixes[0]
+        else:
+            a, b = fixes[i - 1], fixes[min(i, len(fixes) - 1)]
+        w = (when - a.time) / (b.time - a.time) if b.time > a.time else 0.0
+        w = min(max(w, 0.0), 1.0)
+        speed = a.speed_mps
+        if a.speed_mps is not None and b.speed_mps is not None:
+            speed = a.speed_mps + w * (b.speed_mps - a.speed_mps)
+        out.append(
+            replace(
+                fix,
+                lat_deg=a.lat_deg + w * (b.lat_deg - a.lat_deg),
+                lon_deg=a.lon_deg + w * (b.lon_deg - a.lon_deg),
+                speed_mps=speed,
+                course_deg=a.course_deg,
+            )
+        )
+    return out
+
+
+def dropout_fixes(
+    fixes: Sequence[GpsFix], onset: float, *, dropout_s: float = 30.0
+) -> list[GpsFix]:
+    """No fix from ``onset`` to before ``onset + dropout_s``."""
+    return [f for f in fixes if not onset <= f.time < onset + dropout_s]
+
+
+def spoof_fixes(
+    kind: RecordedAttack, fixes: Sequence[GpsFix], onset: float, *, end: float | None = None
+) -> list[GpsFix]:
+    """``kind`` at its default size (jump 30 m, drift 1 m/s, delay 3 s, dropout 30 s) from
+    ``onset``; a dropout ends by itself, the others at ``end`` (None: never)."""
+    if kind == "jump":
+        return jump_fixes(fixes, onset, end=end)
+    if kind == "drift":
+        return drift_fixes(fixes, onset, end=end)
+    if kind == "freeze":
+        return freeze_fixes(fixes, onset, end=end)
+    if kind == "delay":
+        return delay_fixes(fixes, onset, end=end)
+    return dropout_fixes(fixes, onset)
