@@ -35,6 +35,7 @@ from canspoofd.core.pipeline import (
     Pipeline,
     Verdict,
 )
+from canspoofd.core.repeats import RepeatFilter
 from canspoofd.errors import FrameRejected, NmeaRejected
 from canspoofd.model.events import (
     Event,
@@ -213,6 +214,7 @@ class Engine:
         self.frame: LocalFrame | None = None
         self.errors = _ErrorStats()
         self.last_fix: GpsFix | None = None
+        self.repeats = RepeatFilter()
         self.gps_lost = False
         self.last_fix_suspect = False  # over the threshold, not (yet) an alarm
         self._last_position_time = -math.inf
@@ -393,8 +395,12 @@ class Engine:
             )
             return []
         self._latest_input = max(self._latest_input, fix.time)
-        interval_s = fix.time - self.last_fix.time if self.last_fix is not None else 0.0
+        interval_s = self.repeats.feed(fix, trusted=self.gps_usable)
         self.counts["fixes"] += 1
+        if interval_s is None:  # its last solution printed again: no new evidence
+            self.counts["fixes_repeated"] += 1
+            self.last_fix = fix
+            return []
         events: list[Event] = []
         if self.gps_lost and self.last_fix is not None:
             self.gps_lost = False
