@@ -1,5 +1,5 @@
-"""Calibration recovers a known steering ratio and offset from a simulated drive, and refuses
-bad drives."""
+"""Calibration recovers a known steering ratio and offset from a simulated drive, the speed scale
+and the offset from a straight one, says which it measured, and refuses bad drives."""
 
 from __future__ import annotations
 
@@ -10,22 +10,28 @@ import pytest
 
 from canspoofd.errors import CalibrationError
 from canspoofd.learn.calibration import calibrate, reconstruction_error
-from canspoofd.model.profile import load_profile, render_profile
+from canspoofd.model.profile import CALIBRATED_FIGURES, load_profile, render_profile
 from canspoofd.offline.replay import load_drive
 from canspoofd.sim.simulate import SimConfig, simulate, write_drive
 from conftest import FORD, PROFILES, RAV4, require_shared_data
 
 TRUE_RATIO, TRUE_OFFSET_DEG = 15.0, 2.0
+# CAN speed = true speed * (1 + error), so the true speed scale is 1 / (1 + error).
+SPEED_SCALE_ERROR = 0.02
+TRUE_SPEED_SCALE = 1.0 / (1.0 + SPEED_SCALE_ERROR)
+PARTIAL = frozenset({"speed_scale", "steering_offset_deg"})
 
 
-def simulated_drive(directory, duration_s: float):
-    """An urban drive of a car whose real ratio and offset differ from its profile's."""
+def simulated_drive(directory, duration_s: float, scenario="urban", speed_scale_error=0.0):
+    """A drive of a car whose real ratio and offset differ from its profile's."""
     profile = load_profile(PROFILES / "demo.toml")
     cfg = SimConfig(
+        scenario=scenario,
         duration_s=duration_s,
         seed=11,
         true_steering_ratio=TRUE_RATIO,
         true_steering_offset_deg=TRUE_OFFSET_DEG,
+        speed_scale_error=speed_scale_error,
     )
     prefix = directory / "drive"
     write_drive(
@@ -53,6 +59,58 @@ def short_drive(tmp_path_factory):
     return simulated_drive(tmp_path_factory.mktemp("cal_short"), 90.0)
 
 
+@pytest.fixture(scope="module")
+def highway(tmp_path_factory):
+    """Two minutes of highway (curves of 500-1500 m radius: no turn for the ratio), a 2 % speed
+    error, calibrated once from the demo profile as a spec sheet gives it (nothing calibrated)."""
+    demo, drive = simulated_drive(
+        tmp_path_factory.mktemp("cal_highway"), 120.0, "highway", SPEED_SCALE_ERROR
+    )
+    profile = replace(demo, calibrated=frozenset())
+    return profile, drive, calibrate(profile, drive, noise=False)
+
+
+def test_straight_highway_gives_speed_scale_and_offset(highway):
+    profile, _, result = highway
+    assert result.partial_reason.startswith("drive too straight") and result.turning_s == 0.0
+    assert result.measured == PARTIAL
+    # Within three of their stated standard errors, which are tighter than the calibrated priors.
+    assert result.steering_offset_sigma_deg < profile.estimator.offset_sigma_deg
+    assert result.steering_offset_deg == pytest.approx(
+        TRUE_OFFSET_DEG, abs=3 * result.steering_offset_sigma_deg
+    )
+    assert result.speed_scale_sigma < profile.estimator.speed_scale_sigma
+    assert result.speed_scale == pytest.approx(TRUE_SPEED_SCALE, abs=3 * result.speed_scale_sigma)
+    # The 2 % speed error is resolved, not within the precision of a scale of 1.
+    assert abs(result.speed_scale - 1.0) > 3 * result.speed_scale_sigma
+    # The ratio and Method II are the profile's (12.4, none), not the car's 15.
+    assert result.steering_ratio == profile.steering_ratio and result.regression_coeffs == ()
+    assert result.after_regression is None
+    assert result.after_kinematic.mean_m < result.before_kinematic.mean_m
+
+
+def test_straight_calibration_is_written_with_its_figures_and_loads(highway, tmp_path):
+    profile, _, result = highway
+    out = tmp_path / "highway.toml"
+    out.write_text(render_profile(result.apply(profile), relative_to=tmp_path))
+    assert 'calibrated = ["steering_offset_deg", "speed_scale"]' in out.read_text()
+    again = load_profile(out)
+    assert again.calibrated == PARTIAL and again.steering_ratio == profile.steering_ratio
+    assert again.steering_offset_deg == pytest.approx(result.steering_offset_deg, abs=1e-3)
+    # The estimator gives the measured figures the calibrated priors, the ratio the spec sheet's.
+    priors = again.priors
+    assert priors.offset_sigma_deg == again.estimator.offset_sigma_deg
+    assert priors.speed_scale_sigma == again.estimator.speed_scale_sigma
+    assert priors.gain_sigma == again.estimator.uncalibrated_gain_sigma
+
+
+def test_a_calibrated_ratio_the_drive_kept_stays_calibrated(highway):
+    profile, _, result = highway
+    fitted = result.apply(replace(profile, calibrated=frozenset({"steering_ratio"})))
+    assert fitted.calibrated == frozenset(CALIBRATED_FIGURES)
+    assert result.apply(profile).calibrated == PARTIAL
+
+
 @pytest.mark.slow
 def test_recovers_a_known_ratio_and_offset(simulated, calibrated):
     profile, drive = simulated
@@ -78,17 +136,19 @@ def test_calibrated_profile_is_written_and_loads(simulated, calibrated, tmp_path
     profile, _ = simulated
     out = tmp_path / "cal.toml"
     out.write_text(render_profile(calibrated.apply(profile), relative_to=tmp_path))
+    assert "calibrated = true" in out.read_text()
     again = load_profile(out)
     assert (
         again.steering_ratio == pytest.approx(TRUE_RATIO, abs=0.4)
         and len(again.regression_coeffs) == 4
     )
+    assert calibrated.measured == again.calibrated == frozenset(CALIBRATED_FIGURES)
 
 
 def test_too_short_a_drive_is_refused(short_drive):
     profile, drive = short_drive
-    short = replace(drive, fixes=drive.fixes[:200])  # 40 s at 5 Hz
-    with pytest.raises(CalibrationError, match="drive too short"):
+    short = replace(drive, fixes=drive.fixes[:200])  # 40 s at 5 Hz, under 20 s of it straight
+    with pytest.raises(CalibrationError, match=r"drive too short: .* s straight"):
         calibrate(profile, short)
 
 
@@ -110,12 +170,15 @@ def test_inverted_sign_is_named(short_drive):
         calibrate(flipped, mirrored)
 
 
-def test_straight_highway_is_refused_on_real_data():
+def test_real_straight_highway_gives_speed_scale_and_offset():
+    """The RAV4's minute of highway: too short and too straight for the ratio."""
     require_shared_data()
     profile = load_profile(PROFILES / "toyota_rav4_2018.toml")
     drive = load_drive(profile, RAV4 / "can0.log", RAV4 / "gps.nmea")
-    with pytest.raises(CalibrationError, match=r"too short|too straight"):
-        calibrate(profile, drive)
+    result = calibrate(profile, drive, noise=False)
+    assert "too straight" in result.partial_reason and result.measured == PARTIAL
+    assert result.steering_ratio == profile.steering_ratio
+    assert result.after_kinematic.mean_m < result.before_kinematic.mean_m
 
 
 @pytest.mark.slow

@@ -164,6 +164,40 @@ def test_calibrate_writes_a_profile_that_loads(tmp_path):
     profile = load_profile(out)
     assert profile.dbc_path == (REPO / "dbc" / "canspoofd_demo.dbc").resolve()
     assert 11.0 <= profile.steering_ratio <= 14.0 and len(profile.regression_coeffs) == 4
+    assert "calibrated = true" in out.read_text() and "(calibrated = true)" in done.stdout
+
+
+def test_calibrate_on_a_straight_highway_says_what_it_calibrated(tmp_path):
+    spec_sheet = tmp_path / "spec.toml"
+    spec_sheet.write_text(
+        (PROFILES / "demo.toml")
+        .read_text()
+        .replace("calibrated = true", "calibrated = false")
+        .replace('dbc = "canspoofd_demo.dbc"', f'dbc = "{PROFILES / "canspoofd_demo.dbc"}"')
+    )
+    out = tmp_path / "highway.toml"
+    done = canspoofd(
+        "calibrate",
+        "--no-noise",
+        "--can",
+        str(FIXTURES / "clean_highway.log"),
+        "--gps",
+        str(FIXTURES / "clean_highway.nmea"),
+        "--profile",
+        str(spec_sheet),
+        "--out",
+        str(out),
+    )
+    assert done.returncode == 0, done.stderr
+    said = [line for line in done.stdout.splitlines() if line.startswith("calibrated ")]
+    assert len(said) == 1
+    assert "steering offset, speed scale; not steering ratio (drive too straight" in said[0]
+    assert "online learner" in said[0] and "noise figures" not in done.stdout
+    from canspoofd.model.profile import load_profile
+
+    profile = load_profile(out)
+    assert profile.calibrated == {"steering_offset_deg", "speed_scale"}
+    assert profile.steering_ratio == 12.4 and profile.regression_coeffs == ()
 
 
 def without_matplotlib(*args: str, cwd) -> subprocess.CompletedProcess:

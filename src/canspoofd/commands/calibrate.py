@@ -8,7 +8,14 @@ from pathlib import Path
 
 from canspoofd.learn.calibration import PAPER_RATIO_RANGE, CalibrationResult, calibrate
 from canspoofd.learn.noise_estimation import NoiseEstimate, estimate_noise
-from canspoofd.model.profile import VehicleProfile, load_profile, render_profile
+from canspoofd.model.profile import (
+    CALIBRATED_FIGURES,
+    CalibratedFigure,
+    VehicleProfile,
+    load_profile,
+    render_calibrated,
+    render_profile,
+)
 from canspoofd.offline.replay import load_drive
 
 
@@ -20,7 +27,9 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         "steering offset, the speed scale and the Method II regression from a "
         "drive where GPS is trusted, then the receiver and model noise figures "
         "the consistency tests rest on (maximum likelihood), and write them "
-        "into a profile.",
+        "into a profile, with [vehicle] calibrated saying which figures were measured. A drive "
+        "without turns (a motorway) gives the speed scale and the steering offset only; the "
+        "profile's steering ratio is kept for the estimator and the online learner to finish.",
     )
     parser.add_argument("--can", required=True, help="CAN log of the drive")
     parser.add_argument("--gps", required=True, help="NMEA file of the same drive")
@@ -36,11 +45,18 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         metavar=("LO", "HI"),
         help="steering-ratio sweep range (default: the paper's 11 20)",
     )
-    parser.add_argument(
+    which = parser.add_mutually_exclusive_group()
+    which.add_argument(
         "--noise-only",
         action="store_true",
         help="keep the profile's steering and speed; estimate only the noise figures "
         "(a drive too straight to calibrate the steering still says how noisy GPS is)",
+    )
+    which.add_argument(
+        "--no-noise",
+        action="store_true",
+        help="fit the steering and speed only and keep the profile's noise figures (the "
+        "noise estimate takes most of the time: minutes per minute of drive)",
     )
     parser.set_defaults(func=run)
 
@@ -62,9 +78,16 @@ def run(args: argparse.Namespace) -> int:
         noise = estimate_noise(profile, drive, progress=_progress)
         calibrated = noise.apply(profile)
     else:
-        result = calibrate(profile, drive, ratio_range=tuple(args.ratio_range), progress=_progress)
+        result = calibrate(
+            profile,
+            drive,
+            ratio_range=tuple(args.ratio_range),
+            noise=not args.no_noise,
+            progress=_progress,
+        )
         calibrated, noise = result.apply(profile), result.noise
         _print_car(result, profile)
+        print(_what_was_calibrated(result, profile))
     if noise is not None:
         _print_noise(noise, profile)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -73,25 +96,65 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+FIGURE_NAMES: dict[CalibratedFigure, str] = {
+    "steering_ratio": "steering ratio",
+    "steering_offset_deg": "steering offset",
+    "speed_scale": "speed scale",
+}
+
+
+def _what_was_calibrated(result: CalibrationResult, profile: VehicleProfile) -> str:
+    """One line: the figures measured, those not and why, and who finishes them."""
+    measured = [FIGURE_NAMES[f] for f in CALIBRATED_FIGURES if f in result.measured]
+    missing = [FIGURE_NAMES[f] for f in CALIBRATED_FIGURES if f not in result.measured]
+    written = render_calibrated(result.calibrated(profile))
+    if not missing:
+        return f"calibrated             {', '.join(measured)} (calibrated = {written})"
+    why = f" ({result.partial_reason})" if result.partial_reason else ""
+    them = "it" if len(missing) == 1 else "them"
+    return (
+        f"calibrated             {', '.join(measured) or 'nothing'}; not {', '.join(missing)}"
+        f"{why}: the profile's kept, the estimator and the online learner finish {them} at the "
+        f"first junctions (calibrated = {written})"
+    )
+
+
 def _print_car(result: CalibrationResult, profile: VehicleProfile) -> None:
     b, k, r = result.before_kinematic, result.after_kinematic, result.after_regression
-    print(f"spans used             {result.spans} ({result.turning_s:.0f} s turning)")
     print(
-        f"steering ratio         {result.steering_ratio:.2f} (sweep; least squares "
-        f"{result.steering_ratio_least_squares:.2f}; profile had {profile.steering_ratio:.2f})"
+        f"spans used             {result.spans} ({result.turning_s:.0f} s turning, "
+        f"{result.straight_s:.0f} s straight)"
     )
-    print(
-        f"steering offset        {result.steering_offset_deg:+.2f} deg (least squares "
-        f"{result.steering_offset_least_squares_deg:+.2f})"
-    )
-    print(f"speed scale            {result.speed_scale:.4f}")
-    print(
-        f"Method II curvature    coeffs {', '.join(f'{c:.4g}' for c in result.regression_coeffs)}"
-        f" (heading rms {result.heading_rms_deg:.2f} deg per span)"
-    )
+    if result.steering_ratio_least_squares is None:
+        print(f"steering ratio         {result.steering_ratio:.2f} (the profile's: not measured)")
+        print(
+            f"steering offset        {result.steering_offset_deg:+.2f} deg (least squares at the "
+            f"profile's ratio {result.steering_offset_least_squares_deg:+.2f} "
+            f"+- {result.steering_offset_sigma_deg:.2f})"
+        )
+    else:
+        print(
+            f"steering ratio         {result.steering_ratio:.2f} (sweep; least squares "
+            f"{result.steering_ratio_least_squares:.2f}; profile had "
+            f"{profile.steering_ratio:.2f})"
+        )
+        print(
+            f"steering offset        {result.steering_offset_deg:+.2f} deg (least squares "
+            f"{result.steering_offset_least_squares_deg:+.2f})"
+        )
+    print(f"speed scale            {result.speed_scale:.4f} +- {result.speed_scale_sigma:.4f}")
+    if r is not None:
+        print(
+            "Method II curvature    coeffs "
+            f"{', '.join(f'{c:.4g}' for c in result.regression_coeffs)}"
+            f" (heading rms {result.heading_rms_deg:.2f} deg per span)"
+        )
     print(f"reconstruction error   before: mean {b.mean_m:.2f} m, max {b.max_m:.2f} m")
     print(f"                       after, Method I: mean {k.mean_m:.2f} m, max {k.max_m:.2f} m")
-    print(f"                       after, Method II: mean {r.mean_m:.2f} m, max {r.max_m:.2f} m")
+    if r is not None:
+        print(
+            f"                       after, Method II: mean {r.mean_m:.2f} m, max {r.max_m:.2f} m"
+        )
 
 
 def _print_noise(noise: NoiseEstimate, profile: VehicleProfile) -> None:

@@ -15,6 +15,17 @@
 5. On the calibrated car, the noise figures the consistency gates rest on are
    estimated by maximum likelihood (canspoofd.learn.noise_estimation).
 
+A drive with too little turning for the ratio (a motorway), or too short for
+the sweep, still has straight spans: from them the speed scale (4.), and the
+steering offset with the profile's ratio r0 held, by least squares on
+
+    d(theta) - s M_1 / (r0 l) = -(s / (r0 l)) delta0 M_0
+
+The ratio, and Method II, stay the profile's. A figure is listed in the
+profile's ``calibrated`` only if it was measured at least as precisely as the
+calibrated prior the estimator then gives it (EstimatorConfig.offset_sigma_deg,
+speed_scale_sigma).
+
 Only spans where the model holds are used: speed over 3 m/s, and a wheel
 angle within two turns of centre.
 """
@@ -32,6 +43,7 @@ from canspoofd.core.engine import Engine, Method
 # One span definition for offline and online calibration; a turn is a radius under 200 m.
 from canspoofd.core.online_calibration import (
     CHORD_HALF_S,
+    MIN_STRAIGHT_S,
     MIN_TURNING_S,
     SPAN_S,
     STRAIGHT_SPAN_RAD,
@@ -42,7 +54,7 @@ from canspoofd.core.paper.regression import DEGREE
 from canspoofd.errors import CalibrationError
 from canspoofd.learn.noise_estimation import NoiseEstimate, estimate_noise
 from canspoofd.model.geo import LocalFrame
-from canspoofd.model.profile import VehicleProfile
+from canspoofd.model.profile import CALIBRATED_FIGURES, CalibratedFigure, VehicleProfile
 from canspoofd.model.samples import SpeedSample
 from canspoofd.offline.replay import Drive, replay_drive
 
@@ -51,6 +63,10 @@ from canspoofd.offline.replay import Drive, replay_drive
 MAX_WHEEL_RAD = math.radians(720.0)
 MIN_MOVING_S = 60.0
 PAPER_RATIO_RANGE = (11.0, 20.0)
+# Standard error of a median over that of a mean, for normal errors (sqrt(pi / 2)); and the
+# standard deviation over the median absolute deviation.
+MEDIAN_EFFICIENCY = math.sqrt(math.pi / 2.0)
+MAD_TO_SIGMA = 1.4826
 
 
 @dataclass(frozen=True, slots=True)
@@ -62,20 +78,35 @@ class ErrorFigures:
 
 @dataclass(frozen=True, slots=True)
 class CalibrationResult:
+    """What a drive measured. ``measured``: the figures it calibrated; ``kept``: those it left
+    as the profile had them; ``partial_reason``: why the steering ratio was not measured (""
+    when it was)."""
+
     steering_ratio: float
-    steering_ratio_least_squares: float
+    steering_ratio_least_squares: float | None  # None: the ratio was not measured
     steering_offset_deg: float
     steering_offset_least_squares_deg: float
     speed_scale: float
     regression_coeffs: tuple[float, ...]
-    heading_rms_deg: float  # Method II's residual on the spans
+    heading_rms_deg: float  # Method II's residual on the spans, or the offset fit's
     spans: int
     turning_s: float
     before_kinematic: ErrorFigures
     after_kinematic: ErrorFigures
-    after_regression: ErrorFigures
+    after_regression: ErrorFigures | None  # None: Method II was not fitted
     sweep: tuple[tuple[tuple[float, float], float], ...]  # ((ratio, offset deg), mean error m)
     noise: NoiseEstimate | None
+    measured: frozenset[CalibratedFigure] = frozenset(CALIBRATED_FIGURES)
+    kept: frozenset[CalibratedFigure] = frozenset()
+    straight_s: float = 0.0
+    speed_scale_sigma: float = math.nan  # standard error of the median
+    steering_offset_sigma_deg: float = math.nan  # of the held-ratio fit; nan after the sweep
+    partial_reason: str = ""
+
+    def calibrated(self, profile: VehicleProfile) -> frozenset[CalibratedFigure]:
+        """What the profile this result is applied to may claim: the figures measured, and
+        those the profile had calibrated and this drive kept."""
+        return self.measured | (profile.calibrated & self.kept)
 
     def apply(self, profile: VehicleProfile) -> VehicleProfile:
         car = replace(
@@ -85,6 +116,7 @@ class CalibrationResult:
                 regression_coeffs=self.regression_coeffs,
             ),
             speed_scale=round(self.speed_scale, 4),
+            calibrated=self.calibrated(profile),
         )
         return car if self.noise is None else self.noise.apply(car)
 
@@ -182,6 +214,49 @@ def reconstruction_error(
     return ErrorFigures(stats.total_m / stats.n, stats.max_m, stats.n)
 
 
+@dataclass(frozen=True, slots=True)
+class _SpeedScale:
+    value: float
+    sigma: float  # standard error
+    straight_s: float
+
+
+def _speed_scale(spans: Spans, ok: np.ndarray, profile: VehicleProfile) -> _SpeedScale:
+    """The median of GPS over CAN distance on straight spans, times the profile's scale.
+
+    Standard error: sqrt(pi/2) 1.4826 MAD / sqrt(n), n the straight time over the span length
+    (spans overlap: one span's worth of them shares its fixes)."""
+    straight = (
+        ok & (np.abs(spans.heading_change_rad) < STRAIGHT_SPAN_RAD) & (spans.can_distance_m > 10.0)
+    )
+    straight_s = float(np.sum(straight)) * spans.fix_period_s
+    if not straight.any():
+        return _SpeedScale(profile.speed_scale, math.inf, 0.0)
+    ratios = spans.gps_distance_m[straight] / spans.can_distance_m[straight]
+    median = float(np.median(ratios))
+    spread = MAD_TO_SIGMA * float(np.median(np.abs(ratios - median)))
+    independent = max(straight_s / SPAN_S, 1.0)
+    sigma = MEDIAN_EFFICIENCY * spread / math.sqrt(independent) * profile.speed_scale
+    return _SpeedScale(median * profile.speed_scale, sigma, straight_s)
+
+
+def _refusal(moving_s: float, turning_s: float, straight_s: float) -> CalibrationError:
+    straight = (
+        f"{straight_s:.0f} s straight (the speed scale and the steering offset need "
+        f"{MIN_STRAIGHT_S:.0f} s)"
+    )
+    if moving_s < MIN_MOVING_S:
+        return CalibrationError(
+            f"drive too short: {moving_s:.0f} s above {MIN_SPEED_MPS:.0f} m/s with GPS, "
+            f"{straight}; calibration needs at least {MIN_MOVING_S:.0f} s"
+        )
+    return CalibrationError(
+        f"drive too straight: {turning_s:.0f} s of turning tighter than a 200 m radius, "
+        f"{straight}; calibration needs at least {MIN_TURNING_S:.0f} s of turning (drive a few "
+        "junctions or a roundabout)"
+    )
+
+
 def calibrate(
     profile: VehicleProfile,
     drive: Drive,
@@ -190,24 +265,119 @@ def calibrate(
     noise: bool = True,
     progress: Callable[[int], None] = lambda evaluations: None,
 ) -> CalibrationResult:
+    """Fit every figure on a drive with turns; on one without (too short or too straight for
+    the ratio), the speed scale and the offset only (see the module's docstring)."""
     spans = Spans(drive)
     ok = spans.valid
     moving_s = float(np.sum(ok)) * spans.fix_period_s
-    if moving_s < MIN_MOVING_S:
-        raise CalibrationError(
-            f"drive too short: {moving_s:.0f} s above {MIN_SPEED_MPS:.0f} m/s with GPS; "
-            f"calibration needs at least {MIN_MOVING_S:.0f} s"
-        )
     with np.errstate(invalid="ignore", divide="ignore"):
         curvature = np.abs(spans.heading_change_rad) / spans.can_distance_m
     turning_s = float(np.sum(ok & (curvature > TURN_CURVATURE_PER_M))) * spans.fix_period_s
-    if turning_s < MIN_TURNING_S:
+    scale = _speed_scale(spans, ok, profile)
+    if not 0.8 < scale.value < 1.25:
         raise CalibrationError(
-            f"drive too straight: {turning_s:.0f} s of turning tighter than a 200 m radius; "
-            f"calibration needs at least {MIN_TURNING_S:.0f} s (drive a few junctions or a "
-            "roundabout)"
+            f"GPS and CAN speed disagree by a factor {scale.value:.2f}: check [can.speed] unit"
         )
+    scale_measured = (
+        scale.straight_s >= MIN_STRAIGHT_S and scale.sigma <= profile.estimator.speed_scale_sigma
+    )
+    if moving_s >= MIN_MOVING_S and turning_s >= MIN_TURNING_S:
+        return _calibrate_fully(
+            profile, drive, spans, scale, scale_measured, turning_s, ratio_range, noise, progress
+        )
+    if scale.straight_s < MIN_STRAIGHT_S:
+        raise _refusal(moving_s, turning_s, scale.straight_s)
+    short = f"{moving_s:.0f} s above {MIN_SPEED_MPS:.0f} m/s with GPS, {MIN_MOVING_S:.0f} s needed"
+    straight = (
+        f"{turning_s:.0f} s of turning tighter than a 200 m radius, {MIN_TURNING_S:.0f} s needed"
+    )
+    why = {
+        (True, True): f"drive too short and too straight: {short}; {straight}",
+        (True, False): f"drive too short: {short}",
+        (False, True): f"drive too straight: {straight}",
+    }[(moving_s < MIN_MOVING_S, turning_s < MIN_TURNING_S)]
+    return _calibrate_straight(
+        profile, drive, spans, scale, scale_measured, turning_s, why, noise, progress
+    )
 
+
+def _calibrate_straight(
+    profile: VehicleProfile,
+    drive: Drive,
+    spans: Spans,
+    scale: _SpeedScale,
+    scale_measured: bool,
+    turning_s: float,
+    why: str,
+    noise: bool,
+    progress: Callable[[int], None],
+) -> CalibrationResult:
+    """Speed scale and offset, the profile's ratio held.
+
+    The offset's standard error: the fit's, one span's worth of overlapping spans counted as one,
+    and the bias a ratio wrong by the ratio's prior (a curvature gain g) leaves,
+    g (w - delta0), w = sum(M_1 M_0) / sum(M_0^2) the drive's mean wheel angle."""
+    ok = spans.valid
+    s = scale.value if scale_measured else profile.speed_scale
+    gain = s / (profile.steering_ratio * profile.wheelbase_m)
+    m0, m1 = spans.moment(0)[ok], spans.moment(1)[ok]
+    (c,), rms = _robust_lstsq(m0[:, None], spans.heading_change_rad[ok] - gain * m1)
+    offset_rad = -c / gain
+    overlap = max(SPAN_S / spans.fix_period_s, 1.0)
+    statistical = rms * math.sqrt(overlap / float(np.sum(m0**2))) / gain
+    mean_wheel = float(np.sum(m1 * m0) / np.sum(m0**2))
+    gain_sigma = profile.priors.gain_sigma
+    offset_sigma = math.hypot(statistical, gain_sigma * (mean_wheel - offset_rad))
+    offset_sigma_deg = math.degrees(offset_sigma)
+    offset_measured = offset_sigma_deg <= profile.estimator.offset_sigma_deg
+    measured: set[CalibratedFigure] = set()
+    if offset_measured:
+        measured.add("steering_offset_deg")
+    if scale_measured:
+        measured.add("speed_scale")
+    fitted = replace(
+        profile,
+        steering_offset_deg=math.degrees(offset_rad)
+        if offset_measured
+        else profile.steering_offset_deg,
+        speed_scale=s,
+    )
+    return CalibrationResult(
+        steering_ratio=profile.steering_ratio,
+        steering_ratio_least_squares=None,
+        steering_offset_deg=fitted.steering_offset_deg,
+        steering_offset_least_squares_deg=math.degrees(offset_rad),
+        speed_scale=fitted.speed_scale,
+        regression_coeffs=profile.regression_coeffs,
+        heading_rms_deg=math.degrees(rms),
+        spans=int(np.sum(ok)),
+        turning_s=turning_s,
+        before_kinematic=reconstruction_error(profile, drive),
+        after_kinematic=reconstruction_error(fitted, drive),
+        after_regression=None,
+        sweep=(),
+        noise=estimate_noise(fitted, drive, progress=progress) if noise else None,
+        measured=frozenset(measured),
+        kept=frozenset(CALIBRATED_FIGURES) - measured,
+        straight_s=scale.straight_s,
+        speed_scale_sigma=scale.sigma,
+        steering_offset_sigma_deg=offset_sigma_deg,
+        partial_reason=why,
+    )
+
+
+def _calibrate_fully(
+    profile: VehicleProfile,
+    drive: Drive,
+    spans: Spans,
+    speed: _SpeedScale,
+    scale_measured: bool,
+    turning_s: float,
+    ratio_range: tuple[float, float],
+    noise: bool,
+    progress: Callable[[int], None],
+) -> CalibrationResult:
+    ok = spans.valid
     target = spans.heading_change_rad[ok]
     (a, b), _ = _robust_lstsq(np.column_stack([spans.moment(1)[ok], spans.moment(0)[ok]]), target)
     if a <= 0:
@@ -219,19 +389,7 @@ def calibrate(
     ratio_ls = 1.0 / (a * profile.wheelbase_m)
     offset_ls_deg = math.degrees(-b / a)
     offset_deg = offset_ls_deg
-
-    straight = (
-        ok & (np.abs(spans.heading_change_rad) < STRAIGHT_SPAN_RAD) & (spans.can_distance_m > 10.0)
-    )
-    scale = (
-        float(np.median(spans.gps_distance_m[straight] / spans.can_distance_m[straight]))
-        if straight.any()
-        else 1.0
-    ) * profile.speed_scale
-    if not 0.8 < scale < 1.25:
-        raise CalibrationError(
-            f"GPS and CAN speed disagree by a factor {scale:.2f}: check [can.speed] unit"
-        )
+    scale = speed.value
 
     sweep: dict[tuple[float, float], float] = {}
 
@@ -291,4 +449,9 @@ def calibrate(
         after_regression=reconstruction_error(fitted, drive, "regression"),
         sweep=tuple(sorted(sweep.items())),
         noise=estimate_noise(fitted, drive, progress=progress) if noise else None,
+        measured=frozenset(CALIBRATED_FIGURES)
+        if scale_measured
+        else frozenset(CALIBRATED_FIGURES) - {"speed_scale"},
+        straight_s=speed.straight_s,
+        speed_scale_sigma=speed.sigma,
     )
