@@ -3,12 +3,14 @@ import random
 
 import pytest
 
-from canspoofd.core.estimator.consistency import ConsistencyDetector, chi2_gate
+from canspoofd.core.estimator.consistency import VOUCH_M, ConsistencyDetector, chi2_gate
 from canspoofd.core.estimator.ekf import Assessment, Innovation
 from canspoofd.core.pipeline import Verdict
 
 
-def fix(t, *, position=None, speed=None, course=None, horizon=None, looks=1):
+def fix(
+    t, *, position=None, speed=None, course=None, horizon=None, looks=1, sigma_m=0.5, heading=0.01
+):
     """An assessment whose NIS values are drawn from their chi-square laws unless given."""
     rng = random.Random(int(t * 1000))
     inn = {
@@ -22,7 +24,9 @@ def fix(t, *, position=None, speed=None, course=None, horizon=None, looks=1):
     if horizon is not None:
         inn["horizon"] = Innovation(horizon, 2, (), 0.0)
         looks_by["horizon"] = looks
-    return Assessment(t, 0.0, 0.0, 0.0, inn, looks_by)
+    return Assessment(
+        t, 0.0, 0.0, 0.0, inn, looks_by, position_sigma_m=sigma_m, heading_sigma_rad=heading
+    )
 
 
 def test_gates_are_the_chi_square_quantiles():
@@ -108,3 +112,38 @@ def test_a_window_failure_between_samples_is_not_confirmed_by_an_unrelated_one()
     # One failing position fix, then clean ones: a single outlier stays an outlier.
     assert det.update(fix(10.0, position=80.0)) is Verdict.SUSPECT
     assert all(det.update(fix(10.0 + 0.2 * k)) is Verdict.TRUSTED for k in range(1, 20))
+
+
+def _latched(det):
+    det.update(fix(0.0, position=100.0))
+    det.update(fix(0.2, position=100.0))
+    assert det.latched
+
+
+@pytest.mark.parametrize(
+    "sigma_m,heading", [(VOUCH_M / math.sqrt(chi2_gate(2, 1e-7)) * 1.05, 0.01), (1.0, 0.1)]
+)
+def test_a_reconstruction_that_no_longer_vouches_never_clears(sigma_m, heading):
+    """A gate grown with the covariance passes anything: waiting must not re-trust GPS."""
+    det = ConsistencyDetector(clear_s=10.0)
+    _latched(det)
+    verdicts = [det.update(fix(0.2 * k, sigma_m=sigma_m, heading=heading)) for k in range(2, 2000)]
+    assert Verdict.CLEARED not in verdicts and det.latched
+    assert det.unvouched_fixes == len(verdicts)
+
+
+def test_a_clearing_says_which_tests_passed_for_how_long_and_how_far_apart():
+    det = ConsistencyDetector(clear_s=10.0)
+    _latched(det)
+    # Ten seconds of a reconstruction that no longer vouches count for nothing ...
+    for k in range(2, 52):
+        assert det.update(fix(0.2 * k, sigma_m=20.0)) is Verdict.SPOOFED
+    # ... then it vouches again (a fresh start, say): ten seconds of consistency clear.
+    verdicts = [(0.2 * k, det.update(fix(0.2 * k, sigma_m=2.0))) for k in range(52, 200)]
+    cleared = [t for t, v in verdicts if v is Verdict.CLEARED]
+    assert cleared and 10.4 + 10.0 - 1e-9 <= cleared[0] <= 10.4 + 10.2 + 1e-9
+    reason = det.clear_reason
+    assert reason.consistent_s >= 10.0 and reason.fixes == 51
+    assert {"position", "speed", "course", "position_window"} <= set(reason.tests)
+    assert reason.reconstruction_sigma_m == 2.0
+    assert reason.vouch_sigma_m == pytest.approx(VOUCH_M / math.sqrt(chi2_gate(2, 1e-7)))

@@ -660,3 +660,36 @@ def test_what_the_car_is_doing_is_its_yaw_rate_and_speed(
     phi = steering_wheel_rad / demo_profile.steering_ratio
     assert yaw_rate == pytest.approx(speed_mps * math.sin(phi) / demo_profile.wheelbase_m)
     assert manoeuvre(integrator.speed_mps, yaw_rate) == doing
+
+
+def test_the_estimator_reports_what_it_learns_as_calibration_events(demo_profile):
+    from dataclasses import replace
+
+    from canspoofd.model.events import Calibration
+    from canspoofd.offline.replay import load_drive, replay_drive
+
+    drive = load_drive(demo_profile, FIXTURES / "clean_urban.log", FIXTURES / "clean_urban.nmea")
+    # The demo car's profile, as a spec sheet would give it: every prior is the wide one.
+    profile = replace(demo_profile, calibrated=frozenset())
+    engine = Engine(profile=profile, detector_name="consistency")
+    events = replay_drive(engine, drive)
+    calibrations = [e for e in events if isinstance(e, Calibration)]
+    assert calibrations, "no calibration event on a 3-minute urban drive"
+    first, last = calibrations[0], calibrations[-1]
+    assert set(last.figures) == {
+        "steering_ratio",
+        "steering_offset_deg",
+        "speed_scale",
+        "gps_latency_s",
+    }
+    # Learning narrows the spec sheet's uncertainty, and the events say when a figure converged.
+    for name in ("steering_ratio", "speed_scale"):
+        assert last.figures[name].sigma < first.figures[name].sigma
+    assert "speed_scale" in last.converged
+    # The simulator's car is the demo profile: what is learned is close to it.
+    assert last.figures["steering_ratio"].value == pytest.approx(12.4, rel=0.05)
+    assert last.figures["speed_scale"].value == pytest.approx(1.0, abs=0.01)
+    # The summary holds the state at the end: at least as well known as the last event's.
+    final = engine.finish().calibration
+    assert set(final) == set(last.figures)
+    assert all(final[k].sigma <= last.figures[k].sigma + 1e-12 for k in final)

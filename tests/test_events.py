@@ -28,6 +28,7 @@ def test_a_non_finite_figure_is_null_in_the_json(value):
         "time": None,
         "counts": {"fixes": 3},
         "reconstruction_error_m": {"mean": None, "max": 1.5},
+        "calibration": {},
     }
 
 

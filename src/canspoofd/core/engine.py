@@ -38,7 +38,9 @@ from canspoofd.core.pipeline import (
 from canspoofd.core.repeats import RepeatFilter
 from canspoofd.errors import FrameRejected, NmeaRejected
 from canspoofd.model.events import (
+    Calibration,
     Event,
+    Figure,
     GpsLost,
     GpsRestored,
     LatLon,
@@ -84,6 +86,10 @@ MAX_FIX_LEAD_S = MAX_UNCONFIRMED_TIME_JUMP_S
 # of a second of one 100 Hz signal, and more than a forger's few lines (each alone is
 # time_backwards).
 CLOCK_STEP_SAMPLES = 25
+
+# A calibration event at least this often while the figures are still being learned; and whenever a
+# figure converges.
+CALIBRATION_PERIOD_S = 300.0
 
 # (source, reason, detail, count so far): the shell decides how to log it.
 RejectHook = Callable[[str, str, str, int], None]
@@ -225,6 +231,9 @@ class Engine:
         # Each input's one outcome, by stage, so that unaccounted() can prove none went uncounted.
         self._ledger: Counter[str] = Counter()
         self._rejected_keys: set[str] = set()
+        self._calibration_time = -math.inf
+        self._converged: tuple[str, ...] = ()
+        self._learned: dict[str, Figure] = {}
 
     @property
     def detector(self) -> Detector:
@@ -464,7 +473,7 @@ class Engine:
                     fix.time, gps_x, gps_y, predicted.x_m, predicted.y_m, distance, verdict.value
                 )
             )
-        events = self._alert(verdict, fix, predicted, distance)
+        events = self._alert(verdict, fix, predicted, distance) + self._calibration(fix.time)
         self.last_fix_suspect = verdict is Verdict.SUSPECT or not vouched
         if vouched:
             self._learn(fix, verdict)
@@ -494,7 +503,12 @@ class Engine:
         consumed = {f"nmea_consumed_{kind}": n for kind, n in self.parser.consumed.items()}
         counts = dict(sorted({**self.counts, **consumed}.items()))
         counts["bad_inputs"] = self.bad_inputs
-        return Summary(time=end, counts=counts, reconstruction_error_m=self.errors.as_dict())
+        return Summary(
+            time=end,
+            counts=counts,
+            reconstruction_error_m=self.errors.as_dict(),
+            calibration=self._learned,
+        )
 
     @property
     def bad_inputs(self) -> int:
@@ -542,6 +556,31 @@ class Engine:
         elif not passed and verdict is not None:
             self.learner.freeze(verdict.value)
         self.learner.feed_fix(fix, trusted=passed)
+
+    def _calibration(self, time: float) -> list[Event]:
+        """A ``calibration`` event when a figure converges, and every CALIBRATION_PERIOD_S."""
+        learned = self.pipeline.learned()
+        if not learned:
+            return []
+        self._learned = learned
+        cfg = self.profile.estimator
+        # Converged: known as well as a calibrated profile's prior says (the latency to half its).
+        target = {
+            "steering_ratio": self.profile.steering_ratio * cfg.gain_sigma,
+            "steering_offset_deg": cfg.offset_sigma_deg,
+            "speed_scale": self.profile.speed_scale * cfg.speed_scale_sigma,
+            "gps_latency_s": cfg.gps_latency_sigma_s / 2.0,
+        }
+        converged = tuple(
+            name
+            for name, figure in learned.items()
+            if figure.sigma is not None and figure.sigma <= target.get(name, 0.0)
+        )
+        if converged == self._converged and time - self._calibration_time < CALIBRATION_PERIOD_S:
+            return []
+        self._converged, self._calibration_time = converged, time
+        self.counts["calibration_events"] += 1
+        return [Calibration(time=time, source="estimator", figures=learned, converged=converged)]
 
     def _gps_position(self, fix: GpsFix) -> Position:
         return Position(
@@ -625,6 +664,7 @@ class Engine:
                 distance_m=distance,
                 method=self.method,
                 detector=self.detector_name,
+                reason=self.pipeline.clear_reason(),
             )
         ]
 

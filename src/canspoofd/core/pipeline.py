@@ -20,7 +20,7 @@ from enum import Enum
 from typing import Literal, Protocol, get_args
 
 from canspoofd.core.kinematics import Pose
-from canspoofd.model.events import Disagreement, Manoeuvre
+from canspoofd.model.events import ClearReason, Disagreement, Figure, Manoeuvre
 from canspoofd.model.samples import CanSample, GpsFix
 
 # The motion model driven by CAN: the paper's Method I (kinematic) or Method II (regression).
@@ -119,6 +119,14 @@ class Pipeline(Protocol):
     def disagreement(self, fix: GpsFix) -> Disagreement:
         """What the test that raised the alarm on ``fix``, the fix just tested, compared, in
         physical units, and what the car was doing; it changes nothing."""
+        ...
+
+    def clear_reason(self) -> ClearReason:
+        """Why the latest clearing trusted GPS again: the tests, the stretch, the offset."""
+        ...
+
+    def learned(self) -> dict[str, Figure]:
+        """What the pipeline has learned of the car so far, by figure (empty: it learns nothing)."""
         ...
 
     def restart(self) -> None:

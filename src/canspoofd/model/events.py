@@ -22,6 +22,14 @@ class LatLon:
 
 
 @dataclass(frozen=True, slots=True)
+class Figure:
+    """One learned figure of the car or the receiver: its value and 1-sigma uncertainty."""
+
+    value: float
+    sigma: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
 class Event:
     kind: ClassVar[str] = "event"
     time: float
@@ -126,14 +134,6 @@ class SpoofingCleared(Event):
 
 
 @dataclass(frozen=True, slots=True)
-class Figure:
-    """One learned figure of the car or the receiver: its value and 1-sigma uncertainty."""
-
-    value: float
-    sigma: float | None = None
-
-
-@dataclass(frozen=True, slots=True)
 class Calibration(Event):
     """What the car's figures are learned to be, as they converge (and once more at the end).
 
@@ -188,6 +188,8 @@ class Summary(Event):
     kind: ClassVar[str] = "summary"
     counts: dict[str, int] = field(default_factory=dict)
     reconstruction_error_m: dict[str, float | None] = field(default_factory=dict)
+    # What the estimator learned of the car by the end (the latest ``calibration`` event's).
+    calibration: dict[str, Figure] = field(default_factory=dict)
 
 
 ALERT_KINDS = frozenset(

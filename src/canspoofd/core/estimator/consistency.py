@@ -25,11 +25,18 @@ real receiver's isolated outlier (the RAV4's u-blox speed has one) is not an
 attack, and a spoofer's effect persists. The first failing fix is
 ``SUSPECT``: it does not update the estimator and is not passed on.
 
-Latch, no snap-back: once an alarm is raised the estimator takes no fix, and
-GPS is trusted again only after ``clear_s`` seconds in which every test
-passes (the EKF2/EKF3 reset after a few seconds of rejections is how a slow
-spoofer takes over). The alert names the test furthest over its gate, and
-its statistic.
+Latch, no snap-back: once an alarm is raised the estimator takes no fix and
+dead-reckons on CAN. GPS is trusted again only after ``clear_s`` seconds in
+which every test passes *and the reconstruction still vouches for the car*:
+its position test could still see an offset of ``VOUCH_M`` (its gate radius,
+sqrt(gate) times the position 1-sigma, is under it) and its heading is known
+to ``VOUCH_HEADING_RAD``. A gate that has grown with the covariance passes
+anything, so time spent with a reconstruction that no longer vouches does
+not count toward clearing: a spoofer who jumps and then follows the true
+motion is never re-trusted by waiting (the EKF2/EKF3 reset after a few
+seconds of rejections is how a slow spoofer takes over). The alert names the
+test furthest over its gate, and its statistic; the clearing names the tests,
+the stretch and the offset (``ClearReason``).
 """
 
 from __future__ import annotations
@@ -42,9 +49,16 @@ from statistics import NormalDist
 
 from canspoofd.core.estimator.ekf import Assessment
 from canspoofd.core.pipeline import Verdict
+from canspoofd.model.events import ClearReason
 
 P_FALSE = 1e-7
 WINDOWED = ("position", "speed", "course")
+# The smallest position offset the detector promises to see (a 30 m jump): a reconstruction
+# vouches for GPS only while its position test could still tell that far apart.
+VOUCH_M = 30.0
+# Past this heading uncertainty the reconstruction's error is an arc its covariance does not
+# describe (the bank's bound, canspoofd.core.estimator.ekf.BANK_MAX_HEADING_SIGMA_RAD).
+VOUCH_HEADING_RAD = math.radians(5.0)
 
 
 @lru_cache(maxsize=512)
@@ -67,7 +81,8 @@ def chi2_gate(dof: int, p_false: float) -> float:
 class ConsistencyDetector:
     p_false: float = P_FALSE
     window_s: float = 10.0
-    clear_s: float = 30.0
+    # One full window of consistency, against a reconstruction that vouches (VOUCH_M).
+    clear_s: float = 10.0
     # Windows take one innovation per receiver correlation time, so their sums stay chi-square.
     spacing_s: float = 1.0
     # Fixes in a row a test must fail: real receivers have isolated outliers, spoofing persists.
@@ -82,6 +97,12 @@ class ConsistencyDetector:
     _history: dict[str, deque[tuple[float, float, int]]] = field(default_factory=dict)
     _consistent_since: float | None = None
     _failing: dict[str, int] = field(default_factory=dict)
+    # The clearing stretch so far: its tests and fixes; the last clearing's reason.
+    _clear_tests: set[str] = field(default_factory=set)
+    _clear_fixes: int = 0
+    clear_reason: ClearReason = field(default_factory=ClearReason)
+    # Fixes while latched at which the reconstruction no longer vouched for the car.
+    unvouched_fixes: int = 0
 
     def statistics(self, a: Assessment) -> dict[str, tuple[float, float]]:
         """Each test's statistic and gate for this fix."""
@@ -124,16 +145,34 @@ class ConsistencyDetector:
                 return Verdict.DETECTED
             # Over a gate, not yet confirmed: neither an alarm nor a fix to steer by.
             return Verdict.SUSPECT if over else Verdict.TRUSTED
-        if failed:
+        radius_m = math.sqrt(chi2_gate(2, self.p_false)) * a.position_sigma_m
+        vouches = radius_m <= VOUCH_M and a.heading_sigma_rad <= VOUCH_HEADING_RAD
+        if not vouches:
+            self.unvouched_fixes += 1
+        if failed or not vouches:
             self._consistent_since = None
+            self._clear_tests.clear()
+            self._clear_fixes = 0
             return Verdict.SPOOFED
-        self._consistent_since = (
-            a.time if self._consistent_since is None else self._consistent_since
-        )
+        if self._consistent_since is None:
+            self._consistent_since = a.time
+        self._clear_tests.update(stats)
+        self._clear_fixes += 1
         if a.time - self._consistent_since >= self.clear_s:
+            position = a.innovations.get("position")
+            self.clear_reason = ClearReason(
+                tests=tuple(sorted(self._clear_tests)),
+                consistent_s=a.time - self._consistent_since,
+                fixes=self._clear_fixes,
+                offset_m=math.hypot(*position.residual) if position is not None else None,
+                reconstruction_sigma_m=a.position_sigma_m,
+                vouch_sigma_m=VOUCH_M / math.sqrt(chi2_gate(2, self.p_false)),
+            )
             self.latched = False
             self._history.clear()
             self._failing.clear()
+            self._clear_tests.clear()
+            self._clear_fixes = 0
             return Verdict.CLEARED
         return Verdict.SPOOFED
 

@@ -435,6 +435,10 @@ class Assessment:
     looks: dict[str, int]  # how many comparisons a test is the worst of (its gate is corrected)
     # Every run old enough, tested or not: the noise figures are estimated from these too.
     bank: tuple[Innovation, ...] = ()
+    # How well the filter itself knows where the car is: the 1-sigma of its position (the major
+    # axis) and heading, before this fix. What the car can vouch for when GPS is distrusted.
+    position_sigma_m: float = 0.0
+    heading_sigma_rad: float = 0.0
 
 
 class Estimator:
@@ -534,6 +538,8 @@ class Estimator:
             innovations,
             looks_by_test,
             tuple(bank),
+            position_sigma_m=math.sqrt(float(np.linalg.eigvalsh(f.P[:2, :2])[-1])),
+            heading_sigma_rad=math.sqrt(float(f.P[TH, TH])),
         )
 
     def accept(self, time: float) -> None:

@@ -7,11 +7,21 @@ import math
 from collections.abc import Callable
 
 from canspoofd.core.estimator.consistency import ConsistencyDetector
-from canspoofd.core.estimator.ekf import Assessment, Estimator, GpsMeasurement, Innovation, Motion
+from canspoofd.core.estimator.ekf import (
+    LAT,
+    Assessment,
+    B,
+    Estimator,
+    G,
+    GpsMeasurement,
+    Innovation,
+    K,
+    Motion,
+)
 from canspoofd.core.kinematics import Pose
 from canspoofd.core.nmea import is_leap_second, unsqueezed_leap_second
 from canspoofd.core.pipeline import FixTest, Verdict, manoeuvre
-from canspoofd.model.events import Disagreement
+from canspoofd.model.events import ClearReason, Disagreement, Figure
 from canspoofd.model.geo import course_to_heading_rad, heading_to_course_deg, wrap_pi
 from canspoofd.model.profile import VehicleProfile
 from canspoofd.model.samples import CanSample, GpsFix, SpeedSample, SteeringSample
@@ -108,6 +118,7 @@ class EstimatorPipeline:
         self.detector = detector
         self.clock = ReceiverClockTest()
         self.speed_scale = profile.speed_scale
+        self.profile = profile
         self.on_assessment = on_assessment
         self._assessment: Assessment | None = None  # the latest tested fix's
 
@@ -186,6 +197,32 @@ class EstimatorPipeline:
             case "clock":
                 return Disagreement(manoeuvre=doing, clock_offset_s=residual[0])
         return Disagreement(manoeuvre=doing)
+
+    def clear_reason(self) -> ClearReason:
+        return self.detector.clear_reason
+
+    def learned(self) -> dict[str, Figure]:
+        """The filter's calibration states as the profile's figures, each with its 1-sigma.
+
+        ratio = r / g (g scales the curvature, which goes as 1 / r); offset = the profile's + b;
+        speed scale = the profile's * k; the receiver's latency L as it is.
+        """
+        run = self.estimator.filter
+        if run is None:
+            return {}
+        s, P, p = run.s, run.P, self.profile
+        gain, sigma = float(s[G]), math.sqrt(float(P[G, G]))
+        return {
+            "steering_ratio": Figure(p.steering_ratio / gain, p.steering_ratio * sigma / gain**2),
+            "steering_offset_deg": Figure(
+                p.steering_offset_deg + math.degrees(float(s[B])),
+                math.degrees(math.sqrt(float(P[B, B]))),
+            ),
+            "speed_scale": Figure(
+                p.speed_scale * float(s[K]), p.speed_scale * math.sqrt(float(P[K, K]))
+            ),
+            "gps_latency_s": Figure(float(s[LAT]), math.sqrt(float(P[LAT, LAT]))),
+        }
 
     def restart(self) -> None:
         """The filter starts again from the next fixes; its windows' innovations were another's."""

@@ -9,9 +9,10 @@ threshold.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from canspoofd.core.pipeline import Verdict
+from canspoofd.model.events import ClearReason
 
 
 @dataclass(frozen=True, slots=True)
@@ -33,7 +34,9 @@ class PaperDetector:
     gate: float = 0.0
     _over: int = 0
     _under: int = 0
+    _under_since: float = 0.0
     latched: bool = False
+    clear_reason: ClearReason = field(default_factory=ClearReason)
 
     def update(self, ev: Evidence) -> Verdict:
         over = ev.distance_m > self.threshold_m
@@ -49,7 +52,15 @@ class PaperDetector:
                 return Verdict.DETECTED
             return Verdict.SUSPECT if over else Verdict.TRUSTED
         self._under = 0 if over else self._under + 1
+        if self._under == 1:
+            self._under_since = ev.time
         if self._under >= self.clear_consecutive:
             self.latched, self._over = False, 0
+            self.clear_reason = ClearReason(
+                tests=(self.test,),
+                consistent_s=ev.time - self._under_since,
+                fixes=self._under,
+                offset_m=ev.distance_m,
+            )
             return Verdict.CLEARED
         return Verdict.SPOOFED

@@ -10,7 +10,7 @@ from canspoofd.core.paper.detector import Evidence, PaperDetector
 from canspoofd.core.paper.integrator import StreamingIntegrator
 from canspoofd.core.paper.reconstruction import Epoch, Reconstructor
 from canspoofd.core.pipeline import FixTest, Verdict, manoeuvre
-from canspoofd.model.events import Disagreement
+from canspoofd.model.events import ClearReason, Disagreement, Figure
 from canspoofd.model.profile import Reconstruction as ReconstructionConfig
 from canspoofd.model.samples import CanSample, GpsFix
 
@@ -60,6 +60,13 @@ class PaperPipeline:
             manoeuvre=manoeuvre(integrator.speed_mps, integrator.yaw_rate_rad_per_s),
             position_offset_m=self._distance_m,
         )
+
+    def clear_reason(self) -> ClearReason:
+        return self.detector.clear_reason
+
+    def learned(self) -> dict[str, Figure]:
+        """The paper's track learns nothing of the car (the online learner, when run, does)."""
+        return {}
 
     def restart(self) -> None:
         self.reconstructor.reset()
