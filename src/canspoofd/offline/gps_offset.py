@@ -23,7 +23,9 @@ the offset minimises
 (s takes up the speed scale and the chord's shortcut through curves) on a grid of
 ``GRID_STEP_S`` over +-``search_s``, refined by the parabola through the grid's minimum and its
 neighbours. The segment's 1-sigma is the least-squares one, sqrt(2 sigma_r^2 / J''), with
-sigma_r^2 = J_min / (n - 2) its residual variance.
+sigma_r^2 = J_min / (n - 2) its residual variance. A segment observes the offset when that
+sigma is under MAX_SEGMENT_SIGMA_S and no trial offset beyond AMBIGUOUS_SIGMAS of it comes
+within AMBIGUOUS_CHI2 of J_min / sigma_r^2 (a second minimum, as on a steady motorway).
 
 **Robustness.** The drive's offset is the median of the observable segments' offsets, so a delay
 attack on a minority of the segments does not move it (and a step of the offset mid-drive is
@@ -65,6 +67,11 @@ MIN_CHORDS = 20
 # A segment that does not place the lag to half a second at 1-sigma cannot tell one 1 Hz epoch
 # from the next: it does not observe the offset.
 MAX_SEGMENT_SIGMA_S = 0.5
+# A segment is ambiguous, and observes nothing, where a trial offset further than this many of its
+# sigmas from the best fits nearly as well: within AMBIGUOUS_CHI2 (two sigma of one degree of
+# freedom) in J / sigma_r^2, the log-likelihood ratio. A steady motorway's cost has such minima.
+AMBIGUOUS_SIGMAS = 3.0
+AMBIGUOUS_CHI2 = 4.0
 # A millisecond, under any logger's stamp resolution: the least a segment's sigma is taken as (a
 # noise-free drive would otherwise claim an exact offset).
 MIN_SEGMENT_SIGMA_S = 0.001
@@ -248,7 +255,11 @@ def _segment(
         return unseen
     step = 0.5 * GRID_STEP_S * (before - after) / (before - 2.0 * at + after)
     minimum = max(at - 0.25 * (before - after) * step / GRID_STEP_S, 0.0)
-    sigma = max(math.sqrt(2.0 * (minimum / (n - 2)) / curvature), MIN_SEGMENT_SIGMA_S)
-    if not sigma <= MAX_SEGMENT_SIGMA_S:
+    residual_var = minimum / (n - 2)
+    sigma = max(math.sqrt(2.0 * residual_var / curvature), MIN_SEGMENT_SIGMA_S)
+    offset_s = float(taus[best] + step)
+    far = np.abs(taus - offset_s) > AMBIGUOUS_SIGMAS * sigma
+    ambiguous = bool(np.any(cost[far] - minimum < AMBIGUOUS_CHI2 * residual_var))
+    if not sigma <= MAX_SEGMENT_SIGMA_S or ambiguous:
         return unseen
-    return SegmentOffset(seg_start, seg_end, n, float(taus[best] + step), sigma)
+    return SegmentOffset(seg_start, seg_end, n, offset_s, sigma)
