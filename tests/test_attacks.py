@@ -9,11 +9,17 @@ from canspoofd.sim.attacks import (
     AttackWindow,
     RealTurn,
     attack_window,
+    delay_fixes,
+    drift_fixes,
     find_turns,
+    freeze_fixes,
+    jump_fixes,
     mirror_about_line,
     mirror_vector,
     reported_epochs,
+    spoof_fixes,
     spoof_turn,
+    track_heading_rad,
 )
 from canspoofd.sim.config import AttackKind, AttackSpec
 from canspoofd.sim.driver import STEP_S, Truth
@@ -70,6 +76,85 @@ def test_spoofed_track_turns_the_other_way():
 def test_turn_after_the_drive_changes_nothing():
     _, fixes = _l_shaped_track()
     assert spoof_turn(fixes, RealTurn(5000.0, 0.0, 90.0)) == fixes
+
+
+# -- attacks on recorded fixes: closed forms on the L-shaped track's eastward minute -------------
+
+ONSET = 1020.0
+
+
+def _offsets(frame: LocalFrame, real: GpsFix, fake: GpsFix) -> tuple[float, float]:
+    rx, ry = frame.to_xy(real.lat_deg, real.lon_deg)
+    fx, fy = frame.to_xy(fake.lat_deg, fake.lon_deg)
+    return fx - rx, fy - ry
+
+
+def test_recorded_jump_moves_every_fix_from_onset_30_m_left_of_the_heading():
+    frame, fixes = _l_shaped_track()
+    assert track_heading_rad(fixes, ONSET, frame) == pytest.approx(0.0, abs=1e-9)  # east
+    spoofed = jump_fixes(fixes, ONSET)
+    assert spoofed[:20] == fixes[:20] and len(spoofed) == len(fixes)
+    for real, fake in zip(fixes[20:], spoofed[20:], strict=True):
+        # Left of east is north, on the turn too: the direction is the heading's at onset.
+        assert _offsets(frame, real, fake) == pytest.approx((0.0, 30.0), abs=1e-6)
+        assert (fake.time, fake.speed_mps, fake.course_deg) == (
+            real.time,
+            real.speed_mps,
+            real.course_deg,
+        )
+    ended = jump_fixes(fixes, ONSET, end=ONSET + 10.0)
+    assert ended[30:] == fixes[30:] and ended[20:30] == spoofed[20:30]
+
+
+def test_recorded_drift_grows_1_m_per_second_left_with_its_velocity():
+    frame, fixes = _l_shaped_track()
+    spoofed = drift_fixes(fixes, ONSET)
+    assert spoofed[:20] == fixes[:20]
+    for real, fake in zip(fixes[20:40], spoofed[20:40], strict=True):
+        assert _offsets(frame, real, fake) == pytest.approx((0.0, real.time - ONSET), abs=1e-6)
+        # 10 m/s east plus 1 m/s north.
+        assert fake.speed_mps == pytest.approx(math.hypot(10.0, 1.0))
+        assert fake.course_deg == pytest.approx(90.0 - math.degrees(math.atan2(1.0, 10.0)))
+
+
+def test_recorded_freeze_repeats_the_last_fix_before_onset():
+    _, fixes = _l_shaped_track()
+    spoofed = freeze_fixes(fixes, ONSET)
+    assert spoofed[:20] == fixes[:20]
+    last = fixes[19]
+    for real, fake in zip(fixes[20:], spoofed[20:], strict=True):
+        assert (fake.lat_deg, fake.lon_deg, fake.course_deg) == (
+            last.lat_deg,
+            last.lon_deg,
+            last.course_deg,
+        )
+        assert fake.time == real.time and fake.speed_mps == 0.0
+
+
+def test_recorded_delay_reports_the_fix_3_s_earlier():
+    _, fixes = _l_shaped_track()
+    spoofed = delay_fixes(fixes, ONSET)
+    assert spoofed[:20] == fixes[:20]
+    for k in range(20, len(fixes)):
+        earlier, fake = fixes[k - 3], spoofed[k]
+        assert (fake.lat_deg, fake.lon_deg, fake.speed_mps, fake.course_deg) == (
+            earlier.lat_deg,
+            earlier.lon_deg,
+            earlier.speed_mps,
+            earlier.course_deg,
+        )
+        assert fake.time == fixes[k].time
+    # Between fixes: the track interpolated, 2.5 s back is halfway between the fixes 2 and 3 s back.
+    half = delay_fixes(fixes, ONSET, delay_s=2.5)[20]
+    assert half.lon_deg == pytest.approx((fixes[17].lon_deg + fixes[18].lon_deg) / 2, abs=1e-12)
+
+
+def test_recorded_dropout_withholds_30_s_of_fixes():
+    _, fixes = _l_shaped_track()
+    kept = spoof_fixes("dropout", fixes, ONSET)
+    assert [f.time for f in kept] == [f.time for f in fixes if not ONSET <= f.time < ONSET + 30]
+    assert kept == [f for f in fixes if f in kept]  # the others untouched
+    assert spoof_fixes("jump", fixes, ONSET) == jump_fixes(fixes, ONSET, jump_m=30.0)
 
 
 # -- attacks on a simulated drive: closed forms on a car driving east at 10 m/s -----------------
