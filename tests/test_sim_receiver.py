@@ -18,6 +18,7 @@ from canspoofd.sim.receiver import (
     GPS_WHITE_SIGMA_M,
     epochs,
     receive,
+    solution_epochs,
 )
 
 START = 1767225600.0
@@ -113,3 +114,51 @@ def test_receiver_noise_is_gauss_markov_bias_plus_white():
         2 * GPS_WHITE_SIGMA_M**2 + 2 * GPS_BIAS_SIGMA_M**2 * (1 - math.exp(-1.0 / GPS_BIAS_TAU_S))
     )
     assert np.diff(error, axis=0).std(axis=0) == pytest.approx([step, step], rel=0.05)
+
+
+def test_solution_epochs_hold_each_update_for_its_period():
+    t = epochs(START, 3.0, 10.0)
+    source = solution_epochs(t, 1.0)
+    assert source.tolist() == [0] * 10 + [10] * 10 + [20] * 10
+    assert solution_epochs(t, None).tolist() == list(range(30))
+    assert solution_epochs(t, 10.0).tolist() == list(range(30))
+
+
+def test_a_receiver_updating_slower_than_it_prints_repeats_each_position_time_advancing():
+    reported = _eastward(40, 10.0)
+    gps = receive(
+        reported, FRAME, np.random.default_rng(4), start_time=START, rate_hz=10.0, update_hz=2.0
+    )
+    fixes, rejected = parse(gps.lines)
+    assert not rejected and len(fixes) == 40
+    assert np.diff([f.time for f in fixes]) == pytest.approx([0.1] * 39, abs=1e-6)
+    positions = [(f.lat_deg, f.lon_deg) for f in fixes]
+    assert len(set(positions)) == 8
+    assert all(positions[k] == positions[k - k % 5] for k in range(40))
+    assert all(fixes[k].speed_mps == fixes[k - k % 5].speed_mps for k in range(40))
+    # The track records what was printed: the held solution's reported position.
+    assert gps.x_m.tolist() == [reported.x_m[k - k % 5] for k in range(40)]
+
+
+def test_a_position_only_receiver_leaves_speed_and_course_empty():
+    reported = _eastward(10, 5.0)
+    gps = receive(
+        reported, FRAME, np.random.default_rng(5), start_time=START, rate_hz=5.0, position_only=True
+    )
+    fixes, rejected = parse(gps.lines)
+    assert not rejected and len(fixes) == 10
+    assert all(f.speed_mps is None and f.course_deg is None for f in fixes)
+    # RMC fields 7 and 8, speed and course, are empty (not 0).
+    assert all(line.split(",")[7:9] == ["", ""] for line in gps.lines[0::2])
+
+
+def test_epochs_the_logger_did_not_record_print_nothing():
+    reported = _eastward(10, 1.0)
+    logged = np.arange(10) < 6
+    gps = receive(
+        reported, FRAME, np.random.default_rng(6), start_time=START, rate_hz=1.0, logged=logged
+    )
+    fixes, _ = parse(gps.lines)
+    assert [f.time - START for f in fixes] == pytest.approx([0, 1, 2, 3, 4, 5])
+    # The receiver ran on meanwhile: its track still has every epoch.
+    assert len(gps.time_s) == 10 and gps.valid.all()
