@@ -147,3 +147,43 @@ def test_a_clearing_says_which_tests_passed_for_how_long_and_how_far_apart():
     assert {"position", "speed", "course", "position_window"} <= set(reason.tests)
     assert reason.reconstruction_sigma_m == 2.0
     assert reason.vouch_sigma_m == pytest.approx(VOUCH_M / math.sqrt(chi2_gate(2, 1e-7)))
+
+
+def test_white_innovations_keep_the_plain_window_gate():
+    from collections import deque
+
+    det = ConsistencyDetector(correlation_s=0.0)
+    hist = deque((float(k), 1.0, 2) for k in range(10))
+    assert det.window_gate(hist) == chi2_gate(20, det.p_false)
+
+
+def test_fully_correlated_innovations_make_the_window_one_sample_counted_n_times():
+    from collections import deque
+
+    det = ConsistencyDetector(correlation_s=1e9)
+    hist = deque((float(k), 1.0, 2) for k in range(10))
+    assert det.window_gate(hist) == pytest.approx(10 * chi2_gate(2, det.p_false), rel=1e-3)
+
+
+@pytest.mark.parametrize("tau_s", [2.0, 5.0])
+def test_the_window_gate_holds_its_rate_under_correlated_innovations(tau_s):
+    """Monte Carlo: AR(1) residuals correlated as exp(-dt / tau), sampled once a second, summed
+    over a 10 s window of 2-dof NIS. At p = 1e-2 the Satterthwaite gate's exceedance stays near p;
+    the white gate's is several times p."""
+    from collections import deque
+
+    import numpy as np
+
+    p, n, trials = 1e-2, 10, 200_000
+    rng = np.random.default_rng(11)
+    a = math.exp(-1.0 / tau_s)
+    z = np.empty((trials, n, 2))
+    z[:, 0] = rng.standard_normal((trials, 2))
+    for k in range(1, n):
+        z[:, k] = a * z[:, k - 1] + math.sqrt(1 - a * a) * rng.standard_normal((trials, 2))
+    sums = (z**2).sum(axis=(1, 2))
+    hist = deque((float(k), 1.0, 2) for k in range(n))
+    correlated = ConsistencyDetector(p_false=p, correlation_s=tau_s).window_gate(hist)
+    white = ConsistencyDetector(p_false=p, correlation_s=0.0).window_gate(hist)
+    assert 0.6 * p <= float(np.mean(sums > correlated)) <= 1.6 * p
+    assert float(np.mean(sums > white)) > 3.0 * p

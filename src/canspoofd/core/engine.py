@@ -130,6 +130,7 @@ def build_pipeline(
         consistency = ConsistencyDetector(
             p_false=P_FALSE if p_false is None else p_false,
             spacing_s=profile.estimator.gps_noise_tau_s,
+            correlation_s=profile.estimator.innovation_tau_s,
         )
         model = build_model(profile, method)
         return EstimatorPipeline(model, profile, consistency, on_assessment)

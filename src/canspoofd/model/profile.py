@@ -99,6 +99,11 @@ class EstimatorConfig:
     # A receiver's output is its navigation filter's: errors stay correlated about this long, so
     # fixes closer together carry less than one fix's worth of news each.
     gps_noise_tau_s: float = 1.0
+    # How long the filter's own innovations stay correlated on real drives, beyond the receiver's
+    # (what calibration leaves unexplained: a steering signal's resolution, the model's error in a
+    # long bend). The windowed tests' gates hold their rate under it (docs/design.md: correlated
+    # innovations; measured by bench/innovation_correlation.py).
+    innovation_tau_s: float = 0.0
     gps_speed: str = "doppler"
     gps_course: str = "doppler"
     # Priors of a calibrated figure: what is left after `canspoofd calibrate` ...

@@ -45,7 +45,6 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 from functools import lru_cache
-from statistics import NormalDist
 
 from canspoofd.core.estimator.ekf import Assessment
 from canspoofd.core.pipeline import Verdict
@@ -63,18 +62,74 @@ VOUCH_HEADING_RAD = math.radians(5.0)
 
 @lru_cache(maxsize=512)
 def chi2_gate(dof: int, p_false: float) -> float:
-    """The chi-square(dof) quantile at 1 - p_false: exact for 1 and 2 dof, Wilson-Hilferty above."""
-    if (
-        p_false <= 0.0
-    ):  # nothing is ever rejected: a drive known to be clean (canspoofd.learn.noise_estimation)
+    """The chi-square(dof) quantile at 1 - p_false."""
+    return chi2_quantile(float(dof), p_false)
+
+
+def chi2_quantile(dof: float, p_false: float) -> float:
+    """The chi-square quantile at 1 - p_false for a real-valued dof (Satterthwaite's are real).
+
+    Solves Q(dof / 2, x / 2) = p_false, Q the regularised upper incomplete gamma, by bisection on
+    log Q; exact in closed form for 2 dof. Hand-written (about twenty lines) rather than
+    scipy.special.gammainccinv: scipy would be the in-car daemon's largest dependency for one
+    function.
+    """
+    if p_false <= 0.0:  # nothing is ever rejected: a drive known to be clean (noise_estimation)
         return math.inf
-    if dof == 2:
+    if dof == 2.0:
         return -2.0 * math.log(p_false)
-    z = NormalDist().inv_cdf(1.0 - p_false / (2.0 if dof == 1 else 1.0))
-    if dof == 1:
-        return z * z
-    a = 2.0 / (9.0 * dof)
-    return dof * (1.0 - a + z * math.sqrt(a)) ** 3
+    target = math.log(p_false)
+    lo, hi = 0.0, max(4.0 * dof, 10.0)
+    while _log_upper_gamma(dof / 2.0, hi / 2.0) > target:
+        hi *= 2.0
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        if _log_upper_gamma(dof / 2.0, mid / 2.0) > target:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo <= 1e-10 * hi:
+            break
+    return 0.5 * (lo + hi)
+
+
+@lru_cache(maxsize=4096)
+def _cached_quantile(dof: float, p_false: float) -> float:
+    return chi2_quantile(dof, p_false)
+
+
+def _log_upper_gamma(a: float, x: float) -> float:
+    """log Q(a, x): the series for P below x = a + 1, Lentz's continued fraction above (where the
+    far tail a gate lives keeps its precision)."""
+    if x <= 0.0:
+        return 0.0
+    log_prefix = a * math.log(x) - x - math.lgamma(a)
+    if x < a + 1.0:
+        term = total = 1.0 / a
+        n = a
+        while abs(term) > 1e-16 * abs(total):
+            n += 1.0
+            term *= x / n
+            total += term
+        p = math.exp(log_prefix) * total
+        return math.log1p(-p) if p < 1.0 else -math.inf
+    tiny = 1e-300
+    b = x + 1.0 - a
+    c, d = 1.0 / tiny, 1.0 / b
+    h = d
+    for i in range(1, 1000):
+        an = -i * (i - a)
+        b += 2.0
+        d = an * d + b
+        d = tiny if abs(d) < tiny else d
+        c = b + an / c
+        c = tiny if abs(c) < tiny else c
+        d = 1.0 / d
+        delta = d * c
+        h *= delta
+        if abs(delta - 1.0) < 1e-15:
+            break
+    return log_prefix + math.log(h)
 
 
 @dataclass(slots=True)
@@ -87,6 +142,9 @@ class ConsistencyDetector:
     spacing_s: float = 1.0
     # Fixes in a row a test must fail: real receivers have isolated outliers, spoofing persists.
     confirm: int = 2
+    # How long the innovations of a real car stay correlated (EstimatorConfig.innovation_tau_s):
+    # the windows' gates hold their false-alarm rate under it (``window_gate``).
+    correlation_s: float = 0.0
     name: str = "consistency"
     threshold_m: float | None = None  # no fixed distance: the gates scale with the covariance
     test: str = ""
@@ -120,10 +178,28 @@ class ConsistencyDetector:
                     # Each sample counts at most its single-fix gate: what is over it is the
                     # single-fix test's to judge (and to confirm, or not), and would otherwise fail
                     # the window for window_s on its own. A drift's samples are all under it.
-                    dof = sum(d for _, _, d in hist)
                     total = sum(min(v, chi2_gate(d, self.p_false)) for _, v, d in hist)
-                    out[f"{name}_window"] = (total, chi2_gate(dof, self.p_false))
+                    out[f"{name}_window"] = (total, self.window_gate(hist))
         return out
+
+    def window_gate(self, hist: deque[tuple[float, float, int]]) -> float:
+        """The gate of a window's sum of NIS under innovations correlated as exp(-dt / tau).
+
+        Satterthwaite: a sum of n chi-square(d) terms whose underlying residuals correlate as
+        rho_ij has mean n d and variance 2 d sum_ij rho_ij^2, which c chi-square(nu) matches with
+        c = sum rho^2 / n and nu = n^2 d / sum rho^2. White innovations (tau = 0) give c = 1 and
+        nu = n d, the plain chi-square(n d).
+        """
+        dof = sum(d for _, _, d in hist)
+        if self.correlation_s <= 0.0:
+            return chi2_gate(dof, self.p_false)
+        n, d = len(hist), dof / len(hist)
+        times = [t for t, _, _ in hist]
+        rho2 = sum(
+            math.exp(-2.0 * abs(ti - tj) / self.correlation_s) for ti in times for tj in times
+        )
+        # nu to 3 decimals (a gate to about 1e-4 relative): the quantile is cached, not re-solved.
+        return (rho2 / n) * _cached_quantile(round(n * n * d / rho2, 3), self.p_false)
 
     def update(self, a: Assessment) -> Verdict:
         stats = self.last = self.statistics(a)
