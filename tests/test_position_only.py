@@ -6,11 +6,13 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
 import math
 from pathlib import Path
 
 import pytest
 
+from canspoofd.cli import main
 from canspoofd.core.decode import FrameDecoder
 from canspoofd.core.engine import Engine
 from canspoofd.core.repeats import MAX_REPEAT_WINDOW_S, RepeatFilter
@@ -373,3 +375,21 @@ def test_the_idf_logger_gaps_are_survived(name):
         assert any(end <= t < end + 10.0 for t in tested), f"no fix tested after the gap at {end}"
     assert counts["bad_inputs"] == 0
     assert not any(engine.unaccounted().values())
+
+
+def test_the_simulate_command_takes_and_records_the_receiver_and_the_gaps(tmp_path):
+    prefix = tmp_path / "r"
+    args = ["--out", str(prefix), "--profile", str(DEMO), "--duration", "20", "--gps-rate", "20"]
+    args += ["--gps-update-rate", "4", "--gps-position-only", "--logger-gap", "5,2"]
+    args += ["--logger-gap", "12,1.5"]
+    assert main(["simulate", *args]) == 0
+    first = {ext: Path(f"{prefix}{ext}").read_bytes() for ext in (".log", ".nmea", ".json")}
+    meta = json.loads(first[".json"])
+    assert meta["gps"]["update_hz"] == 4.0 and meta["gps"]["position_only"] is True
+    assert [g["duration_s"] for g in meta["gps"]["logger_gaps"]] == [2.0, 1.5]
+    # 20 s at 20 Hz, less the 3.5 s of gaps.
+    assert first[".nmea"].count(b"RMC") == 20 * (20 - 3.5)
+    command = meta["command"].split()
+    assert main(command[1:]) == 0
+    assert {ext: Path(f"{prefix}{ext}").read_bytes() for ext in first} == first
+    assert main(["simulate", *args[:8], "--gps-update-rate", "30"]) == 2
