@@ -77,13 +77,38 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     matrix.add_argument(
         "--quick", action="store_true", help="matrix: 1 seed, 150 s, a subset of the attacks"
     )
-    matrix.add_argument("--workers", type=int, default=2, help="matrix: processes (default 2)")
+    matrix.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="processes: --matrix (default 2), --cross-drive (default: every core)",
+    )
+    cross = parser.add_argument_group("the cross-drive evaluation (--cross-drive)")
+    cross.add_argument(
+        "--cross-drive",
+        action="store_true",
+        help="instead: for each car of --real-data with several drives, commission the profile "
+        "on each drive in turn and test it on the others, beside the spec-sheet profile; false "
+        "alarms per hour and detection delays in and out of sample; writes cross_drive.md and "
+        "cross_drive.json to --out (default out/cross_drive)",
+    )
+    cross.add_argument(
+        "--onset-every",
+        type=float,
+        default=300.0,
+        metavar="S",
+        help="cross-drive: one attack onset per S seconds of each drive (default 300)",
+    )
     parser.set_defaults(func=run, out=None)
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.matrix and args.cross_drive:
+        raise CanspoofdError("--matrix and --cross-drive are two evaluations: choose one")
     if args.matrix:
         return run_matrix(args)
+    if args.cross_drive:
+        return run_cross_drive(args)
     args.out = args.out or Path("out/results")
     fixtures = data.fixtures_dir() if args.fixtures_dir is None else args.fixtures_dir
     real_data = real_data_dir(args.real_data)
@@ -196,7 +221,7 @@ def run_matrix(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
 
-    raw = matrix.run_matrix(items, workers=args.workers, on_done=done)
+    raw = matrix.run_matrix(items, workers=args.workers or 2, on_done=done)
     summary = matrix.summarise(raw)
     real = real_cases(real_data, out / "real", log=lambda m: print(m, file=sys.stderr))
     real_results, real_fallbacks = evaluate_cases(real, None)
@@ -277,3 +302,64 @@ def write_matrix_plots(
     plot_delay_vs_drift(raw["runs"], out / "delay_vs_drift.png")
     plot_error_vs_outage(raw["open_loop"], raw["fallback"], out / "error_vs_outage.png")
     return ["example_turn.png", "delay_vs_drift.png", "error_vs_outage.png"]
+
+
+def run_cross_drive(args: argparse.Namespace) -> int:
+    from canspoofd.evaluation import cross_drive as cd
+
+    real_data = real_data_dir(args.real_data)
+    if real_data is None:
+        raise CanspoofdError(
+            "--cross-drive needs real drives: pass --real-data DIR (a folder holding "
+            f"real/<car>/ with a profile and two or more drive folders) or set ${REAL_DATA_ENV}"
+        )
+    if args.onset_every <= 0:
+        raise CanspoofdError(f"--onset-every must be positive, got {args.onset_every:g}")
+    out = args.out or Path("out/cross_drive")
+    settings = cd.Settings(every_s=args.onset_every)
+    workers = args.workers or cd.default_workers()
+    command = shlex.join(
+        [
+            "canspoofd",
+            "evaluate",
+            "--cross-drive",
+            "--real-data",
+            str(args.real_data if args.real_data is not None else real_data),
+            *(["--onset-every", f"{args.onset_every:g}"] if args.onset_every != 300.0 else []),
+            "--out",
+            str(out),
+        ]
+    )
+    folders, left_out = cd.find_cars(real_data)
+    if not folders:
+        raise CanspoofdError(
+            f"no car with two or more drives under {real_data / 'real'}: a car is a folder "
+            "holding one profile (*.toml) and drive folders, each with can0.log[.gz] and "
+            "gps.nmea[.gz]"
+        )
+    began = time.monotonic()
+
+    def say(message: str) -> None:
+        print(message, file=sys.stderr)
+
+    cars = [cd.load_car(folder, log=say) for folder in folders]
+    last = [0.0]
+
+    def done(n: int, total: int, label: str) -> None:
+        spent = time.monotonic() - began
+        if n == total or spent - last[0] >= 5.0:
+            last[0] = spent
+            say(f"[{n}/{total}] {label}; {spent:.0f} s, ETA {spent / n * (total - n):.0f} s")
+
+    reports = cd.cross_drive(cars, settings, workers=workers, on_done=done)
+    elapsed = time.monotonic() - began
+    out.mkdir(parents=True, exist_ok=True)
+    text = cd.markdown_report(
+        reports, command=command, settings=settings, left_out=left_out, elapsed_s=elapsed
+    )
+    (out / "cross_drive.md").write_text(text + "\n")
+    body = cd.report_json(reports, command=command, settings=settings, left_out=left_out)
+    (out / "cross_drive.json").write_text(json.dumps(body, indent=1) + "\n")
+    print(text)
+    say(f"\n{elapsed:.0f} s; wrote {out / 'cross_drive.md'}, {out / 'cross_drive.json'}")
+    return 0
