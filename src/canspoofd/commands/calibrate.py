@@ -56,7 +56,7 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         "--no-noise",
         action="store_true",
         help="fit the steering and speed only and keep the profile's noise figures (the "
-        "noise estimate takes most of the time: minutes per minute of drive)",
+        "noise estimate takes most of the time: it replays the drive for every trial)",
     )
     parser.set_defaults(func=run)
 
@@ -111,11 +111,11 @@ def _what_was_calibrated(result: CalibrationResult, profile: VehicleProfile) -> 
     if not missing:
         return f"calibrated             {', '.join(measured)} (calibrated = {written})"
     why = f" ({result.partial_reason})" if result.partial_reason else ""
-    them = "it" if len(missing) == 1 else "them"
+    it, them = ("it stays", "it") if len(missing) == 1 else ("they stay", "them")
     return (
         f"calibrated             {', '.join(measured) or 'nothing'}; not {', '.join(missing)}"
-        f"{why}: the profile's kept, the estimator and the online learner finish {them} at the "
-        f"first junctions (calibrated = {written})"
+        f"{why}: {it} the profile's, and the estimator and the online learner finish {them} at "
+        f"the first junctions (calibrated = {written})"
     )
 
 
