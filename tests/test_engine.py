@@ -693,3 +693,23 @@ def test_the_estimator_reports_what_it_learns_as_calibration_events(demo_profile
     final = engine.finish().calibration
     assert set(final) == set(last.figures)
     assert all(final[k].sigma <= last.figures[k].sigma + 1e-12 for k in final)
+
+
+def test_what_the_online_learner_learns_drives_the_dead_reckoning_at_once(demo_profile):
+    """A spec sheet's ratio 15 on the simulator's 12.4 car: the paper's integrator runs on the
+    learned figures from the first valid estimate on, without a restart."""
+    from dataclasses import replace
+
+    from canspoofd.core.online_calibration import OnlineCalibrator
+    from canspoofd.model.events import Calibration
+    from canspoofd.offline.replay import load_drive, replay_drive
+
+    drive = load_drive(demo_profile, FIXTURES / "clean_urban.log", FIXTURES / "clean_urban.nmea")
+    wrong = replace(demo_profile, steering_ratio=15.0, calibrated=frozenset())
+    engine = Engine(profile=wrong, detector_name="paper", learner=OnlineCalibrator(wrong))
+    events = replay_drive(engine, drive)
+    assert engine.counts["calibration_applied"] >= 1
+    assert engine.integrator.model.steering_ratio == pytest.approx(12.4, rel=0.05)
+    online = [e for e in events if isinstance(e, Calibration) and e.source == "online"]
+    assert online and "steering_ratio" in online[-1].converged
+    assert online[-1].figures["steering_ratio"].value == pytest.approx(12.4, rel=0.05)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 from canspoofd import __version__
@@ -194,7 +194,8 @@ class Engine:
     p_false: float | None = None  # the consistency tests' false-alarm rate; 0 trusts every fix
     on_reject: RejectHook | None = None
     on_assessment: AssessmentHook | None = None
-    # Online calibration while GPS is trusted (live); what it learns takes effect at the next start.
+    # Online calibration while GPS is trusted: what it learns drives the dead reckoning at once,
+    # and persists (the daemon's state file) for the next start.
     learner: OnlineCalibrator | None = None
     record_trace: bool = False
     counts: Counter[str] = field(default_factory=Counter)
@@ -232,9 +233,10 @@ class Engine:
         # Each input's one outcome, by stage, so that unaccounted() can prove none went uncounted.
         self._ledger: Counter[str] = Counter()
         self._rejected_keys: set[str] = set()
-        self._calibration_time = -math.inf
-        self._converged: tuple[str, ...] = ()
+        # Per learner: when its latest calibration event went out, and what had converged then.
+        self._calibration_state: dict[str, tuple[float, tuple[str, ...]]] = {}
         self._learned: dict[str, Figure] = {}
+        self._applied_online: tuple[float, float, float] | None = None
 
     @property
     def detector(self) -> Detector:
@@ -557,31 +559,77 @@ class Engine:
         elif not passed and verdict is not None:
             self.learner.freeze(verdict.value)
         self.learner.feed_fix(fix, trusted=passed)
+        if passed:
+            self._apply_online()
 
     def _calibration(self, time: float) -> list[Event]:
-        """A ``calibration`` event when a figure converges, and every CALIBRATION_PERIOD_S."""
+        """``calibration`` events, per learner, when a figure converges and every
+        CALIBRATION_PERIOD_S: the estimator's states, and the span learner's when it runs."""
+        events: list[Event] = []
         learned = self.pipeline.learned()
-        if not learned:
-            return []
-        self._learned = learned
+        if learned:
+            self._learned = learned
+            events += self._calibration_event(
+                time, "estimator", learned, self._converged_by(learned)
+            )
+        if self.learner is not None:
+            current = self.learner.current()
+            online = {
+                "steering_ratio": Figure(current.steering_ratio),
+                "steering_offset_deg": Figure(current.steering_offset_deg),
+                "speed_scale": Figure(current.speed_scale),
+            }
+            valid = (
+                ("steering_ratio", "steering_offset_deg") if self.learner.steering_valid else ()
+            ) + (("speed_scale",) if self.learner.scale_valid else ())
+            events += self._calibration_event(time, "online", online, valid)
+        return events
+
+    def _converged_by(self, learned: dict[str, Figure]) -> tuple[str, ...]:
+        """The figures known as well as a calibrated profile's prior says (latency: half its)."""
         cfg = self.profile.estimator
-        # Converged: known as well as a calibrated profile's prior says (the latency to half its).
         target = {
             "steering_ratio": self.profile.steering_ratio * cfg.gain_sigma,
             "steering_offset_deg": cfg.offset_sigma_deg,
             "speed_scale": self.profile.speed_scale * cfg.speed_scale_sigma,
             "gps_latency_s": cfg.gps_latency_sigma_s / 2.0,
         }
-        converged = tuple(
+        return tuple(
             name
             for name, figure in learned.items()
             if figure.sigma is not None and figure.sigma <= target.get(name, 0.0)
         )
-        if converged == self._converged and time - self._calibration_time < CALIBRATION_PERIOD_S:
+
+    def _calibration_event(
+        self, time: float, source: str, figures: dict[str, Figure], converged: tuple[str, ...]
+    ) -> list[Event]:
+        last_time, last_converged = self._calibration_state.get(source, (-math.inf, ()))
+        if converged == last_converged and time - last_time < CALIBRATION_PERIOD_S:
             return []
-        self._converged, self._calibration_time = converged, time
+        self._calibration_state[source] = (time, converged)
         self.counts["calibration_events"] += 1
-        return [Calibration(time=time, source="estimator", figures=learned, converged=converged)]
+        return [Calibration(time=time, source=source, figures=figures, converged=converged)]
+
+    def _apply_online(self) -> None:
+        """What the span learner has learned drives the paper's dead reckoning at once (the
+        estimator learns the same figures as states of its own); Method II's curvature follows
+        the learned ratio unless the profile fitted its own coefficients."""
+        if self.learner is None or not (self.learner.steering_valid or self.learner.scale_valid):
+            return
+        current = self.learner.current()
+        figures = (current.steering_ratio, current.steering_offset_deg, current.speed_scale)
+        if figures == self._applied_online:
+            return
+        self._applied_online = figures
+        learned = replace(
+            self.profile,
+            steering_ratio=current.steering_ratio,
+            steering_offset_deg=current.steering_offset_deg,
+            speed_scale=current.speed_scale,
+        )
+        self.integrator.model = build_model(learned, self.method)
+        self.integrator.speed_scale = current.speed_scale
+        self.counts["calibration_applied"] += 1
 
     def _gps_position(self, fix: GpsFix) -> Position:
         return Position(
