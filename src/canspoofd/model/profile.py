@@ -112,7 +112,7 @@ class EstimatorConfig:
     speed_scale_sigma: float = 0.03
     # ... and of one from a spec sheet (docs/design.md: uncalibrated priors, measured on the real
     # drives).
-    uncalibrated_offset_sigma_deg: float = 4.0
+    uncalibrated_offset_sigma_deg: float = 2.5
     uncalibrated_gain_sigma: float = 0.25
     uncalibrated_speed_scale_sigma: float = 0.05
     yaw_model_rel: float = 0.05
