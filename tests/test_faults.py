@@ -504,8 +504,10 @@ def test_events_on_a_full_disk_are_counted_and_detection_goes_on(tmp_path):
         structlog.reset_defaults()
         pty.close()
     assert summary.counts["spoofing_detected"] == 1
-    # started and spoofing_detected were lost before the summary counted them; the summary after.
-    assert summary.counts["events_write_failed"] == 2 and summary.counts["events_written"] == 0
+    # started, the calibration events and spoofing_detected were lost before the summary counted
+    # them; the summary after.
+    lost = 2 + summary.counts["calibration_events"]
+    assert summary.counts["events_write_failed"] == lost and summary.counts["events_written"] == 0
     failures = [r for r in json_log(logs) if r["event"] == "events_write_failed"]
     assert [r["events_lost"] for r in failures] == [1, 2, 3]
     assert failures[0]["error"] == os.strerror(errno.ENOSPC)

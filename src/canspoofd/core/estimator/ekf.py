@@ -44,6 +44,7 @@ from typing import Protocol
 
 import numpy as np
 
+from canspoofd.core.estimator.resolution import ResolutionMeter
 from canspoofd.model.geo import course_to_heading_rad, wrap_pi
 from canspoofd.model.profile import EstimatorConfig
 
@@ -60,6 +61,10 @@ LATENCY_WALK_S2_PER_S = 1e-6
 # A course from a crawl is noise: below this the course is not used.
 COURSE_MIN_SPEED_MPS = 3.0
 _CURVE_H = 1e-4  # rad: step of the numerical derivative of the curvature
+# How long a steering reading's quantisation error persists (its level held through a bend or a
+# straight): the bank's shortest horizon, 10 s. Heading variance from it grows as
+# 2 tau (yaw per wheel-rad * sigma)^2 per second, the random-walk limit of an error held ~tau.
+RESOLUTION_TAU_S = 10.0
 
 
 class Motion(Protocol):
@@ -113,6 +118,9 @@ class DeadReckoner:
         self._speed_time: float | None = None
         self._steer_time: float | None = None
         self._steer_sigma = math.radians(cfg.steering_sigma_deg)
+        # The steering signal's quantisation 1-sigma (core/estimator/resolution.py), set by the
+        # Estimator as it measures it.
+        self.resolution_sigma_rad = 0.0
         self._refresh_motion()
         self._reset_sensitivities()
 
@@ -125,6 +133,7 @@ class DeadReckoner:
             self.steer_interval_s,
         )
         other._speed_time, other._steer_time = self._speed_time, self._steer_time
+        other.resolution_sigma_rad = self.resolution_sigma_rad
         other._refresh_motion()
         return other
 
@@ -197,9 +206,11 @@ class DeadReckoner:
         s[Y] += ds * sn
         s[TH] += dth
         yaw_rate = dth / dt
+        yaw_per_wheel_rad = g * v * self._dcurv
         self._q_heading += (
             (cfg.yaw_model_rel * yaw_rate) ** 2 * cfg.yaw_model_tau_s
-            + (g * v * self._dcurv * self._steer_sigma) ** 2 * max(self.steer_interval_s, dt)
+            + (yaw_per_wheel_rad * self._steer_sigma) ** 2 * max(self.steer_interval_s, dt)
+            + (yaw_per_wheel_rad * self.resolution_sigma_rad) ** 2 * 2.0 * RESOLUTION_TAU_S
         ) * dt
         self._q_along += (k * cfg.speed_sigma_mps) ** 2 * max(self.speed_interval_s, dt) * dt
         self._q_slip += cfg.slip_m2_per_m * abs(ds)
@@ -466,6 +477,7 @@ class Estimator:
             None,
         )
         self._learned: tuple[np.ndarray, np.ndarray] | None = None
+        self.resolution = ResolutionMeter()
 
     def reset(self) -> None:
         """CAN broke off: the pose is unknown; start again from the next fixes.
@@ -491,7 +503,10 @@ class Estimator:
 
     def feed_steering(self, time: float, steering_wheel_rad: float) -> None:
         self._inputs = (self._inputs[0], self._inputs[1], time, steering_wheel_rad)
+        self.resolution.feed(steering_wheel_rad)
+        sigma = self.resolution.sigma_rad
         for run in self._runs():
+            run.resolution_sigma_rad = sigma
             run.set_steering(time, steering_wheel_rad)
 
     def _runs(self) -> list[DeadReckoner]:
@@ -602,6 +617,7 @@ class Estimator:
         state[X] += ahead * math.cos(heading)
         state[Y] += ahead * math.sin(heading)
         self.filter = DeadReckoner(self.model, cfg, state, P, m.time)
+        self.filter.resolution_sigma_rad = self.resolution.sigma_rad
         self.filter.set_speed(t_speed or m.time, v)
         self.filter.set_steering(t_steer or m.time, delta)
         self.filter.time = m.time
