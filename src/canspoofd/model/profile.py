@@ -102,9 +102,10 @@ class EstimatorConfig:
     # How long the filter's own innovations stay correlated on real drives, beyond the receiver's
     # (what calibration leaves unexplained: a steering signal's resolution, the model's error in a
     # long bend). The windowed tests' gates hold their rate under it (docs/design.md: correlated
-    # innovations). bench/innovation_correlation.py measures it on clean drives: 5.0 s on the
-    # RAV4, 3.3-5.2 s on the IDF car (1.5-2.3 s on the simulator's): the real drives' larger.
-    innovation_tau_s: float = 5.0
+    # innovations). bench/innovation_correlation.py measures it on clean drives, from the NIS
+    # autocorrelation at 2-6 s: 1.6-1.9 s on the three IDF drives, whose NIS average 2.2-2.8 (2 is
+    # consistent); 5.2 s on the RAV4, whose NIS average 0.02, far from any gate.
+    innovation_tau_s: float = 2.0
     gps_speed: str = "doppler"
     gps_course: str = "doppler"
     # Priors of a calibrated figure: what is left after `canspoofd calibrate` ...
