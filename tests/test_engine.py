@@ -713,3 +713,56 @@ def test_what_the_online_learner_learns_drives_the_dead_reckoning_at_once(demo_p
     online = [e for e in events if isinstance(e, Calibration) and e.source == "online"]
     assert online and "steering_ratio" in online[-1].converged
     assert online[-1].figures["steering_ratio"].value == pytest.approx(12.4, rel=0.05)
+
+
+def _glitched(demo_profile, *, offset_m: float, until_s: float | None, name: str = "clean_urban"):
+    """A clean drive with every fix from 60 s (to ``until_s``) moved ``offset_m`` north: a jump the
+    spoofer then holds while following the true motion, or a receiver's glitch that ends."""
+    from dataclasses import replace
+
+    from canspoofd.offline.replay import load_drive
+
+    drive = load_drive(demo_profile, FIXTURES / f"{name}.log", FIXTURES / f"{name}.nmea")
+    t0 = drive.fixes[0].time
+    north_deg = offset_m / 111_320.0
+
+    def moved(f):
+        on = f.time - t0 >= 60.0 and (until_s is None or f.time - t0 < until_s)
+        return replace(f, lat_deg=f.lat_deg + north_deg) if on else f
+
+    return t0, replace(drive, fixes=[moved(f) for f in drive.fixes])
+
+
+def test_a_spoofer_who_jumps_and_then_follows_the_true_motion_is_never_re_trusted(demo_profile):
+    from canspoofd.offline.replay import replay_drive
+
+    from dataclasses import replace
+
+    # A car whose model is poor (30 % of its yaw rate, 0.2 m^2 of slip per metre): its reconstruction's
+    # covariance grows within seconds, and a gate grown with it would pass the 35 m.
+    poor = replace(demo_profile.estimator, yaw_model_rel=0.3, slip_m2_per_m=0.2)
+    profile = replace(demo_profile, estimator=poor)
+    t0, drive = _glitched(profile, offset_m=35.0, until_s=None, name="clean_highway")
+    engine = Engine(profile=profile, detector_name="consistency")
+    events = replay_drive(engine, drive)
+    detected = [e for e in events if isinstance(e, SpoofingDetected)]
+    assert detected and 60.0 <= detected[0].time - t0 <= 63.0
+    assert not [e for e in events if isinstance(e, SpoofingCleared)]
+    # The reconstruction stopped vouching within the drive's remaining two minutes, and from then
+    # on no fix counted toward clearing.
+    assert engine.pipeline.detector.unvouched_fixes > 0
+
+
+def test_a_receiver_glitch_clears_once_gps_agrees_with_a_reconstruction_that_vouches(demo_profile):
+    from canspoofd.offline.replay import replay_drive
+
+    t0, drive = _glitched(demo_profile, offset_m=40.0, until_s=61.0)
+    engine = Engine(profile=demo_profile, detector_name="consistency")
+    events = replay_drive(engine, drive)
+    detected = [e for e in events if isinstance(e, SpoofingDetected)]
+    cleared = [e for e in events if isinstance(e, SpoofingCleared)]
+    assert detected and cleared and cleared[0].time - detected[0].time <= 60.0
+    reason = cleared[0].reason
+    assert reason.consistent_s >= 10.0 and "position" in reason.tests
+    assert reason.offset_m is not None and reason.offset_m < 30.0
+    assert reason.reconstruction_sigma_m <= reason.vouch_sigma_m
