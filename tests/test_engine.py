@@ -734,12 +734,12 @@ def _glitched(demo_profile, *, offset_m: float, until_s: float | None, name: str
 
 
 def test_a_spoofer_who_jumps_and_then_follows_the_true_motion_is_never_re_trusted(demo_profile):
-    from canspoofd.offline.replay import replay_drive
-
     from dataclasses import replace
 
-    # A car whose model is poor (30 % of its yaw rate, 0.2 m^2 of slip per metre): its reconstruction's
-    # covariance grows within seconds, and a gate grown with it would pass the 35 m.
+    from canspoofd.offline.replay import replay_drive
+
+    # A car whose model is poor (30 % of its yaw rate, 0.2 m^2 of slip per metre): its
+    # reconstruction's covariance grows within seconds, and a gate grown with it passes 35 m.
     poor = replace(demo_profile.estimator, yaw_model_rel=0.3, slip_m2_per_m=0.2)
     profile = replace(demo_profile, estimator=poor)
     t0, drive = _glitched(profile, offset_m=35.0, until_s=None, name="clean_highway")
@@ -756,7 +756,7 @@ def test_a_spoofer_who_jumps_and_then_follows_the_true_motion_is_never_re_truste
 def test_a_receiver_glitch_clears_once_gps_agrees_with_a_reconstruction_that_vouches(demo_profile):
     from canspoofd.offline.replay import replay_drive
 
-    t0, drive = _glitched(demo_profile, offset_m=40.0, until_s=61.0)
+    _, drive = _glitched(demo_profile, offset_m=40.0, until_s=61.0)
     engine = Engine(profile=demo_profile, detector_name="consistency")
     events = replay_drive(engine, drive)
     detected = [e for e in events if isinstance(e, SpoofingDetected)]

@@ -8,8 +8,7 @@ import math
 import pytest
 
 from canspoofd.core.engine import Engine
-from canspoofd.core.estimator.consistency import VOUCH_M
-from canspoofd.model.events import Calibration, SpoofingCleared
+from canspoofd.model.events import Calibration
 from canspoofd.model.profile import load_profile
 from canspoofd.offline.gps_offset import estimate_gps_offset
 from canspoofd.offline.replay import load_drive, replay_drive
