@@ -766,3 +766,27 @@ def test_a_receiver_glitch_clears_once_gps_agrees_with_a_reconstruction_that_vou
     assert reason.consistent_s >= 10.0 and "position" in reason.tests
     assert reason.offset_m is not None and reason.offset_m < 30.0
     assert reason.reconstruction_sigma_m <= reason.vouch_sigma_m
+
+
+def test_after_a_cleared_false_alarm_the_next_attack_is_still_caught(demo_profile):
+    """A 1 s receiver glitch at 60 s raises and clears an alarm; a 30 m jump at 120 s, held, is
+    caught as quickly as on a drive that never had the glitch."""
+    from dataclasses import replace
+
+    from canspoofd.offline.replay import replay_drive
+
+    t0, drive = _glitched(demo_profile, offset_m=40.0, until_s=61.0)
+    north_deg = 30.0 / 111_320.0
+    drive = replace(
+        drive,
+        fixes=[
+            replace(f, lat_deg=f.lat_deg + north_deg) if f.time - t0 >= 120.0 else f
+            for f in drive.fixes
+        ],
+    )
+    engine = Engine(profile=demo_profile, detector_name="consistency")
+    events = replay_drive(engine, drive)
+    detected = [e.time - t0 for e in events if isinstance(e, SpoofingDetected)]
+    cleared = [e.time - t0 for e in events if isinstance(e, SpoofingCleared)]
+    assert len(detected) == 2 and len(cleared) == 1
+    assert detected[0] < cleared[0] < 120.0 <= detected[1] <= 123.0
