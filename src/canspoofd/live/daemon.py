@@ -32,10 +32,16 @@ import can
 from canspoofd.core.decode import FrameDecoder
 from canspoofd.core.engine import DEFAULT_DETECTOR, DetectorName, Engine, Method
 from canspoofd.core.online_calibration import OnlineCalibrator
-from canspoofd.learn.state_file import apply_learned, load_state, save_state
+from canspoofd.learn.state_file import (
+    StateLoad,
+    load_state,
+    merge_estimator,
+    save_state,
+    start_profile,
+)
 from canspoofd.live.sdnotify import SdNotifier
 from canspoofd.log import RejectLogger, get_logger, worth_logging
-from canspoofd.model.events import Event, Position, Summary
+from canspoofd.model.events import Event, Figure, Position, Summary
 from canspoofd.model.profile import VehicleProfile
 from canspoofd.sinks.alert_socket import (
     DEFAULT_MAX_CLIENTS,
@@ -117,12 +123,27 @@ class Daemon:
         self.learner: OnlineCalibrator | None = None
         self.state_counts: Counter[str] = Counter()  # state_<status> of the state file's load
         profile = config.profile
+        # What the state file held: carried into each save until this run learns better.
+        self._loaded: StateLoad | None = None
+        self._saved_estimator: dict[str, Figure] = {}
         if config.state_dir is not None:
             # What earlier runs learned drives this one; the learner's bounds stay around the
             # configured car.
             loaded = load_state(config.profile, config.state_dir, counts=self.state_counts)
-            profile = apply_learned(config.profile, loaded.calibration)
+            profile = start_profile(config.profile, loaded)
             self.learner = OnlineCalibrator(config.profile, prior=loaded.calibration)
+            self._loaded = loaded
+            self._saved_estimator = dict(loaded.estimator)
+            if loaded.calibration is not None:
+                self.log.info(
+                    "calibration_started_from_state",
+                    calibrated=sorted(profile.calibrated - config.profile.calibrated),
+                    steering_ratio=profile.steering_ratio,
+                    steering_offset_deg=profile.steering_offset_deg,
+                    speed_scale=profile.speed_scale,
+                    gps_latency_s=profile.estimator.gps_latency_s,
+                    gps_latency_sigma_s=profile.estimator.gps_latency_sigma_s,
+                )
         self._saved_spans = self.learner.current().spans_used if self.learner else 0
         self.engine = Engine(
             profile=profile,
@@ -358,7 +379,9 @@ class Daemon:
                 self.log.info("status", status=text, **self._extra_counts())
 
     def save_learned(self) -> None:
-        """Persist what was learned since the last save.
+        """Persist what was learned since the last save: the online learner's figures (valid if
+        this run or the file found them so: a run that learned no steering reports the file's),
+        and the estimator's, merged with the file's (``merge_estimator``).
 
         A full or read-only disk is counted (``calibration_save_failed``) and logged at the rate
         ``worth_logging`` gives, never fatal; what was learned stays unsaved, so the next period
@@ -366,10 +389,22 @@ class Daemon:
         if self.learner is None or self.config.state_dir is None:
             return
         learned = self.learner.current()
-        if learned.spans_used <= self._saved_spans:
+        estimator = merge_estimator(
+            self._saved_estimator, self.engine.pipeline.learned(), self.config.profile
+        )
+        if learned.spans_used <= self._saved_spans and estimator == self._saved_estimator:
             return
+        loaded = self._loaded
         try:
-            save_state(learned, self.config.profile, self.config.state_dir)
+            save_state(
+                learned,
+                self.config.profile,
+                self.config.state_dir,
+                steering_valid=self.learner.steering_valid
+                or (loaded is not None and loaded.steering_valid),
+                scale_valid=self.learner.scale_valid or (loaded is not None and loaded.scale_valid),
+                estimator=estimator,
+            )
         except OSError as exc:
             self.calibration_save_failed += 1
             self._save_failing = True
@@ -386,6 +421,7 @@ class Daemon:
             self._save_failing = False
             self.log.warning("calibration_save_resumed", failures=self.calibration_save_failed)
         self._saved_spans = learned.spans_used
+        self._saved_estimator = estimator
 
     def reopen_files(self) -> None:
         """SIGHUP: after logrotate has moved the events file away, carry on in a new one."""
