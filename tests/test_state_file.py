@@ -18,12 +18,21 @@ from canspoofd.core.online_calibration import CalibrationBounds, LearnedCalibrat
 from canspoofd.learn import state_file as state_file
 from canspoofd.learn.state_file import (
     DEFAULT_STATE_DIRECTORY,
+    ESTIMATOR_FIGURES,
+    MIN_LATENCY_SIGMA_S,
     STATE_FILE_NAME,
     apply_learned,
+    converged,
+    latency_bounds_s,
+    learned_well,
     load_state,
+    merge_estimator,
     save_state,
+    start_profile,
     state_directory,
 )
+from canspoofd.model.events import Figure
+from canspoofd.model.profile import CALIBRATED_FIGURES
 
 LEARNED = LearnedCalibration(
     steering_ratio=15.02,
@@ -211,6 +220,11 @@ def _assert_safe(loaded, profile) -> None:
     assert CalibrationBounds.around(profile).outside(loaded.calibration) == []
     assert loaded.calibration.spans_used >= 0
     assert loaded.calibration.updated_time is None or math.isfinite(loaded.calibration.updated_time)
+    bounds = CalibrationBounds.around(profile)
+    for name, figure in loaded.estimator.items():
+        low, high = latency_bounds_s(profile) if name == "gps_latency_s" else getattr(bounds, name)
+        assert low <= figure.value <= high
+        assert figure.sigma is not None and 0 < figure.sigma < math.inf
 
 
 JSON_VALUES = st.recursive(
@@ -271,3 +285,178 @@ def test_a_state_path_that_is_no_regular_file_is_unreadable_not_a_hang(
     else:
         path.symlink_to("/dev/zero")  # endless
     assert load_state(demo_profile, tmp_path).status == "unreadable"
+
+
+# -- the estimator's figures and what was learned well ---------------------------------------------
+
+ESTIMATOR = {
+    "steering_ratio": Figure(13.4, 0.11),
+    "steering_offset_deg": Figure(0.7, 0.12),
+    "speed_scale": Figure(1.002, 0.001),
+    "gps_latency_s": Figure(0.12, 0.004),
+}
+
+
+@pytest.fixture
+def spec_profile(demo_profile):
+    """The demo car as a spec sheet gives it: calibrated for nothing."""
+    return replace(demo_profile, calibrated=frozenset())
+
+
+def test_the_estimator_section_and_the_flags_round_trip(tmp_path, spec_profile):
+    save_state(
+        LEARNED,
+        spec_profile,
+        tmp_path,
+        steering_valid=True,
+        scale_valid=False,
+        estimator=ESTIMATOR,
+    )
+    loaded = load_state(spec_profile, tmp_path)
+    assert loaded.status == "loaded" and loaded.calibration == LEARNED
+    assert (loaded.steering_valid, loaded.scale_valid) == (True, False)
+    assert loaded.estimator == ESTIMATOR
+    assert json.loads((tmp_path / STATE_FILE_NAME).read_text())["schema"] == 1
+
+
+def test_an_older_file_without_them_still_loads_and_marks_nothing(tmp_path, spec_profile):
+    (tmp_path / STATE_FILE_NAME).write_text(json.dumps(_body(spec_profile, steering_ratio=13.0)))
+    loaded = load_state(spec_profile, tmp_path)
+    assert loaded.status == "loaded" and loaded.calibration is not None
+    assert (loaded.steering_valid, loaded.scale_valid, dict(loaded.estimator)) == (False, False, {})
+    started = start_profile(spec_profile, loaded)
+    assert started.steering_ratio == 13.0 and started.calibrated == frozenset()
+    assert started.estimator == spec_profile.estimator
+
+
+def test_what_was_learned_well_is_applied_and_marked_calibrated(tmp_path, spec_profile):
+    """Ratio and latency converged in the estimator, the offset not (sigma 2 deg over the
+    calibrated 1.5); the online learner found the speed scale, not the steering."""
+    estimator = {**ESTIMATOR, "steering_offset_deg": Figure(0.7, 2.0)}
+    save_state(LEARNED, spec_profile, tmp_path, scale_valid=True, estimator=estimator)
+    loaded = load_state(spec_profile, tmp_path)
+    assert learned_well(loaded, spec_profile) == {"steering_ratio", "speed_scale"}
+    started = start_profile(spec_profile, loaded)
+    assert started.calibrated == {"steering_ratio", "speed_scale"}
+    assert started.steering_ratio == 13.4  # the estimator's converged figure
+    assert started.steering_offset_deg == LEARNED.steering_offset_deg  # the online learner's
+    assert started.speed_scale == 1.002  # both have it: the estimator's wins
+    assert started.estimator.gps_latency_s == 0.12
+    # 4 ms learned: started at the floor, not tighter.
+    assert started.estimator.gps_latency_sigma_s == MIN_LATENCY_SIGMA_S
+    # The estimator starts from the calibrated priors for the figures marked so.
+    priors = started.priors
+    assert priors.gain_sigma == spec_profile.estimator.gain_sigma
+    assert priors.speed_scale_sigma == spec_profile.estimator.speed_scale_sigma
+    assert priors.offset_sigma_deg == spec_profile.estimator.uncalibrated_offset_sigma_deg
+
+
+def test_a_latency_not_converged_leaves_the_configured_one(tmp_path, spec_profile):
+    cfg = spec_profile.estimator
+    for sigma_s, started_sigma_s in ((0.03, 0.03), (cfg.gps_latency_sigma_s, None)):
+        latency = Figure(0.12, sigma_s)
+        save_state(LEARNED, spec_profile, tmp_path, estimator={"gps_latency_s": latency})
+        started = start_profile(spec_profile, load_state(spec_profile, tmp_path))
+        if started_sigma_s is None:  # 0.1 s is not within half the prior
+            assert started.estimator == cfg
+        else:
+            assert started.estimator.gps_latency_s == 0.12
+            assert started.estimator.gps_latency_sigma_s == started_sigma_s
+
+
+def test_a_configured_calibration_stays_and_a_refused_file_changes_nothing(tmp_path, demo_profile):
+    save_state(LEARNED, demo_profile, tmp_path)  # nothing valid, nothing converged
+    started = start_profile(demo_profile, load_state(demo_profile, tmp_path))
+    assert started.calibrated == demo_profile.calibrated == frozenset(CALIBRATED_FIGURES)
+    refused = load_state(replace(demo_profile, name="another car"), tmp_path)
+    assert start_profile(demo_profile, refused) is demo_profile
+
+
+def test_converged_is_judged_against_the_configured_priors(spec_profile):
+    cfg = spec_profile.estimator
+    at_the_bar = {
+        "steering_ratio": Figure(13.0, spec_profile.steering_ratio * cfg.gain_sigma),
+        "steering_offset_deg": Figure(0.0, cfg.offset_sigma_deg),
+        "speed_scale": Figure(1.0, cfg.speed_scale_sigma),
+        "gps_latency_s": Figure(0.1, cfg.gps_latency_sigma_s / 2),
+    }
+    assert converged(at_the_bar, spec_profile) == set(ESTIMATOR_FIGURES)
+    over = {name: Figure(f.value, f.sigma * 1.01) for name, f in at_the_bar.items()}
+    assert converged(over, spec_profile) == frozenset()
+    assert converged({"gps_latency_s": Figure(0.1, None)}, spec_profile) == frozenset()
+
+
+def test_a_converged_figure_is_replaced_only_by_a_converged_one(spec_profile):
+    saved = {"steering_ratio": Figure(13.4, 0.11), "gps_latency_s": Figure(0.12, 0.2)}
+    restarted = {"steering_ratio": Figure(12.4, 3.1), "gps_latency_s": Figure(0.0, 0.1)}
+    assert merge_estimator(saved, restarted, spec_profile) == {
+        "steering_ratio": Figure(13.4, 0.11),  # kept
+        "gps_latency_s": Figure(0.0, 0.1),  # neither converged: this run's
+    }
+    better = {"steering_ratio": Figure(13.5, 0.09)}
+    assert merge_estimator(saved, better, spec_profile)["steering_ratio"] == Figure(13.5, 0.09)
+    assert merge_estimator({}, {}, spec_profile) == {}
+
+
+def test_figures_outside_the_bounds_are_not_saved_so_the_file_still_loads(tmp_path, spec_profile):
+    wild = {
+        **ESTIMATOR,
+        "steering_ratio": Figure(1000.0, 0.1),
+        "gps_latency_s": Figure(0.1, math.nan),
+        "curvature_coeffs": Figure(1.0, 0.1),  # not one the file keeps
+    }
+    save_state(LEARNED, spec_profile, tmp_path, estimator=wild)
+    loaded = load_state(spec_profile, tmp_path)
+    assert loaded.status == "loaded"
+    assert set(loaded.estimator) == {"steering_offset_deg", "speed_scale"}
+
+
+def _with_estimator(profile, section, **values) -> str:
+    return json.dumps(_body(profile, estimator=section, **values))
+
+
+@pytest.mark.parametrize(
+    "section, values, status",
+    [
+        ({"steering_ratio": {"value": math.nan, "sigma": 0.1}}, {}, "corrupt"),
+        ({"speed_scale": {"value": 1.0, "sigma": math.inf}}, {}, "corrupt"),
+        ({"steering_ratio": {"value": 1e300, "sigma": 0.1}}, {}, "out_of_bounds"),
+        ({"steering_ratio": {"value": 10**400, "sigma": 0.1}}, {}, "corrupt"),
+        ({"steering_ratio": {"value": 30.0, "sigma": 0.1}}, {}, "out_of_bounds"),  # > 2 x 12.4
+        ({"steering_offset_deg": {"value": 20.0, "sigma": 0.1}}, {}, "out_of_bounds"),
+        ({"speed_scale": {"value": 1.2, "sigma": 0.001}}, {}, "out_of_bounds"),
+        ({"gps_latency_s": {"value": 5.0, "sigma": 0.01}}, {}, "out_of_bounds"),
+        ({"gps_latency_s": {"value": -1.5, "sigma": 0.01}}, {}, "out_of_bounds"),
+        ({"gps_latency_s": {"value": 0.1, "sigma": 0.0}}, {}, "out_of_bounds"),
+        ({"gps_latency_s": {"value": 0.1, "sigma": -0.01}}, {}, "out_of_bounds"),
+        ({"steering_ratio": {"value": "13", "sigma": 0.1}}, {}, "corrupt"),
+        ({"steering_ratio": {"value": True, "sigma": 0.1}}, {}, "corrupt"),
+        ({"steering_ratio": {"value": 13.0}}, {}, "corrupt"),
+        ({"steering_ratio": [13.0, 0.1]}, {}, "corrupt"),
+        ([1, 2], {}, "corrupt"),
+        ("estimator", {}, "corrupt"),
+        ({}, {"steering_valid": "yes"}, "corrupt"),
+        ({}, {"scale_valid": 1}, "corrupt"),
+        ({"curvature": {"value": "anything"}}, {}, "loaded"),  # a name this version ignores
+        # A sigma no learning would end at: loaded, and converged for nothing.
+        ({"steering_ratio": {"value": 13.0, "sigma": 1e300}}, {}, "loaded"),
+    ],
+)
+def test_a_hostile_estimator_section_never_raises_and_is_refused_whole(
+    tmp_path, spec_profile, section, values, status
+):
+    (tmp_path / STATE_FILE_NAME).write_text(_with_estimator(spec_profile, section, **values))
+    counts: Counter[str] = Counter()
+    loaded = load_state(spec_profile, tmp_path, counts=counts)
+    assert loaded.status == status and counts == Counter({f"state_{status}": 1})
+    _assert_safe(loaded, spec_profile)
+    assert start_profile(spec_profile, loaded).calibrated == frozenset()
+
+
+@HYPOTHESIS
+@given(section=JSON_VALUES | st.dictionaries(st.sampled_from(ESTIMATOR_FIGURES), JSON_VALUES))
+def test_an_arbitrary_estimator_section_never_raises(tmp_path, demo_profile, section):
+    (tmp_path / STATE_FILE_NAME).write_text(_with_estimator(demo_profile, section))
+    loaded = load_state(demo_profile, tmp_path)
+    _assert_safe(loaded, demo_profile)
+    start_profile(demo_profile, loaded)
