@@ -40,11 +40,13 @@ from typing import Any, Literal, get_args
 from canspoofd.core.engine import DETECTORS, DetectorName, Engine, Method
 from canspoofd.core.estimator.ekf import LAT
 from canspoofd.core.estimator.pipeline import EstimatorPipeline
-from canspoofd.evaluation.scoring import _distance_to_track
+from canspoofd.errors import GpsOffsetError
+from canspoofd.evaluation.scoring import distance_to_track
 from canspoofd.learn.commission import commission
 from canspoofd.model.events import Event, GpsRestored, Position, SpoofingCleared, SpoofingDetected
 from canspoofd.model.profile import VehicleProfile, load_profile
 from canspoofd.model.samples import GpsFix, SpeedSample
+from canspoofd.offline.gps_offset import estimate_gps_offset
 from canspoofd.offline.replay import Drive, load_drive, replay_drive
 from canspoofd.sim.attacks import RealTurn, RecordedAttack, find_turns, spoof_fixes, spoof_turn
 
@@ -82,6 +84,7 @@ TARGET_FALLBACK_M = 15.0
 class CarDrive:
     name: str
     drive: Drive
+    gps_offset_s: float = 0.0  # applied: the GPS log's clock less the CAN log's
 
     @property
     def hours(self) -> float:
@@ -228,13 +231,26 @@ def find_cars(real_data: Path) -> tuple[list[Path], list[str]]:
 
 
 def load_car(folder: Path, *, log: Callable[[str], None] = lambda _: None) -> Car:
+    """The car's drives, each with its fixes on its CAN log's clock as ``replay --gps-offset
+    auto`` puts them (a third-party logger's two clocks disagree; live, one receive clock stamps
+    both). A drive that does not show its offset is kept as stamped, and the log says so."""
     profile = load_profile(next(iter(sorted(folder.glob("*.toml")))))
     drives = []
     for sub in drive_folders(folder):
         log(f"{folder.name}/{sub.name}: decoding")
-        drives.append(
-            CarDrive(sub.name, load_drive(profile, _file(sub, "can0.log"), _file(sub, "gps.nmea")))
+        drive = load_drive(profile, _file(sub, "can0.log"), _file(sub, "gps.nmea"))
+        try:
+            offset = estimate_gps_offset(
+                drive.samples, drive.fixes, max_can_gap_s=profile.reconstruction.max_can_gap_s
+            )
+        except GpsOffsetError as exc:
+            log(f"{folder.name}/{sub.name}: kept as stamped ({exc})")
+            drives.append(CarDrive(sub.name, drive))
+            continue
+        log(
+            f"{folder.name}/{sub.name}: GPS offset {offset.offset_s:+.2f} +- {offset.sigma_s:.2f} s"
         )
+        drives.append(CarDrive(sub.name, drive.with_gps_offset(offset.offset_s), offset.offset_s))
     return Car(folder.name, profile, tuple(drives))
 
 
@@ -410,7 +426,7 @@ def dropout_replay(
         lag_s = float(pipeline.estimator.filter.s[LAT])
     error = None
     if last is not None and engine.frame is not None:
-        error = _distance_to_track(engine, last, part.fixes, lag_s)
+        error = distance_to_track(engine, last, part.fixes, lag_s)
     speeds = [
         s.speed_mps * profile.speed_scale
         for s in window(part, onset, onset + DROPOUT_S).samples

@@ -193,12 +193,12 @@ def dropout_fallback(
             elif isinstance(event, GpsRestored):
                 break
         if last is not None and engine.frame is not None:
-            errors.append(_distance_to_track(engine, last, fixes, lag_s))
+            errors.append(distance_to_track(engine, last, fixes, lag_s))
         start += every_s
     return Fallback(case.name, method, detector, dropout_s, tuple(errors), lag_s)
 
 
-def _distance_to_track(
+def distance_to_track(
     engine: Engine, pos: Position, fixes: list[GpsFix], lag_s: float = 0.0
 ) -> float:
     """Distance from a position to the real track, interpolated between its fixes, ``lag_s``
