@@ -26,6 +26,16 @@ FORD = SHARED_DATA / "real" / "openxc_ford_dearborn"
 IDF = SHARED_DATA / "real" / "idf_nl_commute"
 
 
+@pytest.fixture(autouse=True)
+def _structlog_back_to_its_defaults():
+    """A command run in-process points the log at that test's captured stderr, which pytest closes
+    after the test: the next test on the worker would log into a closed file."""
+    yield
+    import structlog
+
+    structlog.reset_defaults()
+
+
 def require_shared_data() -> None:
     """Skip the calling test when ../shared/data is not beside the checkout (a user's clone)."""
     if not (RAV4 / "can0.log").exists():

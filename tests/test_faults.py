@@ -509,7 +509,8 @@ def test_events_on_a_full_disk_are_counted_and_detection_goes_on(tmp_path):
     lost = 2 + summary.counts["calibration_events"]
     assert summary.counts["events_write_failed"] == lost and summary.counts["events_written"] == 0
     failures = [r for r in json_log(logs) if r["event"] == "events_write_failed"]
-    assert [r["events_lost"] for r in failures] == [1, 2, 3]
+    # Logged at the 1st, 2nd, 3rd, 10th, 100th ... loss.
+    assert [r["events_lost"] for r in failures] == [n for n in (1, 2, 3, 10, 100) if n <= lost]
     assert failures[0]["error"] == os.strerror(errno.ENOSPC)
 
 
