@@ -14,6 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from canspoofd.core.estimator.pipeline import CONVERGED_LATENCY_SIGMA_S, converged
 from canspoofd.core.online_calibration import CalibrationBounds, LearnedCalibration
 from canspoofd.learn import state_file as state_file
 from canspoofd.learn.state_file import (
@@ -22,7 +23,6 @@ from canspoofd.learn.state_file import (
     MIN_LATENCY_SIGMA_S,
     STATE_FILE_NAME,
     apply_learned,
-    converged,
     latency_bounds_s,
     learned_well,
     load_state,
@@ -372,13 +372,13 @@ def test_a_configured_calibration_stays_and_a_refused_file_changes_nothing(tmp_p
     assert start_profile(demo_profile, refused) is demo_profile
 
 
-def test_converged_is_judged_against_the_configured_priors(spec_profile):
+def test_converged_is_judged_against_the_calibrated_priors(spec_profile):
     cfg = spec_profile.estimator
     at_the_bar = {
         "steering_ratio": Figure(13.0, spec_profile.steering_ratio * cfg.gain_sigma),
         "steering_offset_deg": Figure(0.0, cfg.offset_sigma_deg),
         "speed_scale": Figure(1.0, cfg.speed_scale_sigma),
-        "gps_latency_s": Figure(0.1, cfg.gps_latency_sigma_s / 2),
+        "gps_latency_s": Figure(0.1, CONVERGED_LATENCY_SIGMA_S),
     }
     assert converged(at_the_bar, spec_profile) == set(ESTIMATOR_FIGURES)
     over = {name: Figure(f.value, f.sigma * 1.01) for name, f in at_the_bar.items()}

@@ -17,7 +17,7 @@ from canspoofd import __version__
 from canspoofd.core.decode import FrameDecoder
 from canspoofd.core.estimator.consistency import P_FALSE, ConsistencyDetector
 from canspoofd.core.estimator.ekf import Assessment
-from canspoofd.core.estimator.pipeline import AssessmentHook, EstimatorPipeline
+from canspoofd.core.estimator.pipeline import AssessmentHook, EstimatorPipeline, converged
 from canspoofd.core.kinematics import KinematicModel, Pose
 from canspoofd.core.nmea import MAX_UNCONFIRMED_TIME_JUMP_S, NmeaParser
 from canspoofd.core.online_calibration import OnlineCalibrator
@@ -569,8 +569,9 @@ class Engine:
         learned = self.pipeline.learned()
         if learned:
             self._learned = learned
+            done = converged(learned, self.profile)
             events += self._calibration_event(
-                time, "estimator", learned, self._converged_by(learned)
+                time, "estimator", learned, tuple(k for k in learned if k in done)
             )
         if self.learner is not None:
             current = self.learner.current()
@@ -585,30 +586,15 @@ class Engine:
             events += self._calibration_event(time, "online", online, valid)
         return events
 
-    def _converged_by(self, learned: dict[str, Figure]) -> tuple[str, ...]:
-        """The figures known as well as a calibrated profile's prior says (latency: half its)."""
-        cfg = self.profile.estimator
-        target = {
-            "steering_ratio": self.profile.steering_ratio * cfg.gain_sigma,
-            "steering_offset_deg": cfg.offset_sigma_deg,
-            "speed_scale": self.profile.speed_scale * cfg.speed_scale_sigma,
-            "gps_latency_s": cfg.gps_latency_sigma_s / 2.0,
-        }
-        return tuple(
-            name
-            for name, figure in learned.items()
-            if figure.sigma is not None and figure.sigma <= target.get(name, 0.0)
-        )
-
     def _calibration_event(
-        self, time: float, source: str, figures: dict[str, Figure], converged: tuple[str, ...]
+        self, time: float, source: str, figures: dict[str, Figure], done: tuple[str, ...]
     ) -> list[Event]:
-        last_time, last_converged = self._calibration_state.get(source, (-math.inf, ()))
-        if converged == last_converged and time - last_time < CALIBRATION_PERIOD_S:
+        last_time, last_done = self._calibration_state.get(source, (-math.inf, ()))
+        if done == last_done and time - last_time < CALIBRATION_PERIOD_S:
             return []
-        self._calibration_state[source] = (time, converged)
+        self._calibration_state[source] = (time, done)
         self.counts["calibration_events"] += 1
-        return [Calibration(time=time, source=source, figures=figures, converged=converged)]
+        return [Calibration(time=time, source=source, figures=figures, converged=done)]
 
     def _apply_online(self) -> None:
         """What the span learner has learned drives the paper's dead reckoning at once (the

@@ -40,6 +40,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal, get_args
 
+from canspoofd.core.estimator.pipeline import converged
 from canspoofd.core.online_calibration import (
     CalibrationBounds,
     LearnedCalibration,
@@ -130,25 +131,6 @@ def _estimator_outside(figures: Mapping[str, Figure], profile: VehicleProfile) -
         ):
             outside.append(name)
     return outside
-
-
-def converged(figures: Mapping[str, Figure], profile: VehicleProfile) -> frozenset[str]:
-    """The figures known as well as a calibrated profile's prior says (the latency: half its),
-    against ``profile``'s priors: the engine's rule for ``converged`` in calibration events,
-    ``sigma <= ratio * gain_sigma``, ``offset_sigma_deg``, ``speed_scale * speed_scale_sigma``,
-    ``gps_latency_sigma_s / 2``."""
-    cfg = profile.estimator
-    target = {
-        "steering_ratio": profile.steering_ratio * cfg.gain_sigma,
-        "steering_offset_deg": cfg.offset_sigma_deg,
-        "speed_scale": profile.speed_scale * cfg.speed_scale_sigma,
-        "gps_latency_s": cfg.gps_latency_sigma_s / 2.0,
-    }
-    return frozenset(
-        name
-        for name, figure in figures.items()
-        if figure.sigma is not None and figure.sigma <= target.get(name, 0.0)
-    )
 
 
 def merge_estimator(

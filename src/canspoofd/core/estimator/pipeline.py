@@ -4,7 +4,7 @@ consistency tests on their innovations (``ConsistencyDetector``)."""
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 
 from canspoofd.core.estimator.consistency import ConsistencyDetector
 from canspoofd.core.estimator.ekf import (
@@ -37,6 +37,11 @@ CLOCK_REF_GAIN = 0.05
 # A live fix's epoch is before its receive time, by the serial line and the scheduler: never
 # after it, nor longer before than this. The clock test sees any larger jump of the receiver's UTC.
 MAX_EPOCH_LAG_S = 2.0
+
+# A latency is learned once known to 50 ms: half the default prior (NMEA leaves a receiver
+# 0.05-0.15 s after its epoch). Absolute, so that a run started from a learned latency's narrow
+# prior judges it by the same bar.
+CONVERGED_LATENCY_SIGMA_S = 0.05
 
 # Every fix the estimator tested, with its verdict: what the noise figures are estimated from.
 AssessmentHook = Callable[[Assessment, Verdict], None]
@@ -101,6 +106,24 @@ class ReceiverClockTest:
         if self._offset is not None and self._ref is not None:
             self._ref += CLOCK_REF_GAIN * (self._offset - self._ref)
         self._offset = None
+
+
+def converged(figures: Mapping[str, Figure], profile: VehicleProfile) -> frozenset[str]:
+    """The figures known as well as a calibrated profile's prior says: sigma at most
+    ratio * gain_sigma, offset_sigma_deg, speed_scale * speed_scale_sigma, and for the latency
+    CONVERGED_LATENCY_SIGMA_S. The calibration events' ``converged`` and the state file's rule."""
+    cfg = profile.estimator
+    target = {
+        "steering_ratio": profile.steering_ratio * cfg.gain_sigma,
+        "steering_offset_deg": cfg.offset_sigma_deg,
+        "speed_scale": profile.speed_scale * cfg.speed_scale_sigma,
+        "gps_latency_s": CONVERGED_LATENCY_SIGMA_S,
+    }
+    return frozenset(
+        name
+        for name, figure in figures.items()
+        if figure.sigma is not None and figure.sigma <= target.get(name, 0.0)
+    )
 
 
 class EstimatorPipeline:
