@@ -1,30 +1,30 @@
-"""Commissioning: one drive of the car teaches the profile what the online learner learns live.
+"""Commissioning: one drive of the car teaches the profile what the daemon learns live.
 
 The drive is replayed through the engine with the online learner
 (``core/online_calibration.py``), every fix trusted: a commissioning drive
 is one whose GPS is known good, as ``canspoofd calibrate`` assumes (GPS
-losses still freeze the learner, as live). The learned figures are applied
-as the daemon applies a state file at its next start (``apply_learned``), and
-the profile says it is calibrated for the figures the learner reports valid.
+losses still freeze the learner, as live). What it learned, the span
+learner's figures and the estimator's, is applied as the daemon applies its
+state file at the next start (``state_file.start_profile``): the estimator's
+converged figures win, and every figure learned well is marked calibrated.
 """
 
 from __future__ import annotations
 
-from dataclasses import replace
+from pathlib import Path
 
 from canspoofd.core.engine import Engine, Method
 from canspoofd.core.online_calibration import OnlineCalibrator
-from canspoofd.learn.state_file import apply_learned
-from canspoofd.model.profile import CalibratedFigure, VehicleProfile
+from canspoofd.learn.state_file import StateLoad, start_profile
+from canspoofd.model.profile import VehicleProfile
 from canspoofd.offline.replay import Drive, replay_drive
 
 
 def commission(
     profile: VehicleProfile, drive: Drive, *, method: Method = "kinematic"
 ) -> VehicleProfile:
-    """``profile`` with what the online learner learned on ``drive``, calibrated for the figures
-    it reports valid (the steering ratio and offset after 10 s of turning spans, the speed scale
-    after 20 s of straight ones) and for those the profile was already calibrated for."""
+    """``profile`` with what was learned on ``drive``, calibrated for the figures learned well
+    (``state_file.learned_well``) and for those the profile was already calibrated for."""
     learner = OnlineCalibrator(profile)
     engine = Engine(
         profile=profile,
@@ -34,9 +34,14 @@ def commission(
         learner=learner,
     )
     replay_drive(engine, drive)
-    valid: set[CalibratedFigure] = set(profile.calibrated)
-    if learner.steering_valid:
-        valid |= {"steering_ratio", "steering_offset_deg"}
-    if learner.scale_valid:
-        valid.add("speed_scale")
-    return replace(apply_learned(profile, learner.current()), calibrated=frozenset(valid))
+    # What the daemon would save at the end of this drive, and start from at the next: the span
+    # learner's figures, and the estimator's where they converged (learn/state_file.py).
+    learned = StateLoad(
+        learner.current(),
+        "loaded",
+        Path(),
+        steering_valid=learner.steering_valid,
+        scale_valid=learner.scale_valid,
+        estimator=engine.pipeline.learned(),
+    )
+    return start_profile(profile, learned)
