@@ -98,7 +98,7 @@ def test_the_shipped_ford_figures_are_the_estimate_on_its_drive(tmp_path):
         assert result.figures[name] == pytest.approx(getattr(shipped.estimator, name), rel=0.01), (
             name
         )
-    assert set(result.identified) == {"gps_white_sigma_m", "slip_m2_per_m"}
+    assert set(result.identified) == {"gps_white_sigma_m", "yaw_model_rel", "slip_m2_per_m"}
     # The check: at the estimate the innovations' NIS averages about its 2 degrees of freedom.
     assert 1.5 <= result.at_estimate.mean_nis <= 2.5
     assert result.at_estimate.log_likelihood > result.at_profile.log_likelihood
