@@ -41,6 +41,7 @@ from canspoofd.core.engine import DETECTORS, DetectorName, Engine, Method
 from canspoofd.core.estimator.ekf import LAT
 from canspoofd.core.estimator.pipeline import EstimatorPipeline
 from canspoofd.errors import GpsOffsetError
+from canspoofd.evaluation.matrix import number_or_dash
 from canspoofd.evaluation.scoring import distance_to_track
 from canspoofd.learn.commission import commission
 from canspoofd.model.events import Event, GpsRestored, Position, SpoofingCleared, SpoofingDetected
@@ -788,10 +789,6 @@ def _profile_name(profile: str) -> str:
     return "spec sheet" if profile == "spec" else "commissioned"
 
 
-def _n(value: float | None, unit: str = "", digits: int = 1) -> str:
-    return "—" if value is None else f"{value:.{digits}f}{unit}"
-
-
 def markdown_report(
     reports: Sequence[CarReport],
     *,
@@ -891,9 +888,9 @@ def _false_alarm_table(summary: Sequence[dict[str, Any]]) -> list[str]:
         if key == "hours":
             return f"{v:.2f}"
         if key == "per_hour":
-            return _n(v, digits=2)
+            return number_or_dash(v, digits=2)
         if key in ("alarm_s", "longest_alarm_s"):
-            return _n(v, " s", 0)
+            return number_or_dash(v, " s", 0)
         return str(v)
 
     def again(r: dict[str, Any] | None) -> str:
@@ -902,7 +899,8 @@ def _false_alarm_table(summary: Sequence[dict[str, Any]]) -> list[str]:
         if r["false_alarms"] == 0:
             return "no false alarm"
         return (
-            f"{_n(r['trusted_again_median_s'], ' s', 0)}, {_n(r['trusted_again_max_s'], ' s', 0)}"
+            f"{number_or_dash(r['trusted_again_median_s'], ' s', 0)}, "
+            f"{number_or_dash(r['trusted_again_max_s'], ' s', 0)}"
             f"; {r['never_trusted_again']} never"
         )
 
@@ -968,7 +966,7 @@ def _fallback_table(summary: Sequence[dict[str, Any]]) -> list[str]:
         if r is None:
             return "—"
         v = r["fallback"][key]
-        return str(v) if key in ("urban", "in_alarm") else _n(v, " m")
+        return str(v) if key in ("urban", "in_alarm") else number_or_dash(v, " m")
 
     for profile, detector, inn, out in _pair(summary):
         cells = [

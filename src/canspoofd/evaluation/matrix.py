@@ -511,8 +511,13 @@ def summarise(raw: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
 # -- the report ---------------------------------------------------------------------------------
 
 
-def _s(value: float | None, unit: str = " s", digits: int = 1) -> str:
+def number_or_dash(value: float | None, unit: str = "", digits: int = 1) -> str:
+    """A figure for a Markdown table, or a dash where there is none."""
     return "—" if value is None else f"{value:.{digits}f}{unit}"
+
+
+def _s(value: float | None, unit: str = " s", digits: int = 1) -> str:
+    return number_or_dash(value, unit, digits)
 
 
 def _who(method: str, detector: str) -> str:
