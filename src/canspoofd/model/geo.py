@@ -18,9 +18,14 @@ class LocalFrame:
     def __init__(self, lat0_deg: float, lon0_deg: float) -> None:
         self.lat0_deg = lat0_deg
         self.lon0_deg = lon0_deg
-        proj = f"+proj=aeqd +lat_0={lat0_deg} +lon_0={lon0_deg} +datum=WGS84 +units=m +no_defs"
-        self._fwd = Transformer.from_crs("EPSG:4326", proj, always_xy=True)
-        self._inv = Transformer.from_crs(proj, "EPSG:4326", always_xy=True)
+        # Explicit PROJ pipelines: the same operation as from_crs("EPSG:4326", aeqd), without
+        # opening PROJ's database (its SQLite cache is about 3 MB of the daemon's RSS).
+        aeqd = f"+proj=aeqd +lat_0={lat0_deg!r} +lon_0={lon0_deg!r} +ellps=WGS84"
+        degrees = "+proj=unitconvert +xy_in=deg +xy_out=rad"
+        self._fwd = Transformer.from_pipeline(f"+proj=pipeline +step {degrees} +step {aeqd}")
+        self._inv = Transformer.from_pipeline(
+            f"+proj=pipeline +step +inv {aeqd} +step +inv {degrees}"
+        )
 
     def to_xy(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
         x, y = self._fwd.transform(lon_deg, lat_deg)
