@@ -11,7 +11,7 @@ PY      = $(VENV)/bin/python
 $(VENV)/.stamp: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[plot,test,lint]'
+	$(PY) -m pip install --quiet -e '.[plot,fleet,mqtt,ubx,opendbc,test,lint]'
 	touch $@
 
 demo: $(VENV)/.stamp
