@@ -79,16 +79,17 @@ def reconstructed(n: int) -> Position:
 
 
 def check_estimated(lines: list[str], position: Position) -> None:
-    """RMC + GGA with good checksums, RMC mode E, GGA quality 6, at the position's lat/lon."""
-    assert [line[3:6] for line in lines] == ["RMC", "GGA"]
+    """GGA + RMC with good checksums, GGA quality 6, RMC mode E, at the position's lat/lon."""
+    assert [line[3:6] for line in lines] == ["GGA", "RMC"]
     parser = NmeaParser()
-    fix = parser.feed(lines[0])
-    assert parser.feed(lines[1]) is None and not parser.rejected
-    assert fix is not None and abs(fix.time - position.time) < 0.011
+    assert parser.feed(lines[0]) is None
+    fix = parser.feed(lines[1])
+    assert not parser.rejected
+    assert fix is not None and abs(fix.time - position.time) < 0.011 and fix.quality == 6
     assert fix.lat_deg == pytest.approx(position.lat, abs=1e-6)
     assert fix.lon_deg == pytest.approx(position.lon, abs=1e-6)
-    assert lines[0].split("*")[0].split(",")[12] == "E"
-    assert lines[1].split(",")[6] == "6"
+    assert lines[1].split("*")[0].split(",")[12] == "E"
+    assert lines[0].split(",")[6] == "6"
 
 
 # -- the sink alone: pty --------------------------------------------------------------------
@@ -326,21 +327,20 @@ def test_daemon_switches_to_dead_reckoning_on_a_gps_jump(tmp_path, consecutive):
     lines = bytes(received).decode().split("\r\n")
     assert lines[-1] == "" and all(lines[:-1])  # whole lines only
     lines = lines[:-1]
-    first_e = next(
-        i for i, line in enumerate(lines) if "RMC" in line and line.endswith(",E*", 0, -2)
-    )
+    first_e = next(i for i, line in enumerate(lines) if "GGA" in line and line.split(",")[6] == "6")
     passed, synthesised = lines[:first_e], lines[first_e:]
     assert len(passed) >= 10
     # Before the switch: the receiver's own sentences, unchanged, none of them jumped.
     assert all(line in sent and not sent[line] for line in passed)
-    # After it: only dead-reckoned RMC + GGA pairs, never the receiver's (jumped) sentences.
+    # After it: only dead-reckoned GGA + RMC pairs, never the receiver's (jumped) sentences.
     assert not any(line in sent for line in synthesised)
     assert len(synthesised) % 2 == 0 and len(synthesised) >= 4
     parser = NmeaParser()
-    for rmc, gga in zip(synthesised[0::2], synthesised[1::2], strict=True):
+    for gga, rmc in zip(synthesised[0::2], synthesised[1::2], strict=True):
         assert rmc[3:6] == "RMC" and gga[3:6] == "GGA" and gga.split(",")[6] == "6"
+        assert parser.feed(gga) is None
         fix = parser.feed(rmc)
-        assert parser.feed(gga) is None and fix is not None
+        assert fix is not None
         east_m, north_m = frame.to_xy(fix.lat_deg, fix.lon_deg)
         assert abs(east_m) < 10.0, "a dead-reckoned position off the true track"
         assert abs(north_m - SPEED_MPS * (fix.time - start)) < 10.0

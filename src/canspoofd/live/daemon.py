@@ -54,6 +54,7 @@ from canspoofd.sinks.log_sink import LogSink
 from canspoofd.sinks.nmea_out import NmeaOut
 from canspoofd.sources.can_bus import BusFactory, CanSource, open_can_source
 from canspoofd.sources.clock import Clock, ReceiveClock
+from canspoofd.sources.gpsd import GpsdSource, is_gpsd_url, open_gpsd_source
 from canspoofd.sources.nmea_source import GpsSource, SerialNmeaSource, open_gps_source
 from canspoofd.sources.supervisor import DEFAULT_BACKOFF, Backoff
 
@@ -158,7 +159,7 @@ class Daemon:
             on_reject=self._on_reject,
         )
         self.can: CanSource | None = None
-        self.gps: GpsSource | None = None
+        self.gps: GpsSource | GpsdSource | None = None
         self.alerts: AlertSocketServer | None = None
         self.events_file: JsonLinesFile | None = None
         self.nmea_out: NmeaOut | None = None
@@ -281,12 +282,18 @@ class Daemon:
                 backoff=cfg.can_backoff,
                 factory=cfg.can_bus_factory,
             )
-            self.gps = open_gps_source(
-                cfg.gps,
-                cfg.gps_baud,
-                self.on_line,
-                backoff=cfg.gps_backoff,
-                stamp=self.receive_clock.now,
+            self.gps = (
+                open_gpsd_source(
+                    cfg.gps, self.on_line, backoff=cfg.gps_backoff, stamp=self.receive_clock.now
+                )
+                if is_gpsd_url(cfg.gps)
+                else open_gps_source(
+                    cfg.gps,
+                    cfg.gps_baud,
+                    self.on_line,
+                    backoff=cfg.gps_backoff,
+                    stamp=self.receive_clock.now,
+                )
             )
             if cfg.log_events:
                 self.sinks.append(LogSink())
@@ -474,10 +481,12 @@ class Daemon:
                 gps_failures=self.gps.failures,
                 gps_reconnects=self.gps.reconnects,
             )
-            if isinstance(self.gps, SerialNmeaSource):
+            if isinstance(self.gps, SerialNmeaSource | GpsdSource):
                 extra.update(
                     gps_noise_bytes=self.gps.noise_bytes, gps_noise_lines=self.gps.noise_lines
                 )
+            if isinstance(self.gps, GpsdSource):
+                extra.update(gpsd_messages=self.gps.gpsd_messages, gpsd_errors=self.gps.gpsd_errors)
         if self.alerts is not None:
             extra.update(
                 alert_clients_total=self.alerts.connected_total,

@@ -4,9 +4,10 @@ While the GPS is trusted, the receiver's own sentences go out unchanged
 (``forward``). While it is lost, suspect or spoofed, the receiver's sentences
 are withheld (a spoofed position must never reach the nav app) and RMC + GGA
 are synthesised instead from the engine's ``position`` events with source
-``reconstructed`` (``publish``): RMC mode indicator ``E`` and GGA quality 6,
+``reconstructed`` (``publish``): GGA quality 6 then RMC mode indicator ``E``,
 NMEA's "estimated (dead reckoning)", with the event's time as UTC, its
-position, speed and course, and 0 satellites. The daemon sets ``trusted``
+position, speed and course, and 0 satellites; gpsd reports them as TPV
+``status`` 5 (DR). The daemon sets ``trusted``
 before it hands over each input's line and events.
 
 PATH:
@@ -165,17 +166,18 @@ class NmeaOut:
         if self.trusted or not isinstance(event, Position) or event.source != "reconstructed":
             return
         self.synthesised += 1
-        self._write(
-            format_fix(
-                event.time,
-                event.lat,
-                event.lon,
-                speed_mps=event.speed_mps or 0.0,
-                course_deg=event.course_deg or 0.0,
-                satellites=0,
-                mode="E",
-            )
+        rmc, gga = format_fix(
+            event.time,
+            event.lat,
+            event.lon,
+            speed_mps=event.speed_mps or 0.0,
+            course_deg=event.course_deg or 0.0,
+            satellites=0,
+            mode="E",
         )
+        # GGA first: gpsd (3.22) takes a GGA with fewer than 3 satellites as no fix, and the RMC
+        # closing the epoch after it restores the fix, so gpsd reports mode 3 with status 5 (DR).
+        self._write([gga, rmc])
 
     # -- output ---------------------------------------------------------------------------
 

@@ -1,0 +1,273 @@
+"""Live GPS input from gpsd: ``--gps gpsd://[HOST[:PORT]][/DEVICE]`` (default localhost:2947).
+
+We connect to gpsd's TCP port and send ``?WATCH={"enable":true,"nmea":true}``
+(with ``"device"`` when the URL names one), so gpsd hands over its NMEA: a
+NMEA receiver's own sentences unchanged, a binary one's (UBX, SiRF) as
+gpsd's pseudo-NMEA. We ask for NMEA rather than JSON TPV so that every fix
+goes through the one strict parser (core/nmea.py: the same range checks and
+the same counted rejections as a serial port), the receiver's sentences can
+be forwarded unchanged by ``--nmea-out`` while trusted, and the repeat
+detection sees the receiver's own text. gpsd's JSON replies (VERSION,
+DEVICES, WATCH, ERROR) are gpsd's, not the receiver's: they are counted in
+``gpsd_messages`` and an ERROR is logged, never fed to the engine.
+
+Each line is stamped with its receive time, as the serial source does
+(nmea_source.py). A closed connection (gpsd restarted) or a socket error is
+a failure the reconnect supervisor (supervisor.py) handles with the same
+backoff as the serial port. The connect is blocking with a short timeout
+(CONNECT_TIMEOUT_S): gpsd is local, where a refused connect returns at once.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import socket
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import NoReturn
+from urllib.parse import urlsplit
+
+from canspoofd.errors import SourceError
+from canspoofd.log import get_logger, worth_logging
+from canspoofd.sources.clock import ReceiveClock
+from canspoofd.sources.nmea_source import (
+    READ_CHUNK,
+    LineHandler,
+    Stamp,
+    _LineSplitter,
+)
+from canspoofd.sources.supervisor import DEFAULT_BACKOFF, Backoff, Sleep, SourceState, Supervisor
+
+SCHEME = "gpsd://"
+DEFAULT_HOST = "localhost"
+DEFAULT_PORT = 2947  # gpsd's IANA-assigned port
+CONNECT_TIMEOUT_S = 1.0
+# gpsd's longest reply is a DEVICES or SKY object of a few kB; this much without a newline is
+# not gpsd talking, and is dropped as noise.
+MAX_JSON_BYTES = 65536
+
+
+@dataclass(frozen=True, slots=True)
+class GpsdUrl:
+    host: str
+    port: int
+    device: str | None = None
+
+    def __str__(self) -> str:
+        return f"{SCHEME}{self.host}:{self.port}{self.device or ''}"
+
+
+def is_gpsd_url(text: str) -> bool:
+    return text.startswith(SCHEME)
+
+
+def parse_gpsd_url(text: str) -> GpsdUrl:
+    """``gpsd://`` is localhost:2947; ``gpsd://HOST:PORT/dev/ttyACM0`` watches that device only."""
+    if not is_gpsd_url(text):
+        raise SourceError(f"{text!r} is not a gpsd URL: write gpsd://HOST:PORT (or gpsd://)")
+    try:
+        parts = urlsplit(text)
+        port = parts.port
+    except ValueError as exc:
+        raise SourceError(
+            f"--gps {text}: {exc}: write gpsd://HOST:PORT, e.g. gpsd://127.0.0.1:2947"
+        ) from None
+    if parts.query or parts.fragment:
+        raise SourceError(f"--gps {text}: a gpsd URL takes no ?query or #fragment")
+    return GpsdUrl(
+        host=parts.hostname or DEFAULT_HOST,
+        port=DEFAULT_PORT if port is None else port,
+        device=parts.path or None,
+    )
+
+
+def watch_command(device: str | None) -> bytes:
+    """The WATCH that makes gpsd stream NMEA (gpsd_json(5): ?WATCH)."""
+    request: dict[str, object] = {"enable": True, "nmea": True}
+    if device is not None:
+        request["device"] = device
+    return b"?WATCH=" + json.dumps(request, separators=(",", ":")).encode() + b"\n"
+
+
+class GpsdSource:
+    """A supervised gpsd connection: ``open()`` once (may raise), ``run()`` until cancelled."""
+
+    def __init__(
+        self,
+        url: GpsdUrl,
+        on_line: LineHandler,
+        *,
+        backoff: Backoff = DEFAULT_BACKOFF,
+        sleep: Sleep = asyncio.sleep,
+        stamp: Stamp | None = None,
+    ) -> None:
+        self.url = url
+        self._on_line = on_line
+        self._stamp: Stamp = stamp or ReceiveClock().now
+        self._log = get_logger("gps", gpsd=str(url))
+        self.supervisor = Supervisor(
+            "gps", self, self._log, retry_on=(OSError,), backoff=backoff, sleep=sleep
+        )
+        self._sock: socket.socket | None = None
+        self._buffer = bytearray()
+        self._splitter = _LineSplitter()
+        self.lines = 0
+        self.gpsd_messages = 0
+        self.gpsd_errors = 0
+        self.last_line_monotonic: float | None = None
+        self._last_stamp = 0.0
+
+    @property
+    def state(self) -> SourceState:
+        return self.supervisor.state
+
+    @property
+    def failures(self) -> int:
+        return self.supervisor.failures
+
+    @property
+    def reconnects(self) -> int:
+        return self.supervisor.reconnects
+
+    @property
+    def noise_bytes(self) -> int:
+        return self._splitter.noise_bytes
+
+    @property
+    def noise_lines(self) -> int:
+        return self._splitter.noise_lines
+
+    def open(self) -> None:
+        """The first connect: a failure is a one-line SourceError and the daemon does not start."""
+        try:
+            self._connect()
+        except OSError as exc:
+            raise SourceError(
+                f"cannot reach gpsd at {self.url.host}:{self.url.port} ({exc.strerror or exc}): "
+                "start it (systemctl start gpsd, or gpsd -N DEVICE) or fix --gps gpsd://HOST:PORT"
+            ) from None
+        self._log.info("gps_open")
+
+    def _connect(self) -> None:
+        sock = socket.create_connection((self.url.host, self.url.port), CONNECT_TIMEOUT_S)
+        try:
+            sock.sendall(watch_command(self.url.device))
+            sock.setblocking(False)
+        except OSError:
+            sock.close()
+            raise
+        self._sock = sock
+        self._buffer.clear()
+        self._splitter.reset()
+        self.supervisor.state = SourceState.UP
+
+    async def run(self) -> NoReturn:
+        if self._sock is None:
+            raise RuntimeError("GpsdSource.run() before open()")
+        await self.supervisor.run()
+
+    # -- the supervised link (supervisor.Link) --------------------------------------------
+
+    async def serve(self) -> BaseException:
+        sock = self._sock
+        if sock is None:
+            raise RuntimeError("GpsdSource.serve() without a connection")
+        loop = asyncio.get_running_loop()
+        failed: asyncio.Future[BaseException] = loop.create_future()
+
+        def fail(exc: BaseException) -> None:
+            loop.remove_reader(sock.fileno())
+            if not failed.done():
+                failed.set_result(exc)
+
+        loop.add_reader(sock.fileno(), self._on_readable, sock, fail)
+        return await failed
+
+    async def drop(self) -> None:
+        self._close_socket()
+
+    def reopen(self) -> Mapping[str, object]:
+        self._connect()
+        return {}
+
+    # -- reading --------------------------------------------------------------------------
+
+    def _on_readable(self, sock: socket.socket, fail: Callable[[BaseException], None]) -> None:
+        try:
+            data = sock.recv(READ_CHUNK)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError as exc:
+            fail(exc)
+            return
+        if not data:
+            fail(EOFError("gpsd closed the connection"))
+            return
+        received = self._stamp()
+        # As the serial source: lines of one read share a stamp, nudged past the last one.
+        if self._last_stamp - 1.0 < received <= self._last_stamp:
+            received = self._last_stamp + 1e-6
+        self._buffer += data
+        while (end := self._buffer.find(b"\n")) >= 0:
+            raw = bytes(self._buffer[: end + 1])
+            del self._buffer[: end + 1]
+            if raw.lstrip().startswith(b"{"):
+                self._on_json(raw)
+                continue
+            for line in self._splitter.feed(raw):
+                self.lines += 1
+                self.last_line_monotonic = time.monotonic()
+                self.supervisor.progressed()
+                try:
+                    self._on_line(line, received)
+                except Exception:  # a handler bug must not look like gpsd going away
+                    self._log.exception("gps_line_handler_failed")
+                self._last_stamp = received
+                received += 1e-6
+        if len(self._buffer) > MAX_JSON_BYTES:
+            self._splitter.feed(bytes(self._buffer))  # counted as noise, a sentence start kept
+            self._buffer.clear()
+
+    def _on_json(self, raw: bytes) -> None:
+        """gpsd's own reply: counted; an ERROR (a bad WATCH, an unknown device) is logged."""
+        self.gpsd_messages += 1
+        try:
+            reply = json.loads(raw)
+        except (ValueError, UnicodeDecodeError):
+            return
+        if isinstance(reply, dict) and reply.get("class") == "ERROR":
+            self.gpsd_errors += 1
+            if worth_logging(self.gpsd_errors):
+                self._log.error(
+                    "gpsd_error",
+                    message=str(reply.get("message", ""))[:200],
+                    count=self.gpsd_errors,
+                )
+
+    def _close_socket(self) -> None:
+        sock, self._sock = self._sock, None
+        if sock is not None:
+            with contextlib.suppress(OSError):
+                sock.close()
+
+    async def close(self) -> None:
+        if self._sock is not None:
+            with contextlib.suppress(ValueError, OSError):
+                asyncio.get_running_loop().remove_reader(self._sock.fileno())
+        self._close_socket()
+        self.supervisor.state = SourceState.CLOSED
+
+
+def open_gpsd_source(
+    url: str,
+    on_line: LineHandler,
+    *,
+    backoff: Backoff = DEFAULT_BACKOFF,
+    stamp: Stamp | None = None,
+) -> GpsdSource:
+    source = GpsdSource(parse_gpsd_url(url), on_line, backoff=backoff, stamp=stamp)
+    source.open()
+    return source
