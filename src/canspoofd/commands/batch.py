@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import io
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,6 +35,9 @@ BESIDE = "beside each drive"
 # Exit status when a drive failed or had nothing to test (as a replay with nothing tested exits).
 NOT_ALL_RAN = 1
 EVENTS_SUFFIX = ".jsonl"
+# One drive at a time per process: the replay points the process's log at a buffer while it runs
+# (and is pure Python, so a Dask worker's threads would only take turns at the GIL anyway).
+_ONE_AT_A_TIME = threading.Lock()
 
 
 def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -110,11 +114,13 @@ class ReplayTask:
 def run(args: argparse.Namespace) -> int:
     out = Path(args.out).resolve()
     source = Path(args.drives)
-    profile = None if args.profile == BESIDE else Path(args.profile)
+    profile = None if args.profile in (None, BESIDE) else Path(args.profile)
+    # --vehicle (an opendbc preset, where the core options offer it) is every drive's profile.
+    need_profile = not getattr(args, "vehicle", None)
     if source.is_file():
-        specs = read_manifest(source, profile=profile)
+        specs = read_manifest(source, profile=profile, need_profile=need_profile)
     else:
-        specs = discover(source, profile=profile, skip=out)
+        specs = discover(source, profile=profile, need_profile=need_profile, skip=out)
     rows: list[DriveRow | None] = [None] * len(specs)
     tasks: list[ReplayTask] = []
     slots: list[int] = []
@@ -166,7 +172,8 @@ def _task(spec: DriveSpec, args: argparse.Namespace, out: Path) -> ReplayTask | 
     argv = [
         "replay",
         *("--can", str(spec.can_log.resolve()), "--gps", str(spec.nmea.resolve())),
-        *("--profile", str(spec.profile.resolve() if spec.profile else "")),
+        *(("--profile", str(spec.profile.resolve())) if spec.profile else ()),
+        *(("--vehicle", args.vehicle) if getattr(args, "vehicle", None) else ()),
         *("--method", args.method, "--detector", args.detector),
         *(() if args.threshold_m is None else ("--threshold-m", repr(args.threshold_m))),
         *(() if args.consecutive is None else ("--consecutive", str(args.consecutive))),
@@ -202,7 +209,7 @@ def replay_one(task: ReplayTask) -> DriveRow:
     task.events.unlink(missing_ok=True)  # a failed drive leaves no events of an earlier batch
     try:
         args = _replay_parser().parse_args(task.argv)
-        with contextlib.redirect_stderr(io.StringIO()):
+        with _ONE_AT_A_TIME, contextlib.redirect_stderr(io.StringIO()):
             status = replay_command.run(args)
         digest = read_events(task.events)
     # One drive's failure, whatever it is, is its row: the batch goes on with the others.

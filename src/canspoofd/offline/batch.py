@@ -25,6 +25,7 @@ from canspoofd.data import Fixture
 from canspoofd.errors import CanspoofdError, SourceError
 from canspoofd.evaluation.matrix import number_or_dash
 from canspoofd.evaluation.scoring import SPOOFING_ATTACKS
+from canspoofd.sinks.human import plural
 
 # Names a CAN log may end in (what ``sources.logs.read_can_log`` reads); ``.txt`` and ``.csv``
 # are left out of a folder scan, where they are more often notes or tables than CAN logs.
@@ -80,13 +81,16 @@ class DriveRow:
 # -- finding the drives ---------------------------------------------------------------------------
 
 
-def discover(root: Path, *, profile: Path | None, skip: Path | None = None) -> list[DriveSpec]:
+def discover(
+    root: Path, *, profile: Path | None, need_profile: bool = True, skip: Path | None = None
+) -> list[DriveSpec]:
     """Every drive under ``root``: a CAN log and an NMEA file of one name in one folder.
 
     ``profile`` is every drive's; without it a drive takes NAME.toml beside it, or the nearest
     profile.toml from its folder up to ``root``. A CAN log without an NMEA file (or the reverse)
-    is a drive with its problem, so that the summary shows it. ``skip`` is a folder left out
-    (the batch's output, when it is under ``root``).
+    is a drive with its problem, so that the summary shows it; so is a drive with no profile
+    when ``need_profile`` (no preset stands for one). ``skip`` is a folder left out (the batch's
+    output, when it is under ``root``).
     """
     if not root.is_dir():
         raise SourceError(f"{root} is not a folder of drives: give a folder or a manifest file")
@@ -109,7 +113,7 @@ def discover(root: Path, *, profile: Path | None, skip: Path | None = None) -> l
             )
         elif nmea is None:
             problem = f"no NMEA file beside {can_log}: expected {stem}.nmea (or {stem}.nmea.gz)"
-        elif chosen is None:
+        elif chosen is None and need_profile:
             problem = (
                 f"no profile for {name}: give --profile, or put {stem}.toml or {FOLDER_PROFILE} "
                 "beside it"
@@ -155,7 +159,9 @@ def _truth_beside(can_log: Path | None) -> Path | None:
     return truth if truth.is_file() else None
 
 
-def read_manifest(path: Path, *, profile: Path | None) -> list[DriveSpec]:
+def read_manifest(
+    path: Path, *, profile: Path | None, need_profile: bool = True
+) -> list[DriveSpec]:
     """The drives a manifest lists: a CSV with a header, or a TOML file of ``[[drive]]`` tables.
 
     Columns (keys): ``can`` and ``nmea`` (required), ``profile``, ``gps_offset`` ('auto' or
@@ -183,7 +189,7 @@ def read_manifest(path: Path, *, profile: Path | None) -> list[DriveSpec]:
         problem = None
         if missing:
             problem = f"{path} drive {n}: no {' or '.join(missing)} given"
-        elif chosen is None:
+        elif chosen is None and need_profile:
             problem = f"{path} drive {n}: no profile given: add a profile column, or give --profile"
         specs.append(
             DriveSpec(
@@ -377,11 +383,12 @@ def summary_markdown(rows: Sequence[DriveRow]) -> str:
     """The table for people: the totals first, then one line per drive (events files left out)."""
     ran = [r for r in rows if r.status != "failed"]
     hours = sum(r.duration_s or 0.0 for r in ran) / 3600.0
+    frames = sum(r.frames or 0 for r in ran)
     lines = [
-        f"{len(rows)} drives: {sum(r.status == 'ok' for r in rows)} ok, "
+        f"{plural(len(rows), 'drive')}: {sum(r.status == 'ok' for r in rows)} ok, "
         f"{sum(r.status == 'nothing tested' for r in rows)} with nothing tested, "
         f"{sum(r.status == 'failed' for r in rows)} failed; {hours:.2f} h, "
-        f"{sum(r.frames or 0 for r in ran):,} frames, {sum(r.alarms or 0 for r in ran)} alarms.",
+        f"{plural(frames, 'frame')}, {plural(sum(r.alarms or 0 for r in ran), 'alarm')}.",
         "",
         "| drive | status | duration | frames | fixes | alarms | false-alarm-free? "
         "| bad inputs | error |",
@@ -460,7 +467,7 @@ class DaskRunner:
     drives (and the output folder) on a file system they share with this machine.
     """
 
-    def __init__(self, address: str, *, timeout_s: float = 30.0) -> None:
+    def __init__(self, address: str, *, timeout_s: float = 10.0) -> None:
         self.address = address
         self.where = f"the Dask cluster at {address}"
         self.timeout_s = timeout_s
