@@ -9,8 +9,9 @@ from canspoofd.commands import (
     live,
     replay,
     simulate,
+    vehicles,
 )
 
-COMMANDS = (replay, batch, calibrate, demo, evaluate, simulate, encode_openxc)
+COMMANDS = (replay, batch, calibrate, demo, evaluate, simulate, encode_openxc, vehicles)
 
 __all__ = ["COMMANDS", "live"]

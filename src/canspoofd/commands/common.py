@@ -11,6 +11,7 @@ from typing import TextIO
 
 from canspoofd.core.decode import FrameDecoder
 from canspoofd.core.engine import DEFAULT_DETECTOR, DETECTORS, METHODS, Engine, Mode, RejectHook
+from canspoofd.errors import ProfileError
 from canspoofd.model.profile import VehicleProfile, load_profile
 
 
@@ -19,10 +20,19 @@ def add_core_options(
 ) -> None:
     parser.add_argument(
         "--profile",
-        default=profile_default,
-        required=profile_default is None,
-        help="vehicle profile TOML" + (f" (default {profile_default})" if profile_default else ""),
+        default=None,
+        help="vehicle profile TOML"
+        + (f" (default {profile_default})" if profile_default else "")
+        + "; with --vehicle, its keys override the preset's",
     )
+    parser.add_argument(
+        "--vehicle",
+        default=None,
+        metavar="PLATFORM",
+        help="build the profile from opendbc's DBC and CarSpecs for this platform, e.g. "
+        "TOYOTA_RAV4 (canspoofd vehicles lists them; needs pip install 'canspoofd[opendbc]')",
+    )
+    parser.set_defaults(profile_fallback=profile_default)
     parser.add_argument(
         "--method",
         choices=METHODS,
@@ -73,6 +83,21 @@ def can_plot(what: str) -> bool:
     return True
 
 
+def resolve_profile(args: argparse.Namespace) -> VehicleProfile:
+    """``--vehicle``'s preset with ``--profile``'s keys over it, or the ``--profile`` file."""
+    if getattr(args, "vehicle", None):
+        from canspoofd.vehicles.presets import vehicle_profile
+
+        return vehicle_profile(args.vehicle, args.profile)
+    path = args.profile or getattr(args, "profile_fallback", None)
+    if path is None:
+        raise ProfileError(
+            "pass --profile PATH (examples in dbc/) or --vehicle PLATFORM "
+            "(canspoofd vehicles lists them)"
+        )
+    return load_profile(path)
+
+
 def make_engine(
     args: argparse.Namespace,
     *,
@@ -80,7 +105,7 @@ def make_engine(
     profile: VehicleProfile | None = None,
     on_reject: RejectHook | None = None,
 ) -> Engine:
-    profile = profile or load_profile(args.profile)
+    profile = profile or resolve_profile(args)
     return Engine(
         profile=profile,
         decoder=FrameDecoder(profile),

@@ -8,18 +8,22 @@ import os
 import sys
 from pathlib import Path
 
-from canspoofd.commands.common import add_core_options
+from canspoofd.commands.common import add_core_options, resolve_profile
 from canspoofd.errors import CanspoofdError, SourceError
 from canspoofd.live.daemon import DEFAULT_ALERT_SOCKET, DaemonConfig, route_library_logs, run_daemon
 from canspoofd.log import configure, get_logger
-from canspoofd.model.profile import DEFAULT_PROFILE_PATH, load_profile
+from canspoofd.model.profile import DEFAULT_PROFILE_PATH
 from canspoofd.sinks.alert_socket import DEFAULT_MAX_CLIENTS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("live daemon")
     group.add_argument("--iface", help="SocketCAN interface, e.g. can0 or vcan0")
-    group.add_argument("--gps", help="GPS serial port (e.g. /dev/ttyUSB0) or an NMEA file")
+    group.add_argument(
+        "--gps",
+        help="GPS serial port (e.g. /dev/ttyUSB0), gpsd://HOST:PORT (gpsd:// is localhost:2947) "
+        "or an NMEA file",
+    )
     group.add_argument(
         "--can-interface",
         default="socketcan",
@@ -81,7 +85,7 @@ def config_from_args(args: argparse.Namespace) -> DaemonConfig:
             f"--max-alert-clients must be positive, got {args.max_alert_clients} "
             "(--alert-socket none turns the socket off)"
         )
-    profile = load_profile(args.profile)
+    profile = resolve_profile(args)
     socket = None if args.alert_socket.lower() in ("", "none", "off") else Path(args.alert_socket)
     nmea_out = (
         None if (args.nmea_out or "none").lower() in ("", "none", "off") else Path(args.nmea_out)

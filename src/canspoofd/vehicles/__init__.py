@@ -1,0 +1,1 @@
+"""Vehicle presets built from opendbc's DBCs and CarSpecs (``--vehicle PLATFORM``)."""
