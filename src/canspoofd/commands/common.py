@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -11,8 +12,18 @@ from typing import TextIO
 
 from canspoofd.core.decode import FrameDecoder
 from canspoofd.core.engine import DEFAULT_DETECTOR, DETECTORS, METHODS, Engine, Mode, RejectHook
-from canspoofd.errors import ProfileError
+from canspoofd.errors import ProfileError, SourceError
 from canspoofd.model.profile import VehicleProfile, load_profile
+from canspoofd.sinks.mqtt import (
+    DEFAULT_FLUSH_TIMEOUT_S,
+    DEFAULT_QUEUE_SIZE,
+    MqttAuth,
+    MqttConfig,
+    check_vehicle_id,
+    default_vehicle_id,
+    load_mqtt_auth,
+    parse_mqtt_url,
+)
 
 
 def add_core_options(
@@ -63,6 +74,81 @@ def add_core_options(
         action="store_true",
         help="also emit position events "
         "(GPS, or the reconstruction while GPS is lost or distrusted)",
+    )
+
+
+def add_fleet_options(parser: argparse.ArgumentParser) -> None:
+    """The MQTT and metrics-file options live and replay share (sinks/mqtt.py, sinks/metrics.py)."""
+    group = parser.add_argument_group("fleet outputs")
+    group.add_argument(
+        "--mqtt",
+        default=None,
+        metavar="URL",
+        help="also publish every event to an MQTT broker, mqtt://HOST[:PORT][/PREFIX] (mqtts:// "
+        "for TLS): PREFIX/VEHICLE_ID/events, and the latest integrity state retained on "
+        "PREFIX/VEHICLE_ID/state; QoS 1, a bounded queue while the broker is away (default "
+        "prefix canspoofd). Needs pip install 'canspoofd[mqtt]'",
+    )
+    group.add_argument(
+        "--mqtt-auth",
+        default=None,
+        metavar="FILE",
+        help="TOML with the broker's username and password, and for mqtts:// ca_file, cert_file, "
+        "key_file (paths relative to FILE)",
+    )
+    group.add_argument(
+        "--vehicle-id",
+        default=None,
+        metavar="ID",
+        help="this car's MQTT topic level and metrics label (default /etc/machine-id, else the "
+        "hostname)",
+    )
+    group.add_argument(
+        "--mqtt-queue",
+        type=int,
+        default=DEFAULT_QUEUE_SIZE,
+        metavar="N",
+        help=f"events held while the broker is away (default {DEFAULT_QUEUE_SIZE}); when full "
+        "the oldest is dropped and counted",
+    )
+    group.add_argument(
+        "--mqtt-flush-timeout",
+        type=float,
+        default=DEFAULT_FLUSH_TIMEOUT_S,
+        metavar="S",
+        help=f"at the end, how long to wait for the broker to take what is queued (default "
+        f"{DEFAULT_FLUSH_TIMEOUT_S:g} s)",
+    )
+    group.add_argument(
+        "--metrics-file",
+        default=None,
+        metavar="PATH",
+        help="write Prometheus metrics (counters, GPS trusted, the integrity state) to PATH, a "
+        "*.prom file in node_exporter's textfile directory, replaced atomically",
+    )
+
+
+def vehicle_id_from_args(args: argparse.Namespace) -> str:
+    return check_vehicle_id(args.vehicle_id if args.vehicle_id else default_vehicle_id())
+
+
+def mqtt_config_from_args(args: argparse.Namespace) -> MqttConfig | None:
+    """``--mqtt`` and its companions, checked; None without ``--mqtt``."""
+    if not args.mqtt:
+        if args.mqtt_auth:
+            raise SourceError("--mqtt-auth needs --mqtt URL")
+        return None
+    if args.mqtt_queue <= 0:
+        raise SourceError(f"--mqtt-queue must be positive, got {args.mqtt_queue}")
+    if not (math.isfinite(args.mqtt_flush_timeout) and args.mqtt_flush_timeout >= 0.0):
+        raise SourceError(
+            f"--mqtt-flush-timeout must be 0 or more seconds, got {args.mqtt_flush_timeout}"
+        )
+    return MqttConfig(
+        target=parse_mqtt_url(args.mqtt),
+        vehicle_id=vehicle_id_from_args(args),
+        auth=load_mqtt_auth(Path(args.mqtt_auth)) if args.mqtt_auth else MqttAuth(),
+        queue_size=args.mqtt_queue,
     )
 
 

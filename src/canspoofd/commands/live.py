@@ -4,16 +4,24 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import math
 import os
 import sys
 from pathlib import Path
 
-from canspoofd.commands.common import add_core_options, resolve_profile
+from canspoofd.commands.common import (
+    add_core_options,
+    add_fleet_options,
+    mqtt_config_from_args,
+    resolve_profile,
+    vehicle_id_from_args,
+)
 from canspoofd.errors import CanspoofdError, SourceError
 from canspoofd.live.daemon import DEFAULT_ALERT_SOCKET, DaemonConfig, route_library_logs, run_daemon
 from canspoofd.log import configure, get_logger
 from canspoofd.model.profile import DEFAULT_PROFILE_PATH
 from canspoofd.sinks.alert_socket import DEFAULT_MAX_CLIENTS
+from canspoofd.sinks.metrics import DEFAULT_HOST, DEFAULT_PERIOD_S
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -70,6 +78,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "StateDirectory= sets; without either, nothing is learned)",
     )
     add_core_options(parser, profile_default=str(DEFAULT_PROFILE_PATH))
+    add_fleet_options(parser)
+    group.add_argument(
+        "--metrics-period",
+        type=float,
+        default=DEFAULT_PERIOD_S,
+        metavar="S",
+        help=f"how often --metrics-file is rewritten (default {DEFAULT_PERIOD_S:g} s)",
+    )
+    group.add_argument(
+        "--metrics-port",
+        type=int,
+        default=None,
+        metavar="PORT",
+        help="serve the metrics over HTTP, GET /metrics, on --metrics-host (default "
+        f"{DEFAULT_HOST}); under systemd the unit must then allow AF_INET",
+    )
+    group.add_argument(
+        "--metrics-host",
+        default=DEFAULT_HOST,
+        metavar="ADDR",
+        help=f"the address --metrics-port binds (default {DEFAULT_HOST}: this machine only)",
+    )
 
 
 def config_from_args(args: argparse.Namespace) -> DaemonConfig:
@@ -85,6 +115,11 @@ def config_from_args(args: argparse.Namespace) -> DaemonConfig:
             f"--max-alert-clients must be positive, got {args.max_alert_clients} "
             "(--alert-socket none turns the socket off)"
         )
+    if not (math.isfinite(args.metrics_period) and args.metrics_period > 0.0):
+        raise SourceError(f"--metrics-period must be positive seconds, got {args.metrics_period}")
+    if args.metrics_port is not None and not 0 <= args.metrics_port <= 65535:
+        raise SourceError(f"--metrics-port must be 0-65535, got {args.metrics_port}")
+    mqtt = mqtt_config_from_args(args)
     profile = resolve_profile(args)
     socket = None if args.alert_socket.lower() in ("", "none", "off") else Path(args.alert_socket)
     nmea_out = (
@@ -106,6 +141,13 @@ def config_from_args(args: argparse.Namespace) -> DaemonConfig:
         positions=args.positions,
         nmea_out=nmea_out,
         state_dir=Path(args.state_dir) if args.state_dir else None,
+        mqtt=mqtt,
+        mqtt_flush_timeout_s=args.mqtt_flush_timeout,
+        vehicle_id=mqtt.vehicle_id if mqtt is not None else vehicle_id_from_args(args),
+        metrics_file=Path(args.metrics_file) if args.metrics_file else None,
+        metrics_period_s=args.metrics_period,
+        metrics_port=args.metrics_port,
+        metrics_host=args.metrics_host,
     )
 
 

@@ -6,14 +6,27 @@ import argparse
 import math
 import sys
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Literal
 
-from canspoofd.commands.common import add_core_options, make_engine, open_output
+from structlog.typing import FilteringBoundLogger
+
+from canspoofd.commands.common import (
+    add_core_options,
+    add_fleet_options,
+    make_engine,
+    mqtt_config_from_args,
+    open_output,
+    vehicle_id_from_args,
+)
+from canspoofd.live.daemon import engine_gauges, engine_info
 from canspoofd.log import RejectLogger, configure, get_logger
 from canspoofd.model.events import GpsOffset, Summary
 from canspoofd.model.profile import VehicleProfile
 from canspoofd.offline.gps_offset import estimate_gps_offset
 from canspoofd.offline.replay import load_drive, replay
+from canspoofd.sinks.metrics import MetricsTextfile, Reading, StateTracker, render
+from canspoofd.sinks.mqtt import MqttPublisher, MqttThread
 
 # Exit status of a replay that ran but had nothing to test: no GPS fix, or no speed or steering.
 NOTHING_TESTED = 1
@@ -55,12 +68,16 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     parser.add_argument(
         "--quiet", action="store_true", help="no progress or per-input warnings on stderr"
     )
+    add_fleet_options(parser)
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     configure(json=False, stream=sys.stderr)
     log = get_logger("replay")
+    # Fleet outputs before the replay: a bad URL or auth file costs no replay time.
+    mqtt_config = mqtt_config_from_args(args)
+    metrics = MetricsTextfile(Path(args.metrics_file)) if args.metrics_file else None
     engine = make_engine(
         args,
         mode="replay",
@@ -71,18 +88,50 @@ def run(args: argparse.Namespace) -> int:
     if gps_offset is not None and not args.quiet:
         log.info("gps_offset", **_offset_line(gps_offset))
     counts: dict[str, int] = {}
-    with open_output(args.events) as out:
-        for event in replay(engine, args.can, args.gps, progress=progress, gps_offset=gps_offset):
-            if out is not None:
-                out.write(event.to_json() + "\n")
-            if isinstance(event, Summary):
-                counts = event.counts
-                if not args.quiet:
-                    log.info("summary", **counts)
+    mqtt = MqttThread(MqttPublisher(mqtt_config)) if mqtt_config is not None else None
+    state = StateTracker()
+    if mqtt is not None:
+        mqtt.start()
+    try:
+        with open_output(args.events) as out:
+            for event in replay(
+                engine, args.can, args.gps, progress=progress, gps_offset=gps_offset
+            ):
+                if out is not None:
+                    out.write(event.to_json() + "\n")
+                state.publish(event)
+                if mqtt is not None:
+                    mqtt.publish(event)  # a queue: the broker never holds the replay up
+                if isinstance(event, Summary):
+                    counts = event.counts
+                    if not args.quiet:
+                        log.info("summary", **counts)
+    finally:
+        if mqtt is not None:
+            _close_mqtt(mqtt, args.mqtt_flush_timeout, log)
+    if metrics is not None:
+        reading = Reading(
+            counters=counts,
+            gauges=engine_gauges(engine),
+            state=state.state,
+            info=engine_info(engine, vehicle_id_from_args(args)),
+        )
+        metrics.write(render(reading))
     problems = nothing_tested(counts, can_log=args.can, nmea_file=args.gps)
     for problem in problems:
         log.warning(problem)
     return NOTHING_TESTED if problems else 0
+
+
+def _close_mqtt(mqtt: MqttThread, timeout_s: float, log: FilteringBoundLogger) -> None:
+    """Wait up to ``timeout_s`` for the broker to take the queue; say what it got."""
+    flushed = mqtt.close(timeout_s)
+    publisher = mqtt.publisher
+    line = {**publisher.stats(), "mqtt_unsent": publisher.queued}
+    if flushed and not publisher.dropped:
+        log.info("mqtt_done", **line)
+    else:
+        log.warning("mqtt_incomplete", flush_timeout_s=timeout_s, **line)
 
 
 def parse_gps_offset(text: str) -> float | Literal["auto"]:

@@ -22,13 +22,14 @@ import math
 import signal
 import time
 from collections import Counter
-from collections.abc import Iterable
+from collections.abc import Coroutine, Iterable, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import can
 
+from canspoofd import __version__
 from canspoofd.core.decode import FrameDecoder
 from canspoofd.core.engine import DEFAULT_DETECTOR, DetectorName, Engine, Method
 from canspoofd.core.online_calibration import OnlineCalibrator
@@ -51,6 +52,17 @@ from canspoofd.sinks.alert_socket import (
 )
 from canspoofd.sinks.jsonl_file import JsonLinesFile
 from canspoofd.sinks.log_sink import LogSink
+from canspoofd.sinks.metrics import (
+    DEFAULT_HOST,
+    DEFAULT_PERIOD_S,
+    Gauge,
+    MetricsServer,
+    MetricsTextfile,
+    Reading,
+    StateTracker,
+    render,
+)
+from canspoofd.sinks.mqtt import DEFAULT_FLUSH_TIMEOUT_S, MqttConfig, MqttPublisher
 from canspoofd.sinks.nmea_out import NmeaOut
 from canspoofd.sources.can_bus import BusFactory, CanSource, open_can_source
 from canspoofd.sources.clock import Clock, ReceiveClock
@@ -103,6 +115,14 @@ class DaemonConfig:
     # What receive stamps are read from (ReceiveClock over it); None is the system's clocks.
     # Tests and the soak pass a clock whose wall() steps.
     clock: Clock | None = None
+    # Fleet outputs (sinks/mqtt.py, sinks/metrics.py), each off unless asked for.
+    mqtt: MqttConfig | None = None
+    mqtt_flush_timeout_s: float = DEFAULT_FLUSH_TIMEOUT_S  # at stop, for what is still queued
+    vehicle_id: str = ""  # the metrics' info label; MQTT's topics take it from ``mqtt``
+    metrics_file: Path | None = None
+    metrics_period_s: float = DEFAULT_PERIOD_S
+    metrics_port: int | None = None  # 0: any free port (tests)
+    metrics_host: str = DEFAULT_HOST
 
 
 class Sink(Protocol):
@@ -163,6 +183,12 @@ class Daemon:
         self.alerts: AlertSocketServer | None = None
         self.events_file: JsonLinesFile | None = None
         self.nmea_out: NmeaOut | None = None
+        self.mqtt: MqttPublisher | None = None
+        self.metrics_file: MetricsTextfile | None = None
+        self.metrics_server: MetricsServer | None = None
+        self.state_tracker = StateTracker()
+        # The fleet outputs' tasks: a failure there is logged, never the end of detection.
+        self._fleet_tasks: set[asyncio.Task[None]] = set()
         # The last GPS epoch was suspect (a reconstructed position): not trusted for --nmea-out
         # even though the engine has not latched.
         self.sinks: list[Sink] = []  # the JSON-event sinks
@@ -311,6 +337,17 @@ class Daemon:
             if cfg.nmea_out is not None:
                 self.nmea_out = NmeaOut(cfg.nmea_out)
                 self.nmea_out.open()
+            self.sinks.append(self.state_tracker)
+            if cfg.mqtt is not None:
+                self.mqtt = MqttPublisher(cfg.mqtt)
+                self.sinks.append(self.mqtt)
+            if cfg.metrics_file is not None:
+                self.metrics_file = MetricsTextfile(cfg.metrics_file)
+            if cfg.metrics_port is not None:
+                self.metrics_server = MetricsServer(
+                    self.render_metrics, cfg.metrics_port, cfg.metrics_host
+                )
+                await self.metrics_server.start()
         except BaseException:
             await self._close_all()
             raise
@@ -344,6 +381,8 @@ class Daemon:
             self.events_file.close()
         if self.nmea_out is not None:
             self.nmea_out.close()
+        if self.metrics_server is not None:
+            await self.metrics_server.close()
 
     def status(self) -> str:
         engine = self.engine
@@ -366,6 +405,10 @@ class Daemon:
             parts.append(f"can bus {self.can.bus_state.value}")
         if self.alerts is not None:
             parts.append(f"{self.alerts.clients} alert clients")
+        if self.mqtt is not None:
+            parts.append(
+                f"mqtt {'up' if self.mqtt.connected else 'down'}, {self.mqtt.queued} queued"
+            )
         return ", ".join(parts)
 
     def input_flowing(self, now_monotonic: float) -> bool:
@@ -506,7 +549,83 @@ class Daemon:
             )
         if self.learner is not None:
             extra.update(calibration_save_failed=self.calibration_save_failed)
+        if self.mqtt is not None:
+            extra.update(self.mqtt.stats())
+        if self.metrics_file is not None:
+            extra.update(metrics_write_failed=self.metrics_file.write_failed)
         return extra
+
+    # -- fleet outputs --------------------------------------------------------------------
+
+    def metrics_reading(self, counters: Mapping[str, int] | None = None) -> Reading:
+        """The metrics now: the summary's counts as they stand (or ``counters``, the summary's
+        at stop), the engine's state, the latest integrity state."""
+        if counters is None:
+            engine = self.engine
+            # As Engine.finish counts them, without finishing.
+            consumed = {f"nmea_consumed_{kind}": n for kind, n in engine.parser.consumed.items()}
+            counters = {
+                **engine.counts,
+                **consumed,
+                "bad_inputs": engine.bad_inputs,
+                **self._extra_counts(),
+            }
+        gauges = engine_gauges(self.engine)
+        if self.alerts is not None:
+            gauges["alert_clients_connected"] = Gauge(
+                self.alerts.clients, "alert-socket clients connected"
+            )
+        if self.mqtt is not None:
+            gauges["mqtt_connected"] = Gauge(self.mqtt.connected, "1 while the broker is connected")
+            gauges["mqtt_queued"] = Gauge(self.mqtt.queued, "events waiting for the broker")
+        return Reading(
+            counters=counters,
+            gauges=gauges,
+            state=self.state_tracker.state,
+            info=engine_info(self.engine, self.config.vehicle_id),
+        )
+
+    def render_metrics(self) -> str:
+        return render(self.metrics_reading())
+
+    async def metrics_loop(self) -> None:
+        assert self.metrics_file is not None
+        while True:
+            self.metrics_file.write(self.render_metrics())
+            await asyncio.sleep(self.config.metrics_period_s)
+
+    def _start_fleet_tasks(self) -> None:
+        if self.mqtt is not None:
+            self._fleet_task(self.mqtt.run(), "mqtt")
+        if self.metrics_file is not None:
+            self._fleet_task(self.metrics_loop(), "metrics")
+
+    def _fleet_task(self, coroutine: Coroutine[Any, Any, None], name: str) -> None:
+        task = asyncio.create_task(coroutine, name=name)
+        self._fleet_tasks.add(task)
+
+        def done(task: asyncio.Task[None]) -> None:
+            self._fleet_tasks.discard(task)
+            if not task.cancelled() and task.exception() is not None:
+                self.log.error("fleet_output_failed", task=name, error=repr(task.exception()))
+
+        task.add_done_callback(done)
+
+    async def _stop_fleet_outputs(self, summary: Summary) -> None:
+        """Give the broker what is queued (up to the flush timeout), stop the fleet tasks, and
+        write the metrics file once more with the summary's counts."""
+        if self.mqtt is not None and not await self.mqtt.flush(self.config.mqtt_flush_timeout_s):
+            self.log.warning(
+                "mqtt_unsent_at_stop",
+                unsent=self.mqtt.queued,
+                flush_timeout_s=self.config.mqtt_flush_timeout_s,
+            )
+        tasks = set(self._fleet_tasks)
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        if self.metrics_file is not None:
+            self.metrics_file.write(render(self.metrics_reading(summary.counts)))
 
     def summary(self) -> Summary:
         summary = self.engine.finish(self.receive_clock.now())
@@ -565,6 +684,7 @@ class Daemon:
                     self.watchdog_loop(self.notifier.watchdog_interval_s), name="watchdog"
                 )
             )
+        self._start_fleet_tasks()
         stopper = asyncio.create_task(stop_event.wait(), name="stop")
         failure: BaseException | None = None
         try:
@@ -598,10 +718,37 @@ class Daemon:
             self.publish([summary])
             if self.alerts is not None:
                 await self.alerts.flush()
+            await self._stop_fleet_outputs(summary)
             await self._close_all()
         if failure is not None:
             raise failure
         return summary
+
+
+def engine_gauges(engine: Engine) -> dict[str, Gauge]:
+    """The engine's state as metrics gauges: GPS trusted, the alarm latched, an outage."""
+    gauges = {
+        "gps_trusted": Gauge(engine.gps_trusted, "1 while GPS is trusted (no alarm, no outage)"),
+        "alarm_latched": Gauge(engine.detector.latched, "1 while a spoofing alarm is latched"),
+        "gps_outage": Gauge(engine.gps_lost, "1 while GPS is lost (no fix for the timeout)"),
+    }
+    if engine.last_fix is not None:
+        gauges["last_fix_time_seconds"] = Gauge(
+            engine.last_fix.time, "the latest fix's time, UNIX seconds (log time in replay)"
+        )
+    return gauges
+
+
+def engine_info(engine: Engine, vehicle_id: str) -> dict[str, str]:
+    """The ``canspoofd_info`` labels: what runs, on which car."""
+    return {
+        "vehicle": engine.profile.name,
+        "vehicle_id": vehicle_id,
+        "method": engine.method,
+        "detector": engine.detector_name,
+        "mode": engine.mode,
+        "version": __version__,
+    }
 
 
 class _ToStructlog(logging.Handler):
