@@ -108,10 +108,22 @@ class Broker:
 
 
 @pytest.fixture
-def broker(tmp_path):
-    running = Broker(tmp_path, conf="allow_anonymous true").start()
-    yield running
-    running.stop()
+def make_broker(tmp_path):
+    """Brokers for the test, each stopped at its end whatever the test did."""
+    made: list[Broker] = []
+
+    def make(conf: str) -> Broker:
+        made.append(Broker(tmp_path, conf=conf))
+        return made[-1]
+
+    yield make
+    for broker in made:
+        broker.stop()
+
+
+@pytest.fixture
+def broker(make_broker):
+    return make_broker("allow_anonymous true").start()
 
 
 class Subscriber:
@@ -296,11 +308,11 @@ def test_every_event_arrives_in_order_and_the_latest_state_is_retained(broker):
     assert len(events) + 1 <= stats["mqtt_sent"] <= len(events) + 2
 
 
-def test_a_broker_down_at_start_gets_the_queue_when_it_comes_up(tmp_path):
+def test_a_broker_down_at_start_gets_the_queue_when_it_comes_up(make_broker, tmp_path):
     """The fleet's subscriber holds a persistent session, so the broker keeps what arrives while
     it is away: what canspoofd held in its bounded queue is then all there is to compare."""
-    broker = Broker(
-        tmp_path, conf=f"allow_anonymous true\npersistence true\npersistence_location {tmp_path}/"
+    broker = make_broker(
+        f"allow_anonymous true\npersistence true\npersistence_location {tmp_path}/"
     )
     broker.start()
     session = Subscriber(broker.port, "fleet/test/#", client_id="fleet-backend", clean=False)
@@ -332,7 +344,6 @@ def test_a_broker_down_at_start_gets_the_queue_when_it_comes_up(tmp_path):
     assert set(back.payloads(STATE_TOPIC)) == {events[0].to_json().encode()}
     assert back.retained(STATE_TOPIC) == [events[0].to_json().encode()]
     back.close()
-    broker.stop()
     assert broker_stats["mqtt_sent"] == queue_size + 1
     assert broker_stats["mqtt_connects"] == 1 and broker_stats["mqtt_failures"] >= 2
 
@@ -344,37 +355,36 @@ def wait_until(predicate, what: str) -> None:
         time.sleep(0.01)
 
 
-def test_a_password_protected_broker_takes_the_auth_file_and_refuses_a_wrong_one(tmp_path):
+def test_a_password_protected_broker_takes_the_auth_file_and_refuses_a_wrong_one(
+    make_broker, tmp_path
+):
     passwd = tmp_path / "passwd"
     subprocess.run(
         [service("mosquitto_passwd"), "-b", "-c", str(passwd), "car-1", "s3cret"],
         check=True,
         capture_output=True,
     )
-    broker = Broker(tmp_path, conf=f"allow_anonymous false\npassword_file {passwd}").start()
-    try:
-        subscriber = Subscriber(broker.port, "fleet/test/#", auth=("car-1", "s3cret"))
-        auth_file = tmp_path / "mqtt.toml"
-        auth_file.write_text('username = "car-1"\npassword = "s3cret"\n')
-        good = MqttThread(publisher(broker.port, auth=load_mqtt_auth(auth_file)))
-        good.start()
-        good.publish(Started(time=1.0))
-        assert good.close(WAIT_S)
-        subscriber.wait_for(lambda: subscriber.payloads(EVENTS_TOPIC), "the event")
-        auth_file.write_text('username = "car-1"\npassword = "wrong"\n')
-        bad = MqttThread(publisher(broker.port, auth=load_mqtt_auth(auth_file)))
-        bad.start()
-        bad.publish(Started(time=2.0))
-        wait_until(lambda: bad.publisher.failures >= 2, "refusals")
-        assert not bad.close(0.0)
-        assert bad.publisher.connects == 0 and bad.publisher.queued == 1
-        assert subscriber.payloads(EVENTS_TOPIC) == [Started(time=1.0).to_json().encode()]
-        subscriber.close()
-    finally:
-        broker.stop()
+    broker = make_broker(f"allow_anonymous false\npassword_file {passwd}").start()
+    subscriber = Subscriber(broker.port, "fleet/test/#", auth=("car-1", "s3cret"))
+    auth_file = tmp_path / "mqtt.toml"
+    auth_file.write_text('username = "car-1"\npassword = "s3cret"\n')
+    good = MqttThread(publisher(broker.port, auth=load_mqtt_auth(auth_file)))
+    good.start()
+    good.publish(Started(time=1.0))
+    assert good.close(WAIT_S)
+    subscriber.wait_for(lambda: subscriber.payloads(EVENTS_TOPIC), "the event")
+    auth_file.write_text('username = "car-1"\npassword = "wrong"\n')
+    bad = MqttThread(publisher(broker.port, auth=load_mqtt_auth(auth_file)))
+    bad.start()
+    bad.publish(Started(time=2.0))
+    wait_until(lambda: bad.publisher.failures >= 2, "refusals")
+    assert not bad.close(0.0)
+    assert bad.publisher.connects == 0 and bad.publisher.queued == 1
+    assert subscriber.payloads(EVENTS_TOPIC) == [Started(time=1.0).to_json().encode()]
+    subscriber.close()
 
 
-def test_mqtts_checks_the_brokers_certificate_against_the_auth_files_ca(tmp_path):
+def test_mqtts_checks_the_brokers_certificate_against_the_auth_files_ca(make_broker, tmp_path):
     openssl = shutil.which("openssl")
     if openssl is None:
         pytest.skip("openssl is not installed: no certificates to test TLS with")
@@ -389,26 +399,22 @@ def test_mqtts_checks_the_brokers_certificate_against_the_auth_files_ca(tmp_path
     (tmp_path / "ext.cnf").write_text("subjectAltName=IP:127.0.0.1\n")
     run("x509", "-req", "-in", "server.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
         "-CAcreateserial", "-days", "2", "-extfile", "ext.cnf", "-out", "server.pem")  # fmt: skip
-    broker = Broker(
-        tmp_path,
-        conf=f"allow_anonymous true\ncafile {tmp_path}/ca.pem\ncertfile {tmp_path}/server.pem\n"
-        f"keyfile {tmp_path}/server.key",
+    broker = make_broker(
+        f"allow_anonymous true\ncafile {tmp_path}/ca.pem\ncertfile {tmp_path}/server.pem\n"
+        f"keyfile {tmp_path}/server.key"
     ).start()
-    try:
-        (tmp_path / "mqtt.toml").write_text('ca_file = "ca.pem"\n')
-        auth = load_mqtt_auth(tmp_path / "mqtt.toml")
-        good = MqttThread(publisher(broker.port, auth=auth, tls=True))
-        good.start()
-        good.publish(Started(time=1.0))
-        assert good.close(WAIT_S) and good.publisher.sent == 1
-        # The system's CAs do not know the test's: the broker is not trusted, nothing is sent.
-        untrusted = MqttThread(publisher(broker.port, tls=True))
-        untrusted.start()
-        untrusted.publish(Started(time=2.0))
-        wait_until(lambda: untrusted.publisher.failures >= 1, "a refused certificate")
-        assert not untrusted.close(0.0) and untrusted.publisher.sent == 0
-    finally:
-        broker.stop()
+    (tmp_path / "mqtt.toml").write_text('ca_file = "ca.pem"\n')
+    auth = load_mqtt_auth(tmp_path / "mqtt.toml")
+    good = MqttThread(publisher(broker.port, auth=auth, tls=True))
+    good.start()
+    good.publish(Started(time=1.0))
+    assert good.close(WAIT_S) and good.publisher.sent == 1
+    # The system's CAs do not know the test's: the broker is not trusted, nothing is sent.
+    untrusted = MqttThread(publisher(broker.port, tls=True))
+    untrusted.start()
+    untrusted.publish(Started(time=2.0))
+    wait_until(lambda: untrusted.publisher.failures >= 1, "a refused certificate")
+    assert not untrusted.close(0.0) and untrusted.publisher.sent == 0
 
 
 # -- the commands ----------------------------------------------------------------------------------
