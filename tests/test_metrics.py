@@ -264,7 +264,6 @@ def test_a_replays_metrics_file_holds_its_summarys_counts(tmp_path):
     assert samples["canspoofd_gps_trusted"][()] in (0.0, 1.0)
 
 
-@pytest.mark.slow
 def test_the_daemons_metrics_answer_while_it_runs_and_match_its_summary_at_stop(tmp_path):
     profile = fast_profile()
     pty = Pty()

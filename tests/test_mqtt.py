@@ -490,13 +490,13 @@ def test_a_dead_broker_never_delays_the_replays_events_file(tmp_path):
     assert with_mqtt.read_text() == plain.read_text()
 
 
-@pytest.mark.slow
-def test_the_daemon_publishes_what_it_writes_to_its_events_file(broker, tmp_path):
+def drive_the_daemon(tmp_path: Path, url: str, *, flush_timeout_s: float = 5.0):
+    """The live daemon on a virtual bus and a pty, publishing to ``url``, until GPS jumps 100 m
+    and the alarm is out; its summary and its events file's lines."""
     profile = fast_profile()
     pty = Pty()
     iface = f"mqtt-{uuid.uuid4().hex[:8]}"
     events = tmp_path / "events.jsonl"
-    subscriber = Subscriber(broker.port, "fleet/#")
     config = DaemonConfig(
         profile=profile,
         iface=iface,
@@ -505,10 +505,11 @@ def test_the_daemon_publishes_what_it_writes_to_its_events_file(broker, tmp_path
         alert_socket=None,
         events_path=events,
         log_events=False,
-        mqtt=MqttConfig(parse_mqtt_url(f"mqtt://127.0.0.1:{broker.port}/fleet"), "car-7"),
+        mqtt=MqttConfig(parse_mqtt_url(url), "car-7", backoff=QUICK),
+        mqtt_flush_timeout_s=flush_timeout_s,
     )
 
-    async def main() -> None:
+    async def main() -> Summary:
         daemon = Daemon(config, SdNotifier(None))
         stop = asyncio.Event()
         run = asyncio.create_task(daemon.serve(stop))
@@ -518,20 +519,38 @@ def test_the_daemon_publishes_what_it_writes_to_its_events_file(broker, tmp_path
             await wait_for(lambda: daemon.engine.counts["fixes"] >= 20, 15, "20 fixes")
             drive.jump_m = 100.0
             await wait_for(lambda: daemon.engine.counts["alerts"] >= 1, 15, "the alarm")
-            assert daemon.mqtt is not None and daemon.mqtt.connected
             drive.stop = True
             await driving
         stop.set()
-        summary = await asyncio.wait_for(run, 20)
-        assert summary.counts["mqtt_sent"] >= 2 and summary.counts["mqtt_dropped"] == 0
+        return await asyncio.wait_for(run, 20)
 
     try:
-        asyncio.run(asyncio.wait_for(main(), 60))
+        summary = asyncio.run(asyncio.wait_for(main(), 60))
     finally:
         pty.close()
     lines = [line.encode() for line in events.read_text().splitlines()]
-    assert [json.loads(line)["event"] for line in lines[:1]] == ["started"]
-    assert "spoofing_detected" in {json.loads(line)["event"] for line in lines}
+    kinds = [json.loads(line)["event"] for line in lines]
+    assert kinds[0] == "started" and "spoofing_detected" in kinds and kinds[-1] == "summary"
+    return summary, lines
+
+
+def test_the_daemon_publishes_what_it_writes_to_its_events_file(broker, tmp_path):
+    subscriber = Subscriber(broker.port, "fleet/#")
+    summary, lines = drive_the_daemon(tmp_path, f"mqtt://127.0.0.1:{broker.port}/fleet")
     subscriber.wait_for(lambda: len(subscriber.payloads("fleet/car-7/events")) >= len(lines), "all")
     assert subscriber.payloads("fleet/car-7/events") == lines
     subscriber.close()
+    # Counted when the summary is made: before the last events' acknowledgements, and its own.
+    assert 1 <= summary.counts["mqtt_sent"] < len(lines) + 2
+    assert summary.counts["mqtt_dropped"] == 0
+    assert summary.counts["mqtt_connects"] == 1
+
+
+def test_a_dead_broker_costs_the_daemon_no_detection(tmp_path):
+    # The events file holds the alarm and the summary (drive_the_daemon checks it).
+    summary, _ = drive_the_daemon(
+        tmp_path, f"mqtt://127.0.0.1:{free_port()}/fleet", flush_timeout_s=0.2
+    )
+    assert summary.counts["alerts"] >= 1
+    assert summary.counts["mqtt_sent"] == 0 and summary.counts["mqtt_connects"] == 0
+    assert summary.counts["mqtt_failures"] >= 1 and summary.counts["mqtt_dropped"] == 0
