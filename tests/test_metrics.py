@@ -8,6 +8,7 @@ import dataclasses
 import http.client
 import json
 import math
+import os
 import re
 import uuid
 from typing import ClassVar
@@ -150,6 +151,14 @@ def test_the_integrity_state_is_the_latest_state_event():
 
 
 def test_the_textfile_is_replaced_whole_and_must_be_a_prom_file(tmp_path):
+    previous = os.umask(0o077)  # the unit's UMask=, for this test
+    try:
+        _write_twice(tmp_path)
+    finally:
+        os.umask(previous)
+
+
+def _write_twice(tmp_path):
     with pytest.raises(SourceError, match=r"reads only \*\.prom"):
         MetricsTextfile(tmp_path / "canspoofd.txt")
     path = tmp_path / "textfile" / "canspoofd.prom"
@@ -161,6 +170,7 @@ def test_the_textfile_is_replaced_whole_and_must_be_a_prom_file(tmp_path):
         assert reader.read() == first
     assert counters(path.read_text())["frames"] == 2
     assert sorted(p.name for p in path.parent.iterdir()) == ["canspoofd.prom"]
+    assert path.stat().st_mode & 0o777 == 0o644  # for node_exporter's user, whatever the umask
     assert (out.written, out.write_failed) == (2, 0)
 
 

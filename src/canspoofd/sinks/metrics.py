@@ -40,7 +40,8 @@ DEFAULT_PERIOD_S = 15.0  # Prometheus's default scrape interval
 # MAVLink GPS_SPOOFING_STATE's states and SUSPECT between OK and DETECTED, as the state event has.
 INTEGRITY_STATES = ("UNKNOWN", "OK", "SUSPECT", "DETECTED", "MITIGATED")
 STATE_KIND = "state"  # the integrity-state event's kind, with a ``state`` field
-FILE_MODE = 0o644  # node_exporter runs as its own user: the counters carry no position
+# node_exporter runs as its own user; the counters carry no position, only the vehicle's id.
+FILE_MODE = 0o644
 # A scraper sends one short request line and a few headers; anything slower or longer is cut off.
 REQUEST_TIMEOUT_S = 5.0
 MAX_REQUEST_BYTES = 8192
@@ -168,6 +169,7 @@ class MetricsTextfile:
         try:
             fd = os.open(self._tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, FILE_MODE)
             try:
+                os.fchmod(fd, FILE_MODE)  # whatever the umask (the unit's is 0077)
                 data = text.encode()
                 written = 0
                 while written < len(data):
