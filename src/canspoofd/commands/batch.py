@@ -135,8 +135,11 @@ def run(args: argparse.Namespace) -> int:
         DaskRunner(args.scheduler) if args.scheduler is not None else LocalPool(args.jobs)
     )
     bar = ProgressBar(
-        len(tasks), sum(t.input_bytes for t in tasks), sys.stderr, enabled=not args.quiet
+        len(specs), sum(t.input_bytes for t in tasks), sys.stderr, enabled=not args.quiet
     )
+    for row in rows:
+        if row is not None:
+            bar.done(row, 0)
     with runner:
         for index, result in runner.run(replay_one, tasks):
             task = tasks[index]
