@@ -3,7 +3,7 @@
 The daemon test drives the demo car straight north (virtual CAN bus, a pty as
 the GPS port, as in test_daemon_live), then jumps the GPS 100 m east with
 consecutive=1: the output switches from the receiver's own sentences to
-dead-reckoned ones (RMC mode E, GGA quality 6) on the true track, and no
+dead-reckoned ones (RMC mode E) on the true track, and no
 jumped position ever appears on it.
 """
 
@@ -79,17 +79,16 @@ def reconstructed(n: int) -> Position:
 
 
 def check_estimated(lines: list[str], position: Position) -> None:
-    """GGA + RMC with good checksums, GGA quality 6, RMC mode E, at the position's lat/lon."""
-    assert [line[3:6] for line in lines] == ["GGA", "RMC"]
+    """One RMC (no GGA: gpsd reads its 0 satellites as no fix) with a good checksum, mode E, at
+    the position's lat/lon."""
+    assert [line[3:6] for line in lines] == ["RMC"]
     parser = NmeaParser()
-    assert parser.feed(lines[0]) is None
-    fix = parser.feed(lines[1])
+    fix = parser.feed(lines[0])
     assert not parser.rejected
-    assert fix is not None and abs(fix.time - position.time) < 0.011 and fix.quality == 6
+    assert fix is not None and abs(fix.time - position.time) < 0.011
     assert fix.lat_deg == pytest.approx(position.lat, abs=1e-6)
     assert fix.lon_deg == pytest.approx(position.lon, abs=1e-6)
-    assert lines[1].split("*")[0].split(",")[12] == "E"
-    assert lines[0].split(",")[6] == "6"
+    assert lines[0].split("*")[0].split(",")[12] == "E"
 
 
 # -- the sink alone: pty --------------------------------------------------------------------
@@ -118,10 +117,10 @@ def test_pty_passes_through_while_trusted_and_synthesises_otherwise(tmp_path):
             )  # only reconstructions
             position = reconstructed(2)
             sink.publish(position)
-            out = read_lines(reader, 2)
+            out = read_lines(reader, 1)
             check_estimated(out, position)
             assert read_available(reader) == b""
-            assert (sink.forwarded, sink.synthesised, sink.written, sink.dropped) == (3, 1, 5, 0)
+            assert (sink.forwarded, sink.synthesised, sink.written, sink.dropped) == (3, 1, 4, 0)
         finally:
             os.close(reader)
     finally:
@@ -218,7 +217,7 @@ def test_fifo_without_reader_then_with_one_then_full_then_gone(tmp_path):
         sink.forward(fix_lines(100)[0])
         sink.trusted = False
         sink.publish(reconstructed(101))
-        out = read_lines(reader, 3)
+        out = read_lines(reader, 2)
         assert out[0] == fix_lines(100)[0]
         check_estimated(out[1:], reconstructed(101))
         sink.trusted = True
@@ -327,18 +326,19 @@ def test_daemon_switches_to_dead_reckoning_on_a_gps_jump(tmp_path, consecutive):
     lines = bytes(received).decode().split("\r\n")
     assert lines[-1] == "" and all(lines[:-1])  # whole lines only
     lines = lines[:-1]
-    first_e = next(i for i, line in enumerate(lines) if "GGA" in line and line.split(",")[6] == "6")
+    first_e = next(
+        i for i, line in enumerate(lines) if "RMC" in line and line.endswith(",E*", 0, -2)
+    )
     passed, synthesised = lines[:first_e], lines[first_e:]
     assert len(passed) >= 10
     # Before the switch: the receiver's own sentences, unchanged, none of them jumped.
     assert all(line in sent and not sent[line] for line in passed)
-    # After it: only dead-reckoned GGA + RMC pairs, never the receiver's (jumped) sentences.
+    # After it: only dead-reckoned RMC, never the receiver's (jumped) sentences.
     assert not any(line in sent for line in synthesised)
-    assert len(synthesised) % 2 == 0 and len(synthesised) >= 4
+    assert len(synthesised) >= 2
     parser = NmeaParser()
-    for gga, rmc in zip(synthesised[0::2], synthesised[1::2], strict=True):
-        assert rmc[3:6] == "RMC" and gga[3:6] == "GGA" and gga.split(",")[6] == "6"
-        assert parser.feed(gga) is None
+    for rmc in synthesised:
+        assert rmc[3:6] == "RMC" and rmc.endswith(",E*", 0, -2)
         fix = parser.feed(rmc)
         assert fix is not None
         east_m, north_m = frame.to_xy(fix.lat_deg, fix.lon_deg)

@@ -2,13 +2,13 @@
 
 While the GPS is trusted, the receiver's own sentences go out unchanged
 (``forward``). While it is lost, suspect or spoofed, the receiver's sentences
-are withheld (a spoofed position must never reach the nav app) and RMC + GGA
-are synthesised instead from the engine's ``position`` events with source
-``reconstructed`` (``publish``): GGA quality 6 then RMC mode indicator ``E``,
-NMEA's "estimated (dead reckoning)", with the event's time as UTC, its
-position, speed and course, and 0 satellites; gpsd reports them as TPV
-``status`` 5 (DR). The daemon sets ``trusted``
-before it hands over each input's line and events.
+are withheld (a spoofed position must never reach the nav app) and an RMC
+is synthesised instead from each of the engine's ``position`` events with
+source ``reconstructed`` (``publish``): mode indicator ``E``, NMEA 2.3's
+"estimated (dead reckoning)", with the event's time as UTC, its position,
+speed and course. No GGA goes with it: its satellites field would be 0, which
+gpsd takes for no fix; gpsd reports the RMC as TPV ``status`` 5 (DR). The
+daemon sets ``trusted`` before it hands over each input's line and events.
 
 PATH:
 
@@ -166,7 +166,7 @@ class NmeaOut:
         if self.trusted or not isinstance(event, Position) or event.source != "reconstructed":
             return
         self.synthesised += 1
-        rmc, gga = format_fix(
+        rmc, _gga = format_fix(
             event.time,
             event.lat,
             event.lon,
@@ -175,9 +175,10 @@ class NmeaOut:
             satellites=0,
             mode="E",
         )
-        # GGA first: gpsd (3.22) takes a GGA with fewer than 3 satellites as no fix, and the RMC
-        # closing the epoch after it restores the fix, so gpsd reports mode 3 with status 5 (DR).
-        self._write([gga, rmc])
+        # RMC alone: gpsd (3.22) reads a GGA with fewer than 3 satellites as no fix, so each
+        # epoch's GGA would be a TPV of mode 1 beside the RMC's mode 2/3; without it, every
+        # epoch is one TPV with status 5 (DR) and a fix (measured in tests/test_gpsd.py).
+        self._write([rmc])
 
     # -- output ---------------------------------------------------------------------------
 
