@@ -540,8 +540,10 @@ def test_the_daemon_publishes_what_it_writes_to_its_events_file(broker, tmp_path
     subscriber.wait_for(lambda: len(subscriber.payloads("fleet/car-7/events")) >= len(lines), "all")
     assert subscriber.payloads("fleet/car-7/events") == lines
     subscriber.close()
-    # Counted when the summary is made: before the last events' acknowledgements, and its own.
-    assert 1 <= summary.counts["mqtt_sent"] < len(lines) + 2
+    # Counted when the summary is made: before the last acknowledgements, and its own; each state
+    # event is sent twice at most (on .../events and, retained, on .../state).
+    states = sum(json.loads(line)["event"] == "state" for line in lines)
+    assert 1 <= summary.counts["mqtt_sent"] < len(lines) + states
     assert summary.counts["mqtt_dropped"] == 0
     assert summary.counts["mqtt_connects"] == 1
 

@@ -256,7 +256,7 @@ class MqttPublisher:
         self._lock = threading.Lock()
         self._queue: deque[_Line] = deque()
         self._state: _Line | None = None  # the latest state event, until the broker has it
-        self._inflight: int | None = None  # the seq being sent: never the one dropped
+        self._inflight: _Line | None = None  # the queue's line on the wire: never the one dropped
         self._seq = 0
         self._loop: asyncio.AbstractEventLoop | None = None
         self._loop_thread: int | None = None
@@ -294,7 +294,7 @@ class MqttPublisher:
 
     def _drop_oldest(self) -> None:
         # The line on the wire stays: it may be acknowledged, and must then be taken off, not lost.
-        index = 1 if self._queue[0].seq == self._inflight and len(self._queue) > 1 else 0
+        index = 1 if self._queue[0] is self._inflight and len(self._queue) > 1 else 0
         del self._queue[index]
         self.dropped += 1
         if worth_logging(self.dropped):
@@ -311,13 +311,11 @@ class MqttPublisher:
         """What to send now: the retained state first (the newest news), then the oldest line."""
         with self._lock:
             if self._state is not None:
-                line, topic, retain = self._state, self.state_topic, True
-            elif self._queue:
-                line, topic, retain = self._queue[0], self.events_topic, False
-            else:
-                return None
-            self._inflight = line.seq
-            return line, topic, retain
+                return self._state, self.state_topic, True
+            if self._queue:
+                self._inflight = self._queue[0]
+                return self._inflight, self.events_topic, False
+            return None
 
     def _acknowledged(self, line: _Line, retained: bool) -> None:
         with self._lock:
@@ -442,8 +440,12 @@ class MqttThread:
         self._loop = asyncio.get_running_loop()
         self._task = asyncio.create_task(self.publisher.run(), name="mqtt")
         self._ready.set()
-        with contextlib.suppress(asyncio.CancelledError):
+        try:
             await self._task
+        except asyncio.CancelledError:
+            pass
+        except Exception as exc:  # a bug here must not end the replay: the events file is whole
+            self.publisher.log.error("mqtt_publisher_failed", error=repr(exc))
 
     def publish(self, event: Event) -> None:
         self.publisher.publish(event)
@@ -455,8 +457,8 @@ class MqttThread:
 
     def close(self, timeout_s: float = DEFAULT_FLUSH_TIMEOUT_S) -> bool:
         """Flush for up to ``timeout_s`` and stop; True if the broker got everything."""
-        if self._loop is None or self._task is None:
-            return not self.publisher.queued
+        if self._loop is None or self._task is None or not self._thread.is_alive():
+            return not self.publisher.queued  # never started, or the publisher failed (logged)
         flushed = bool(self._call(self.publisher.flush(timeout_s), timeout_s + 1.0))
         self._loop.call_soon_threadsafe(self._task.cancel)
         # A connect in progress runs in a worker thread (aiomqtt); it is not waited for.
