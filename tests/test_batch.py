@@ -160,10 +160,12 @@ def test_a_drive_that_fails_is_a_row_and_the_others_run(fleet, tmp_path):
 
     manifest = tmp_path / "bad.csv"
     manifest.write_text(
-        "can,nmea,profile,gps_offset\n"
+        "can,nmea,profile,gps_offset,name\n"
         f"{root / 'missing.log'},{root / 'good.nmea'},{DEMO},\n"
         f"{root / 'good.log'},{root / 'good.nmea'},{DEMO},soon\n"
         f"{root / 'good.log'},{root / 'good.nmea'},,\n"
+        # A name is a path under --out, and may not lead out of it.
+        f"{root / 'good.log'},{root / 'good.nmea'},{DEMO},,../escape\n"
     )
     out = tmp_path / "manifest_out"
     assert main(["batch", str(manifest), "--out", str(out), "--quiet"]) == NOT_ALL_RAN
@@ -174,6 +176,9 @@ def test_a_drive_that_fails_is_a_row_and_the_others_run(fleet, tmp_path):
     assert "neither auto nor a number" in rows["good"]["error"]
     assert rows["good~2"]["status"] == "failed"
     assert "no profile given" in rows["good~2"]["error"]
+    assert rows["../escape"]["status"] == "failed"
+    assert "leads out of --out" in rows["../escape"]["error"]
+    assert not (tmp_path / "escape.jsonl").exists()
 
 
 def test_discovery_names_drives_by_path_and_finds_the_nearest_profile(tmp_path):
@@ -191,6 +196,10 @@ def test_discovery_names_drives_by_path_and_finds_the_nearest_profile(tmp_path):
     assert specs["a/b/y"].profile == tmp_path / "a" / "b" / "y.toml"
     assert specs["z"].profile is None
     assert "give --profile" in (specs["z"].problem or "")
+    (tmp_path / "z.asc").write_text("")
+    twice = {s.name: s for s in discover(tmp_path, profile=DEMO, skip=tmp_path / "out")}["z"]
+    assert "more than one file for drive z: z.asc, z.log.gz" in (twice.problem or "")
+    (tmp_path / "z.asc").unlink()
     everyone = discover(tmp_path, profile=DEMO, skip=tmp_path / "out")
     assert {s.profile for s in everyone} == {DEMO}
     assert all(s.problem is None for s in everyone)

@@ -171,7 +171,9 @@ def _task(spec: DriveSpec, args: argparse.Namespace, out: Path) -> ReplayTask | 
             offset = replay_command.parse_gps_offset(spec.gps_offset)
         except argparse.ArgumentTypeError as exc:
             return DriveRow(spec.name, "failed", error=f"gps_offset: {exc}")
-    events = out / f"{spec.name}{EVENTS_SUFFIX}"
+    events = (out / f"{spec.name}{EVENTS_SUFFIX}").resolve()
+    if not events.is_relative_to(out):
+        return DriveRow(spec.name, "failed", error=f"the name {spec.name!r} leads out of --out")
     argv = [
         "replay",
         *("--can", str(spec.can_log.resolve()), "--gps", str(spec.nmea.resolve())),

@@ -16,7 +16,7 @@ import tomllib
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Literal, Protocol, TypeVar
@@ -94,20 +94,29 @@ def discover(
     """
     if not root.is_dir():
         raise SourceError(f"{root} is not a folder of drives: give a folder or a manifest file")
-    found: dict[tuple[Path, str], dict[str, Path]] = {}
+    root = root.resolve()
+    skip = None if skip is None else skip.resolve()
+    found: dict[tuple[Path, str], dict[str, list[Path]]] = {}
     for path in sorted(root.rglob("*")):
         if skip is not None and path.is_relative_to(skip):
             continue
         kind, stem = _kind(path.name)
         if kind is not None and path.is_file():
-            found.setdefault((path.parent, stem), {})[kind] = path
+            found.setdefault((path.parent, stem), {}).setdefault(kind, []).append(path)
     specs = []
     for (folder, stem), files in found.items():
         name = (folder / stem).relative_to(root).as_posix()
-        can_log, nmea = files.get("can"), files.get("nmea")
+        can_logs, nmeas = files.get("can", []), files.get("nmea", [])
+        can_log = can_logs[0] if can_logs else None
+        nmea = nmeas[0] if nmeas else None
         chosen = profile or _profile_beside(folder, stem, root)
         problem = None
-        if can_log is None:
+        if len(can_logs) > 1 or len(nmeas) > 1:
+            problem = (
+                f"more than one file for drive {name}: "
+                f"{', '.join(p.name for p in can_logs + nmeas)}; keep one CAN log and one NMEA file"
+            )
+        elif can_log is None:
             problem = (
                 f"no CAN log beside {nmea}: expected {stem}.log (or {', '.join(CAN_SUFFIXES)})"
             )
@@ -170,9 +179,9 @@ def read_manifest(
     drive's own profile wins over it, and over ``profile`` (--profile).
     """
     try:
-        text = path.read_text()
-    except OSError as exc:
-        raise SourceError(f"cannot read the manifest {path}: {exc.strerror}") from None
+        text = path.read_text(encoding="utf-8-sig")  # a CSV saved by a spreadsheet
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SourceError(f"cannot read the manifest {path}: {exc}") from None
     if path.suffix.lower() == ".toml":
         rows, default = _toml_rows(text, path)
         profile = _resolve(default, path.parent) or profile
@@ -260,13 +269,9 @@ def _unique_names(specs: list[DriveSpec]) -> list[DriveSpec]:
     for spec in specs:
         seen[spec.name] = seen.get(spec.name, 0) + 1
         if seen[spec.name] > 1:
-            spec = DriveSpec(**{**_fields(spec), "name": f"{spec.name}~{seen[spec.name]}"})
+            spec = replace(spec, name=f"{spec.name}~{seen[spec.name]}")
         unique.append(spec)
     return unique
-
-
-def _fields(spec: DriveSpec) -> dict[str, Any]:
-    return {name: getattr(spec, name) for name in DriveSpec.__slots__}
 
 
 # -- what the events say --------------------------------------------------------------------------
