@@ -790,3 +790,48 @@ def test_after_a_cleared_false_alarm_the_next_attack_is_still_caught(demo_profil
     cleared = [e.time - t0 for e in events if isinstance(e, SpoofingCleared)]
     assert len(detected) == 2 and len(cleared) == 1
     assert detected[0] < cleared[0] < 120.0 <= detected[1] <= 123.0
+
+
+def _states(events):
+    return [(e.time, e.state, e.reason) for e in events if e.kind == "state"]
+
+
+@pytest.mark.parametrize("detector", ["paper", "consistency"])
+def test_the_integrity_state_is_ok_once_on_a_clean_drive(demo_profile, detector):
+    events = run(make_engine(demo_profile, detector_name=detector), straight_drive(demo_profile))
+    states = _states(events)
+    assert [s[1:] for s in states] == [("OK", "consistent")]
+    assert events[-1].state == "OK"
+
+
+@pytest.mark.parametrize("detector", ["paper", "consistency"])
+def test_an_alarm_is_mitigated_at_its_own_time_and_detected_when_can_goes(demo_profile, detector):
+    items = straight_drive(demo_profile, seconds=60.0, jump_at=30.0)
+    # CAN ends at 45 s while the (spoofed) fixes go on: nothing left to publish in GPS's place.
+    items = [item for item in items if item[1] == 1 or item[0] - T0 < 45.0]
+    events = run(make_engine(demo_profile, detector_name=detector), items)
+    alarm = next(e for e in events if e.kind == "spoofing_detected")
+    states = _states(events)
+    assert ("MITIGATED", "spoofing_detected") in [s[1:] for s in states]
+    assert next(s for s in states if s[1] == "MITIGATED")[0] == alarm.time
+    detected = [s for s in states if s[1] == "DETECTED"]
+    assert len(detected) == 1 and detected[0][2] == "no_reconstruction"
+    assert 45.0 <= detected[0][0] - T0 <= 46.0
+    assert events[-1].state == "DETECTED"
+    # One event per change: no state repeats the one before it.
+    assert all(a[1] != b[1] for a, b in itertools.pairwise(states))
+
+
+def test_a_gps_outage_is_unknown_and_ok_again_after_the_hold(demo_profile):
+    items = straight_drive(demo_profile, seconds=60.0, gps_gap=(20.0, 32.0))
+    events = run(make_engine(demo_profile, detector_name="consistency"), items)
+    lost = next(e for e in events if e.kind == "gps_lost")
+    restored = next(e for e in events if e.kind == "gps_restored")
+    states = _states(events)
+    assert [s[1:] for s in states] == [
+        ("OK", "consistent"),
+        ("UNKNOWN", "gps_lost"),
+        ("OK", "consistent"),
+    ]
+    assert states[1][0] == lost.time
+    assert restored.time + 1.0 <= states[2][0] <= restored.time + 1.0 + 0.2 + 1e-9

@@ -29,6 +29,7 @@ def test_a_non_finite_figure_is_null_in_the_json(value):
         "counts": {"fixes": 3},
         "reconstruction_error_m": {"mean": None, "max": 1.5},
         "calibration": {},
+        "state": "UNKNOWN",
     }
 
 

@@ -21,7 +21,7 @@ import pytest
 from canspoofd.core.decode import FrameDecoder
 from canspoofd.core.engine import Engine
 from canspoofd.data import find_fixture, list_fixtures
-from canspoofd.model.events import ALERT_KINDS, SpoofingDetected
+from canspoofd.model.events import ALERT_KINDS, IntegrityState, SpoofingDetected
 from canspoofd.model.geo import geodesic_distance_m, heading_to_course_deg
 from canspoofd.model.profile import load_profile
 from canspoofd.offline.replay import replay
@@ -75,9 +75,13 @@ def _canon(value, key=""):
     return value
 
 
+GOLDEN_KINDS = ALERT_KINDS | {IntegrityState.kind}
+
+
 def _alert_lines(events: tuple) -> list[str]:
+    """The alerts and the integrity state's changes."""
     return [
-        json.dumps(_canon(e.to_dict()), sort_keys=True) for e in events if e.kind in ALERT_KINDS
+        json.dumps(_canon(e.to_dict()), sort_keys=True) for e in events if e.kind in GOLDEN_KINDS
     ]
 
 

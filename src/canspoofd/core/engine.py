@@ -18,6 +18,7 @@ from canspoofd.core.decode import FrameDecoder
 from canspoofd.core.estimator.consistency import P_FALSE, ConsistencyDetector
 from canspoofd.core.estimator.ekf import Assessment
 from canspoofd.core.estimator.pipeline import AssessmentHook, EstimatorPipeline, converged
+from canspoofd.core.integrity import LATCHED, Condition, IntegrityMonitor
 from canspoofd.core.kinematics import KinematicModel, Pose
 from canspoofd.core.nmea import MAX_UNCONFIRMED_TIME_JUMP_S, NmeaParser
 from canspoofd.core.online_calibration import OnlineCalibrator
@@ -43,6 +44,7 @@ from canspoofd.model.events import (
     Figure,
     GpsLost,
     GpsRestored,
+    IntegrityReason,
     LatLon,
     Position,
     SpoofingCleared,
@@ -225,6 +227,8 @@ class Engine:
         self.repeats = RepeatFilter()
         self.gps_lost = False
         self.last_fix_suspect = False  # over the threshold, not (yet) an alarm
+        self._suspect_reason: IntegrityReason = "fix_failed_test"
+        self.integrity = IntegrityMonitor()
         self._last_position_time = -math.inf
         self._latest_input = -math.inf  # the latest time any accepted input carried
         self._held: CanSample | None = None  # a sample far ahead, until the next one confirms it
@@ -389,6 +393,12 @@ class Engine:
         return self.feed_fix(fix)
 
     def feed_fix(self, fix: GpsFix) -> list[Event]:
+        events = self._feed_fix(fix)
+        if self.last_fix is fix:  # taken, not rejected: the integrity state sees what it showed
+            events += self._observe_integrity(fix.time)
+        return events
+
+    def _feed_fix(self, fix: GpsFix) -> list[Event]:
         self._ledger["fix_in"] += 1
         if not _fix_is_finite(fix):
             self._reject_input("fix", "gps", "non_finite", repr(fix))
@@ -440,6 +450,7 @@ class Engine:
         if result.verdict is None or result.predicted is None:  # nothing to test against yet
             if not result.vouched:
                 self.last_fix_suspect = True
+                self._suspect_reason = "receiver_not_vouching"
                 return events
             self.counts["fixes_untested"] += 1
             self.last_fix_suspect = False
@@ -478,6 +489,9 @@ class Engine:
             )
         events = self._alert(verdict, fix, predicted, distance) + self._calibration(fix.time)
         self.last_fix_suspect = verdict is Verdict.SUSPECT or not vouched
+        self._suspect_reason = (
+            "fix_failed_test" if verdict is Verdict.SUSPECT else "receiver_not_vouching"
+        )
         if vouched:
             self._learn(fix, verdict)
         elif self.learner is not None:
@@ -511,6 +525,7 @@ class Engine:
             counts=counts,
             reconstruction_error_m=self.errors.as_dict(),
             calibration=self._learned,
+            state=self.integrity.state,
         )
 
     @property
@@ -650,6 +665,7 @@ class Engine:
                 self.learner.freeze("gps_lost")
             self.counts["gps_lost"] += 1
             events.append(GpsLost(time=time, last_fix_time=self.last_fix.time))
+            events += self._observe_integrity(time)
         if (
             self.positions
             and not self.gps_trusted
@@ -660,6 +676,40 @@ class Engine:
                 self._last_position_time = time
                 events.append(self._reconstructed_position(time, predicted))
         return events
+
+    def _observe_integrity(self, time: float) -> list[Event]:
+        event = self.integrity.observe(time, self._integrity_condition(time))
+        if event is None:
+            return []
+        self.counts[f"state_{event.state.lower()}"] += 1
+        return [event]
+
+    def _integrity_condition(self, time: float) -> Condition:
+        """What the inputs so far call for (``core.integrity``)."""
+        can_time = self.integrator.time
+        fresh_can = (
+            can_time is not None
+            and self.integrator.ready
+            and time - can_time <= self.profile.reconstruction.max_can_gap_s
+        )
+        if self.detector.latched:
+            was_latched = self.integrity.state in LATCHED
+            if fresh_can and self.frame is not None:
+                return Condition(
+                    "MITIGATED", "reconstruction_published" if was_latched else "spoofing_detected"
+                )
+            return Condition(
+                "DETECTED", "no_reconstruction" if was_latched else "spoofing_detected"
+            )
+        if self.gps_lost:
+            return Condition("UNKNOWN", "gps_lost")
+        if not fresh_can:
+            return Condition("UNKNOWN", "no_can")
+        if not self.counts["fixes_tested"]:
+            return Condition("UNKNOWN", "no_fix_tested")
+        if self.last_fix_suspect:
+            return Condition("SUSPECT", self._suspect_reason)
+        return Condition("OK", "consistent")
 
     def reconstruction_at(self, time: float) -> Pose | None:
         """The backup position: the pipeline's reconstruction."""

@@ -183,6 +183,36 @@ class Position(Event):
     course_deg: float | None = None  # clockwise from north
 
 
+IntegrityStateName = Literal["UNKNOWN", "OK", "SUSPECT", "MITIGATED", "DETECTED"]
+# Why the integrity state changed: what the engine saw at the input that changed it.
+IntegrityReason = Literal[
+    "no_fix_tested",
+    "gps_lost",
+    "no_can",
+    "consistent",
+    "fix_failed_test",
+    "receiver_not_vouching",
+    "spoofing_detected",
+    "reconstruction_published",
+    "no_reconstruction",
+]
+
+
+@dataclass(frozen=True, slots=True)
+class IntegrityState(Event):
+    """The integrity state changed (``core.integrity``): one event per change, never repeated.
+
+    ``mavlink`` is MAVLink's ``GPS_SPOOFING_STATE`` for the new state (0 unknown, 1 ok,
+    2 mitigated, 3 detected).
+    """
+
+    kind: ClassVar[str] = "state"
+    state: IntegrityStateName = "UNKNOWN"
+    previous: IntegrityStateName = "UNKNOWN"
+    mavlink: int = 0
+    reason: IntegrityReason = "no_fix_tested"
+
+
 @dataclass(frozen=True, slots=True)
 class Summary(Event):
     kind: ClassVar[str] = "summary"
@@ -190,6 +220,8 @@ class Summary(Event):
     reconstruction_error_m: dict[str, float | None] = field(default_factory=dict)
     # What the estimator learned of the car by the end (the latest ``calibration`` event's).
     calibration: dict[str, Figure] = field(default_factory=dict)
+    # The integrity state at the end (``core.integrity``).
+    state: IntegrityStateName = "UNKNOWN"
 
 
 ALERT_KINDS = frozenset(

@@ -11,10 +11,12 @@ from __future__ import annotations
 import datetime as dt
 
 from canspoofd.model.events import (
+    Calibration,
     Disagreement,
     Event,
     GpsLost,
     GpsRestored,
+    IntegrityState,
     Manoeuvre,
     Position,
     SpoofingCleared,
@@ -23,6 +25,13 @@ from canspoofd.model.events import (
     Summary,
 )
 
+STATE_SAYS = {
+    "UNKNOWN": "nothing to judge GPS by",
+    "OK": "GPS agrees with the car",
+    "SUSPECT": "GPS disagrees, not yet an alarm",
+    "MITIGATED": "spoofing, the reconstruction stands in for GPS",
+    "DETECTED": "spoofing, and no reconstruction to stand in",
+}
 DOING: dict[Manoeuvre, str] = {
     "stopped": "while the car is stopped",
     "straight": "while the car drives straight",
@@ -124,6 +133,16 @@ def format_event(event: Event, *, start_time: float | None = None) -> str:
         return f"{head}GPS lost (last fix {ago_s:.1f} s ago): dead reckoning"
     if isinstance(event, GpsRestored):
         return f"{head}GPS restored after {event.outage_s:.1f} s"
+    if isinstance(event, Calibration):
+        figures = ", ".join(
+            f"{name} {f.value:.4g}" + (f" ± {f.sigma:.2g}" if f.sigma is not None else "")
+            for name, f in event.figures.items()
+        )
+        done = f"; converged: {', '.join(event.converged)}" if event.converged else ""
+        return f"{head}calibration ({event.source}): {figures}{done}"
+    if isinstance(event, IntegrityState):
+        said = STATE_SAYS.get(event.state, event.state)
+        return f"{head}integrity {event.previous} -> {event.state}: {said} ({event.reason})"
     if isinstance(event, Position):
         return f"{head}position {event.lat:.6f},{event.lon:.6f} ({event.source})"
     if isinstance(event, Summary):
