@@ -65,8 +65,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--nmea-out",
         default=None,
         metavar="PATH",
-        help="publish a trusted NMEA stream (RMC + GGA) for gpsd or a nav app: the receiver's "
-        "sentences while GPS is trusted, dead-reckoned ones (mode E) otherwise. PATH becomes "
+        help="publish a trusted NMEA stream for gpsd or a nav app: the receiver's sentences "
+        "while GPS is trusted, dead-reckoned RMC (mode E) otherwise. PATH becomes "
         "a symlink to a new pty, or is written to if it is an existing FIFO",
     )
     group.add_argument(

@@ -95,7 +95,7 @@ class DaemonConfig:
     consecutive: int | None = None
     positions: bool = False  # position events to the JSON sinks
     # A pty (symlinked here) or FIFO carrying the receiver's sentences while trusted,
-    # dead-reckoned RMC + GGA otherwise; needs the engine's positions whatever `positions` says.
+    # dead-reckoned RMC otherwise; needs the engine's positions whatever `positions` says.
     nmea_out: Path | None = None
     # Where online calibration persists (systemd's StateDirectory); None: no learning.
     state_dir: Path | None = None
