@@ -79,6 +79,25 @@ def test_the_venv_is_fresh_and_imports_the_installed_package(installed: Path, tm
     assert no_matplotlib == "True" and flags == "0 True"
 
 
+def test_the_wheel_ships_the_event_schema_as_the_dataclasses_make_it(
+    installed: Path, tmp_path: Path
+):
+    done = subprocess.run(
+        [
+            str(installed / "python"),
+            "-c",
+            "from canspoofd.model.schema import render, schema_path; "
+            "print(schema_path()); print(schema_path().read_text() == render())",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    where, same = done.stdout.splitlines()
+    assert Path(where).is_relative_to(installed.parent) and same == "True"
+
+
 def test_demo_runs_from_any_folder_and_skips_the_plot_without_matplotlib(
     installed: Path, tmp_path: Path
 ):
