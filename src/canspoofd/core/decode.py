@@ -92,6 +92,10 @@ class FrameDecoder:
             filters.append({"can_id": frame_id, "can_mask": mask, "extended": extended})
         return filters
 
+    def knows(self, frame_id: int, is_extended: bool = False) -> bool:
+        """Whether ``decode`` would take the frame past 'unknown_id': one of the two messages."""
+        return (frame_id, is_extended) in self._by_id
+
     def decode(
         self, frame_id: int, data: bytes, time: float, *, is_extended: bool = False
     ) -> CanSample:
@@ -105,9 +109,7 @@ class FrameDecoder:
             raise FrameRejected("time_invalid", f"frame 0x{frame_id:X} stamped {time!r}")
         binding = self._by_id.get((frame_id, is_extended))
         if binding is None:
-            raise FrameRejected(
-                "unknown_id", f"0x{frame_id:X} ({'29' if is_extended else '11'}-bit)"
-            )
+            raise FrameRejected("unknown_id", unknown_id_detail(frame_id, is_extended))
         if len(data) < binding.message.length:
             raise FrameRejected(
                 "wrong_dlc",
@@ -141,6 +143,11 @@ class FrameDecoder:
         if binding.is_speed:
             return SpeedSample(time=time, speed_mps=si)
         return SteeringSample(time=time, steering_wheel_rad=si)
+
+
+def unknown_id_detail(frame_id: int, is_extended: bool) -> str:
+    """What an 'unknown_id' rejection says of the frame: its ID and ID format."""
+    return f"0x{frame_id:X} ({'29' if is_extended else '11'}-bit)"
 
 
 def _closest(name: str, known: Iterable[str]) -> str:

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, replace
 from typing import Literal
 
 from canspoofd import __version__
-from canspoofd.core.decode import FrameDecoder
+from canspoofd.core.decode import FrameDecoder, unknown_id_detail
 from canspoofd.core.estimator.consistency import P_FALSE, ConsistencyDetector
 from canspoofd.core.estimator.ekf import Assessment
 from canspoofd.core.estimator.pipeline import AssessmentHook, EstimatorPipeline, converged
@@ -281,6 +281,16 @@ class Engine:
             return []
         if self.decoder is None:
             raise RuntimeError("this Engine was built without a FrameDecoder")
+        if not self.decoder.knows(frame_id, is_extended) and math.isfinite(time):
+            # Most of a bus: refused as decode would refuse it, without raising; the detail is
+            # the one its FrameRejected says, made only for a shell that reads it.
+            detail = (
+                ""
+                if self.on_reject is None
+                else f"unknown_id: {unknown_id_detail(frame_id, is_extended)}"
+            )
+            self._reject_input("frame", "can", "unknown_id", detail)
+            return []
         try:
             sample = self.decoder.decode(frame_id, data, time, is_extended=is_extended)
         except FrameRejected as exc:

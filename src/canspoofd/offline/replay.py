@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import heapq
+import math
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, replace
@@ -53,14 +54,8 @@ def replay(
         engine.parser = ShiftedParser(offset_s)
     sentences = read_nmea_file(nmea_file)
     frames = read_can_log(can_log)
-    # CAN before NMEA at equal times: the fix is then tested against the freshest pose.
-    merged = heapq.merge(
-        ((_time(r), 0, r) for r in frames),
-        ((r.time - offset_s, 1, r) for r in sentences),
-        key=lambda item: (item[0], item[1]),
-    )
     started = False
-    for n, (time, _, record) in enumerate(merged):
+    for n, (time, record) in enumerate(_merged(frames, sentences, offset_s)):
         # The drive starts at the first input with a time of its own; lines without one (garbage
         # before the first frame, an NMEA file with no time in it) sort first and say nothing.
         if not started and _has_time(record):
@@ -86,6 +81,31 @@ def replay(
     if not started:
         yield from _start(engine, summary.time, gps_offset)
     yield summary
+
+
+def _merged(
+    frames: Iterable[FrameRecord | BadLine], sentences: Iterable[SentenceRecord], offset_s: float
+) -> Iterator[tuple[float, FrameRecord | SentenceRecord | BadLine]]:
+    """Both logs by time, each in its own order: ``heapq.merge`` of the two on (time, stream).
+
+    CAN before NMEA at equal times: the fix is then tested against the freshest pose. A line
+    without a time sorts first (-inf). Written out for two streams, whose heads alone decide:
+    a CAN log is mostly frames between two sentences.
+    """
+    pending = iter(sentences)
+    sentence = next(pending, None)
+    sentence_time = math.inf if sentence is None else sentence.time - offset_s
+    for record in frames:
+        time = record.time if record.time is not None else -math.inf
+        while sentence is not None and sentence_time < time:
+            yield sentence_time, sentence
+            sentence = next(pending, None)
+            sentence_time = math.inf if sentence is None else sentence.time - offset_s
+        yield time, record
+    while sentence is not None:
+        yield sentence_time, sentence
+        sentence = next(pending, None)
+        sentence_time = math.inf if sentence is None else sentence.time - offset_s
 
 
 def _start(engine: Engine, time: float, gps_offset: GpsOffset | None) -> list[Event]:
@@ -191,7 +211,3 @@ def _has_time(record: FrameRecord | SentenceRecord | BadLine) -> bool:
     if isinstance(record, SentenceRecord):
         return record.timed
     return record.time is not None
-
-
-def _time(record: FrameRecord | BadLine) -> float:
-    return record.time if record.time is not None else float("-inf")

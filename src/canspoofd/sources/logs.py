@@ -128,9 +128,10 @@ def _parse_candump(text: str, line_no: int) -> FrameRecord | BadLine:
     if match is None:
         return BadLine(None, "can", line_no, text[:80])
     stamp, _, id_text, payload = match.groups()
-    if not payload.startswith("R") and len(payload) % 2:
+    remote = payload.startswith("R")
+    if not remote and len(payload) % 2:
         return BadLine(None, "can", line_no, text[:80])
-    data = b"" if payload.startswith("R") else bytes.fromhex(payload)
+    data = b"" if remote else bytes.fromhex(payload)
     can_id = int(id_text, 16)
     eight_digits = len(id_text) == 8
     is_error_frame = eight_digits and bool(can_id & CAN_ERR_FLAG)
@@ -176,6 +177,15 @@ def _checked_clock(records: Iterable[_Numbered]) -> Iterator[FrameRecord | BadLi
         pending, held = None, []
 
     for line_no, text, record in records:
+        if pending is None and running is not None and type(record) is FrameRecord:
+            # The common frame, what the rules below make of it: finite (>= 0, and at most the
+            # bound past a finite running time), no jump.
+            time = record.time
+            if time >= 0.0 and time - running <= MAX_UNCONFIRMED_JUMP_S:
+                if time > running:
+                    running = time
+                yield record
+                continue
         if isinstance(record, FrameRecord) and not (
             math.isfinite(record.time) and record.time >= 0.0
         ):

@@ -39,6 +39,7 @@ Pure: driven by sample timestamps only.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -61,6 +62,15 @@ LATENCY_WALK_S2_PER_S = 1e-6
 # A course from a crawl is noise: below this the course is not used.
 COURSE_MIN_SPEED_MPS = 3.0
 _CURVE_H = 1e-4  # rad: step of the numerical derivative of the curvature
+# A bound on the memory of a run's motion terms (see DeadReckoner._refresh_motion).
+MOTION_CACHE_SIZE = 4096
+# What a CAN input to DeadReckoner.follow is: (time, kind, value, the steering's quantisation
+# sigma at that time); the kind is one of these.
+NO_INPUT, SPEED_INPUT, STEERING_INPUT = 0, 1, 2
+CanInput = tuple[float, int, float, float]
+# The bank takes CAN inputs when a fix needs it, or at this many (a bound on the memory they hold
+# while GPS is away).
+BANK_BACKLOG = 1024
 # How long a steering reading's quantisation error persists (its level held through a bend or a
 # straight): the bank's shortest horizon, 10 s. Heading variance from it grows as
 # 2 tau (yaw per wheel-rad * sigma)^2 per second, the random-walk limit of an error held ~tau.
@@ -121,6 +131,19 @@ class DeadReckoner:
         # The steering signal's quantisation 1-sigma (core/estimator/resolution.py), set by the
         # Estimator as it measures it.
         self.resolution_sigma_rad = 0.0
+        # The model's motion terms by wheel angle less offset: a pure function of it, and a
+        # steering signal dwells on few levels, so the bank's runs (whose offset is fixed) and the
+        # filter between fixes mostly find them here.
+        self._motions: dict[float, tuple[float, float, float, float]] = {}
+        self._along = self._curv = self._dcurv = self._dalong_db = 0.0
+        self._sx: list[float]
+        self._sy: list[float]
+        self._st: list[float]
+        self._q_heading: float
+        self._q_along: float
+        self._q_slip: float
+        self._distance: float
+        self._elapsed: float
         self._refresh_motion()
         self._reset_sensitivities()
 
@@ -134,91 +157,127 @@ class DeadReckoner:
         )
         other._speed_time, other._steer_time = self._speed_time, self._steer_time
         other.resolution_sigma_rad = self.resolution_sigma_rad
+        other._motions = self._motions  # the same model: the same terms
         other._refresh_motion()
         return other
 
     # -- inputs ---------------------------------------------------------------------------
 
     def set_speed(self, time: float, speed_raw_mps: float) -> None:
-        self.advance(time)
-        if self._speed_time is not None:
-            self.speed_interval_s = time - self._speed_time
-            # The held speed was wrong by up to the change over the hold: along-track error.
-            hold = (speed_raw_mps - self.v_raw) * self.s[K] * self.speed_interval_s / 2.0
-            self._q_along += hold * hold / 3.0
-            if self.speed_interval_s > 0.0:
-                # Smoothed over about ACCEL_TAU_S: a wheel-speed signal's quantisation is noisy
-                # per sample.
-                w = min(1.0, self.speed_interval_s / ACCEL_TAU_S)
-                self.accel_mps2 += w * (
-                    (speed_raw_mps - self.v_raw) / self.speed_interval_s - self.accel_mps2
-                )
-        self._speed_time = time
-        self.v_raw = speed_raw_mps
+        self.follow(((time, SPEED_INPUT, speed_raw_mps, self.resolution_sigma_rad),))
 
     def set_steering(self, time: float, steering_wheel_rad: float) -> None:
-        self.advance(time)
-        if self._steer_time is not None:
-            self.steer_interval_s = time - self._steer_time
-            old_c = self._curv
-            self.delta = steering_wheel_rad
-            self._refresh_motion()
-            hold = (
-                self.s[G]
-                * self.s[K]
-                * self.v_raw
-                * self.steer_interval_s
-                * (self._curv - old_c)
-                / 2.0
-            )
-            self._q_heading += hold * hold / 3.0
-        else:
-            self.delta = steering_wheel_rad
-            self._refresh_motion()
-        self._steer_time = time
+        self.follow(((time, STEERING_INPUT, steering_wheel_rad, self.resolution_sigma_rad),))
 
     def advance(self, time: float) -> None:
         """Euler from self.time to ``time`` on the held inputs."""
-        dt = time - self.time
-        if dt <= 0.0:
-            return
+        self.follow(((time, NO_INPUT, 0.0, self.resolution_sigma_rad),))
+
+    def follow(self, inputs: Iterable[CanInput]) -> None:
+        """Take CAN inputs in time order: each advances the state to its time on the held inputs
+        (explicit Euler), then holds its value; a steering input sets the quantisation's sigma
+        first. One loop on local floats: the bank's runs take a fix's worth of samples at a time.
+        """
         s, cfg = self.s, self.cfg
-        k, g = s[K], s[G]
-        v = k * self.v_raw
-        ds = v * self._along * dt
-        dth = g * v * self._curv * dt
-        c, sn = math.cos(s[TH]), math.sin(s[TH])
+        x, y, th, b, k, g = s.tolist()[:6]
+        yaw_rel, yaw_tau_s = cfg.yaw_model_rel, cfg.yaw_model_tau_s
+        speed_sigma, slip = cfg.speed_sigma_mps, cfg.slip_m2_per_m
+        steer_sigma = self._steer_sigma
+        now, v_raw, accel, delta = self.time, self.v_raw, self.accel_mps2, self.delta
+        speed_interval, steer_interval = self.speed_interval_s, self.steer_interval_s
+        speed_time, steer_time = self._speed_time, self._steer_time
+        along, curv, dcurv, dalong_db = self._along, self._curv, self._dcurv, self._dalong_db
         sx, sy, st = self._sx, self._sy, self._st
-        for j in range(4):
-            sx[j] -= ds * sn * st[j]
-            sy[j] += ds * c * st[j]
-        if k:
-            sx[2] += ds * c / k
-            sy[2] += ds * sn / k
-            st[2] += dth / k
-        if g:
-            st[3] += dth / g
-        st[1] -= g * v * self._dcurv * dt
-        dds_db = -v * self._dalong_db * dt
-        sx[1] += dds_db * c
-        sy[1] += dds_db * sn
-        s[X] += ds * c
-        s[Y] += ds * sn
-        s[TH] += dth
-        yaw_rate = dth / dt
-        yaw_per_wheel_rad = g * v * self._dcurv
-        self._q_heading += (
-            (cfg.yaw_model_rel * yaw_rate) ** 2 * cfg.yaw_model_tau_s
-            + (yaw_per_wheel_rad * self._steer_sigma) ** 2 * max(self.steer_interval_s, dt)
-            + (yaw_per_wheel_rad * self.resolution_sigma_rad) ** 2 * 2.0 * RESOLUTION_TAU_S
-        ) * dt
-        self._q_along += (k * cfg.speed_sigma_mps) ** 2 * max(self.speed_interval_s, dt) * dt
-        self._q_slip += cfg.slip_m2_per_m * abs(ds)
-        self._distance += abs(ds)
-        self._elapsed += dt
-        self.time = time
-        if self._elapsed >= FLUSH_S:
-            self.flush()
+        q_heading, q_along, q_slip = self._q_heading, self._q_along, self._q_slip
+        distance, elapsed = self._distance, self._elapsed
+        resolution_sigma = self.resolution_sigma_rad
+        motions = self._motions
+        for time, kind, value, sigma in inputs:
+            if kind == STEERING_INPUT:
+                resolution_sigma = sigma
+            dt = time - now
+            if dt > 0.0:
+                v = k * v_raw
+                ds = v * along * dt
+                dth = g * v * curv * dt
+                c, sn = math.cos(th), math.sin(th)
+                ds_sn, ds_c = ds * sn, ds * c
+                st0, st1, st2, st3 = st
+                sx[0] -= ds_sn * st0
+                sx[1] -= ds_sn * st1
+                sx[2] -= ds_sn * st2
+                sx[3] -= ds_sn * st3
+                sy[0] += ds_c * st0
+                sy[1] += ds_c * st1
+                sy[2] += ds_c * st2
+                sy[3] += ds_c * st3
+                if k:
+                    sx[2] += ds_c / k
+                    sy[2] += ds_sn / k
+                    st[2] += dth / k
+                if g:
+                    st[3] += dth / g
+                yaw_per_wheel_rad = g * v * dcurv
+                st[1] -= yaw_per_wheel_rad * dt
+                dds_db = -v * dalong_db * dt
+                sx[1] += dds_db * c
+                sy[1] += dds_db * sn
+                x += ds_c
+                y += ds_sn
+                th += dth
+                yaw_rate = dth / dt
+                q_heading += (
+                    (yaw_rel * yaw_rate) ** 2 * yaw_tau_s
+                    + (yaw_per_wheel_rad * steer_sigma) ** 2 * max(steer_interval, dt)
+                    + (yaw_per_wheel_rad * resolution_sigma) ** 2 * 2.0 * RESOLUTION_TAU_S
+                ) * dt
+                q_along += (k * speed_sigma) ** 2 * max(speed_interval, dt) * dt
+                q_slip += slip * abs(ds)
+                distance += abs(ds)
+                elapsed += dt
+                now = time
+                if elapsed >= FLUSH_S:
+                    s[X], s[Y], s[TH] = x, y, th
+                    self._q_heading, self._q_along, self._q_slip = q_heading, q_along, q_slip
+                    self._distance, self._elapsed, self.time = distance, elapsed, now
+                    self.flush()
+                    sx, sy, st = self._sx, self._sy, self._st
+                    q_heading = q_along = q_slip = distance = elapsed = 0.0
+            if kind == SPEED_INPUT:
+                if speed_time is not None:
+                    speed_interval = time - speed_time
+                    # The held speed was wrong by up to the change over the hold: along-track
+                    # error.
+                    hold = (value - v_raw) * k * speed_interval / 2.0
+                    q_along += hold * hold / 3.0
+                    if speed_interval > 0.0:
+                        # Smoothed over about ACCEL_TAU_S: a wheel-speed signal's quantisation is
+                        # noisy per sample.
+                        w = min(1.0, speed_interval / ACCEL_TAU_S)
+                        accel += w * ((value - v_raw) / speed_interval - accel)
+                speed_time = time
+                v_raw = value
+            elif kind == STEERING_INPUT:
+                old_c = curv
+                delta = value
+                d = delta - b
+                motion = motions.get(d)
+                if motion is None:
+                    motion = self._motion_terms(d)
+                along, curv, dcurv, dalong_db = motion
+                if steer_time is not None:
+                    steer_interval = time - steer_time
+                    hold = g * k * v_raw * steer_interval * (curv - old_c) / 2.0
+                    q_heading += hold * hold / 3.0
+                steer_time = time
+        s[X], s[Y], s[TH] = x, y, th
+        self.time, self.v_raw, self.accel_mps2, self.delta = now, v_raw, accel, delta
+        self.speed_interval_s, self.steer_interval_s = speed_interval, steer_interval
+        self._speed_time, self._steer_time = speed_time, steer_time
+        self._along, self._curv, self._dcurv, self._dalong_db = along, curv, dcurv, dalong_db
+        self._q_heading, self._q_along, self._q_slip = q_heading, q_along, q_slip
+        self._distance, self._elapsed = distance, elapsed
+        self.resolution_sigma_rad = resolution_sigma
 
     # -- covariance ---------------------------------------------------------------------------
 
@@ -267,11 +326,27 @@ class DeadReckoner:
         self._distance = self._elapsed = 0.0
 
     def _refresh_motion(self) -> None:
-        d = self.delta - self.s[B]
-        self._along, self._curv = self.model.motion(d)
+        d = self.delta - self.s.item(B)
+        motion = self._motions.get(d)
+        if motion is None:
+            motion = self._motion_terms(d)
+        self._along, self._curv, self._dcurv, self._dalong_db = motion
+
+    def _motion_terms(self, d: float) -> tuple[float, float, float, float]:
+        """(along, curvature, d curvature / d delta, d along / d delta) at wheel angle ``d``,
+        kept in the run's cache."""
+        along, curv = self.model.motion(d)
         up, down = self.model.motion(d + _CURVE_H), self.model.motion(d - _CURVE_H)
-        self._dcurv = (up[1] - down[1]) / (2 * _CURVE_H)
-        self._dalong_db = (up[0] - down[0]) / (2 * _CURVE_H)
+        motion = (
+            along,
+            curv,
+            (up[1] - down[1]) / (2 * _CURVE_H),
+            (up[0] - down[0]) / (2 * _CURVE_H),
+        )
+        if len(self._motions) >= MOTION_CACHE_SIZE:
+            self._motions.clear()
+        self._motions[d] = motion
+        return motion
 
     # -- what the state says ------------------------------------------------------------------
 
@@ -466,7 +541,9 @@ class Estimator:
     def __init__(self, model: Motion, cfg: EstimatorConfig) -> None:
         self.model, self.cfg = model, cfg
         self.filter: DeadReckoner | None = None
-        self.bank: list[DeadReckoner] = []
+        self._bank: list[DeadReckoner] = []
+        # CAN inputs the bank has not taken yet: nothing reads it between fixes.
+        self._backlog: list[CanInput] = []
         self._spawned: list[float] = []
         self._first: GpsMeasurement | None = None
         self._pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -494,23 +571,49 @@ class Estimator:
             cov[lat, :] = cov[:, lat] = 0.0
             cov[lat, lat] = self.cfg.gps_latency_sigma_s**2
             self._learned = (values, cov)
-        self.filter, self.bank, self._spawned, self._first, self._pending = None, [], [], None, None
+        self.filter, self._bank, self._spawned, self._first, self._pending = (
+            None,
+            [],
+            [],
+            None,
+            None,
+        )
+        self._backlog = []
+
+    @property
+    def bank(self) -> list[DeadReckoner]:
+        """The long-horizon runs, each up to the latest CAN input."""
+        self._catch_up()
+        return self._bank
 
     def feed_speed(self, time: float, speed_mps: float) -> None:
         self._inputs = (time, speed_mps, self._inputs[2], self._inputs[3])
-        for run in self._runs():
-            run.set_speed(time, speed_mps)
+        if self.filter is not None:
+            self.filter.set_speed(time, speed_mps)
+        if self._bank:
+            self._defer((time, SPEED_INPUT, speed_mps, 0.0))
 
     def feed_steering(self, time: float, steering_wheel_rad: float) -> None:
         self._inputs = (self._inputs[0], self._inputs[1], time, steering_wheel_rad)
         self.resolution.feed(steering_wheel_rad)
         sigma = self.resolution.sigma_rad
-        for run in self._runs():
-            run.resolution_sigma_rad = sigma
-            run.set_steering(time, steering_wheel_rad)
+        if self.filter is not None:
+            self.filter.resolution_sigma_rad = sigma
+            self.filter.set_steering(time, steering_wheel_rad)
+        if self._bank:
+            self._defer((time, STEERING_INPUT, steering_wheel_rad, sigma))
 
-    def _runs(self) -> list[DeadReckoner]:
-        return ([self.filter] if self.filter is not None else []) + self.bank
+    def _defer(self, item: CanInput) -> None:
+        self._backlog.append(item)
+        if len(self._backlog) >= BANK_BACKLOG:
+            self._catch_up()
+
+    def _catch_up(self) -> None:
+        """Every bank run takes the CAN inputs deferred since the last fix, in one loop each."""
+        if self._backlog:
+            backlog, self._backlog = self._backlog, []
+            for run in self._bank:
+                run.follow(backlog)
 
     def assess(self, m: GpsMeasurement) -> Assessment | None:
         """Test a fix against the filter and the bank; None while the filter is still starting."""
@@ -568,10 +671,10 @@ class Estimator:
             for run, born in zip(self.bank, self._spawned, strict=True)
             if time - born <= BANK_MAX_AGE_S
         ]
-        self.bank = [run for run, _ in keep]
+        self._bank = [run for run, _ in keep]
         self._spawned = [born for _, born in keep]
         if not self._spawned or time - self._spawned[-1] >= BANK_SPAWN_S:
-            self.bank.append(self.filter.copy())
+            self._bank.append(self.filter.copy())
             self._spawned.append(time)
 
     def reject(self) -> None:
