@@ -5,6 +5,7 @@ key, and the real RAV4 drive replays on the preset as on the bundled profile."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -35,6 +36,13 @@ BRANDS = (
     "tesla",
 )
 CANSPOOFD = Path(sys.executable).with_name("canspoofd")
+
+
+@pytest.fixture(autouse=True)
+def _cache_in_tmp(tmp_path_factory, monkeypatch):
+    """The presets' DBC files go to a cache of the test run's own, not the user's ~/.cache."""
+    monkeypatch.delenv("CACHE_DIRECTORY", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path_factory.getbasetemp() / "cache"))
 
 
 def one_per_dbc():
@@ -78,6 +86,16 @@ def test_the_dbc_loads_and_the_mapped_signals_are_opendbc_s(platform):
                 ref.is_signed,
             )
             assert (signal.scale, signal.offset) == (ref.factor, ref.offset)
+
+
+def test_the_dbc_is_written_once_under_the_cache_and_holds_only_the_two_messages():
+    first = vehicle_profile("TOYOTA_RAV4").dbc_path
+    assert first.is_relative_to(Path(os.environ["XDG_CACHE_HOME"]))
+    stamp = first.stat().st_mtime_ns
+    assert vehicle_profile("TOYOTA_COROLLA_TSS2").dbc_path != first  # another DBC, another file
+    assert vehicle_profile("TOYOTA_RAV4").dbc_path == first and first.stat().st_mtime_ns == stamp
+    names = [m.name for m in load_dbc(first, strict=False).messages]
+    assert names == ["SPEED", "STEER_ANGLE_SENSOR"]
 
 
 def test_every_mapping_is_used_by_a_platform():
