@@ -4,14 +4,12 @@ and the counters of a replay and of the live daemon against their summaries."""
 from __future__ import annotations
 
 import asyncio
-import dataclasses
 import http.client
 import json
 import math
 import os
 import re
 import uuid
-from typing import ClassVar
 
 import can
 import pytest
@@ -20,7 +18,7 @@ from canspoofd.cli import main
 from canspoofd.errors import SourceError
 from canspoofd.live.daemon import Daemon, DaemonConfig
 from canspoofd.live.sdnotify import SdNotifier
-from canspoofd.model.events import Event, Started
+from canspoofd.model.events import IntegrityState, Started
 from canspoofd.sinks.metrics import (
     CONTENT_TYPE,
     INTEGRITY_STATES,
@@ -105,12 +103,6 @@ def counters(text: str) -> dict[str, int]:
     }
 
 
-@dataclasses.dataclass(frozen=True, slots=True)
-class HandMadeState(Event):
-    kind: ClassVar[str] = "state"
-    state: str = "UNKNOWN"
-
-
 def test_render_keeps_the_formats_rules_on_awkward_names_and_values():
     text = render(
         Reading(
@@ -143,10 +135,8 @@ def test_render_keeps_the_formats_rules_on_awkward_names_and_values():
 def test_the_integrity_state_is_the_latest_state_event():
     tracker = StateTracker()
     assert tracker.state == "UNKNOWN"
-    for event in (HandMadeState(1.0, "OK"), Started(2.0), HandMadeState(3.0, "MITIGATED")):
+    for event in (IntegrityState(1.0, "OK"), IntegrityState(3.0, "MITIGATED"), Started(4.0)):
         tracker.publish(event)
-    assert tracker.state == "MITIGATED"
-    tracker.publish(HandMadeState(4.0, "BOGUS"))  # not a state the gauge knows: ignored
     assert tracker.state == "MITIGATED"
 
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
 import getpass
 import json
 import os
@@ -21,7 +20,6 @@ import threading
 import time
 import uuid
 from pathlib import Path
-from typing import ClassVar
 
 import can
 import paho.mqtt.client as paho
@@ -30,7 +28,7 @@ import pytest
 from canspoofd.errors import CanspoofdError, SourceError
 from canspoofd.live.daemon import Daemon, DaemonConfig
 from canspoofd.live.sdnotify import SdNotifier
-from canspoofd.model.events import Event, Started, Summary
+from canspoofd.model.events import Event, IntegrityState, Started, Summary
 from canspoofd.sinks.mqtt import (
     DEFAULT_PREFIX,
     MqttAuth,
@@ -183,14 +181,6 @@ class Subscriber:
         self.client.loop_stop()
 
 
-@dataclasses.dataclass(frozen=True, slots=True)
-class HandMadeState(Event):
-    """A state event as the integrity state machine makes them: kind "state", a ``state``."""
-
-    kind: ClassVar[str] = "state"
-    state: str = "UNKNOWN"
-
-
 NO_AUTH = MqttAuth()
 
 
@@ -284,9 +274,9 @@ def test_every_event_arrives_in_order_and_the_latest_state_is_retained(broker):
     subscriber = Subscriber(broker.port, "fleet/test/#")
     events: list[Event] = [
         Started(time=1.0, vehicle="demo"),
-        HandMadeState(time=2.0, state="OK"),
+        IntegrityState(time=2.0, state="OK"),
         *(Started(time=3.0 + n) for n in range(50)),
-        HandMadeState(time=60.0, state="DETECTED"),
+        IntegrityState(time=60.0, state="DETECTED", previous="OK"),
         Summary(time=61.0, counts={"fixes": 3}),
     ]
     thread = MqttThread(publisher(broker.port))
@@ -320,7 +310,7 @@ def test_a_broker_down_at_start_gets_the_queue_when_it_comes_up(make_broker, tmp
     broker.stop()
     queue_size = 20
     events: list[Event] = [
-        HandMadeState(time=0.0, state="SUSPECT"),
+        IntegrityState(time=0.0, state="SUSPECT"),
         *(Started(time=float(n)) for n in range(1, 50)),
     ]
     mqtt = publisher(broker.port, queue_size=queue_size)

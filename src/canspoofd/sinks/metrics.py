@@ -28,18 +28,17 @@ import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import get_args
 
 from canspoofd.errors import SourceError
 from canspoofd.log import get_logger, worth_logging
-from canspoofd.model.events import Event
+from canspoofd.model.events import Event, IntegrityState, IntegrityStateName
 
 PREFIX = "canspoofd"
 CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PERIOD_S = 15.0  # Prometheus's default scrape interval
-# MAVLink GPS_SPOOFING_STATE's states and SUSPECT between OK and DETECTED, as the state event has.
-INTEGRITY_STATES = ("UNKNOWN", "OK", "SUSPECT", "DETECTED", "MITIGATED")
-STATE_KIND = "state"  # the integrity-state event's kind, with a ``state`` field
+INTEGRITY_STATES: tuple[IntegrityStateName, ...] = get_args(IntegrityStateName)
 # node_exporter runs as its own user; the counters carry no position, only the vehicle's id.
 FILE_MODE = 0o644
 # A scraper sends one short request line and a few headers; anything slower or longer is cut off.
@@ -63,7 +62,7 @@ class Reading:
 
     counters: Mapping[str, int]
     gauges: Mapping[str, Gauge] = field(default_factory=dict)
-    state: str = "UNKNOWN"
+    state: IntegrityStateName = "UNKNOWN"
     info: Mapping[str, str] = field(default_factory=dict)
 
 
@@ -129,13 +128,11 @@ class StateTracker:
     """A sink that remembers the latest ``state`` event's integrity state."""
 
     def __init__(self) -> None:
-        self.state = "UNKNOWN"
+        self.state: IntegrityStateName = "UNKNOWN"
 
     def publish(self, event: Event) -> None:
-        if event.kind == STATE_KIND:
-            state = getattr(event, "state", None)
-            if state in INTEGRITY_STATES:
-                self.state = str(state)
+        if isinstance(event, IntegrityState):
+            self.state = event.state
 
     def close(self) -> None:
         pass

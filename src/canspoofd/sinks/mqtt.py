@@ -38,8 +38,7 @@ from urllib.parse import unquote, urlsplit
 
 from canspoofd.errors import CanspoofdError, SourceError
 from canspoofd.log import get_logger, worth_logging
-from canspoofd.model.events import Event
-from canspoofd.sinks.metrics import STATE_KIND
+from canspoofd.model.events import Event, IntegrityState
 from canspoofd.sources.supervisor import Backoff
 
 DEFAULT_PORT = 1883
@@ -279,7 +278,7 @@ class MqttPublisher:
         with self._lock:
             self._seq += 1
             line = _Line(self._seq, payload)
-            if event.kind == STATE_KIND:
+            if isinstance(event, IntegrityState):
                 self._state = line
             if len(self._queue) >= self.config.queue_size:
                 self._drop_oldest()
