@@ -18,7 +18,7 @@ import pytest
 
 from canspoofd.cli import main
 from canspoofd.commands.replay import parse_gps_offset
-from canspoofd.core.decode import FrameDecoder
+from canspoofd.core.decode import FrameDecoder, load_dbc
 from canspoofd.core.engine import Engine
 from canspoofd.core.nmea import (
     format_ddmmyy,
@@ -32,7 +32,12 @@ from canspoofd.errors import GpsOffsetError
 from canspoofd.model.events import GpsOffset, Position, Started
 from canspoofd.model.profile import load_profile
 from canspoofd.model.samples import GpsFix, SpeedSample
-from canspoofd.offline.gps_offset import estimate_gps_offset, shift_fix
+from canspoofd.offline.gps_offset import (
+    _OdometerWindow,
+    estimate_gps_offset,
+    estimate_gps_offset_from_logs,
+    shift_fix,
+)
 from canspoofd.offline.replay import Drive, load_drive, replay
 from canspoofd.sim.simulate import DEFAULT_START_TIME, AttackSpec, SimConfig, simulate, write_drive
 from conftest import FIXTURES, IDF, PROFILES
@@ -339,3 +344,81 @@ def test_the_idf_drives_offsets_are_their_readmes(drive):
     )
     assert estimate.offset_s == pytest.approx(-IDF_AHEAD_S[drive], abs=0.25)
     assert math.isfinite(estimate.sigma_s) and estimate.sigma_s < 0.25
+
+
+# -- the estimate from the files, streamed ------------------------------------------------------
+
+
+def _shifted_fixture(tmp_path: Path, shift_s: float) -> Path:
+    lines = (FIXTURES / "clean_urban.nmea").read_text().splitlines()
+    moved = tmp_path / f"shifted{shift_s:+.1f}.nmea"
+    moved.write_text("".join(f"{line}\n" for line in shifted_nmea(lines, shift_s)))
+    return moved
+
+
+@pytest.mark.parametrize("shift_s", [0.0, 1.0, -0.7])
+def test_the_streamed_estimate_is_the_in_memory_one_exactly(tmp_path, shift_s):
+    profile = load_profile(DEMO)
+    can = FIXTURES / "clean_urban.log"
+    nmea = _shifted_fixture(tmp_path, shift_s)
+    drive = load_drive(profile, can, nmea)
+    whole = estimate_gps_offset(
+        drive.samples, drive.fixes, max_can_gap_s=MAX_CAN_GAP_S, segment_s=FIXTURE_SEGMENT_S
+    )
+    streamed = estimate_gps_offset_from_logs(profile, can, nmea, segment_s=FIXTURE_SEGMENT_S)
+    assert streamed == whole
+    assert streamed.offset_s == pytest.approx(shift_s, abs=TOLERANCE_S)
+
+
+def test_the_streamed_odometer_spans_many_chunks_and_drops_them(tmp_path, monkeypatch):
+    # Chunks of 64 samples: every segment's window is cut from several, and old ones are dropped.
+    monkeypatch.setattr(_OdometerWindow, "CHUNK", 64)
+    dropped = []
+    real_drop = _OdometerWindow.drop_before
+
+    def drop_before(self, time):
+        before = len(self._chunks)
+        real_drop(self, time)
+        dropped.append(before - len(self._chunks))
+
+    monkeypatch.setattr(_OdometerWindow, "drop_before", drop_before)
+    profile = load_profile(DEMO)
+    can, nmea = FIXTURES / "clean_urban.log", _shifted_fixture(tmp_path, 1.0)
+    drive = load_drive(profile, can, nmea)
+    whole = estimate_gps_offset(
+        drive.samples, drive.fixes, max_can_gap_s=MAX_CAN_GAP_S, segment_s=FIXTURE_SEGMENT_S
+    )
+    assert estimate_gps_offset_from_logs(profile, can, nmea, segment_s=FIXTURE_SEGMENT_S) == whole
+    assert sum(dropped) > 10
+
+
+def test_a_can_log_out_of_time_order_is_estimated_as_the_whole_drive_is(tmp_path):
+    # Two lines swapped: the streamed pass cannot take it and sorts the drive in memory instead.
+    lines = (FIXTURES / "clean_urban.log").read_text().splitlines(keepends=True)
+    profile = load_profile(DEMO)
+    speed = load_dbc(profile.dbc_path, strict=profile.dbc_strict).get_message_by_name(
+        profile.speed.message
+    )
+    speed_id = f" {speed.frame_id:03X}#"
+    at = [i for i, line in enumerate(lines) if speed_id in line][500:502]
+    lines[at[0]], lines[at[1]] = lines[at[1]], lines[at[0]]
+    can = tmp_path / "swapped.log"
+    can.write_text("".join(lines))
+    nmea = _shifted_fixture(tmp_path, -0.7)
+    drive = load_drive(profile, can, nmea)
+    whole = estimate_gps_offset(
+        drive.samples, drive.fixes, max_can_gap_s=MAX_CAN_GAP_S, segment_s=FIXTURE_SEGMENT_S
+    )
+    assert estimate_gps_offset_from_logs(profile, can, nmea, segment_s=FIXTURE_SEGMENT_S) == whole
+
+
+def test_the_streamed_estimate_refuses_what_the_in_memory_one_refuses(tmp_path):
+    profile = load_profile(DEMO)
+    nmea = tmp_path / "none.nmea"
+    nmea.write_text("")
+    with pytest.raises(GpsOffsetError, match="0 GPS fixes"):
+        estimate_gps_offset_from_logs(profile, FIXTURES / "clean_urban.log", nmea)
+    with pytest.raises(GpsOffsetError, match="3 are needed"):
+        estimate_gps_offset_from_logs(
+            profile, FIXTURES / "clean_urban.log", FIXTURES / "clean_urban.nmea"
+        )

@@ -23,8 +23,8 @@ from canspoofd.live.daemon import engine_gauges, engine_info
 from canspoofd.log import RejectLogger, configure, get_logger
 from canspoofd.model.events import GpsOffset, Summary
 from canspoofd.model.profile import VehicleProfile
-from canspoofd.offline.gps_offset import estimate_gps_offset
-from canspoofd.offline.replay import load_drive, replay
+from canspoofd.offline.gps_offset import estimate_gps_offset_from_logs
+from canspoofd.offline.replay import replay
 from canspoofd.sinks.metrics import MetricsTextfile, Reading, StateTracker, render
 from canspoofd.sinks.mqtt import MqttPublisher, MqttThread
 
@@ -158,11 +158,7 @@ def _gps_offset(
         return None
     if choice != "auto":
         return GpsOffset(time=0.0, offset_s=choice, method="given")
-    drive = load_drive(profile, can_log, nmea_file)
-    estimate = estimate_gps_offset(
-        drive.samples, drive.fixes, max_can_gap_s=profile.reconstruction.max_can_gap_s
-    )
-    return estimate.event(0.0)
+    return estimate_gps_offset_from_logs(profile, can_log, nmea_file).event(0.0)
 
 
 def _offset_line(offset: GpsOffset) -> dict[str, object]:

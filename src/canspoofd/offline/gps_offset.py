@@ -36,16 +36,22 @@ spread, sqrt(pi/2) * 1.4826 * MAD / sqrt(n), never less than the segments' combi
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from array import array
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 
-from canspoofd.errors import GpsOffsetError
+from canspoofd.core.decode import FrameDecoder
+from canspoofd.core.nmea import NmeaParser
+from canspoofd.errors import FrameRejected, GpsOffsetError, NmeaRejected
 from canspoofd.model.events import GpsOffset
 from canspoofd.model.geo import LocalFrame
+from canspoofd.model.profile import VehicleProfile
 from canspoofd.model.samples import CanSample, GpsFix, SpeedSample
+from canspoofd.sources.logs import BadLine, read_can_log, read_nmea_file
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -138,36 +144,242 @@ def estimate_gps_offset(
         ((s.time, s.speed_mps) for s in samples if isinstance(s, SpeedSample)),
         key=lambda pair: pair[0],
     )
-    if len(speeds) < 2 or len(fixes) < 2:
-        raise GpsOffsetError(
-            f"the GPS offset cannot be estimated: the drive has {len(speeds)} CAN speed samples "
-            f"and {len(fixes)} GPS fixes; pass --gps-offset SECONDS (GPS log time less CAN log "
-            "time) or check the profile's [can.speed]"
-        )
+    _require_data(len(speeds), len(fixes))
     can_t = np.array([t for t, _ in speeds])
     can_v = np.array([v for _, v in speeds])
     odometer = np.concatenate([[0.0], np.cumsum(0.5 * (can_v[1:] + can_v[:-1]) * np.diff(can_t))])
-    start, end, gps_speed = _chords(fixes, can_t, max_can_gap_s, search_s)
-    taus = np.arange(-search_s, search_s + GRID_STEP_S / 2.0, GRID_STEP_S)
-    segments: list[SegmentOffset] = []
-    if len(start):
-        count = max(1, round((end[-1] - start[0]) / segment_s))
-        edges = np.linspace(start[0], end[-1], count + 1)
-        which = np.clip(np.searchsorted(edges, start, side="right") - 1, 0, count - 1)
-        for k in range(count):
-            mask = which == k
-            segments.append(
-                _segment(
-                    float(edges[k]),
-                    float(edges[k + 1]),
-                    start[mask],
-                    end[mask],
-                    gps_speed[mask],
-                    can_t,
-                    odometer,
-                    taus,
-                )
+    fix_t = np.array([f.time for f in fixes])
+    frame = LocalFrame(fixes[0].lat_deg, fixes[0].lon_deg)
+    xy = np.array([frame.to_xy(f.lat_deg, f.lon_deg) for f in fixes])
+    gap = np.diff(can_t) > max_can_gap_s
+    chords = _chords(fix_t, xy, can_t[0], can_t[-1], can_t[:-1][gap], can_t[1:][gap], search_s)
+    taus = _taus(search_s)
+    segments = [
+        _segment(lo, hi, *chords.masked(mask), can_t, odometer, taus)
+        for lo, hi, mask in _segment_masks(chords, segment_s)
+    ]
+    return _combine(segments, segment_s)
+
+
+def estimate_gps_offset_from_logs(
+    profile: VehicleProfile,
+    can_log: str | Path,
+    nmea_file: str | Path,
+    *,
+    segment_s: float = SEGMENT_S,
+    search_s: float = SEARCH_S,
+) -> OffsetEstimate:
+    """``estimate_gps_offset`` of a recorded drive's files, the same figures in bounded memory.
+
+    The NMEA file is read once, keeping each fix's time and local x, y (24 bytes a fix). The CAN
+    log is read twice: once for the speed samples' span and gaps, then for the odometer, kept only
+    over the segment in hand plus ``search_s`` either side (``_OdometerWindow``). A log whose
+    speed samples go back in time is estimated by ``estimate_gps_offset`` on the whole drive,
+    which sorts them first."""
+    max_can_gap_s = profile.reconstruction.max_can_gap_s
+    span = _SpeedSpan(max_can_gap_s)
+    for t, _ in _speed_samples(profile, can_log):
+        if not span.add(t):
+            from canspoofd.offline.replay import load_drive  # replay imports this module
+
+            drive = load_drive(profile, can_log, nmea_file)
+            return estimate_gps_offset(
+                drive.samples,
+                drive.fixes,
+                max_can_gap_s=max_can_gap_s,
+                segment_s=segment_s,
+                search_s=search_s,
             )
+    fix_t, x, y = array("d"), array("d"), array("d")
+    frame: LocalFrame | None = None
+    parser = NmeaParser()
+    for record in read_nmea_file(nmea_file):
+        try:
+            fix = parser.feed(record.line)
+        except NmeaRejected:
+            continue
+        if fix is None:
+            continue
+        if frame is None:
+            frame = LocalFrame(fix.lat_deg, fix.lon_deg)
+        fix_x, fix_y = frame.to_xy(fix.lat_deg, fix.lon_deg)
+        fix_t.append(fix.time)
+        x.append(fix_x)
+        y.append(fix_y)
+    _require_data(span.count, len(fix_t))
+    xy = np.column_stack([np.frombuffer(x), np.frombuffer(y)])
+    gap_start, gap_end = np.array(span.gap_start), np.array(span.gap_end)
+    chords = _chords(np.frombuffer(fix_t), xy, span.first, span.last, gap_start, gap_end, search_s)
+    taus = _taus(search_s)
+    layout = list(_segment_masks(chords, segment_s))
+    # Each segment's CAN: its chords' ends, every trial offset away; None: too few chords to test.
+    needs = [
+        (float(chords.start[m].min()) - search_s, float(chords.end[m].max()) + search_s)
+        if np.count_nonzero(m) >= MIN_CHORDS
+        else None
+        for _, _, m in layout
+    ]
+    segments: list[SegmentOffset] = []
+    window = _OdometerWindow()
+
+    def conclude_ready(final: bool) -> None:
+        while len(segments) < len(layout):
+            k = len(segments)
+            need = needs[k]
+            lo, hi, mask = layout[k]
+            if need is None:
+                none = np.empty(0)  # too few chords: _segment returns before it looks at CAN
+                segments.append(_segment(lo, hi, *chords.masked(mask), none, none, taus))
+                continue
+            if not final and window.last_t < need[1]:
+                return
+            can_t, odometer = window.arrays()
+            segments.append(_segment(lo, hi, *chords.masked(mask), can_t, odometer, taus))
+            later = [n[0] for n in needs[k + 1 :] if n is not None]
+            if later:
+                window.drop_before(min(later))
+
+    for t, v in _speed_samples(profile, can_log):
+        if window.add(t, v):
+            conclude_ready(final=False)
+    window.flush()
+    conclude_ready(final=True)
+    return _combine(segments, segment_s)
+
+
+def _speed_samples(profile: VehicleProfile, can_log: str | Path) -> Iterator[tuple[float, float]]:
+    """The CAN log's speed samples as (time, speed_mps), in file order."""
+    decoder = FrameDecoder(profile)
+    for record in read_can_log(can_log):
+        if isinstance(record, BadLine):
+            continue
+        try:
+            sample = decoder.decode(
+                record.frame_id, record.data, record.time, is_extended=record.is_extended
+            )
+        except FrameRejected:
+            continue
+        if isinstance(sample, SpeedSample):
+            yield sample.time, sample.speed_mps
+
+
+class _SpeedSpan:
+    """The speed samples' first and last time and their gaps, seen one at a time."""
+
+    def __init__(self, max_can_gap_s: float) -> None:
+        self.max_can_gap_s = max_can_gap_s
+        self.count = 0
+        self.first = self.last = math.nan
+        self.gap_start: list[float] = []
+        self.gap_end: list[float] = []
+
+    def add(self, t: float) -> bool:
+        """Take a sample's time; False if it is earlier than the one before."""
+        if self.count:
+            if t < self.last:
+                return False
+            if t - self.last > self.max_can_gap_s:
+                self.gap_start.append(self.last)
+                self.gap_end.append(t)
+        else:
+            self.first = t
+        self.count += 1
+        self.last = t
+        return True
+
+
+class _OdometerWindow:
+    """The integral of the CAN speed over a sliding stretch of the log, in chunks.
+
+    ``D_n = D_(n-1) + (v_(n-1) + v_n) / 2 * (t_n - t_(n-1))``, summed in the order
+    ``estimate_gps_offset``'s cumsum takes, so each value is the one it has for the whole log.
+    """
+
+    CHUNK = 4096
+
+    def __init__(self) -> None:
+        self._t: list[float] = []
+        self._v: list[float] = []
+        self._chunks: list[tuple[FloatArray, FloatArray]] = []
+        self._prev: tuple[float, float, float] | None = None  # the last flushed (t, v, D)
+        self.last_t = -math.inf
+
+    def add(self, t: float, v: float) -> bool:
+        """Take a sample; True when a chunk was completed (the window moved on)."""
+        self._t.append(t)
+        self._v.append(v)
+        if len(self._t) < self.CHUNK:
+            return False
+        self.flush()
+        return True
+
+    def flush(self) -> None:
+        if not self._t:
+            return
+        t, v = np.array(self._t), np.array(self._v)
+        self._t, self._v = [], []
+        if self._prev is None:
+            odometer = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(t))])
+        else:
+            t0, v0, d0 = self._prev
+            tt, vv = np.concatenate([[t0], t]), np.concatenate([[v0], v])
+            steps = 0.5 * (vv[1:] + vv[:-1]) * np.diff(tt)
+            odometer = np.cumsum(np.concatenate([[d0], steps]))[1:]
+        self._prev = (float(t[-1]), float(v[-1]), float(odometer[-1]))
+        self._chunks.append((t, odometer))
+        self.last_t = float(t[-1])
+
+    def arrays(self) -> tuple[FloatArray, FloatArray]:
+        return (
+            np.concatenate([c[0] for c in self._chunks]),
+            np.concatenate([c[1] for c in self._chunks]),
+        )
+
+    def drop_before(self, time: float) -> None:
+        """Forget the chunks no interpolation at ``time`` or later needs (the sample at or before
+        ``time`` is kept, one end of its interval)."""
+        while len(self._chunks) > 1 and self._chunks[1][0][0] <= time:
+            self._chunks.pop(0)
+
+
+def _require_data(speeds: int, fixes: int) -> None:
+    if speeds < 2 or fixes < 2:
+        raise GpsOffsetError(
+            f"the GPS offset cannot be estimated: the drive has {speeds} CAN speed samples "
+            f"and {fixes} GPS fixes; pass --gps-offset SECONDS (GPS log time less CAN log "
+            "time) or check the profile's [can.speed]"
+        )
+
+
+def _taus(search_s: float) -> FloatArray:
+    return np.arange(-search_s, search_s + GRID_STEP_S / 2.0, GRID_STEP_S)
+
+
+@dataclass(frozen=True, slots=True)
+class _Chords:
+    start: FloatArray
+    end: FloatArray
+    gps_speed: FloatArray
+
+    def masked(self, mask: npt.NDArray[np.bool_]) -> tuple[FloatArray, FloatArray, FloatArray]:
+        return self.start[mask], self.end[mask], self.gps_speed[mask]
+
+
+def _segment_masks(
+    chords: _Chords, segment_s: float
+) -> Iterator[tuple[float, float, npt.NDArray[np.bool_]]]:
+    """Each segment's span and which chords start in it."""
+    start, end = chords.start, chords.end
+    if not len(start):
+        return
+    count = max(1, round((end[-1] - start[0]) / segment_s))
+    edges = np.linspace(start[0], end[-1], count + 1)
+    which = np.clip(np.searchsorted(edges, start, side="right") - 1, 0, count - 1)
+    for k in range(count):
+        yield float(edges[k]), float(edges[k + 1]), which == k
+
+
+def _combine(segments: list[SegmentOffset], segment_s: float) -> OffsetEstimate:
     used = [s for s in segments if s.offset_s is not None and s.sigma_s is not None]
     if len(used) < MIN_SEGMENTS:
         raise GpsOffsetError(
@@ -186,41 +398,43 @@ def estimate_gps_offset(
 
 
 def _chords(
-    fixes: Sequence[GpsFix], can_t: FloatArray, max_can_gap_s: float, search_s: float
-) -> tuple[FloatArray, FloatArray, FloatArray]:
+    fix_t: FloatArray,
+    xy: FloatArray,
+    can_first: float,
+    can_last: float,
+    gap_start: FloatArray,
+    gap_end: FloatArray,
+    search_s: float,
+) -> _Chords:
     """The chords' start and end times and GPS speeds: about CHORD_S long, end to end, each across
-    no gap in the fixes and with CAN around it, without a gap, for every trial offset."""
-    fix_t = np.array([f.time for f in fixes])
-    frame = LocalFrame(fixes[0].lat_deg, fixes[0].lon_deg)
-    xy = np.array([frame.to_xy(f.lat_deg, f.lon_deg) for f in fixes])
+    no gap in the fixes and with CAN around it, without a gap (``gap_start``, ``gap_end``: the
+    speed samples either side of each), for every trial offset."""
     steps = np.diff(fix_t)
     positive = steps[steps > 0.0]
     if not len(positive):
         empty = np.empty(0)
-        return empty, empty, empty
+        return _Chords(empty, empty, empty)
     period = float(np.median(positive))
     k = max(1, round(CHORD_S / period))
-    i = np.arange(0, len(fixes) - k, k)
+    i = np.arange(0, len(fix_t) - k, k)
     j = i + k
     start, end = fix_t[i], fix_t[j]
     duration = end - start
     lo, hi = start - search_s, end + search_s
-    # CAN gaps as intervals (gap_start, gap_end), both sorted: those overlapping [lo, hi].
-    gap = np.diff(can_t) > max_can_gap_s
-    gap_start, gap_end = can_t[:-1][gap], can_t[1:][gap]
+    # CAN gaps overlapping [lo, hi] (both ends sorted).
     overlapping = np.searchsorted(gap_start, hi, side="left") - np.searchsorted(
         gap_end, lo, side="right"
     )
     ok = (
         (duration > 0.0)
         & (duration <= MAX_CHORD_PERIODS * k * period)
-        & (lo >= can_t[0])
-        & (hi <= can_t[-1])
+        & (lo >= can_first)
+        & (hi <= can_last)
         & (overlapping == 0)
     )
     with np.errstate(invalid="ignore", divide="ignore"):
         speed = np.hypot(*(xy[j] - xy[i]).T) / duration
-    return start[ok], end[ok], speed[ok]
+    return _Chords(start[ok], end[ok], speed[ok])
 
 
 def _segment(
