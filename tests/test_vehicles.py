@@ -189,3 +189,22 @@ def test_the_real_rav4_drive_on_the_preset_decodes_and_alarms_as_on_the_bundled_
     overlay.write_text("[estimator]\ngps_course = 'derived'\n")
     both = replay_events(tmp_path, "both", "--vehicle", "TOYOTA_RAV4", "--profile", str(overlay))
     assert without_names(both) == without_names(reference)
+
+
+def test_live_takes_the_preset_and_a_profile_over_it(tmp_path):
+    from canspoofd.cli import build_parser
+    from canspoofd.commands.live import config_from_args
+
+    overlay = tmp_path / "car.toml"
+    overlay.write_text("[vehicle]\nwheelbase_m = 2.7\n")
+    live = ["--iface", "vcan0", "--gps", "gpsd://", "--alert-socket", "none"]
+    args = build_parser().parse_args([*live, "--vehicle", "toyota_rav4", "--profile", str(overlay)])
+    config = config_from_args(args)
+    assert config.gps == "gpsd://" and config.profile.wheelbase_m == 2.7
+    assert config.profile.steering_ratio == 16.88 and config.profile.speed.message == "SPEED"
+
+
+def test_replay_without_a_profile_or_a_vehicle_is_a_one_line_error(capsys):
+    assert main(["replay", "--can", "x.log", "--gps", "x.nmea"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "--profile PATH" in err and "--vehicle PLATFORM" in err
