@@ -338,6 +338,35 @@ def test_a_broker_down_at_start_gets_the_queue_when_it_comes_up(make_broker, tmp
     assert broker_stats["mqtt_connects"] == 1 and broker_stats["mqtt_failures"] >= 2
 
 
+def test_a_broker_lost_mid_run_is_seen_while_idle_and_gets_the_rest_when_back(
+    make_broker, tmp_path
+):
+    broker = make_broker(
+        f"allow_anonymous true\npersistence true\npersistence_location {tmp_path}/"
+    )
+    broker.start()
+    session = Subscriber(broker.port, "fleet/test/#", client_id="fleet-backend", clean=False)
+    session.close()
+    mqtt = publisher(broker.port)
+    thread = MqttThread(mqtt)
+    thread.start()
+    events = [Started(time=float(n)) for n in range(6)]
+    thread.publish(events[0])
+    wait_until(lambda: mqtt.sent == 1, "the first event acknowledged")
+    broker.stop()
+    # Nothing to send, yet the loss is seen: the gauge and the status line say "down".
+    wait_until(lambda: not mqtt.connected and mqtt.failures >= 1, "the loss seen while idle")
+    for event in events[1:]:
+        thread.publish(event)
+    broker.start()
+    assert thread.close(WAIT_S)
+    assert mqtt.connects == 2 and mqtt.dropped == 0
+    back = Subscriber(broker.port, "fleet/test/#", client_id="fleet-backend", clean=False)
+    back.wait_for(lambda: len(back.payloads(EVENTS_TOPIC)) >= len(events), "every event")
+    assert back.payloads(EVENTS_TOPIC) == [event.to_json().encode() for event in events]
+    back.close()
+
+
 def wait_until(predicate, what: str) -> None:
     deadline = time.monotonic() + WAIT_S
     while not predicate():

@@ -260,6 +260,7 @@ class MqttPublisher:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._loop_thread: int | None = None
         self._wake: asyncio.Event | None = None
+        self._attempt = 0  # failed connections since a message last went through
         self.connected = False
         self.sent = 0  # acknowledged by the broker, the retained state included
         self.dropped = 0  # dropped from a full queue, never sent
@@ -334,10 +335,9 @@ class MqttPublisher:
             self._loop_thread = threading.get_ident()
             self._wake = asyncio.Event()
         auth, target = self.config.auth, self.config.target
-        attempt = 0
+        self._attempt = 0
         down_since: float | None = None
         while True:
-            progressed = False
             try:
                 async with aiomqtt.Client(
                     target.host,
@@ -359,10 +359,7 @@ class MqttPublisher:
                         else round(time.monotonic() - down_since, 1),
                     )
                     down_since = None
-                    while True:
-                        await self._send_one(client)
-                        if not progressed:
-                            progressed, attempt = True, 0
+                    await self._serve(client)
             except (aiomqtt.MqttError, OSError) as exc:
                 self.failures += 1
                 if down_since is None:
@@ -373,27 +370,49 @@ class MqttPublisher:
                         error=str(exc),
                         failures=self.failures,
                         queued=self.queued,
-                        retry_s=self.config.backoff.delay_s(attempt),
+                        retry_s=self.config.backoff.delay_s(self._attempt),
                     )
             finally:
                 self.connected = False
                 with self._lock:
                     self._inflight = None
-            await asyncio.sleep(self.config.backoff.delay_s(attempt))
-            attempt += 1
+            await asyncio.sleep(self.config.backoff.delay_s(self._attempt))
+            self._attempt += 1
 
-    async def _send_one(self, client: Any) -> None:
+    async def _serve(self, client: Any) -> NoReturn:
+        """Send until the connection fails. A watcher on the client's (empty) message stream
+        sees a connection lost while there is nothing to send, which no publish would."""
+        sender = asyncio.create_task(self._send_all(client), name="mqtt send")
+        watcher = asyncio.create_task(self._watch(client), name="mqtt watch")
+        try:
+            done, _ = await asyncio.wait({sender, watcher}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for task in (sender, watcher):
+                task.cancel()
+            await asyncio.gather(sender, watcher, return_exceptions=True)
+        for task in done:
+            task.result()  # the MqttError that ended the connection
+        raise self._aiomqtt.MqttError("the connection ended")
+
+    @staticmethod
+    async def _watch(client: Any) -> None:
+        async for _ in client.messages:  # nothing is subscribed: this only ends, on a disconnect
+            pass
+
+    async def _send_all(self, client: Any) -> NoReturn:
         assert self._wake is not None
-        item = self._next()
-        while item is None:
-            self._wake.clear()
-            item = self._next()  # a line put on between the look and the clear
-            if item is None:
-                await self._wake.wait()
-                item = self._next()
-        line, topic, retained = item
-        await client.publish(topic, line.payload, qos=1, retain=retained)
-        self._acknowledged(line, retained)
+        while True:
+            item = self._next()
+            while item is None:
+                self._wake.clear()
+                item = self._next()  # a line put on between the look and the clear
+                if item is None:
+                    await self._wake.wait()
+                    item = self._next()
+            line, topic, retained = item
+            await client.publish(topic, line.payload, qos=1, retain=retained)
+            self._acknowledged(line, retained)
+            self._attempt = 0  # a message went through: the next outage backs off from the start
 
     async def flush(self, timeout_s: float = DEFAULT_FLUSH_TIMEOUT_S) -> bool:
         """Wait until the broker has every queued line (True), or ``timeout_s`` (False)."""
