@@ -1,0 +1,192 @@
+"""Flat memory: peak RSS of ``canspoofd replay`` on simulated drives of 1 min to 10 h, and of the
+daemon on the soak's path, with what the imports alone take.
+
+Each replay runs in a child process and its peak RSS is the kernel's ru_maxrss for that child
+(``os.wait4``). Drives are ``canspoofd simulate --scenario urban --seed 3`` (about 250 frames/s,
+60 % of them speed or steering), cached in ``$CANSPOOFD_BENCH_CACHE`` (default
+/tmp/canspoofd-bench): the 10-hour one is a 415 MB log and takes minutes to simulate.
+``--gps-offset auto`` needs three segments of 120 s, so its shortest drive is 10 min. The soak
+(``bench/soak.py``, the in-process daemon fed by its real sources) runs as a child too, and its
+peak is its own process's (the daemon and the feeder; the simulator and the offline replay are
+its children).
+
+    .venv/bin/python bench/memory.py                            # 1 min, 10 min, 1 h, 10 h; soak
+    .venv/bin/python bench/memory.py --durations 60,3600 --no-soak
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+PROFILE = REPO / "dbc" / "demo.toml"
+CANSPOOFD = Path(sys.executable).with_name("canspoofd")
+CACHE = Path(os.environ.get("CANSPOOFD_BENCH_CACHE", "/tmp/canspoofd-bench"))
+GOAL_MB = 60.0
+SHORTEST_AUTO_S = 600.0  # three segments of gps_offset.SEGMENT_S and its search either side
+
+# Cumulative imports, in the order the daemon's start takes them.
+IMPORT_STEPS = (
+    ("python", ""),
+    ("asyncio + ssl", "import asyncio, ssl"),
+    ("numpy", "import numpy"),
+    ("pyproj", "import pyproj"),
+    ("python-can", "import can"),
+    ("cantools", "import cantools"),
+    ("pynmea2 + structlog", "import pynmea2, structlog"),
+    ("canspoofd.live.daemon", "import canspoofd.live.daemon"),
+)
+
+
+def drive(duration_s: float) -> Path:
+    CACHE.mkdir(parents=True, exist_ok=True)
+    prefix = CACHE / f"urban_{duration_s:g}"
+    if not prefix.with_suffix(".nmea").exists():
+        subprocess.run(
+            [
+                str(CANSPOOFD),
+                "simulate",
+                "--out",
+                str(prefix),
+                "--profile",
+                str(PROFILE),
+                "--scenario",
+                "urban",
+                "--duration",
+                f"{duration_s:g}",
+                "--seed",
+                "3",
+            ],
+            check=True,
+        )
+    return prefix
+
+
+def peak_of(argv: list[str]) -> tuple[float, float, int, str]:
+    """Peak RSS (MB), CPU seconds and exit status of a child, and its stderr's last line."""
+    proc = subprocess.Popen(
+        argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=REPO
+    )
+    assert proc.stderr is not None
+    err = proc.stderr.read()
+    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    last = err.strip().splitlines()[-1] if err.strip() else ""
+    return usage.ru_maxrss / 1024.0, usage.ru_utime + usage.ru_stime, proc.returncode, last
+
+
+def replay_peak(duration_s: float, auto: bool) -> tuple[float, float, int, str]:
+    prefix = drive(duration_s)
+    argv = [
+        str(CANSPOOFD),
+        "replay",
+        "--can",
+        str(prefix.with_suffix(".log")),
+        "--gps",
+        str(prefix.with_suffix(".nmea")),
+        "--profile",
+        str(PROFILE),
+        "--quiet",
+        *(["--gps-offset", "auto"] if auto else []),
+    ]
+    return peak_of(argv)
+
+
+def import_breakdown() -> list[tuple[str, float]]:
+    """RSS (MB) after each import step, in one fresh interpreter."""
+    code = ["import re, pathlib"]
+    code.append(
+        "def rss():\n"
+        "    text = pathlib.Path('/proc/self/status').read_text()\n"
+        "    return int(re.search(r'VmRSS:\\s+(\\d+)', text).group(1)) / 1024\n"
+    )
+    for name, statement in IMPORT_STEPS:
+        if statement:
+            code.append(statement)
+        code.append(f"print({name!r}, rss(), sep='\\t')")
+    out = subprocess.run(
+        [sys.executable, "-c", "\n".join(code)], check=True, capture_output=True, text=True
+    ).stdout
+    return [(line.split("\t")[0], float(line.split("\t")[1])) for line in out.splitlines()]
+
+
+def soak_peak(hours: float) -> tuple[float, str]:
+    """The soak process's peak RSS (MB) and its own RSS line."""
+    proc = subprocess.Popen(
+        [sys.executable, str(REPO / "bench" / "soak.py"), "--hours", f"{hours:g}"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        cwd=REPO,
+    )
+    assert proc.stdout is not None
+    out = proc.stdout.read()
+    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    line = next((m.group(0) for m in re.finditer(r"RSS: .*", out)), out.strip()[-300:])
+    return usage.ru_maxrss / 1024.0, f"{line} (exit {proc.returncode})"
+
+
+def count_lines(path: Path) -> int:
+    with path.open("rb") as handle:
+        return sum(block.count(b"\n") for block in iter(lambda: handle.read(1 << 20), b""))
+
+
+def label(duration_s: float) -> str:
+    return f"{duration_s / 3600:g} h" if duration_s >= 3600 else f"{duration_s / 60:g} min"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--durations", default="60,600,3600,36000", help="seconds, comma-separated")
+    parser.add_argument("--soak-hours", type=float, default=0.35, help="one 20-minute trip")
+    parser.add_argument("--no-soak", dest="soak", action="store_false")
+    parser.add_argument("--offset", choices=("both", "none", "auto"), default="both")
+    parser.add_argument("--no-imports", dest="imports", action="store_false")
+    args = parser.parse_args(argv)
+    durations = [float(d) for d in args.durations.split(",")]
+
+    if args.imports:
+        print("imports (one interpreter, cumulative RSS):")
+        before = 0.0
+        for name, mb in import_breakdown():
+            print(f"  {name:24s} {mb:6.1f} MB  (+{mb - before:.1f})")
+            before = mb
+        print()
+    print(f"{'drive':>8} {'frames':>10} {'gps offset':>10} {'peak RSS':>9} {'CPU':>8}  status")
+    peaks: list[float] = []
+    for duration_s in durations:
+        frames = count_lines(drive(duration_s).with_suffix(".log"))
+        for auto in {"both": (False, True), "none": (False,), "auto": (True,)}[args.offset]:
+            if auto and duration_s < SHORTEST_AUTO_S:
+                continue
+            start = time.monotonic()
+            mb, cpu_s, rc, last = replay_peak(duration_s, auto)
+            peaks.append(mb)
+            status = "ok" if rc == 0 else f"exit {rc}: {last[:120]}"
+            print(
+                f"{label(duration_s):>8} {frames:>10} {'auto' if auto else 'none':>10} "
+                f"{mb:7.1f} MB {cpu_s:7.1f} s  {status} "
+                f"({time.monotonic() - start:.0f} s wall)",
+                flush=True,
+            )
+    if args.soak:
+        mb, line = soak_peak(args.soak_hours)
+        print(f"soak, {args.soak_hours:g} h of driving: peak {mb:.1f} MB; {line}")
+        peaks.append(mb)
+    spread = max(peaks) - min(peaks)
+    print(
+        f"\npeaks span {min(peaks):.1f}-{max(peaks):.1f} MB ({spread:.1f} MB); "
+        f"goal: flat and <= {GOAL_MB:g} MB: {'met' if max(peaks) <= GOAL_MB else 'NOT met'}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
