@@ -29,6 +29,7 @@ from canspoofd.errors import CanspoofdError, SourceError
 from canspoofd.live.daemon import Daemon, DaemonConfig
 from canspoofd.live.sdnotify import SdNotifier
 from canspoofd.model.events import Event, IntegrityState, Started, Summary
+from canspoofd.sinks import mqtt as mqtt_module
 from canspoofd.sinks.mqtt import (
     DEFAULT_PREFIX,
     MqttAuth,
@@ -37,6 +38,7 @@ from canspoofd.sinks.mqtt import (
     MqttTarget,
     MqttThread,
     check_vehicle_id,
+    default_vehicle_id,
     load_mqtt_auth,
     parse_mqtt_url,
 )
@@ -137,6 +139,7 @@ class Subscriber:
         auth: tuple[str, str] | None = None,
     ) -> None:
         self.messages: list[tuple[str, bytes, bool]] = []
+        self.qos: set[int] = set()  # as delivered: the lower of the publisher's and ours (1)
         self.topic = topic
         self._subscribed = threading.Event()
         self.client = paho.Client(
@@ -144,9 +147,12 @@ class Subscriber:
         )
         if auth is not None:
             self.client.username_pw_set(*auth)
-        self.client.on_message = lambda _c, _u, m: self.messages.append(
-            (m.topic, m.payload, bool(m.retain))
-        )
+
+        def on_message(_client: object, _userdata: object, message: paho.MQTTMessage) -> None:
+            self.messages.append((message.topic, message.payload, bool(message.retain)))
+            self.qos.add(message.qos)
+
+        self.client.on_message = on_message
         self.client.on_subscribe = lambda *_: self._subscribed.set()
         self.client.on_connect = lambda c, *_: c.subscribe(topic, qos=1)
         self.client.connect("127.0.0.1", port)
@@ -236,6 +242,17 @@ def test_a_vehicle_id_must_be_one_topic_level(vehicle_id):
     assert check_vehicle_id("4f1c0ffee") == "4f1c0ffee"
 
 
+def test_the_vehicle_id_is_the_machine_id_else_the_hostname(tmp_path, monkeypatch):
+    machine_id = tmp_path / "machine-id"
+    machine_id.write_text("4f1c0ffee0ddba11\n")
+    monkeypatch.setattr(mqtt_module, "MACHINE_ID", machine_id)
+    assert default_vehicle_id() == "4f1c0ffee0ddba11"
+    machine_id.write_text("")
+    assert default_vehicle_id() == socket.gethostname()
+    machine_id.unlink()
+    assert default_vehicle_id() == socket.gethostname()
+
+
 def test_the_auth_file_takes_its_keys_and_refuses_others(tmp_path):
     path = tmp_path / "mqtt.toml"
     path.write_text('username = "car"\npassword = "pw"\nca_file = "ca.pem"\n')
@@ -287,6 +304,7 @@ def test_every_event_arrives_in_order_and_the_latest_state_is_retained(broker):
     expected = [event.to_json().encode() for event in events]
     subscriber.wait_for(lambda: len(subscriber.payloads(EVENTS_TOPIC)) == len(events), "events")
     assert subscriber.payloads(EVENTS_TOPIC) == expected
+    assert subscriber.qos == {1}  # published at QoS 1 (QoS 0 would arrive as 0)
     subscriber.close()
     # A dashboard subscribing afterwards learns the latest state at once, and only it.
     late = Subscriber(broker.port, "fleet/test/#")
