@@ -155,7 +155,9 @@ def test_bad_input_is_counted_never_fatal(demo_profile):
     assert counts["bad_inputs"] == 4  # unknown ids and no-fix epochs are not "bad"
     assert ("can", "time_backwards") in reasons and ("nmea", "no_fix") in reasons
     assert counts["fixes"] == 100
-    assert engine.unaccounted() == {"frames": 0, "samples": 0, "sentences": 0, "fixes": 0}
+    assert engine.unaccounted() == dict.fromkeys(
+        ("frames", "samples", "sentences", "fixes", "ubx"), 0
+    )
 
 
 def test_same_input_same_output(demo_profile):
@@ -488,7 +490,9 @@ def test_one_fix_dated_a_day_ahead_costs_one_fix_not_the_drive(demo_profile, det
     counts = events[-1].counts
     assert counts["gps_time_implausible"] == 1 and counts.get("gps_time_backwards", 0) == 0
     assert _alarms(events) and 40.0 <= _alarms(events)[0].time - T0 < 43.0
-    assert engine.unaccounted() == {"frames": 0, "samples": 0, "sentences": 0, "fixes": 0}
+    assert engine.unaccounted() == dict.fromkeys(
+        ("frames", "samples", "sentences", "fixes", "ubx"), 0
+    )
 
 
 @pytest.mark.parametrize("push_s", [86400.0, 10 * 86400.0, -86400.0])
@@ -556,7 +560,9 @@ def test_forged_can_stamps_that_confirm_each_other_cost_a_quarter_second_not_the
     counts = engine.finish().counts
     assert counts["can_clock_steps"] == 1 and counts["can_time_backwards"] == CLOCK_STEP_SAMPLES - 1
     assert _alarms(events) and 40.0 <= _alarms(events)[0].time - T0 < 43.0
-    assert engine.unaccounted() == {"frames": 0, "samples": 0, "sentences": 0, "fixes": 0}
+    assert engine.unaccounted() == dict.fromkeys(
+        ("frames", "samples", "sentences", "fixes", "ubx"), 0
+    )
 
 
 def test_a_lone_frame_from_the_past_is_one_time_backwards(demo_profile):

@@ -504,9 +504,10 @@ def test_events_on_a_full_disk_are_counted_and_detection_goes_on(tmp_path):
         structlog.reset_defaults()
         pty.close()
     assert summary.counts["spoofing_detected"] == 1
-    # started, the calibration events and spoofing_detected were lost before the summary counted
-    # them; the summary after.
-    lost = 2 + summary.counts["calibration_events"]
+    # started, the calibration and state events and spoofing_detected were lost before the
+    # summary counted them; the summary after.
+    states = sum(n for key, n in summary.counts.items() if key.startswith("state_"))
+    lost = 2 + summary.counts["calibration_events"] + states
     assert summary.counts["events_write_failed"] == lost and summary.counts["events_written"] == 0
     failures = [r for r in json_log(logs) if r["event"] == "events_write_failed"]
     # Logged at the 1st, 2nd, 3rd, 10th, 100th ... loss.
@@ -583,9 +584,33 @@ def test_ubx_between_sentences_costs_no_sentence_and_the_attack_is_detected(tmp_
     sentences = sum(len(e.lines) for e in epochs)
     assert counts["spoofing_detected"] == 1
     assert counts["nmea_sentences"] == sentences and counts["bad_inputs"] == 0, counts
-    # Every packet is noise, but the tail of the last one, still waiting for a line end.
-    assert 0 <= sentences * len(UBX_NAV_PVT) - counts["gps_noise_bytes"] < len(UBX_NAV_PVT), counts
-    assert counts["gps_noise_lines"] >= sentences
+    # Every packet is taken whole, and says nothing of integrity: no noise, no bad input.
+    assert counts["gps_ubx_frames"] == counts["ubx_frames"] == sentences, counts
+    assert counts["gps_noise_bytes"] == 0 and "receiver_status" not in counts, counts
+
+
+def with_spoofing_flag(lines: list[str]) -> bytes:
+    """A receiver that says itself, in UBX-SEC-SIG after each sentence, that it is spoofed."""
+    from pyubx2 import GET, UBXMessage
+
+    flag = UBXMessage(
+        "SEC", "SEC-SIG", GET, version=1, spfDetEnabled=1, spoofingState=2, jamDetEnabled=1
+    ).serialize()
+    return b"".join(f"{line}\r\n".encode() + flag for line in lines)
+
+
+def test_a_receiver_that_says_it_is_spoofed_raises_the_alarm_live(tmp_path):
+    pty = Pty()
+    (tmp_path / "gps").symlink_to(pty.name)
+    epochs = load_epochs("clean_urban", demo_frame_ids(), until_s=20.0)
+    clock = SteppingClock(epochs[0].time_s)
+    config = fixture_config(tmp_path, clock)
+    summary = play_until_detected(
+        config, clock, pty, epochs, config.iface, encode=with_spoofing_flag
+    )
+    counts = summary.counts
+    assert counts["spoofing_detected"] == 1 and counts["receiver_alarming"] >= 1, counts
+    assert counts["state_mitigated"] == 1 and counts["bad_inputs"] == 0, counts
 
 
 def can_error_frame(error_class: int, controller: int = 0) -> can.Message:

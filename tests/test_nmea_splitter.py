@@ -9,7 +9,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from canspoofd.core.nmea import format_fix
-from canspoofd.sources.nmea_source import MAX_LINE_BYTES, SerialNmeaSource, _LineSplitter
+from canspoofd.sources.nmea_source import (
+    MAX_LINE_BYTES,
+    UBX_MAX_FRAME_BYTES,
+    SerialNmeaSource,
+    _LineSplitter,
+)
 from conftest import wait_for
 from test_daemon_live import Pty
 
@@ -44,18 +49,43 @@ PACKETS = [
 STREAM = b"".join(
     s.encode() + b"\r\n" + p for s, p in zip(SENTENCES, PACKETS * 2, strict=False)
 ) + b"".join(s.encode() + b"\r\n" for s in SENTENCES[len(PACKETS) * 2 :])
-UBX_BYTES = sum(map(len, PACKETS)) * 2
+# The frames taken whole, in stream order; RXM-RAWX is over UBX_MAX_FRAME_BYTES, so noise.
+FRAMES = [p for p in PACKETS * 2 if len(p) <= UBX_MAX_FRAME_BYTES]
+NOISE_BYTES = 2 * len(PACKETS[2])
 
 
 def test_the_packets_are_real_ubx():
     assert PACKETS[3] == b"\xb5\x62\x05\x01\x02\x00\x06\x01\x0f\x38"  # the ACK-ACK u-blox documents
-    assert len(PACKETS[2]) > MAX_LINE_BYTES and b"\n" not in PACKETS[2]
+    assert len(PACKETS[2]) > MAX_LINE_BYTES + UBX_MAX_FRAME_BYTES and b"\n" not in PACKETS[2]
+    assert len(FRAMES) == 6
 
 
-def test_every_sentence_survives_ubx_between_them_and_the_noise_is_counted():
+def test_every_sentence_survives_ubx_between_them_and_the_frames_are_taken_whole():
     splitter = _LineSplitter()
     assert splitter.feed(STREAM) == SENTENCES
-    assert splitter.noise_bytes == UBX_BYTES and splitter.noise_lines > 0
+    assert splitter.take_frames() == FRAMES and splitter.ubx_frames == len(FRAMES)
+    assert splitter.noise_bytes == NOISE_BYTES and splitter.noise_lines > 0
+    assert splitter.take_frames() == []
+
+
+def test_a_frame_with_a_wrong_checksum_is_noise_and_the_sentence_after_it_survives():
+    broken = bytearray(PACKETS[0])
+    broken[-1] ^= 0xFF
+    splitter = _LineSplitter()
+    assert splitter.feed(bytes(broken) + SENTENCES[0].encode() + b"\r\n") == [SENTENCES[0]]
+    assert splitter.take_frames() == [] and splitter.noise_bytes > 0
+
+
+def test_a_forged_length_holds_the_sentences_back_no_longer_than_its_bound():
+    # A sync and a length of 1016 bytes that never comes whole: the sentences behind it wait
+    # until the frame's bound, then come out.
+    forged = b"\xb5\x62\x01\x07" + (UBX_MAX_FRAME_BYTES - 8).to_bytes(2, "little")
+    tail = b"".join(s.encode() + b"\r\n" for s in SENTENCES)
+    assert len(forged) + len(tail) < UBX_MAX_FRAME_BYTES
+    splitter = _LineSplitter()
+    lines = splitter.feed(forged + tail)
+    lines += splitter.feed(b"\x00" * (UBX_MAX_FRAME_BYTES - len(forged) - len(tail)))
+    assert lines == SENTENCES and splitter.take_frames() == []
 
 
 @settings(max_examples=200, deadline=None)
@@ -66,7 +96,8 @@ def test_any_split_of_the_stream_gives_the_same_sentences(cuts):
     edges = [0, *sorted(cuts), len(STREAM)]
     for start, end in itertools.pairwise(edges):
         lines += splitter.feed(STREAM[start:end])
-    assert lines == SENTENCES and splitter.noise_bytes == UBX_BYTES
+    assert lines == SENTENCES and splitter.noise_bytes == NOISE_BYTES
+    assert splitter.take_frames() == FRAMES
 
 
 def test_a_line_without_a_sentence_is_noise_and_a_bad_sentence_is_passed_on():
@@ -80,11 +111,12 @@ def test_a_line_without_a_sentence_is_noise_and_a_bad_sentence_is_passed_on():
     )
 
 
-def test_text_inside_a_packet_that_reads_as_a_line_is_handed_on_for_the_parser_to_reject():
-    # UBX-INF carries ASCII: "$x,1" then LF is a line to the splitter; no checksum rejects it.
+def test_text_inside_a_whole_frame_is_no_line():
+    # UBX-INF carries ASCII: "$x,1" then LF inside a frame whose checksum holds.
     splitter = _LineSplitter()
-    lines = splitter.feed(ubx(0x04, 0x02, b"$x,1\n") + SENTENCES[0].encode() + b"\r\n")
-    assert lines[-1] == SENTENCES[0] and len(lines) == 2
+    info = ubx(0x04, 0x02, b"$x,1\n")
+    assert splitter.feed(info + SENTENCES[0].encode() + b"\r\n") == [SENTENCES[0]]
+    assert splitter.take_frames() == [info] and splitter.noise_bytes == 0
 
 
 def test_the_serial_source_recovers_every_sentence_from_a_pty():
@@ -110,4 +142,4 @@ def test_the_serial_source_recovers_every_sentence_from_a_pty():
     finally:
         pty.close()
     assert got == SENTENCES
-    assert source._splitter.noise_bytes == UBX_BYTES
+    assert source._splitter.noise_bytes == NOISE_BYTES

@@ -33,6 +33,18 @@ class NmeaRejected(Exception):
         self.reason = reason
 
 
+class UbxRejected(Exception):
+    """One UBX message was rejected; ``reason`` is the counter it goes to (``ubx_<reason>``)."""
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+
+
+class UbxUnavailable(CanspoofdError):
+    """UBX messages arrived, and pyubx2, which decodes them, is not installed."""
+
+
 class FrameRejected(Exception):
     """One CAN frame was rejected; ``reason`` is the counter it goes to."""
 

@@ -35,11 +35,14 @@ from canspoofd.core.pipeline import (
     Method,
     Pipeline,
     Verdict,
+    manoeuvre,
 )
 from canspoofd.core.repeats import RepeatFilter
-from canspoofd.errors import FrameRejected, NmeaRejected
+from canspoofd.core.ubx import JAMMING, SPOOFING, decode_ubx
+from canspoofd.errors import FrameRejected, NmeaRejected, UbxRejected
 from canspoofd.model.events import (
     Calibration,
+    Disagreement,
     Event,
     Figure,
     GpsLost,
@@ -47,6 +50,7 @@ from canspoofd.model.events import (
     IntegrityReason,
     LatLon,
     Position,
+    ReceiverReport,
     SpoofingCleared,
     SpoofingDetected,
     Started,
@@ -54,7 +58,14 @@ from canspoofd.model.events import (
 )
 from canspoofd.model.geo import LocalFrame, heading_to_course_deg
 from canspoofd.model.profile import VehicleProfile
-from canspoofd.model.samples import CanSample, GpsFix, SpeedSample
+from canspoofd.model.samples import (
+    CanSample,
+    GpsFix,
+    JammingFlag,
+    ReceiverStatus,
+    SpeedSample,
+    SpoofingFlag,
+)
 
 # The methods' and detectors' names are canspoofd.core.pipeline's: offered here too, beside the
 # engine that takes them.
@@ -84,6 +95,12 @@ NOT_BAD = frozenset(
 # day ahead, a spoofer's clock, a bus clock gone elsewhere): the NMEA reader's own bound on an
 # unconfirmed jump. A real pause of both logs costs one fix; a push of less is tested like any fix.
 MAX_FIX_LEAD_S = MAX_UNCONFIRMED_TIME_JUMP_S
+# An alarm on the receiver's own word may not clear until it has stopped saying so this long:
+# three of its 1 Hz integrity messages missed or calm.
+RECEIVER_HOLD_S = 3.0
+# The receiver's word that raises an alarm: spoofing indicated (2 of SPOOFING's levels) or worse,
+# or critical jamming (3 of JAMMING's).
+RECEIVER_GATE = 2
 # Samples in a row, each in order, behind the bus's clock that make it the bus's clock: a quarter
 # of a second of one 100 Hz signal, and more than a forger's few lines (each alone is
 # time_backwards).
@@ -229,6 +246,10 @@ class Engine:
         self.last_fix_suspect = False  # over the threshold, not (yet) an alarm
         self._suspect_reason: IntegrityReason = "fix_failed_test"
         self.integrity = IntegrityMonitor()
+        # The receiver's latest word on spoofing and on jamming (UBX), each with its time.
+        self._receiver_spoofing: tuple[SpoofingFlag, float] | None = None
+        self._receiver_jamming: tuple[JammingFlag, float] | None = None
+        self._jam_indicator: int | None = None
         self._last_position_time = -math.inf
         self._latest_input = -math.inf  # the latest time any accepted input carried
         self._held: CanSample | None = None  # a sample far ahead, until the next one confirms it
@@ -402,6 +423,91 @@ class Engine:
         self._ledger["sentence_fix"] += 1
         return self.feed_fix(fix)
 
+    def feed_ubx(self, frame: bytes, time: float) -> list[Event]:
+        """One whole UBX frame from the GPS port, received at ``time``: an integrity message is
+        the receiver's own word (``feed_receiver``), any other is counted and left.
+
+        Raises ``UbxUnavailable`` without pyubx2, for the shell to say once.
+        """
+        self.counts["ubx_frames"] += 1
+        if not math.isfinite(time):
+            self._reject_input("ubx", "ubx", "non_finite", repr(time))
+            return []
+        try:
+            status = decode_ubx(frame, time)
+        except UbxRejected as exc:
+            self._reject_input("ubx", "ubx", exc.reason, str(exc))
+            return []
+        if status is None:
+            self._ledger["ubx_other"] += 1
+            return []
+        self._ledger["ubx_status"] += 1
+        return self.feed_receiver(status)
+
+    def feed_receiver(self, status: ReceiverStatus) -> list[Event]:
+        """The receiver's own integrity flags. Spoofing indicated or affirmed, or critical
+        jamming, raise an alarm of their own (test ``receiver``) and hold any alarm from
+        clearing until ``RECEIVER_HOLD_S`` after the receiver last said so. Its "no spoofing"
+        changes nothing: a spoofer can make a receiver say that too."""
+        self.counts["receiver_status"] += 1
+        if status.spoofing is not None:
+            self._receiver_spoofing = (status.spoofing, status.time)
+        if status.jamming is not None:
+            self._receiver_jamming = (status.jamming, status.time)
+        if status.jam_indicator is not None:
+            self._jam_indicator = status.jam_indicator
+        level = max(
+            SPOOFING.index(status.spoofing) if status.spoofing is not None else 0,
+            JAMMING.index(status.jamming) if status.jamming == "critical" else 0,
+        )
+        if level < RECEIVER_GATE:
+            return []
+        self.counts["receiver_alarming"] += 1
+        detector = self.detector
+        detector.hold_until = max(detector.hold_until, status.time + RECEIVER_HOLD_S)
+        if detector.latched:
+            return []
+        if self.last_fix is None or self.frame is None:
+            self.counts["receiver_alarming_before_a_fix"] += 1
+            return []
+        fix = self.last_fix
+        self.pipeline.alarm(status.time, "receiver", float(level), float(RECEIVER_GATE))
+        predicted = self.reconstruction_at(status.time)
+        gps_x, gps_y = self.frame.to_xy(fix.lat_deg, fix.lon_deg)
+        if predicted is None:
+            predicted = Pose(gps_x, gps_y, 0.0)
+        distance = math.hypot(predicted.x_m - gps_x, predicted.y_m - gps_y)
+        self.counts["alerts"] += 1
+        self.counts["spoofing_detected"] += 1
+        alarm = SpoofingDetected(
+            time=status.time,
+            gps=LatLon(fix.lat_deg, fix.lon_deg),
+            reconstructed=LatLon(*self.frame.to_latlon(predicted.x_m, predicted.y_m)),
+            distance_m=distance,
+            method=self.method,
+            detector=self.detector_name,
+            test="receiver",
+            statistic=float(level),
+            gate=float(RECEIVER_GATE),
+            disagreement=Disagreement(
+                manoeuvre=manoeuvre(self.integrator.speed_mps, self.integrator.yaw_rate_rad_per_s)
+            ),
+            receiver=self._receiver_report(status.time),
+        )
+        return [alarm, *self._observe_integrity(status.time)]
+
+    def _receiver_report(self, time: float) -> ReceiverReport | None:
+        spoofing, jamming = self._receiver_spoofing, self._receiver_jamming
+        if spoofing is None and jamming is None:
+            return None
+        return ReceiverReport(
+            spoofing=spoofing[0] if spoofing is not None else "unknown",
+            jamming=jamming[0] if jamming is not None else "unknown",
+            jam_indicator=self._jam_indicator,
+            spoofing_age_s=time - spoofing[1] if spoofing is not None else None,
+            jamming_age_s=time - jamming[1] if jamming is not None else None,
+        )
+
     def feed_fix(self, fix: GpsFix) -> list[Event]:
         events = self._feed_fix(fix)
         if self.last_fix is fix:  # taken, not rejected: the integrity state sees what it showed
@@ -560,6 +666,12 @@ class Engine:
                 - led["sentence_rejected"]
             ),
             "fixes": led["fix_in"] - self.counts["fixes"] - led["fix_rejected"],
+            "ubx": (
+                self.counts["ubx_frames"]
+                - led["ubx_status"]
+                - led["ubx_other"]
+                - led["ubx_rejected"]
+            ),
         }
 
     # -- state ----------------------------------------------------------------------------
@@ -692,7 +804,7 @@ class Engine:
         if event is None:
             return []
         self.counts[f"state_{event.state.lower()}"] += 1
-        return [event]
+        return [replace(event, receiver=self._receiver_report(time))]
 
     def _integrity_condition(self, time: float) -> Condition:
         """What the inputs so far call for (``core.integrity``)."""
@@ -748,6 +860,7 @@ class Engine:
                     statistic=self.detector.statistic,
                     gate=self.detector.gate,
                     disagreement=self.pipeline.disagreement(fix),
+                    receiver=self._receiver_report(fix.time),
                 )
             ]
         self.counts["spoofing_cleared"] += 1
@@ -760,6 +873,7 @@ class Engine:
                 method=self.method,
                 detector=self.detector_name,
                 reason=self.pipeline.clear_reason(),
+                receiver=self._receiver_report(fix.time),
             )
         ]
 

@@ -82,6 +82,9 @@ class Detector(Protocol):
     @property
     def threshold_m(self) -> float | None: ...  # a fixed distance threshold, if the rule has one
 
+    # No clearing before this time: the receiver's own alarm stands while it says so.
+    hold_until: float
+
 
 @dataclass(frozen=True, slots=True)
 class FixTest:
@@ -128,6 +131,10 @@ class Pipeline(Protocol):
     def learned(self) -> dict[str, Figure]:
         """What the pipeline has learned of the car so far, by figure (empty: it learns nothing)."""
         ...
+
+    def alarm(self, time: float, test: str, statistic: float, gate: float) -> None:
+        """Latch the alarm on evidence other than the fixes' (the receiver's own flags), as if a
+        fix at ``time`` had raised it: from here GPS teaches nothing until the alarm clears."""
 
     def restart(self) -> None:
         """Nobody knows how the car moved meanwhile (CAN broke off): start again from fixes."""

@@ -33,6 +33,7 @@ from canspoofd import __version__
 from canspoofd.core.decode import FrameDecoder
 from canspoofd.core.engine import DEFAULT_DETECTOR, DetectorName, Engine, Method
 from canspoofd.core.online_calibration import OnlineCalibrator
+from canspoofd.errors import UbxUnavailable
 from canspoofd.learn.state_file import (
     StateLoad,
     load_state,
@@ -193,6 +194,7 @@ class Daemon:
         # even though the engine has not latched.
         self.sinks: list[Sink] = []  # the JSON-event sinks
         self.internal_errors = 0
+        self.ubx_undecoded = 0  # UBX frames left undecoded: pyubx2 is not installed
         self.sink_failures: Counter[str] = (
             Counter()
         )  # per sink class: a broken sink must not flood the log
@@ -258,6 +260,20 @@ class Daemon:
                 self._sink_failed("NmeaOut")
         self.publish(events)
 
+    def on_ubx(self, frame: bytes, received: float) -> None:
+        try:
+            events = self.engine.feed_ubx(frame, received)
+        except UbxUnavailable as exc:
+            self.ubx_undecoded += 1
+            if self.ubx_undecoded == 1:
+                self.log.warning("ubx_undecoded", error=str(exc))
+            return
+        except Exception as exc:
+            self._internal_error("ubx", exc)
+            return
+        self._update_trust()
+        self.publish(events)
+
     def _on_reject(self, source: str, reason: str, detail: str, count: int) -> None:
         self.rejections += 1
         self._reject_log(source, reason, detail, count)
@@ -319,6 +335,7 @@ class Daemon:
                     self.on_line,
                     backoff=cfg.gps_backoff,
                     stamp=self.receive_clock.now,
+                    on_ubx=self.on_ubx,
                 )
             )
             if cfg.log_events:
@@ -528,6 +545,8 @@ class Daemon:
                 extra.update(
                     gps_noise_bytes=self.gps.noise_bytes, gps_noise_lines=self.gps.noise_lines
                 )
+            if isinstance(self.gps, SerialNmeaSource):
+                extra.update(gps_ubx_frames=self.gps.ubx_frames, ubx_undecoded=self.ubx_undecoded)
             if isinstance(self.gps, GpsdSource):
                 extra.update(gpsd_messages=self.gps.gpsd_messages, gpsd_errors=self.gps.gpsd_errors)
         if self.alerts is not None:

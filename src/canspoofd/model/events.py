@@ -11,6 +11,8 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Any, ClassVar, Literal
 
+from canspoofd.model.samples import JammingFlag, SpoofingFlag
+
 # What the car was doing, from CAN (its speed and yaw rate), as an alarm reports it.
 Manoeuvre = Literal["stopped", "straight", "turning left", "turning right"]
 
@@ -81,14 +83,30 @@ class Disagreement:
 
 
 @dataclass(frozen=True, slots=True)
+class ReceiverReport:
+    """What the receiver itself said last of its signals (u-blox UBX, ``core.ubx``): its
+    spoofing and jamming flags, its jamming indicator (0-255), and how old each word was at the
+    event (None: it never said)."""
+
+    spoofing: SpoofingFlag = "unknown"
+    jamming: JammingFlag = "unknown"
+    jam_indicator: int | None = None
+    spoofing_age_s: float | None = None
+    jamming_age_s: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
 class SpoofingDetected(Event):
     """GPS disagreed with the car: where each said it was, and the test that failed.
 
     ``test`` is the paper's ``distance`` (``statistic`` and ``gate`` in metres), or one of the
     consistency tests: ``position``, ``horizon``, ``speed``, ``course``, ``clock`` (a normalised
     innovation squared against its chi-square gate), or ``position_window``, ``speed_window``,
-    ``course_window`` (their sum over the window, against the summed gate). ``disagreement``
-    says what the test compared in metres, m/s, degrees or seconds, and what the car was doing.
+    ``course_window`` (their sum over the window, against the summed gate), or ``receiver``: the
+    receiver itself said spoofing (``statistic`` 2 indicated, 3 affirmed) or critical jamming
+    (3), against a gate of 2. ``disagreement`` says what the test compared in metres, m/s,
+    degrees or seconds, and what the car was doing; ``receiver`` what the receiver said, if it
+    says anything (UBX).
     """
 
     kind: ClassVar[str] = "spoofing_detected"
@@ -101,6 +119,7 @@ class SpoofingDetected(Event):
     statistic: float = 0.0
     gate: float = 0.0
     disagreement: Disagreement = Disagreement()
+    receiver: ReceiverReport | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -131,6 +150,7 @@ class SpoofingCleared(Event):
     method: str = ""
     detector: str = ""
     reason: ClearReason = ClearReason()
+    receiver: ReceiverReport | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -211,6 +231,7 @@ class IntegrityState(Event):
     previous: IntegrityStateName = "UNKNOWN"
     mavlink: int = 0
     reason: IntegrityReason = "no_fix_tested"
+    receiver: ReceiverReport | None = None
 
 
 @dataclass(frozen=True, slots=True)

@@ -7,6 +7,7 @@ its receive time live. Units are SI and in the field names.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 
 @dataclass(frozen=True, slots=True)
@@ -40,3 +41,19 @@ class GpsFix:
 
 
 CanSample = SpeedSample | SteeringSample
+
+# What a receiver says of its own signals (u-blox UBX), worst last.
+SpoofingFlag = Literal["unknown", "none", "indicated", "affirmed"]
+JammingFlag = Literal["unknown", "ok", "warning", "critical"]
+
+
+@dataclass(frozen=True, slots=True)
+class ReceiverStatus:
+    """One integrity message of the receiver's: its spoofing and jamming flags (``None``: this
+    message does not say) and its jamming indicator (0-255, MON-HW / MON-RF)."""
+
+    time: float
+    message: str  # the UBX message: NAV-STATUS, SEC-SIG, MON-HW or MON-RF
+    spoofing: SpoofingFlag | None = None
+    jamming: JammingFlag | None = None
+    jam_indicator: int | None = None

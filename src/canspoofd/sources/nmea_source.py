@@ -43,6 +43,7 @@ from canspoofd.sources.logs import SentenceRecord, read_nmea_file
 from canspoofd.sources.supervisor import DEFAULT_BACKOFF, Backoff, Sleep, SourceState, Supervisor
 
 LineHandler = Callable[[str, float], None]  # (line, receive time in UNIX seconds)
+FrameHandler = Callable[[bytes, float], None]  # (a whole UBX frame, receive time)
 Stamp = Callable[[], float]  # the receive time now, in UNIX seconds (ReceiveClock.now)
 
 # An NMEA sentence is at most 82 characters; this much without a newline is noise (a wrong
@@ -55,32 +56,48 @@ MAX_FILE_GAP_S = 10.0
 
 
 class _LineSplitter:
-    """Bytes from the port to NMEA lines; whatever is not a sentence is counted as noise.
+    """Bytes from the port to NMEA lines and UBX frames; whatever is neither is counted as noise.
 
     A sentence starts at '$' (or '!', encapsulation) and ends at CR LF (NMEA 0183
     section 5.3), and is printable ASCII. Receivers put binary protocols on the
-    same port (u-blox UBX: 0xB5 0x62, class, id, length, payload, checksum),
-    whose bytes may hold '\n' and '$'; so a line is taken from its last start
+    same port. A u-blox UBX frame (sync 0xB5 0x62, class, id, little-endian length,
+    payload, 8-bit Fletcher checksum over class to payload: u-blox M8 protocol
+    specification, UBX-13003221, section 32.4) whose checksum holds is taken out
+    whole, even where its payload holds '\n' or '$', and kept for ``take_frames``.
+    Other binary may hold '\n' and '$' too; so a line is taken from its last start
     delimiter, and what comes before it, a line without one, or one that is not
     printable is noise. ``noise_bytes`` counts every byte that is neither in a
-    line handed on nor its line end, ``noise_lines`` the lines and overflows
-    that held any.
+    line or frame handed on nor its line end, ``noise_lines`` the lines and
+    overflows that held any; ``ubx_frames`` the frames taken.
     """
 
     def __init__(self) -> None:
         self._buffer = bytearray()
+        self._frames: list[bytes] = []
+        self._scan_from = 0  # a UBX sync before this offset is known not to start a frame
         self.noise_bytes = 0
         self.noise_lines = 0
+        self.ubx_frames = 0
 
     def feed(self, data: bytes) -> list[str]:
         self._buffer += data
         lines: list[str] = []
-        while (end := self._buffer.find(b"\n")) >= 0:
+        while True:
+            end = self._buffer.find(b"\n")
+            sync = self._buffer.find(UBX_SYNC, self._scan_from)
+            if sync >= 0 and (end < 0 or sync < end):
+                taken = self._frame_at(sync)
+                if taken is None:
+                    break  # a frame not yet whole: wait for the rest
+                if taken:
+                    continue
+            if end < 0:
+                break
             raw = bytes(self._buffer[:end])
-            del self._buffer[: end + 1]
+            self._drop(end + 1)
             if (line := self._sentence(raw)) is not None:
                 lines.append(line)
-        if len(self._buffer) > MAX_LINE_BYTES:
+        if len(self._buffer) > MAX_LINE_BYTES + UBX_MAX_FRAME_BYTES:
             # No line end this long: keep a sentence that may have begun, drop the rest as noise.
             start = _last_start(self._buffer)
             cut = (
@@ -89,8 +106,39 @@ class _LineSplitter:
                 else len(self._buffer)
             )
             self._noise(cut)
-            del self._buffer[:cut]
+            self._drop(cut)
         return lines
+
+    def take_frames(self) -> list[bytes]:
+        """The UBX frames split out since the last call, in order."""
+        frames, self._frames = self._frames, []
+        return frames
+
+    def _frame_at(self, sync: int) -> bool | None:
+        """Take the UBX frame at ``sync``: True if taken, False if it is none, None if the bytes
+        so far cannot tell."""
+        buffer = self._buffer
+        if len(buffer) < sync + 6:
+            return None
+        size = 8 + (buffer[sync + 4] | buffer[sync + 5] << 8)
+        if size > UBX_MAX_FRAME_BYTES:
+            self._scan_from = sync + 1
+            return False
+        if len(buffer) < sync + size:
+            return None
+        frame = bytes(buffer[sync : sync + size])
+        if _fletcher(frame[2:-2]) != frame[-2:]:
+            self._scan_from = sync + 1
+            return False
+        self._noise(sync)  # what came before the frame on its line: no sentence ends there
+        self._drop(sync + size)
+        self._frames.append(frame)
+        self.ubx_frames += 1
+        return True
+
+    def _drop(self, count: int) -> None:
+        del self._buffer[:count]
+        self._scan_from = max(0, self._scan_from - count)
 
     def _sentence(self, raw: bytes) -> str | None:
         """The sentence ending a line (``raw``, without its LF), or None."""
@@ -110,7 +158,26 @@ class _LineSplitter:
             self.noise_lines += 1
 
     def reset(self) -> None:
-        self._buffer.clear()  # a half line from before an unplug would corrupt the next sentence
+        # A half line from before an unplug would corrupt the next sentence.
+        self._buffer.clear()
+        self._frames.clear()
+        self._scan_from = 0
+
+
+UBX_SYNC = b"\xb5\x62"
+# The largest UBX frame taken whole. The messages canspoofd reads are under 100 bytes; a longer
+# one (RXM-RAWX, NAV-SAT with many satellites) is noise, and waiting for more would hold back
+# the sentences behind a forged length.
+UBX_MAX_FRAME_BYTES = 1024
+
+
+def _fletcher(body: bytes) -> bytes:
+    """The UBX checksum: 8-bit Fletcher over class, id, length and payload."""
+    ck_a = ck_b = 0
+    for byte in body:
+        ck_a = (ck_a + byte) & 0xFF
+        ck_b = (ck_b + ck_a) & 0xFF
+    return bytes((ck_a, ck_b))
 
 
 _PRINTABLE = re.compile(rb"[\x20-\x7e]+")
@@ -154,10 +221,12 @@ class SerialNmeaSource:
         sleep: Sleep = asyncio.sleep,
         check_period_s: float = 1.0,
         stamp: Stamp | None = None,
+        on_ubx: FrameHandler | None = None,
     ) -> None:
         self.path = path
         self.baud = baud
         self._on_line = on_line
+        self._on_ubx = on_ubx
         self._stamp: Stamp = stamp or ReceiveClock().now
         self._check_period_s = check_period_s
         self._log = get_logger("gps", port=path)
@@ -188,6 +257,11 @@ class SerialNmeaSource:
     @property
     def reconnects(self) -> int:
         return self.supervisor.reconnects
+
+    @property
+    def ubx_frames(self) -> int:
+        """Whole UBX frames split out of the stream."""
+        return self._splitter.ubx_frames
 
     @property
     def noise_bytes(self) -> int:
@@ -279,6 +353,14 @@ class SerialNmeaSource:
                 self._log.exception("gps_line_handler_failed")
             self._last_stamp = received
             received += 1e-6
+        # The frames of this read after its lines: both carry the read's stamp, and the engine
+        # orders nothing by a receiver's word.
+        for frame in self._splitter.take_frames():
+            if self._on_ubx is not None:
+                try:
+                    self._on_ubx(frame, received)
+                except Exception:
+                    self._log.exception("gps_ubx_handler_failed")
 
     def _device_gone(self) -> BaseException | None:
         try:
@@ -371,10 +453,12 @@ def open_gps_source(
     *,
     backoff: Backoff = DEFAULT_BACKOFF,
     stamp: Stamp | None = None,
+    on_ubx: FrameHandler | None = None,
 ) -> GpsSource:
     """A regular file is a recording to pace; anything else (a tty, a link to one) a serial port.
 
-    ``stamp`` gives each line its receive time (default: a ReceiveClock of its own)."""
+    ``stamp`` gives each line its receive time (default: a ReceiveClock of its own); a serial
+    port hands its whole UBX frames to ``on_ubx``."""
     try:
         is_file = stat.S_ISREG(os.stat(path).st_mode)
     except OSError:
@@ -386,6 +470,6 @@ def open_gps_source(
     ):
         source: GpsSource = NmeaFileSource(path, on_line, stamp=stamp)
     else:
-        source = SerialNmeaSource(path, baud, on_line, backoff=backoff, stamp=stamp)
+        source = SerialNmeaSource(path, baud, on_line, backoff=backoff, stamp=stamp, on_ubx=on_ubx)
     source.open()
     return source

@@ -161,6 +161,12 @@ class ConsistencyDetector:
     clear_reason: ClearReason = field(default_factory=ClearReason)
     # Fixes while latched at which the reconstruction no longer vouched for the car.
     unvouched_fixes: int = 0
+    hold_until: float = -math.inf  # no clearing before this time (the receiver's own alarm)
+
+    def latch(self, test: str, statistic: float, gate: float) -> None:
+        """An alarm raised on other evidence than these tests (the receiver's own flags)."""
+        self.latched, self.test, self.statistic, self.gate = True, test, statistic, gate
+        self._consistent_since = None
 
     def statistics(self, a: Assessment) -> dict[str, tuple[float, float]]:
         """Each test's statistic and gate for this fix."""
@@ -216,8 +222,7 @@ class ConsistencyDetector:
             value, gate = stats[name]
         if not self.latched:
             if failed:
-                self.latched, self.test, self.statistic, self.gate = True, name, value, gate
-                self._consistent_since = None
+                self.latch(name, value, gate)
                 return Verdict.DETECTED
             # Over a gate, not yet confirmed: neither an alarm nor a fix to steer by.
             return Verdict.SUSPECT if over else Verdict.TRUSTED
@@ -234,7 +239,7 @@ class ConsistencyDetector:
             self._consistent_since = a.time
         self._clear_tests.update(stats)
         self._clear_fixes += 1
-        if a.time - self._consistent_since >= self.clear_s:
+        if a.time - self._consistent_since >= self.clear_s and a.time >= self.hold_until:
             position = a.innovations.get("position")
             self.clear_reason = ClearReason(
                 tests=tuple(sorted(self._clear_tests)),

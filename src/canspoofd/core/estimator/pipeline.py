@@ -247,6 +247,10 @@ class EstimatorPipeline:
             "gps_latency_s": Figure(float(s[LAT]), math.sqrt(float(P[LAT, LAT]))),
         }
 
+    def alarm(self, time: float, test: str, statistic: float, gate: float) -> None:
+        """The filter stops taking fixes as the detector latches (``test`` reads it)."""
+        self.detector.latch(test, statistic, gate)
+
     def restart(self) -> None:
         """The filter starts again from the next fixes; its windows' innovations were another's."""
         self.estimator.reset()

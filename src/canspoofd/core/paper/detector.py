@@ -9,6 +9,7 @@ threshold.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from canspoofd.core.pipeline import Verdict
@@ -37,24 +38,30 @@ class PaperDetector:
     _under_since: float = 0.0
     latched: bool = False
     clear_reason: ClearReason = field(default_factory=ClearReason)
+    hold_until: float = -math.inf  # no clearing before this time (the receiver's own alarm)
+
+    def latch(self, test: str, statistic: float, gate: float) -> None:
+        """An alarm raised on other evidence than this rule's (the receiver's own flags)."""
+        self.latched, self._under, self.test, self.statistic, self.gate = (
+            True,
+            0,
+            test,
+            statistic,
+            gate,
+        )
 
     def update(self, ev: Evidence) -> Verdict:
         over = ev.distance_m > self.threshold_m
         if not self.latched:
             self._over = self._over + 1 if over else 0
             if self._over >= self.consecutive:
-                self.latched, self._under, self.statistic, self.gate = (
-                    True,
-                    0,
-                    ev.distance_m,
-                    self.threshold_m,
-                )
+                self.latch("distance", ev.distance_m, self.threshold_m)
                 return Verdict.DETECTED
             return Verdict.SUSPECT if over else Verdict.TRUSTED
         self._under = 0 if over else self._under + 1
         if self._under == 1:
             self._under_since = ev.time
-        if self._under >= self.clear_consecutive:
+        if self._under >= self.clear_consecutive and ev.time >= self.hold_until:
             self.latched, self._over = False, 0
             self.clear_reason = ClearReason(
                 tests=(self.test,),

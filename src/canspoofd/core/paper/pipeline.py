@@ -68,5 +68,9 @@ class PaperPipeline:
         """The paper's track learns nothing of the car (the online learner, when run, does)."""
         return {}
 
+    def alarm(self, time: float, test: str, statistic: float, gate: float) -> None:
+        self.detector.latch(test, statistic, gate)
+        self.reconstructor.freeze(time)
+
     def restart(self) -> None:
         self.reconstructor.reset()
