@@ -10,8 +10,9 @@ when the queue is full (a broker unreachable for long) the oldest line is droppe
 (``dropped``): the newest events are the ones a fleet wants, and the car's memory stays bounded.
 The latest state is kept apart from the queue and never dropped. A publisher task (``run``, on
 the daemon's asyncio loop; in replay ``MqttThread``, a thread with a loop of its own) connects
-with aiomqtt, sends the queue in order, and takes a line off only once the broker acknowledged
-it: a connection lost mid-send sends that line again on the next one (QoS 1 is at least once).
+with aiomqtt, hands the queue over in order with up to ``MAX_IN_FLIGHT`` lines awaiting their
+PUBACK, and takes a line off only once the broker acknowledged it: what a lost connection left
+unacknowledged goes again, in order, on the next one (QoS 1 is at least once).
 Connections are retried with the inputs' ``Backoff``, which starts again from its short wait
 only once a message went through on the new connection.
 
@@ -52,6 +53,8 @@ DEFAULT_FLUSH_TIMEOUT_S = 5.0
 KEEPALIVE_S = 30
 # How long one message may wait for its PUBACK before the connection is given up as stuck.
 PUBLISH_TIMEOUT_S = 10.0
+# Lines awaiting their PUBACK at once: paho's own default window (max_inflight_messages).
+MAX_IN_FLIGHT = 20
 # A broker back from an outage gets the queue within 30 s; a dead one costs an attempt per 30 s.
 MQTT_BACKOFF = Backoff(initial_s=1.0, max_s=30.0)
 MACHINE_ID = Path("/etc/machine-id")
@@ -255,7 +258,12 @@ class MqttPublisher:
         self._lock = threading.Lock()
         self._queue: deque[_Line] = deque()
         self._state: _Line | None = None  # the latest state event, until the broker has it
-        self._inflight: _Line | None = None  # the queue's line on the wire: never the one dropped
+        # On this connection: the queue's lines handed to the client and not yet acknowledged
+        # (never the ones dropped), the latest seq handed over, and the state line handed over.
+        self._inflight: set[int] = set()
+        self._sent_upto = 0
+        self._state_on_wire: _Line | None = None
+        self._send_error: BaseException | None = None
         self._seq = 0
         self._loop: asyncio.AbstractEventLoop | None = None
         self._loop_thread: int | None = None
@@ -294,7 +302,7 @@ class MqttPublisher:
 
     def _drop_oldest(self) -> None:
         # The line on the wire stays: it may be acknowledged, and must then be taken off, not lost.
-        index = 1 if self._queue[0] is self._inflight and len(self._queue) > 1 else 0
+        index = next((i for i, line in enumerate(self._queue) if line.seq not in self._inflight), 0)
         del self._queue[index]
         self.dropped += 1
         if worth_logging(self.dropped):
@@ -308,24 +316,39 @@ class MqttPublisher:
     # -- the sender (its loop) ------------------------------------------------------------
 
     def _next(self) -> tuple[_Line, str, bool] | None:
-        """What to send now: the retained state first (the newest news), then the oldest line."""
+        """What to send now: the latest state first (the newest news), then the oldest line not
+        yet handed over on this connection."""
         with self._lock:
-            if self._state is not None:
+            if self._state is not None and self._state is not self._state_on_wire:
+                self._state_on_wire = self._state
                 return self._state, self.state_topic, True
-            if self._queue:
-                self._inflight = self._queue[0]
-                return self._inflight, self.events_topic, False
+            for line in self._queue:  # the lines on the wire lead: at most MAX_IN_FLIGHT
+                if line.seq > self._sent_upto:
+                    self._sent_upto = line.seq
+                    self._inflight.add(line.seq)
+                    return line, self.events_topic, False
             return None
 
     def _acknowledged(self, line: _Line, retained: bool) -> None:
         with self._lock:
             self.sent += 1
-            self._inflight = None
             if retained:
                 if self._state is line:
                     self._state = None
-            elif self._queue and self._queue[0] is line:
+                return
+            self._inflight.discard(line.seq)
+            if self._queue and self._queue[0] is line:
                 self._queue.popleft()
+            elif line in self._queue:  # acknowledged out of order, or behind a dropped line
+                self._queue.remove(line)
+
+    def _connection_ended(self) -> None:
+        """What was on the wire unacknowledged goes again, from the queue's head, next time."""
+        with self._lock:
+            self._inflight.clear()
+            self._sent_upto = 0
+            self._state_on_wire = None
+            self._send_error = None
 
     async def run(self) -> NoReturn:
         """Connect, send, and reconnect with backoff; until cancelled."""
@@ -348,6 +371,8 @@ class MqttPublisher:
                     keepalive=KEEPALIVE_S,
                     timeout=PUBLISH_TIMEOUT_S,
                 ) as client:
+                    # aiomqtt warns past 10 calls awaiting their answer; ours are up to the window.
+                    client.pending_calls_threshold = MAX_IN_FLIGHT + 1
                     self.connected = True
                     self.connects += 1
                     self.log.info(
@@ -374,8 +399,7 @@ class MqttPublisher:
                     )
             finally:
                 self.connected = False
-                with self._lock:
-                    self._inflight = None
+                self._connection_ended()
             await asyncio.sleep(self.config.backoff.delay_s(self._attempt))
             self._attempt += 1
 
@@ -400,19 +424,48 @@ class MqttPublisher:
             pass
 
     async def _send_all(self, client: Any) -> NoReturn:
+        """Up to MAX_IN_FLIGHT lines awaiting their PUBACK at once, handed over in order: one
+        round trip per line would hold a cellular link to a few lines a second."""
+        window = asyncio.Semaphore(MAX_IN_FLIGHT)
+        publishing: set[asyncio.Task[None]] = set()
+        try:
+            while True:
+                await window.acquire()
+                line, topic, retained = await self._wait_next()
+                task = asyncio.create_task(self._publish_one(client, window, line, topic, retained))
+                publishing.add(task)
+                task.add_done_callback(publishing.discard)
+        finally:
+            for task in publishing:
+                task.cancel()
+            await asyncio.gather(*publishing, return_exceptions=True)
+
+    async def _wait_next(self) -> tuple[_Line, str, bool]:
         assert self._wake is not None
         while True:
+            self._wake.clear()  # before the look: a line put on after it sets it again
+            if self._send_error is not None:
+                raise self._send_error
             item = self._next()
-            while item is None:
-                self._wake.clear()
-                item = self._next()  # a line put on between the look and the clear
-                if item is None:
-                    await self._wake.wait()
-                    item = self._next()
-            line, topic, retained = item
+            if item is not None:
+                return item
+            await self._wake.wait()
+
+    async def _publish_one(
+        self, client: Any, window: asyncio.Semaphore, line: _Line, topic: str, retained: bool
+    ) -> None:
+        try:
             await client.publish(topic, line.payload, qos=1, retain=retained)
+        except Exception as exc:  # the connection's end: the sender raises it
+            if self._send_error is None:
+                self._send_error = exc
+            if self._wake is not None:
+                self._wake.set()
+        else:
             self._acknowledged(line, retained)
             self._attempt = 0  # a message went through: the next outage backs off from the start
+        finally:
+            window.release()
 
     async def flush(self, timeout_s: float = DEFAULT_FLUSH_TIMEOUT_S) -> bool:
         """Wait until the broker has every queued line (True), or ``timeout_s`` (False)."""
