@@ -121,6 +121,10 @@ def run(args: argparse.Namespace) -> int:
         specs = read_manifest(source, profile=profile, need_profile=need_profile)
     else:
         specs = discover(source, profile=profile, need_profile=need_profile, skip=out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CanspoofdError(f"cannot make the output folder {out}: {exc}") from None
     rows: list[DriveRow | None] = [None] * len(specs)
     tasks: list[ReplayTask] = []
     slots: list[int] = []
@@ -152,7 +156,6 @@ def run(args: argparse.Namespace) -> int:
             bar.done(row, task.input_bytes)
     bar.close()
     finished = [row for row in rows if row is not None]
-    out.mkdir(parents=True, exist_ok=True)
     (out / "summary.csv").write_text(summary_csv(finished))
     (out / "summary.md").write_text(summary_markdown(finished))
     if not args.quiet:
