@@ -68,7 +68,7 @@ from canspoofd.sinks.nmea_out import NmeaOut
 from canspoofd.sources.can_bus import BusFactory, CanSource, open_can_source
 from canspoofd.sources.clock import Clock, ReceiveClock
 from canspoofd.sources.gpsd import GpsdSource, is_gpsd_url, open_gpsd_source
-from canspoofd.sources.nmea_source import GpsSource, SerialNmeaSource, open_gps_source
+from canspoofd.sources.nmea_source import GpsSource, open_gps_source
 from canspoofd.sources.supervisor import DEFAULT_BACKOFF, Backoff
 
 DEFAULT_ALERT_SOCKET = Path("/run/canspoofd/alerts.sock")
@@ -536,19 +536,9 @@ class Daemon:
                 }
             )
         if self.gps is not None:
-            extra.update(
-                gps_lines=self.gps.lines,
-                gps_failures=self.gps.failures,
-                gps_reconnects=self.gps.reconnects,
-            )
-            if isinstance(self.gps, SerialNmeaSource | GpsdSource):
-                extra.update(
-                    gps_noise_bytes=self.gps.noise_bytes, gps_noise_lines=self.gps.noise_lines
-                )
-            if isinstance(self.gps, SerialNmeaSource):
-                extra.update(gps_ubx_frames=self.gps.ubx_frames, ubx_undecoded=self.ubx_undecoded)
-            if isinstance(self.gps, GpsdSource):
-                extra.update(gpsd_messages=self.gps.gpsd_messages, gpsd_errors=self.gps.gpsd_errors)
+            extra.update(self.gps.counters())
+        if self.ubx_undecoded:
+            extra.update(ubx_undecoded=self.ubx_undecoded)
         if self.alerts is not None:
             extra.update(
                 alert_clients_total=self.alerts.connected_total,

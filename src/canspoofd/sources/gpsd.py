@@ -140,6 +140,18 @@ class GpsdSource:
     def noise_lines(self) -> int:
         return self._splitter.noise_lines
 
+    def counters(self) -> dict[str, int]:
+        """This source's figures for the daemon's status, by name."""
+        return {
+            "gps_lines": self.lines,
+            "gps_failures": self.failures,
+            "gps_reconnects": self.reconnects,
+            "gps_noise_bytes": self.noise_bytes,
+            "gps_noise_lines": self.noise_lines,
+            "gpsd_messages": self.gpsd_messages,
+            "gpsd_errors": self.gpsd_errors,
+        }
+
     def open(self) -> None:
         """The first connect: a failure is a one-line SourceError and the daemon does not start."""
         try:

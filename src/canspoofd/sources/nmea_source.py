@@ -263,6 +263,17 @@ class SerialNmeaSource:
         """Whole UBX frames split out of the stream."""
         return self._splitter.ubx_frames
 
+    def counters(self) -> dict[str, int]:
+        """This source's figures for the daemon's status, by name."""
+        return {
+            "gps_lines": self.lines,
+            "gps_failures": self.failures,
+            "gps_reconnects": self.reconnects,
+            "gps_noise_bytes": self.noise_bytes,
+            "gps_noise_lines": self.noise_lines,
+            "gps_ubx_frames": self.ubx_frames,
+        }
+
     @property
     def noise_bytes(self) -> int:
         """Bytes on the port that were no sentence (a binary protocol, a wrong baud rate)."""
@@ -410,6 +421,14 @@ class NmeaFileSource:
         self.failures = 0
         self.reconnects = 0
         self.last_line_monotonic: float | None = None
+
+    def counters(self) -> dict[str, int]:
+        """This source's figures for the daemon's status, by name."""
+        return {
+            "gps_lines": self.lines,
+            "gps_failures": self.failures,
+            "gps_reconnects": self.reconnects,
+        }
 
     def open(self) -> None:
         self._records = read_nmea_file(self.path)  # SourceError if unreadable; read as it is played
