@@ -302,7 +302,10 @@ def run(args: argparse.Namespace) -> Result:
     alert_path = work / "alerts.sock"
     iface = MULTICAST_GROUP if args.bus == "udp_multicast" else VCAN
     can_interface = "udp_multicast" if args.bus == "udp_multicast" else "socketcan"
+    profiler = ["-m", "cProfile", "-o", str(args.cprofile)] if args.cprofile else []
     argv = [
+        sys.executable,
+        *profiler,
         str(CANSPOOFD),
         "--iface",
         iface,
@@ -493,6 +496,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--host-loop-s", type=float, default=None, help="the host's cpu loop")
     parser.add_argument("--loop-only", action="store_true", help="print the cpu loop's seconds")
     parser.add_argument("--prepare", action="store_true", help="simulate the drive, and stop")
+    parser.add_argument(
+        "--cprofile", type=Path, help="run the daemon under cProfile, its stats to this file"
+    )
     args = parser.parse_args(argv)
     if args.prepare:
         simulated_drive(drive_s(args), args.seed)
