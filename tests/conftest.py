@@ -10,6 +10,9 @@ xdist worker), so the fast tier cannot silently stop touching a part of the code
 from __future__ import annotations
 
 import asyncio
+import os
+import shutil
+import socket
 import sys
 import time
 from collections.abc import Iterable
@@ -40,6 +43,34 @@ def require_shared_data() -> None:
     """Skip the calling test when ../shared/data is not beside the checkout (a user's clone)."""
     if not (RAV4 / "can0.log").exists():
         pytest.skip(f"real drives not found at {SHARED_DATA} (only in the development workspace)")
+
+
+def services_required() -> bool:
+    """In CI (``CI=true``, or ``CANSPOOFD_REQUIRE_SERVICES=1`` as .ci/run sets) a real component
+    a test needs must be there: its absence fails the test instead of skipping it."""
+    return os.environ.get("CI", "").lower() == "true" or (
+        os.environ.get("CANSPOOFD_REQUIRE_SERVICES") == "1"
+    )
+
+
+def service_binary(name: str, package: str | None = None) -> str:
+    """The path of a real service's binary (gpsd, mosquitto); skip without it, fail in CI."""
+    found = shutil.which(name) or next(
+        (str(p) for p in (Path("/usr/sbin") / name, Path("/usr/bin") / name) if p.exists()), None
+    )
+    if found is None:
+        message = f"{name} is not installed (Debian: apt-get install {package or name})"
+        if services_required():
+            pytest.fail(f"{message}, and CI requires it (.ci/run installs it)")
+        pytest.skip(message)
+    return found
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on now."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
 
 
 @pytest.fixture

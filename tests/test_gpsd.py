@@ -4,7 +4,7 @@ The last two tests run Debian's gpsd (3.22 here), started by the test on a free 
 control socket in a temporary directory: one on the daemon's --nmea-out pty, read back as TPV (mode
 2/3 while trusted, status 5 = dead reckoning once the GPS jumps); one on a pty fed with the
 attack_jump fixture, which the daemon reads through gpsd and detects. They skip without gpsd,
-unless CANSPOOFD_REQUIRE_SERVICES=1 (CI), where that is a failure.
+unless in CI (``conftest.services_required``), where that is a failure.
 """
 
 from __future__ import annotations
@@ -12,7 +12,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
-import os
 import shutil
 import socket
 import subprocess
@@ -39,7 +38,7 @@ from canspoofd.sources.gpsd import (
     watch_command,
 )
 from canspoofd.sources.supervisor import Backoff, SourceState
-from conftest import wait_for
+from conftest import free_port, service_binary, wait_for
 from test_daemon_live import Pty, StraightDrive, fast_profile
 from test_faults import (
     SteppingClock,
@@ -50,21 +49,9 @@ from test_faults import (
 )
 from test_nmea_out import FRAME
 
-GPSD = shutil.which("gpsd") or ("/usr/sbin/gpsd" if os.path.exists("/usr/sbin/gpsd") else None)
-
 
 def require_gpsd() -> str:
-    if GPSD is None:
-        if os.environ.get("CANSPOOFD_REQUIRE_SERVICES") == "1":
-            pytest.fail("gpsd is not installed (apt-get install gpsd) and CI requires it")
-        pytest.skip("gpsd is not installed (apt-get install gpsd)")
-    return GPSD
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
+    return service_binary("gpsd")
 
 
 @contextlib.contextmanager

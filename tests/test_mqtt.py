@@ -1,7 +1,7 @@
 """MQTT out against a real mosquitto, started per test on a free port with its config in tmp.
 
 The messages are read back with paho-mqtt's own client, not ours. Without mosquitto the broker
-tests skip, unless CANSPOOFD_REQUIRE_SERVICES=1 (CI), where they fail.
+tests skip, unless in CI (``conftest.services_required``), where they fail.
 """
 
 from __future__ import annotations
@@ -10,7 +10,6 @@ import asyncio
 import contextlib
 import getpass
 import json
-import os
 import shutil
 import signal
 import socket
@@ -43,7 +42,7 @@ from canspoofd.sinks.mqtt import (
     parse_mqtt_url,
 )
 from canspoofd.sources.supervisor import Backoff
-from conftest import FIXTURES, PROFILES, wait_for
+from conftest import FIXTURES, PROFILES, free_port, service_binary, wait_for
 from test_daemon_live import Pty, StraightDrive, fast_profile
 
 CANSPOOFD = Path(sys.executable).with_name("canspoofd")
@@ -53,22 +52,7 @@ WAIT_S = 20.0
 
 
 def service(name: str) -> str:
-    """The binary's path; skip without it, fail under CANSPOOFD_REQUIRE_SERVICES=1."""
-    found = shutil.which(name) or next(
-        (str(p) for p in (Path("/usr/sbin") / name, Path("/usr/bin") / name) if p.exists()), None
-    )
-    if found is None:
-        message = f"{name} is not installed (Debian: apt install mosquitto)"
-        if os.environ.get("CANSPOOFD_REQUIRE_SERVICES") == "1":
-            pytest.fail(message + "; CANSPOOFD_REQUIRE_SERVICES=1 requires it")
-        pytest.skip(message)
-    return found
-
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
+    return service_binary(name, "mosquitto")
 
 
 class Broker:
