@@ -41,6 +41,7 @@ IMPORT_STEPS = (
     ("cantools", "import cantools"),
     ("pynmea2 + structlog", "import pynmea2, structlog"),
     ("canspoofd.live.daemon", "import canspoofd.live.daemon"),
+    ("canspoofd.cli", "import canspoofd.cli"),  # what the entry point loads: every subcommand
 )
 
 
