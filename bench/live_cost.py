@@ -60,6 +60,7 @@ CACHE = Path(os.environ.get("CANSPOOFD_BENCH_CACHE", "/tmp/canspoofd-bench"))
 MULTICAST_GROUP = "239.74.163.2"  # python-can's default IPv4 group for udp_multicast
 VCAN = "vcan0"
 FILLER_ID = "7E0"  # not one the demo profile decodes
+FILLER_GAP_MS = 10.0
 GOAL_CPU_PERCENT = 2.0
 GOAL_P99_MS = 5.0
 JUMP_CYCLE_S = 90.0
@@ -340,10 +341,10 @@ def run(args: argparse.Namespace) -> Result:
         i_can = i_gps = 0
         filler: subprocess.Popen[bytes] | None = None
         if filler_per_s > 0:
-            gap_ms = 1000.0 / filler_per_s
-            filler = subprocess.Popen(
-                ["cangen", VCAN, "-g", f"{gap_ms:.4f}", "-I", FILLER_ID, "-L", "8", "-D", "i"]
-            )
+            # Bursts every 10 ms: a TCG guest cannot sleep a quarter of a millisecond per frame.
+            burst = max(1, round(filler_per_s * FILLER_GAP_MS / 1000.0))
+            cangen = ["cangen", VCAN, "-g", f"{FILLER_GAP_MS:g}", "-c", str(burst), "-p", "10"]
+            filler = subprocess.Popen([*cangen, "-I", FILLER_ID, "-L", "8", "-D", "i"])
         cpu_start = cpu_end = 0
         bus_start = bus_end = 0
         wall_start = wall_end = 0.0
