@@ -21,6 +21,7 @@ import os
 import re
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -69,20 +70,52 @@ def drive(duration_s: float) -> Path:
     return prefix
 
 
-def peak_of(argv: list[str]) -> tuple[float, float, int, str]:
-    """Peak RSS (MB), CPU seconds and exit status of a child, and its stderr's last line."""
-    proc = subprocess.Popen(
-        argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=REPO
-    )
-    assert proc.stderr is not None
-    err = proc.stderr.read()
-    _, status, usage = os.wait4(proc.pid, 0)
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    last = err.strip().splitlines()[-1] if err.strip() else ""
+def read_fraction(pid: int, log: Path) -> float | None:
+    """How far into ``log`` the process has read (its descriptor's offset), or None."""
+    try:
+        for fd in Path(f"/proc/{pid}/fd").iterdir():
+            if os.readlink(fd) == str(log):
+                info = Path(f"/proc/{pid}/fdinfo/{fd.name}").read_text()
+                return int(info.split()[1]) / log.stat().st_size
+    except OSError:
+        pass
+    return None
+
+
+def peak_of(
+    argv: list[str], log: Path, time_limit_s: float | None
+) -> tuple[float, float, int, str]:
+    """Peak RSS (MB), CPU seconds and exit status of a child, and its stderr's last line. A child
+    still running after ``time_limit_s`` is stopped: its peak so far (VmHWM) is returned, with how
+    far into the log it had read as the status."""
+    with tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=err, text=True, cwd=REPO)
+        start = time.monotonic()
+        while time_limit_s is not None and proc.poll() is None:
+            if time.monotonic() - start > time_limit_s:
+                hwm_kb = next(
+                    int(line.split()[1])
+                    for line in Path(f"/proc/{proc.pid}/status").read_text().splitlines()
+                    if line.startswith("VmHWM:")
+                )
+                fraction = read_fraction(proc.pid, log)
+                cpu = sum(int(f) for f in Path(f"/proc/{proc.pid}/stat").read_text().split()[13:15])
+                proc.kill()
+                proc.wait()
+                where = "?" if fraction is None else f"{100 * fraction:.0f} %"
+                return hwm_kb / 1024.0, cpu / os.sysconf("SC_CLK_TCK"), -1, f"stopped at {where}"
+            time.sleep(1.0)
+        _, status, usage = os.wait4(proc.pid, 0)
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        err.seek(0)
+        text = err.read().strip()
+    last = text.splitlines()[-1] if text else ""
     return usage.ru_maxrss / 1024.0, usage.ru_utime + usage.ru_stime, proc.returncode, last
 
 
-def replay_peak(duration_s: float, auto: bool) -> tuple[float, float, int, str]:
+def replay_peak(
+    duration_s: float, auto: bool, time_limit_s: float | None
+) -> tuple[float, float, int, str]:
     prefix = drive(duration_s)
     argv = [
         str(CANSPOOFD),
@@ -96,7 +129,7 @@ def replay_peak(duration_s: float, auto: bool) -> tuple[float, float, int, str]:
         "--quiet",
         *(["--gps-offset", "auto"] if auto else []),
     ]
-    return peak_of(argv)
+    return peak_of(argv, prefix.with_suffix(".log"), time_limit_s)
 
 
 def import_breakdown() -> list[tuple[str, float]]:
@@ -149,6 +182,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--soak-hours", type=float, default=0.35, help="one 20-minute trip")
     parser.add_argument("--no-soak", dest="soak", action="store_false")
     parser.add_argument("--offset", choices=("both", "none", "auto"), default="both")
+    parser.add_argument(
+        "--time-limit-s",
+        type=float,
+        help="stop a replay running longer, and report its peak so far and how far it read",
+    )
     parser.add_argument("--no-imports", dest="imports", action="store_false")
     args = parser.parse_args(argv)
     durations = [float(d) for d in args.durations.split(",")]
@@ -162,15 +200,17 @@ def main(argv: list[str] | None = None) -> int:
         print()
     print(f"{'drive':>8} {'frames':>10} {'gps offset':>10} {'peak RSS':>9} {'CPU':>8}  status")
     peaks: list[float] = []
+    stopped = 0
     for duration_s in durations:
         frames = count_lines(drive(duration_s).with_suffix(".log"))
         for auto in {"both": (False, True), "none": (False,), "auto": (True,)}[args.offset]:
             if auto and duration_s < SHORTEST_AUTO_S:
                 continue
             start = time.monotonic()
-            mb, cpu_s, rc, last = replay_peak(duration_s, auto)
+            mb, cpu_s, rc, last = replay_peak(duration_s, auto, args.time_limit_s)
             peaks.append(mb)
-            status = "ok" if rc == 0 else f"exit {rc}: {last[:120]}"
+            stopped += rc == -1
+            status = "ok" if rc == 0 else last[:120] if rc == -1 else f"exit {rc}: {last[:120]}"
             print(
                 f"{label(duration_s):>8} {frames:>10} {'auto' if auto else 'none':>10} "
                 f"{mb:7.1f} MB {cpu_s:7.1f} s  {status} "
@@ -182,9 +222,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"soak, {args.soak_hours:g} h of driving: peak {mb:.1f} MB; {line}")
         peaks.append(mb)
     spread = max(peaks) - min(peaks)
+    verdict = "met" if max(peaks) <= GOAL_MB else "NOT met"
+    if stopped:
+        verdict = f"not shown ({stopped} replays stopped before the end)"
     print(
         f"\npeaks span {min(peaks):.1f}-{max(peaks):.1f} MB ({spread:.1f} MB); "
-        f"goal: flat and <= {GOAL_MB:g} MB: {'met' if max(peaks) <= GOAL_MB else 'NOT met'}"
+        f"goal: flat and <= {GOAL_MB:g} MB: {verdict}"
     )
     return 0
 
