@@ -2,6 +2,7 @@
 
 from canspoofd.commands import (
     batch,
+    bridge,
     calibrate,
     demo,
     encode_openxc,
@@ -12,6 +13,6 @@ from canspoofd.commands import (
     vehicles,
 )
 
-COMMANDS = (replay, batch, calibrate, demo, evaluate, simulate, encode_openxc, vehicles)
+COMMANDS = (replay, batch, calibrate, demo, evaluate, simulate, encode_openxc, vehicles, bridge)
 
 __all__ = ["COMMANDS", "live"]

@@ -77,8 +77,9 @@ def add_core_options(
     )
 
 
-def add_fleet_options(parser: argparse.ArgumentParser) -> None:
-    """The MQTT and metrics-file options live and replay share (sinks/mqtt.py, sinks/metrics.py)."""
+def add_fleet_options(parser: argparse.ArgumentParser, *, metrics_file: bool = True) -> None:
+    """The MQTT and metrics-file options live and replay share (sinks/mqtt.py, sinks/metrics.py);
+    the bridge takes the MQTT ones alone (its --metrics-file is one it reads)."""
     group = parser.add_argument_group("fleet outputs")
     group.add_argument(
         "--mqtt",
@@ -119,6 +120,8 @@ def add_fleet_options(parser: argparse.ArgumentParser) -> None:
         help=f"at the end, how long to wait for the broker to take what is queued (default "
         f"{DEFAULT_FLUSH_TIMEOUT_S:g} s)",
     )
+    if not metrics_file:
+        return
     group.add_argument(
         "--metrics-file",
         default=None,

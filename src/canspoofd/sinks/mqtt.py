@@ -283,11 +283,15 @@ class MqttPublisher:
     # -- the sink (any thread) ------------------------------------------------------------
 
     def publish(self, event: Event) -> None:
-        payload = event.to_json().encode()
+        self.publish_line(event.to_json().encode(), state=isinstance(event, IntegrityState))
+
+    def publish_line(self, payload: bytes, *, state: bool) -> None:
+        """An event already in JSON (the bridge's lines from the alert socket, without their
+        newline); ``state``: it is a ``state`` event, also retained on .../state."""
         with self._lock:
             self._seq += 1
             line = _Line(self._seq, payload)
-            if isinstance(event, IntegrityState):
+            if state:
                 self._state = line
             if len(self._queue) >= self.config.queue_size:
                 self._drop_oldest()

@@ -30,7 +30,7 @@ from structlog.typing import FilteringBoundLogger
 
 Sleep = Callable[[float], Awaitable[None]]
 LinkProbe = Callable[[], bool]  # True when the link looks usable (exists and is up)
-SourceKind = Literal["can", "gps"]
+SourceKind = Literal["can", "gps", "daemon"]  # "daemon": the bridge's alert socket
 
 PROBE_PERIOD_S = 0.25
 
