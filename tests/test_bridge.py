@@ -20,6 +20,7 @@ import can
 import pytest
 
 from canspoofd.cli import main
+from canspoofd.commands.bridge import credential_auth_file
 from canspoofd.live.bridge import Bridge, BridgeConfig, event_kind
 from canspoofd.live.daemon import Daemon, DaemonConfig
 from canspoofd.live.sdnotify import SdNotifier
@@ -305,6 +306,18 @@ def test_bridge_option_errors_are_one_line(args, says, capsys):
     assert main(["bridge", *args]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and says in err[0]
+
+
+def test_the_auth_file_defaults_to_the_units_credential(tmp_path):
+    assert credential_auth_file({}) is None
+    assert credential_auth_file({"CREDENTIALS_DIRECTORY": str(tmp_path)}) is None  # not loaded
+    (tmp_path / "mqtt.toml").write_text('username = "car-7"\n')
+    assert credential_auth_file({"CREDENTIALS_DIRECTORY": str(tmp_path)}) == str(
+        tmp_path / "mqtt.toml"
+    )
+    assert "LoadCredential=mqtt.toml:/etc/canspoofd/mqtt.toml" in (
+        (SYSTEMD / "canspoofd-bridge.service").read_text().splitlines()
+    )
 
 
 # -- the unit files ------------------------------------------------------------------------------

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import os
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 
 from canspoofd.commands.common import add_fleet_options, mqtt_config_from_args
@@ -15,6 +17,9 @@ from canspoofd.live.sdnotify import SdNotifier
 from canspoofd.log import configure
 from canspoofd.sinks.metrics import DEFAULT_HOST
 
+# The name LoadCredential= gives the --mqtt-auth file (systemd/canspoofd-bridge.service).
+CREDENTIAL = "mqtt.toml"
+
 
 def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     parser = sub.add_parser(
@@ -24,7 +29,9 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         "(PREFIX/VEHICLE_ID/events, the latest state retained on PREFIX/VEHICLE_ID/state), "
         "reconnecting to the daemon and to the broker with backoff; optionally serve the "
         "daemon's --metrics-file over HTTP. The detector itself then needs no network socket "
-        "(systemd/canspoofd-bridge.service). Needs pip install 'canspoofd[mqtt]'.",
+        "(systemd/canspoofd-bridge.service). Without --mqtt-auth, the credentials are "
+        "$CREDENTIALS_DIRECTORY/mqtt.toml if the unit's LoadCredential= provides it. Needs "
+        "pip install 'canspoofd[mqtt]'.",
     )
     parser.add_argument(
         "--alert-socket",
@@ -56,6 +63,16 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     parser.set_defaults(func=run)
 
 
+def credential_auth_file(environ: Mapping[str, str]) -> str | None:
+    """``$CREDENTIALS_DIRECTORY/mqtt.toml`` if it is there: the unit's ``LoadCredential=`` hands
+    the service a copy only it can read of a file that stays root's alone (mode 0600)."""
+    directory = environ.get("CREDENTIALS_DIRECTORY")
+    if not directory:
+        return None
+    path = Path(directory) / CREDENTIAL
+    return str(path) if path.is_file() else None
+
+
 def config_from_args(args: argparse.Namespace) -> BridgeConfig:
     if not args.mqtt:
         raise SourceError(
@@ -68,6 +85,8 @@ def config_from_args(args: argparse.Namespace) -> BridgeConfig:
             "the bridge serves the daemon's metrics with both --metrics-file PATH (the file the "
             "daemon writes) and --metrics-port PORT, or neither"
         )
+    if not args.mqtt_auth:
+        args.mqtt_auth = credential_auth_file(os.environ)
     mqtt = mqtt_config_from_args(args)
     assert mqtt is not None  # --mqtt was given
     return BridgeConfig(
