@@ -15,9 +15,10 @@ stopped or restarted), re-opened with the inputs' ``Backoff``, counted (``daemon
 published twice. Events the daemon wrote while no bridge was connected are not on the socket and
 are not recovered: the daemon's events file has them.
 
-The bridge cannot slow the daemon: the daemon queues at most ``DEFAULT_QUEUE_SIZE`` lines per
-client and drops for that client alone what a full queue cannot take (``alert_events_dropped``
-in the daemon's summary and metrics). The bridge itself only reads; the MQTT queue is its own.
+The bridge cannot slow the daemon: the daemon queues at most 256 lines per client
+(``alert_socket.DEFAULT_QUEUE_SIZE``) and drops, for that client alone, what a full queue
+cannot take (``alert_events_dropped`` in the daemon's summary and metrics). The bridge only
+reads; the MQTT queue is its own.
 
 ``--metrics-port`` serves the daemon's ``--metrics-file`` as it stands at each request, so
 the daemon needs no HTTP port either.
@@ -146,7 +147,11 @@ class Bridge:
         if kind is None:
             self.bad_lines += 1
             if worth_logging(self.bad_lines):
-                self.log.warning("bridge_bad_line", count=self.bad_lines, head=payload[:80])
+                self.log.warning(
+                    "bridge_bad_line",
+                    count=self.bad_lines,
+                    head=payload[:80].decode("utf-8", "replace"),
+                )
             return
         if kind == Started.kind:
             if payload == self._started:
