@@ -273,6 +273,7 @@ class Result:
     peak_rss_mb: float
     loop_s: float
     loadavg: str
+    alerts: list[str]
 
 
 def drive_s(args: argparse.Namespace) -> float:
@@ -408,10 +409,14 @@ def run(args: argparse.Namespace) -> Result:
     fix_ms: list[float] = []
     alert_ms: list[float] = []
     matched: set[int] = set()
+    alerts: list[str] = []  # every alert of the run, warm-up included, at its drive time
     for stamp, line in received:
+        event: dict[str, Any] = json.loads(line)
+        if event["event"] in ("spoofing_detected", "spoofing_cleared"):
+            test = f" ({event['test']})" if event.get("test") else ""
+            alerts.append(f"{event['event']}{test} at {stamp - base:.1f} s")
         if not (wall_start <= stamp <= wall_end):
             continue
-        event: dict[str, Any] = json.loads(line)
         k = bisect.bisect_right(writes, stamp) - 1
         if k < 0:
             continue
@@ -436,6 +441,7 @@ def run(args: argparse.Namespace) -> Result:
         peak_rss_mb=peak_kb / 1024.0,
         loop_s=cpu_loop_s(),
         loadavg=" ".join(Path("/proc/loadavg").read_text().split()[:3]),
+        alerts=alerts,
     )
 
 
@@ -464,6 +470,8 @@ def report(result: Result, args: argparse.Namespace) -> str:
         f"(goal p99 <= {GOAL_P99_MS:g} ms); epochs {result.epochs}, "
         f"without a trusted position {result.unmatched_epochs}",
         f"alert latency (write to spoofing_detected/cleared): {stats(result.alert_latency_ms)}",
+        f"alerts in the whole run (jumps from {JUMP_AT_S:g} s every {JUMP_CYCLE_S:g} s): "
+        + (", ".join(result.alerts) or "none"),
         f"daemon peak RSS: {result.peak_rss_mb:.1f} MB",
         f"cpu loop: {result.loop_s:.3f} s"
         + (
