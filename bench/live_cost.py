@@ -163,7 +163,7 @@ def _shift_north(line: str, metres: float) -> str:
     return str(msg)
 
 
-def drive_epochs(nmea: Path, start: float) -> list[tuple[float, bytes]]:
+def drive_epochs(nmea: Path, start: float, *, jumps: bool) -> list[tuple[float, bytes]]:
     """The receiver's epochs as (offset from the drive's start, the bytes of one write), with the
     repeated jump in them."""
     from canspoofd.sources.logs import read_nmea_file
@@ -176,7 +176,7 @@ def drive_epochs(nmea: Path, start: float) -> list[tuple[float, bytes]]:
             epochs.append((record.time - start, [record.line]))
     out = []
     for offset_s, lines in epochs:
-        if JUMP_AT_S <= offset_s % JUMP_CYCLE_S < JUMP_AT_S + JUMP_FOR_S:
+        if jumps and JUMP_AT_S <= offset_s % JUMP_CYCLE_S < JUMP_AT_S + JUMP_FOR_S:
             lines = [_shift_north(line, JUMP_M) for line in lines]
         out.append((offset_s, "".join(line + "\r\n" for line in lines).encode()))
     return out
@@ -292,7 +292,7 @@ def run(args: argparse.Namespace) -> Result:
         frames = with_filler(frames, decoded, args.frames_per_s, args.seed)
     else:
         frames = [f for f in frames if f.can_id in decoded]
-    epochs = drive_epochs(prefix.with_suffix(".nmea"), start)
+    epochs = drive_epochs(prefix.with_suffix(".nmea"), start, jumps=args.jumps)
     end_s = args.warmup_s + args.duration_s
 
     work = Path(tempfile.mkdtemp(prefix="live_cost."))
@@ -500,6 +500,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=5)
     parser.add_argument(
         "--no-positions", dest="positions", action="store_false", help="alerts only, as deployed"
+    )
+    parser.add_argument(
+        "--no-jumps",
+        dest="jumps",
+        action="store_false",
+        help="a clean drive: every fix trusted and timed (a latched alarm stops the timing)",
     )
     parser.add_argument("--start-timeout-s", type=float, default=300.0)
     parser.add_argument("--host-loop-s", type=float, default=None, help="the host's cpu loop")
