@@ -94,7 +94,10 @@ def test_a_batch_of_inputs_leaves_a_run_exactly_as_the_inputs_one_at_a_time():
     assert one_by_one.s[ekf.X] != 3.0  # it moved
 
 
-@pytest.mark.parametrize("name", ["attack_drift", "clean_urban"])
+# Two replays each: the attack in the slow tier, the clean drive in both.
+@pytest.mark.parametrize(
+    "name", [pytest.param("attack_drift", marks=pytest.mark.slow), "clean_urban"]
+)
 def test_the_deferred_bank_gives_the_events_of_a_bank_stepped_on_every_sample(name, monkeypatch):
     fixture = find_fixture(name, FIXTURES)
     profile = load_profile(fixture.profile_path)
