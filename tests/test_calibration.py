@@ -9,7 +9,7 @@ from dataclasses import replace
 import pytest
 
 from canspoofd.errors import CalibrationError
-from canspoofd.learn.calibration import calibrate, reconstruction_error
+from canspoofd.learn.calibration import calibrate, golden_minimum, reconstruction_error
 from canspoofd.model.profile import CALIBRATED_FIGURES, load_profile, render_profile
 from canspoofd.offline.replay import load_drive
 from canspoofd.sim.simulate import SimConfig, simulate, write_drive
@@ -143,6 +143,21 @@ def test_calibrated_profile_is_written_and_loads(simulated, calibrated, tmp_path
         and len(again.regression_coeffs) == 4
     )
     assert calibrated.measured == again.calibrated == frozenset(CALIBRATED_FIGURES)
+
+
+def test_golden_section_finds_a_minimum_to_its_tolerance_in_few_evaluations():
+    calls: list[float] = []
+
+    def error(r: float) -> float:
+        calls.append(r)
+        return (r - 13.537) ** 2 + 2.0
+
+    found = golden_minimum(error, 11.0, 20.0, 0.05)
+    assert abs(found - 13.537) <= 0.05
+    # ln(9 / 0.05) / ln(phi) = 10.8 bracket reductions, one evaluation each, and the first two.
+    assert len(calls) <= 13
+    # A minimum at the bracket's end is found there, not inside.
+    assert golden_minimum(lambda r: r, 11.0, 20.0, 0.05) == pytest.approx(11.0, abs=0.05)
 
 
 def test_too_short_a_drive_is_refused(short_drive):

@@ -10,12 +10,17 @@ import pytest
 
 from canspoofd.learn.noise_estimation import (
     FIGURES,
+    IDENTIFIED_LR,
+    SEARCH_CAN_PERIOD_S,
     estimate_noise,
+    first_seconds,
+    held_at,
     likelihood,
     one_per_correlation_time,
     with_default_figures,
 )
 from canspoofd.model.profile import EstimatorConfig, load_profile
+from canspoofd.model.samples import SpeedSample
 from canspoofd.offline.replay import Drive, load_drive
 from canspoofd.sim.receiver import GPS_BIAS_SIGMA_M, GPS_WHITE_SIGMA_M
 from canspoofd.sim.simulate import SimConfig, simulate, write_drive
@@ -56,6 +61,42 @@ def test_fixes_are_thinned_to_one_per_correlation_time(drive_at):
     assert min(gaps) >= 1.0 - 1e-3 and len(thinned.fixes) == pytest.approx(
         len(drive.fixes) / 5, rel=0.02
     )
+
+
+def test_the_search_drive_holds_each_can_signal_and_keeps_every_fix(drive_at):
+    drive = drive_at(3.0)
+    held = held_at(drive, SEARCH_CAN_PERIOD_S)
+    assert held.fixes == drive.fixes and len(held.samples) < len(drive.samples)
+    for speed in (True, False):
+        times = [s.time for s in held.samples if isinstance(s, SpeedSample) is speed]
+        assert (
+            min(b - a for a, b in zip(times, times[1:], strict=False)) >= SEARCH_CAN_PERIOD_S - 1e-9
+        )
+    assert held_at(drive, 0.0) is drive
+    cut = first_seconds(drive, 60.0)
+    assert cut.fixes[-1].time < drive.fixes[0].time + 60.0 <= drive.fixes[len(cut.fixes)].time
+    assert first_seconds(drive, 1e6) is drive
+
+
+def test_the_white_noise_is_found_within_its_stated_sigma_of_the_truth(profile, drive_at):
+    """Three times the simulator's receiver (white 1.2 m, bias 3.6 m), the bias given: the
+    Newton search lands within 3 of its stated sigmas of the true white noise, on the drive
+    with its CAN held at 25 Hz."""
+    drive = drive_at(3.0)
+    truth = replace(profile.estimator, gps_bias_sigma_m=3.0 * GPS_BIAS_SIGMA_M)
+    result = estimate_noise(
+        replace(profile, estimator=truth), drive, figures=("gps_white_sigma_m",)
+    )
+    assert (
+        result.identified == ("gps_white_sigma_m",) and result.can_period_s == SEARCH_CAN_PERIOD_S
+    )
+    sigma_u = result.sigma_log["gps_white_sigma_m"]
+    assert 0.0 < sigma_u < 0.3
+    estimate = result.figures["gps_white_sigma_m"]
+    assert abs(math.log(estimate / (3.0 * GPS_WHITE_SIGMA_M))) <= 3.0 * sigma_u
+    assert result.at_estimate.log_likelihood >= result.at_profile.log_likelihood
+    # A handful of replays: the probes either side and a Newton step or two, not an ascent.
+    assert result.evaluations <= 12
 
 
 @pytest.mark.slow

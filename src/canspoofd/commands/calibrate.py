@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Literal
 
+from canspoofd.commands.replay import parse_gps_offset
 from canspoofd.learn.calibration import PAPER_RATIO_RANGE, CalibrationResult, calibrate
 from canspoofd.learn.noise_estimation import NoiseEstimate, estimate_noise
 from canspoofd.model.profile import (
@@ -16,7 +18,8 @@ from canspoofd.model.profile import (
     render_calibrated,
     render_profile,
 )
-from canspoofd.offline.replay import load_drive
+from canspoofd.offline.gps_offset import estimate_gps_offset
+from canspoofd.offline.replay import Drive, load_drive
 
 
 def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -38,6 +41,14 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         "--out", help="where to write the calibrated profile (default: PROFILE.calibrated.toml)"
     )
     parser.add_argument(
+        "--gps-offset",
+        type=parse_gps_offset,
+        default=None,
+        metavar="auto|SECONDS",
+        help="the GPS log's clock less the CAN log's, as for replay: the fixes are moved by minus "
+        "this onto the CAN clock before anything is fitted ('auto': estimated from the drive)",
+    )
+    parser.add_argument(
         "--ratio-range",
         nargs=2,
         type=float,
@@ -56,7 +67,8 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         "--no-noise",
         action="store_true",
         help="fit the steering and speed only and keep the profile's noise figures (the "
-        "noise estimate takes most of the time: it replays the drive for every trial)",
+        "noise estimate takes most of the time: it replays up to ten minutes of the drive "
+        "for every trial)",
     )
     parser.set_defaults(func=run)
 
@@ -72,6 +84,8 @@ def _progress(evaluations: int) -> None:
 def run(args: argparse.Namespace) -> int:
     profile = load_profile(args.profile)
     drive = load_drive(profile, args.can, args.gps)
+    if args.gps_offset is not None:
+        drive = drive.with_gps_offset(_offset_s(args.gps_offset, profile, drive))
     out = Path(args.out) if args.out else Path(args.profile).with_suffix(".calibrated.toml")
     noise: NoiseEstimate | None
     if args.noise_only:
@@ -94,6 +108,20 @@ def run(args: argparse.Namespace) -> int:
     out.write_text(render_profile(calibrated, relative_to=out.parent.resolve()))
     print(f"wrote {out}")
     return 0
+
+
+def _offset_s(choice: float | Literal["auto"], profile: VehicleProfile, drive: Drive) -> float:
+    if choice != "auto":
+        return choice
+    estimate = estimate_gps_offset(
+        drive.samples, drive.fixes, max_can_gap_s=profile.reconstruction.max_can_gap_s
+    )
+    print(
+        f"gps offset             {estimate.offset_s:+.3f} s +- {estimate.sigma_s:.3f} "
+        f"({len(estimate.used)} segments): fixes moved by {-estimate.offset_s:+.3f} s onto "
+        "the CAN clock"
+    )
+    return estimate.offset_s
 
 
 FIGURE_NAMES: dict[CalibratedFigure, str] = {
@@ -159,12 +187,17 @@ def _print_car(result: CalibrationResult, profile: VehicleProfile) -> None:
 
 def _print_noise(noise: NoiseEstimate, profile: VehicleProfile) -> None:
     best, was = noise.at_estimate, noise.at_profile
+    held = f", CAN held {noise.can_period_s * 1e3:.0f} ms" if noise.can_period_s > 0.0 else ""
     print(
         f"noise figures          maximum likelihood over {best.fixes} fixes, "
-        f"{best.innovations} innovations ({noise.evaluations} replays)"
+        f"{best.innovations} innovations ({noise.evaluations} replays of the first "
+        f"{noise.searched_s:.0f} s{held})"
     )
     for name, value in noise.figures.items():
-        note = "estimated" if name in noise.identified else "not identified by this drive: kept"
+        if name in noise.identified:
+            note = f"+- {100.0 * noise.sigma_log[name]:.0f} % estimated"
+        else:
+            note = "not identified by this drive: kept"
         print(f"  {name:<22} {value:<8g} {note} (profile had {getattr(profile.estimator, name):g})")
     print(
         f"  mean NIS               {best.mean_nis:.2f} (2 if consistent; "

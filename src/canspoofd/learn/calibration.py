@@ -52,7 +52,12 @@ from canspoofd.core.online_calibration import (
 from canspoofd.core.online_calibration import MIN_HEADING_SPEED_MPS as MIN_SPEED_MPS
 from canspoofd.core.paper.regression import DEGREE
 from canspoofd.errors import CalibrationError
-from canspoofd.learn.noise_estimation import NoiseEstimate, estimate_noise
+from canspoofd.learn.noise_estimation import (
+    SEARCH_CAN_PERIOD_S,
+    NoiseEstimate,
+    estimate_noise,
+    held_at,
+)
 from canspoofd.model.geo import LocalFrame
 from canspoofd.model.profile import CALIBRATED_FIGURES, CalibratedFigure, VehicleProfile
 from canspoofd.model.samples import SpeedSample
@@ -63,6 +68,10 @@ from canspoofd.offline.replay import Drive, replay_drive
 MAX_WHEEL_RAD = math.radians(720.0)
 MIN_MOVING_S = 60.0
 PAPER_RATIO_RANGE = (11.0, 20.0)
+# The sweep's resolution: the paper's finest grid steps.
+RATIO_RESOLUTION = 0.05
+OFFSET_RESOLUTION_DEG = 0.1
+INV_PHI = (math.sqrt(5.0) - 1.0) / 2.0
 # Standard error of a median over that of a mean, for normal errors (sqrt(pi / 2)); and the
 # standard deviation over the median absolute deviation.
 MEDIAN_EFFICIENCY = math.sqrt(math.pi / 2.0)
@@ -200,6 +209,24 @@ def _robust_lstsq(features: np.ndarray, target: np.ndarray) -> tuple[np.ndarray,
         sigma = float(np.std(resid[keep]))
         keep = np.abs(resid) <= 3.0 * sigma + 1e-12
     return coeffs, float(np.sqrt(np.mean(resid[keep] ** 2)))
+
+
+def golden_minimum(error: Callable[[float], float], lo: float, hi: float, tol: float) -> float:
+    """The minimum of an error unimodal on [lo, hi], to within ``tol``: golden-section search,
+    each evaluation keeping 1 / phi = 0.618 of the bracket (Kiefer 1953)."""
+    a, b = lo, hi
+    c, d = b - INV_PHI * (b - a), a + INV_PHI * (b - a)
+    fc, fd = error(c), error(d)
+    while b - a > tol:
+        if fc <= fd:
+            b, d, fd = d, c, fc
+            c = b - INV_PHI * (b - a)
+            fc = error(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + INV_PHI * (b - a)
+            fd = error(d)
+    return c if fc <= fd else d
 
 
 def reconstruction_error(
@@ -392,6 +419,7 @@ def _calibrate_fully(
     scale = speed.value
 
     sweep: dict[tuple[float, float], float] = {}
+    searched = held_at(drive, SEARCH_CAN_PERIOD_S)
 
     def error_at(r: float, offset: float) -> float:
         key = (round(r, 3), round(offset, 3))
@@ -399,14 +427,8 @@ def _calibrate_fully(
             trial = replace(
                 profile, steering_ratio=key[0], steering_offset_deg=key[1], speed_scale=scale
             )
-            sweep[key] = reconstruction_error(trial, drive).mean_m
+            sweep[key] = reconstruction_error(trial, searched).mean_m
         return sweep[key]
-
-    # The paper's sweep over r, then the offset around the LS value, then both refined.
-    lo, hi = min(ratio_range[0], ratio_ls * 0.9), max(ratio_range[1], ratio_ls * 1.1)
-
-    def best_of(values: np.ndarray, error: Callable[[float], float]) -> float:
-        return float(min((float(v) for v in values), key=error))
 
     def at_offset(offset: float) -> Callable[[float], float]:
         return lambda r: error_at(r, offset)
@@ -414,13 +436,17 @@ def _calibrate_fully(
     def at_ratio(r: float) -> Callable[[float], float]:
         return lambda offset: error_at(r, offset)
 
-    ratio = best_of(np.arange(lo, hi + 1e-9, 0.5), at_offset(offset_deg))
-    offset_deg = best_of(np.arange(offset_deg - 5.0, offset_deg + 5.0 + 1e-9, 0.5), at_ratio(ratio))
-    for _ in range(2):
-        ratio = best_of(np.arange(ratio - 0.5, ratio + 0.5 + 1e-9, 0.05), at_offset(offset_deg))
-        offset_deg = best_of(
-            np.arange(offset_deg - 0.5, offset_deg + 0.5 + 1e-9, 0.1), at_ratio(ratio)
-        )
+    # The paper's sweep over r, then the offset around the LS value, then both refined: each a
+    # golden-section search down to the resolution of the paper's grid (0.05 and 0.1 deg).
+    lo, hi = min(ratio_range[0], ratio_ls * 0.9), max(ratio_range[1], ratio_ls * 1.1)
+    ratio = golden_minimum(at_offset(offset_deg), lo, hi, RATIO_RESOLUTION)
+    offset_deg = golden_minimum(
+        at_ratio(ratio), offset_deg - 5.0, offset_deg + 5.0, OFFSET_RESOLUTION_DEG
+    )
+    ratio = golden_minimum(at_offset(offset_deg), ratio - 0.5, ratio + 0.5, RATIO_RESOLUTION)
+    offset_deg = golden_minimum(
+        at_ratio(ratio), offset_deg - 0.5, offset_deg + 0.5, OFFSET_RESOLUTION_DEG
+    )
     best, offset_deg = round(ratio, 3), round(offset_deg, 3)
     offset_rad = math.radians(offset_deg)
     # Method II's moments are in CAN metres; the scale turns them into true ones.

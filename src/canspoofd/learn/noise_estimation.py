@@ -13,20 +13,40 @@ correlation time share theirs, so this is a composite likelihood: its maximum is
 estimate, but it counts each fix several times. Only one fix per ``gps_noise_tau_s`` is used,
 and a likelihood ratio is divided by the innovations per fix before it is believed.
 
-The figures are found by coordinate ascent of log L in factor-2 steps, then sqrt(2), then
-2^(1/4). A figure the drive does not pin down (a straight highway says nothing of the error in
-turns; a figure at the floor of its range is only bounded) is kept at the profile's value: one
-where halving or doubling it costs less than ``IDENTIFIED_LR`` (chi-square(1) at 95 %, halved)
-per fix's worth of evidence. This is how the gates' covariances come from data, as the paper
-fitted r = 12.4 on its drives, rather than from trying figures until a test passes. The mean
-NIS at the estimate checks it: 2 when S describes the innovations.
+Each evaluation of log L is a replay of the drive, so the search takes as few as it can:
+Newton steps in u = ln(figure), from log L at the current figures and at each figure halved
+and doubled (h = ln 2 either way),
+
+    du = h (L(+h) - L(-h)) / (2 (2 L(0) - L(+h) - L(-h)))
+
+for every figure at once (at most 2h, that far towards the higher side where log L is not
+concave), halved while it does not pay, until no step is over the larger of 2^(1/8) (half the
+finest step of a factor-2^(1/4) ascent) and half its figure's sigma_u below: the figures are
+then those last probed. The same probes say whether the
+drive pins a figure down, and how well (a figure that moves log L by less than the bar below
+whether halved or doubled is held at the profile's value at once, not walked to a bound).
+A figure it does not pin down (a straight highway says nothing of the error in turns; a figure
+at the floor of its range is only bounded) is kept at the profile's value: one where halving or
+doubling it costs less than ``IDENTIFIED_LR`` (chi-square(1) at 95 %, halved) per fix's worth
+of evidence. The standard error of ln(figure)
+is that of the likelihood divided by the innovations per fix:
+
+    sigma_u = sqrt(n_per_fix / -L''),   L'' = (L(+h) + L(-h) - 2 L(0)) / h^2
+
+The search replays at most ``SEARCH_SPAN_S`` of the drive (its first fixes; the figures are the
+receiver's and the model's, not the road's, so a longer drive only narrows sigma_u), with the
+CAN signals held at ``SEARCH_CAN_PERIOD_S`` between samples: the Euler step and the hold terms
+of Q are then those of a 25 Hz bus, which moves log L by 0.2 % and the figures by well under
+their sigma (docs/development.md, "Calibration speed"). This is how the gates' covariances come
+from data, as the paper fitted r = 12.4 on its drives, rather than from trying figures until a
+test passes. The mean NIS at the estimate checks it: 2 when S describes the innovations.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from canspoofd.core.engine import Engine, Method
@@ -34,7 +54,7 @@ from canspoofd.core.estimator.ekf import Assessment
 from canspoofd.core.pipeline import Verdict
 from canspoofd.errors import CalibrationError
 from canspoofd.model.profile import EstimatorConfig, VehicleProfile
-from canspoofd.model.samples import GpsFix
+from canspoofd.model.samples import CanSample, GpsFix, SpeedSample
 from canspoofd.offline.replay import Drive, replay_drive
 
 # What is estimated, and the range it may take.
@@ -44,9 +64,17 @@ FIGURES: dict[str, tuple[float, float]] = {
     "yaw_model_rel": (0.005, 1.0),
     "slip_m2_per_m": (1e-4, 1.0),
 }
-STEPS = (2.0, math.sqrt(2.0), 2.0**0.25)
+PROBE = math.log(2.0)
+# A move under half a factor-2^(1/4) step is within the rounding of the old ascent's grid.
+CONVERGED_U = math.log(2.0) / 8.0
+MAX_STEP_U = 2.0 * PROBE
+MAX_PASSES = 8
 IDENTIFIED_LR = 3.84 / 2.0
 MIN_FIXES = 30
+# Ten minutes of fixes: about 600 innovations' worth of fixes at 1 Hz, 3,000 with the bank.
+SEARCH_SPAN_S = 600.0
+# 25 Hz: a car's speed and wheel angle change little in 40 ms (the bus sends them at 50-100 Hz).
+SEARCH_CAN_PERIOD_S = 0.04
 
 
 @dataclass(frozen=True, slots=True)
@@ -64,6 +92,10 @@ class NoiseEstimate:
     at_estimate: Likelihood
     at_profile: Likelihood
     evaluations: int  # replays of the drive
+    # Standard error of ln(figure) for each identified figure (the module's docstring).
+    sigma_log: dict[str, float] = field(default_factory=dict)
+    searched_s: float = math.nan  # how much of the drive the search replayed
+    can_period_s: float = 0.0  # the CAN signals' hold period in that replay (0: as recorded)
 
     def apply(self, profile: VehicleProfile) -> VehicleProfile:
         return replace(profile, estimator=with_figures(profile.estimator, self.figures))
@@ -103,6 +135,31 @@ def one_per_correlation_time(drive: Drive, tau_s: float) -> Drive:
     return replace(drive, fixes=kept)
 
 
+def held_at(drive: Drive, period_s: float) -> Drive:
+    """The drive's CAN signals sampled at most once per ``period_s`` each (speed and steering
+    apart), every fix kept: what a bus sending them at 1 / ``period_s`` would have given."""
+    if period_s <= 0.0:
+        return drive
+    last: dict[bool, float] = {}
+    kept: list[CanSample] = []
+    for sample in drive.samples:
+        kind = isinstance(sample, SpeedSample)
+        if kind not in last or sample.time - last[kind] >= period_s - 1e-9:
+            kept.append(sample)
+            last[kind] = sample.time
+    return replace(drive, samples=kept)
+
+
+def first_seconds(drive: Drive, span_s: float) -> Drive:
+    """The drive up to ``span_s`` after its first fix (all of it when shorter)."""
+    if not drive.fixes or not math.isfinite(span_s):
+        return drive
+    end = drive.fixes[0].time + span_s
+    if drive.fixes[-1].time < end:
+        return drive
+    return drive.between(-math.inf, end)
+
+
 def likelihood(profile: VehicleProfile, drive: Drive, method: Method = "kinematic") -> Likelihood:
     """The composite log-likelihood of the drive's innovations, every fix trusted."""
     total, nis_sum, fixes, n = 0.0, 0.0, 0, 0
@@ -128,6 +185,43 @@ def likelihood(profile: VehicleProfile, drive: Drive, method: Method = "kinemati
     return Likelihood(total, fixes, n, nis_sum / n if n else math.nan)
 
 
+@dataclass(frozen=True, slots=True)
+class _Probe:
+    """log L at a figure halved, as it is, and doubled: its Newton step, sigma and evidence."""
+
+    down: float
+    here: float
+    up: float
+
+    @property
+    def curvature(self) -> float:
+        return (self.up + self.down - 2.0 * self.here) / (PROBE * PROBE)
+
+    def step_u(self) -> float:
+        if self.curvature < 0.0:
+            newton = -(self.up - self.down) / (2.0 * PROBE) / self.curvature
+            return min(max(newton, -MAX_STEP_U), MAX_STEP_U)
+        # Not concave here: a factor 4 towards the higher side.
+        return MAX_STEP_U if self.up >= self.down else -MAX_STEP_U
+
+    def flat(self, per_fix: float) -> bool:
+        """Halving or doubling the figure moves log L by less than the identification bar."""
+        bar = IDENTIFIED_LR * per_fix
+        return max(abs(self.up - self.here), abs(self.down - self.here)) < bar
+
+    def evidence(self, per_fix: float) -> float:
+        """The smaller fall of log L, per fix's worth of innovations, either way."""
+        return min(self.here - self.down, self.here - self.up) / per_fix
+
+    def resolution_u(self, per_fix: float) -> float:
+        """The smallest step worth taking: 2^(1/8), or half sigma_u where log L is concave."""
+        sigma = self.sigma_u(per_fix)
+        return max(CONVERGED_U, sigma / 2.0) if math.isfinite(sigma) else CONVERGED_U
+
+    def sigma_u(self, per_fix: float) -> float:
+        return math.sqrt(per_fix / -self.curvature) if self.curvature < 0.0 else math.inf
+
+
 def estimate_noise(
     profile: VehicleProfile,
     drive: Drive,
@@ -135,34 +229,40 @@ def estimate_noise(
     *,
     figures: tuple[str, ...] = tuple(FIGURES),
     progress: Callable[[int], None] = lambda evaluations: None,
+    span_s: float = SEARCH_SPAN_S,
+    can_period_s: float = SEARCH_CAN_PERIOD_S,
 ) -> NoiseEstimate:
+    """The maximum-likelihood figures (the module's docstring), on at most ``span_s`` of the
+    drive with its CAN held at ``can_period_s`` (``math.inf`` and 0: the whole drive as
+    recorded)."""
+    searched = held_at(first_seconds(drive, span_s), can_period_s)
     seen: dict[tuple[float, ...], Likelihood] = {}
 
     def at(values: dict[str, float]) -> Likelihood:
         key = tuple(_round(values[k]) for k in figures)
         if key not in seen:
             trial = replace(profile, estimator=with_figures(profile.estimator, values))
-            seen[key] = likelihood(trial, drive, method)
+            seen[key] = likelihood(trial, searched, method)
             progress(len(seen))
         return seen[key]
 
-    def ascend(start: dict[str, float], free: tuple[str, ...]) -> dict[str, float]:
-        best = dict(start)
-        for step in STEPS:
-            moved = True
-            while moved:
-                moved = False
-                for name in free:
-                    for factor in (step, 1.0 / step):
-                        while True:  # one way while it pays
-                            trial = _scaled(best, name, factor)
-                            if (
-                                _round(trial[name]) == _round(best[name])
-                                or at(trial).log_likelihood <= at(best).log_likelihood + 1e-6
-                            ):
-                                break
-                            best, moved = trial, True
-        return best
+    def probe(best: dict[str, float], name: str) -> _Probe:
+        return _Probe(
+            at(_scaled(best, name, 0.5)).log_likelihood,
+            at(best).log_likelihood,
+            at(_scaled(best, name, 2.0)).log_likelihood,
+        )
+
+    def newton_step(best: dict[str, float], steps: dict[str, float]) -> dict[str, float] | None:
+        """The figures one Newton step on, halved while it does not pay; None: none pays."""
+        for _halving in range(3):
+            trial = dict(best)
+            for name, du in steps.items():
+                trial = _scaled(trial, name, math.exp(du))
+            if at(trial).log_likelihood > at(best).log_likelihood + 1e-6:
+                return trial
+            steps = {name: du / 2.0 for name, du in steps.items()}
+        return None
 
     prior = {k: getattr(profile.estimator, k) for k in figures}
     at_profile = at(prior)
@@ -172,21 +272,49 @@ def estimate_noise(
             f"estimating the noise needs at least {MIN_FIXES} (a few minutes' drive)"
         )
 
-    def identified(best: dict[str, float], name: str) -> bool:
-        """The likelihood falls off both ways within a factor of 2: an estimate, not a bound."""
+    free, best = tuple(figures), dict(prior)
+    converged = False
+    for _ in range(MAX_PASSES):
         here = at(best)
         per_fix = here.innovations / here.fixes
-        sides = [at(_scaled(best, name, f)).log_likelihood for f in (2.0, 0.5)]
-        return min(here.log_likelihood - side for side in sides) / per_fix >= IDENTIFIED_LR
-
-    free = tuple(figures)
-    best = ascend(prior, free)
-    while True:
-        kept = tuple(k for k in free if identified(best, k))
+        probes = {name: probe(best, name) for name in free}
+        # A figure the drive barely sees here is held at the profile's value from now on.
+        flat = [k for k in free if probes[k].flat(per_fix)]
+        free = tuple(k for k in free if k not in flat)
+        if any(best[k] != prior[k] for k in flat):
+            best = dict(best, **{k: prior[k] for k in flat})
+            continue  # the other figures' probes were taken at a point left
+        steps = {name: probes[name].step_u() for name in free}
+        # A step under half its figure's standard error is one the drive cannot tell from none.
+        trial = None
+        if any(abs(du) > probes[name].resolution_u(per_fix) for name, du in steps.items()):
+            trial = newton_step(best, steps)
+        if trial is not None:
+            best = trial
+            continue
+        kept = tuple(k for k in free if probes[k].evidence(per_fix) >= IDENTIFIED_LR)
         if kept == free:
+            converged = True
             break
         free = kept
-        best = ascend({k: (best[k] if k in free else prior[k]) for k in figures}, free)
+        best = {k: (best[k] if k in free else prior[k]) for k in figures}
+    if not converged:
+        here = at(best)
+        per_fix = here.innovations / here.fixes
+        probes = {name: probe(best, name) for name in free}
+        free = tuple(k for k in free if probes[k].evidence(per_fix) >= IDENTIFIED_LR)
+        best = {k: (best[k] if k in free else prior[k]) for k in figures}
     return NoiseEstimate(
-        {k: _round(v) for k, v in best.items()}, free, at(best), at_profile, len(seen)
+        {k: _round(v) for k, v in best.items()},
+        free,
+        at(best),
+        at_profile,
+        len(seen),
+        sigma_log={k: probes[k].sigma_u(per_fix) for k in free},
+        searched_s=_span(searched),
+        can_period_s=can_period_s,
     )
+
+
+def _span(drive: Drive) -> float:
+    return drive.fixes[-1].time - drive.fixes[0].time if drive.fixes else 0.0
