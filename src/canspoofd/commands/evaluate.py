@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 
 from canspoofd import data
 from canspoofd.commands.common import can_plot
+from canspoofd.commands.progress import Progress, counter
 from canspoofd.core.engine import DETECTORS, METHODS
 from canspoofd.errors import CanspoofdError
 from canspoofd.evaluation.real_drives import REAL_DATA_ENV, real_cases, real_data_dir
@@ -145,31 +146,34 @@ def run(args: argparse.Namespace) -> int:
 
 def evaluate_cases(cases: list[Case], plots: Path | None) -> tuple[list[Result], list[Fallback]]:
     """Every case under every method and detector, and 30 s dropouts cut into the real drives."""
+    runs = len(METHODS) * len(DETECTORS)
+    dropouts = [case for case in cases if case.dropouts]
     results = []
-    for n, case in enumerate(cases, 1):
-        for method in METHODS:
-            for detector in DETECTORS:
-                what = f"{case.name} ({case.source}, {case.attack}), {method}, {detector}"
-                print(f"[{n}/{len(cases)}] {what}", file=sys.stderr)
-                result, engine, events = evaluate_case(case, method, detector)
-                results.append(result)
-                if plots is not None and engine.trace:
-                    from canspoofd.evaluation.plot import plot_track
-
-                    plot_track(
-                        engine.trace,
-                        events,
-                        plots / f"{case.name}_{method}_{detector}.png",
-                        title=f"{case.name}: {case.attack}, {method}, {detector} detector",
-                        threshold_m=engine.detector.threshold_m,
-                        attack_start=case.attack_start,
-                        start_time=case.drive.samples[0].time if case.drive.samples else None,
-                    )
     fallbacks = []
-    for case in cases:
-        if case.dropouts:
-            print(f"{case.name}: 30 s dropouts", file=sys.stderr)
-            fallbacks += [dropout_fallback(case, m, d) for m in METHODS for d in DETECTORS]
+    with Progress("evaluate", total=(len(cases) + len(dropouts)) * runs, unit="run") as bar:
+        for case in cases:
+            for method in METHODS:
+                for detector in DETECTORS:
+                    result, engine, events = evaluate_case(case, method, detector)
+                    results.append(result)
+                    bar.advance(postfix=f"{case.name}, {method}, {detector}")
+                    if plots is not None and engine.trace:
+                        from canspoofd.evaluation.plot import plot_track
+
+                        plot_track(
+                            engine.trace,
+                            events,
+                            plots / f"{case.name}_{method}_{detector}.png",
+                            title=f"{case.name}: {case.attack}, {method}, {detector} detector",
+                            threshold_m=engine.detector.threshold_m,
+                            attack_start=case.attack_start,
+                            start_time=case.drive.samples[0].time if case.drive.samples else None,
+                        )
+        for case in dropouts:
+            for method in METHODS:
+                for detector in DETECTORS:
+                    fallbacks.append(dropout_fallback(case, method, detector))
+                    bar.advance(postfix=f"{case.name}, 30 s dropouts, {method}, {detector}")
     return results, fallbacks
 
 
@@ -212,16 +216,15 @@ def run_matrix(args: argparse.Namespace) -> int:
     )
     items = matrix.scenarios(args.seeds, args.duration, quick=args.quick)
     began = time.monotonic()
-
-    def done(n: int, total: int, sc: matrix.Scenario) -> None:
-        spent = time.monotonic() - began
-        print(
-            f"[{n}/{total}] {sc.scenario} seed {sc.seed}: {sc.label}; {spent:.0f} s, "
-            f"ETA {spent / n * (total - n):.0f} s",
-            file=sys.stderr,
+    with Progress("matrix", total=len(items), unit="drive") as bar:
+        count = counter(bar)
+        raw = matrix.run_matrix(
+            items,
+            workers=args.workers or 2,
+            on_done=lambda n, total, sc: count(
+                n, total, f"{sc.scenario} seed {sc.seed}: {sc.label}"
+            ),
         )
-
-    raw = matrix.run_matrix(items, workers=args.workers or 2, on_done=done)
     summary = matrix.summarise(raw)
     real = real_cases(real_data, out / "real", log=lambda m: print(m, file=sys.stderr))
     real_results, real_fallbacks = evaluate_cases(real, None)
@@ -343,15 +346,8 @@ def run_cross_drive(args: argparse.Namespace) -> int:
         print(message, file=sys.stderr)
 
     cars = [cd.load_car(folder, log=say) for folder in folders]
-    last = [0.0]
-
-    def done(n: int, total: int, label: str) -> None:
-        spent = time.monotonic() - began
-        if n == total or spent - last[0] >= 5.0:
-            last[0] = spent
-            say(f"[{n}/{total}] {label}; {spent:.0f} s, ETA {spent / n * (total - n):.0f} s")
-
-    reports = cd.cross_drive(cars, settings, workers=workers, on_done=done)
+    with Progress("cross-drive", total=None, unit="run") as bar:
+        reports = cd.cross_drive(cars, settings, workers=workers, on_done=counter(bar))
     elapsed = time.monotonic() - began
     out.mkdir(parents=True, exist_ok=True)
     text = cd.markdown_report(

@@ -19,6 +19,7 @@ from canspoofd.commands.common import (
     open_output,
     vehicle_id_from_args,
 )
+from canspoofd.commands.progress import Progress, log_stream, on_terminal
 from canspoofd.live.daemon import engine_gauges, engine_info
 from canspoofd.log import RejectLogger, configure, get_logger
 from canspoofd.model.events import GpsOffset, Summary
@@ -27,6 +28,7 @@ from canspoofd.offline.gps_offset import estimate_gps_offset_from_logs
 from canspoofd.offline.replay import replay
 from canspoofd.sinks.metrics import MetricsTextfile, Reading, StateTracker, render
 from canspoofd.sinks.mqtt import MqttPublisher, MqttThread
+from canspoofd.sources.logs import candump_span
 
 # Exit status of a replay that ran but had nothing to test: no GPS fix, or no speed or steering.
 NOTHING_TESTED = 1
@@ -34,6 +36,9 @@ NOTHING_TESTED = 1
 NOT_REJECTIONS = frozenset(
     {"nmea_sentences", "gps_lost", "can_clock_steps", "can_gaps", "can_outages"}
 )
+# Inputs between two moves of the progress bar: about ten a second at replay speed (60,000
+# frames/s); tqdm draws at most every 0.1 s whatever it is told.
+PROGRESS_EVERY = 5_000
 
 
 def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -66,14 +71,16 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         "--events", default="-", help="where to write JSON-lines events ('-' = stdout)"
     )
     parser.add_argument(
-        "--quiet", action="store_true", help="no progress or per-input warnings on stderr"
+        "--quiet",
+        action="store_true",
+        help="no progress bar (drawn only on a terminal) or per-input warnings on stderr",
     )
     add_fleet_options(parser)
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    configure(json=False, stream=sys.stderr)
+    configure(json=False, stream=log_stream(sys.stderr))
     log = get_logger("replay")
     # Fleet outputs before the replay: a bad URL or auth file costs no replay time.
     mqtt_config = mqtt_config_from_args(args)
@@ -83,7 +90,6 @@ def run(args: argparse.Namespace) -> int:
         mode="replay",
         on_reject=None if args.quiet else RejectLogger(log, quiet=("can_unknown_id",)),
     )
-    progress = None if args.quiet else (lambda t: log.info("progress", log_time=round(t, 1)))
     gps_offset = _gps_offset(args.gps_offset, engine.profile, args.can, args.gps)
     if gps_offset is not None and not args.quiet:
         log.info("gps_offset", **_offset_line(gps_offset))
@@ -93,9 +99,14 @@ def run(args: argparse.Namespace) -> int:
     if mqtt is not None:
         mqtt.start()
     try:
-        with open_output(args.events) as out:
+        with open_output(args.events) as out, _drive_bar(args.can, quiet=args.quiet) as bar:
             for event in replay(
-                engine, args.can, args.gps, progress=progress, gps_offset=gps_offset
+                engine,
+                args.can,
+                args.gps,
+                progress=bar.at,
+                progress_every=PROGRESS_EVERY,
+                gps_offset=gps_offset,
             ):
                 if out is not None:
                     out.write(event.to_json() + "\n")
@@ -104,6 +115,7 @@ def run(args: argparse.Namespace) -> int:
                     mqtt.publish(event)  # a queue: the broker never holds the replay up
                 if isinstance(event, Summary):
                     counts = event.counts
+                    bar.close()  # the drive is read: the summary is the last word
                     if not args.quiet:
                         log.info("summary", **counts)
     finally:
@@ -121,6 +133,38 @@ def run(args: argparse.Namespace) -> int:
     for problem in problems:
         log.warning(problem)
     return NOTHING_TESTED if problems else 0
+
+
+class _DriveBar(Progress):
+    """The replay's bar in seconds of drive: from the first stamped input, of the CAN log's span
+    when its two ends can be read (an uncompressed candump log), else without a total or ETA."""
+
+    def __init__(self, span: tuple[float, float] | None, *, quiet: bool) -> None:
+        figures = "{n:.0f}/{total:.0f} s of drive [{elapsed}<{remaining}, {rate_fmt}]"
+        super().__init__(
+            "replay",
+            total=None if span is None else span[1] - span[0],
+            unit="s",
+            quiet=quiet,
+            bar_format=(
+                "{desc}: {n:.0f} s of drive [{elapsed}, {rate_fmt}]"
+                if span is None
+                else "{desc}: {percentage:3.0f}%|{bar}| " + figures
+            ),
+        )
+        self.origin = None if span is None else span[0]
+
+    def at(self, time: float) -> None:
+        if not math.isfinite(time):
+            return  # a line without a stamp, sorted first
+        if self.origin is None:
+            self.origin = time
+        self.to(time - self.origin)
+
+
+def _drive_bar(can_log: str, *, quiet: bool) -> _DriveBar:
+    watched = not quiet and on_terminal(sys.stderr)
+    return _DriveBar(candump_span(can_log) if watched else None, quiet=quiet)
 
 
 def _close_mqtt(mqtt: MqttThread, timeout_s: float, log: FilteringBoundLogger) -> None:

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
 from canspoofd import data
+from canspoofd.commands.progress import Progress, staged
 from canspoofd.errors import CanspoofdError
 from canspoofd.model.profile import load_profile
 from canspoofd.sim.simulate import (
@@ -20,6 +20,9 @@ from canspoofd.sim.simulate import (
     simulate,
     write_drive,
 )
+
+# The bar in seconds of the drive, per stage (the driving advances each simulated second).
+BAR_FORMAT = "{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} s simulated [{elapsed}]"
 
 
 def _origin(text: str) -> tuple[float, float]:
@@ -206,18 +209,15 @@ def run(args: argparse.Namespace) -> int:
             dropout_s=args.dropout_s,
         ),
     )
-    # Long drives take a while: say what is happening; short ones stay to one line.
-    progress = (
-        (lambda msg: print(f"canspoofd simulate: {msg}", file=sys.stderr))
-        if args.duration > 600
-        else None
-    )
-    try:
-        drive = simulate(cfg, profile, progress=progress)
-    except ValueError as exc:
-        raise CanspoofdError(str(exc)) from None
-    command = reproduce_command(cfg, profile_path=profile_path, out=args.out)
-    log, nmea, meta = write_drive(drive, args.out, command=command, profile_path=profile_path)
+    with Progress("simulate", total=cfg.duration_s, unit="s", bar_format=BAR_FORMAT) as bar:
+        say = staged(bar, cfg.duration_s)
+        try:
+            drive = simulate(cfg, profile, progress=say)
+        except ValueError as exc:
+            raise CanspoofdError(str(exc)) from None
+        command = reproduce_command(cfg, profile_path=profile_path, out=args.out)
+        say("writing the files", 0.0)
+        log, nmea, meta = write_drive(drive, args.out, command=command, profile_path=profile_path)
     attack = "no attack"
     if drive.attack is not None:
         attack = (

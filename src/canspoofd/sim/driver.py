@@ -21,6 +21,7 @@ acceleration limit.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,6 +30,8 @@ from canspoofd.core.kinematics import KinematicModel, Pose
 from canspoofd.sim.roads import BRAKE_PLAN_MPS2, PATH_DS_M, Route
 
 STEP_S = 0.005
+# Steps between two calls of ``drive``'s ``on_time``: one a simulated second.
+STEPS_PER_S = round(1.0 / STEP_S)
 # Longitudinal driver: comfortable values for a passenger car (urban driving
 # studies put normal acceleration at 1-2 m/s^2 and braking at 2-3 m/s^2).
 ACCEL_MAX_MPS2 = 2.0
@@ -71,9 +74,15 @@ def lookahead_m(speed_mps: float) -> float:
 
 
 def drive(
-    route: Route, model: KinematicModel, duration_s: float, rng: np.random.Generator
+    route: Route,
+    model: KinematicModel,
+    duration_s: float,
+    rng: np.random.Generator,
+    *,
+    on_time: Callable[[float], None] | None = None,
 ) -> Truth:
-    """``duration_s`` of driving along ``route``, from its start, by the car ``model``."""
+    """``duration_s`` of driving along ``route``, from its start, by the car ``model``;
+    ``on_time`` is told the seconds driven, each simulated second."""
     n = round(duration_s / STEP_S)
     r, offset, wheelbase = model.steering_ratio, model.steering_offset_rad, model.wheelbase_m
     pose = Pose(float(route.x_m[0]), float(route.y_m[0]), float(route.heading_rad[0]))
@@ -90,6 +99,8 @@ def drive(
     noise = rng.standard_normal(n)
     out = np.empty((n + 1, 7))
     for k in range(n + 1):
+        if on_time is not None and k % STEPS_PER_S == 0:
+            on_time(k * STEP_S)
         # Progress: walk the nearest route sample forward, then project onto its tangent.
         dx, dy = pose.x_m - route.x_m[idx], pose.y_m - route.y_m[idx]
         best = dx * dx + dy * dy

@@ -51,8 +51,9 @@ __all__ = [
     "write_drive",
 ]
 
-# Told the name of each stage as it starts ("encoding CAN frames").
-StageProgress = Callable[[str], None]
+# Told each stage's name ("encoding CAN frames") and the seconds of the drive it has done: 0 as
+# it starts, the duration as it ends, and each simulated second between for the driving.
+StageProgress = Callable[[str, float], None]
 # The route is longer than the car can drive in the time: top speed times duration, plus a margin.
 TOP_SPEED_MPS = {"urban": 15.0, "highway": 30.0}
 ROUTE_MARGIN_M = 300.0
@@ -78,7 +79,7 @@ def simulate(
     cfg: SimConfig, profile: VehicleProfile, *, progress: StageProgress | None = None
 ) -> SimulatedDrive:
     cfg.validate()
-    say = progress or (lambda _msg: None)
+    say = progress or (lambda _stage, _done_s: None)
     route_rng, drive_rng, can_rng, gps_rng = (
         np.random.default_rng(s) for s in np.random.SeedSequence(cfg.seed).spawn(4)
     )
@@ -86,11 +87,12 @@ def simulate(
     route = build_route(cfg.scenario, route_rng, length_m)
     ratio = cfg.true_steering_ratio or profile.steering_ratio
     model = KinematicModel(profile.wheelbase_m, ratio, math.radians(cfg.true_steering_offset_deg))
-    say(f"driving {cfg.duration_s:g} s on a {route.s_m[-1] / 1000.0:.1f} km {cfg.scenario} route")
-    truth = drive(route, model, cfg.duration_s, drive_rng)
+    driving = f"driving a {route.s_m[-1] / 1000.0:.1f} km {cfg.scenario} route"
+    truth = drive(route, model, cfg.duration_s, drive_rng, on_time=lambda t: say(driving, t))
+    say(driving, cfg.duration_s)
     frame = LocalFrame(cfg.origin_lat_deg, cfg.origin_lon_deg)
     window = attack_window(cfg.attack, truth, route, cfg.duration_s)
-    say("encoding CAN frames")
+    say("encoding CAN frames", 0.0)
     db = load_dbc(profile.dbc_path, strict=profile.dbc_strict)
     frames = can_frames(
         truth,
@@ -104,7 +106,8 @@ def simulate(
     )
     if cfg.logger_gaps:
         frames = [f for f in frames if cfg.logged(f.time_us / 1e6 - cfg.start_time)]
-    say("writing GPS epochs")
+    say("encoding CAN frames", cfg.duration_s)
+    say("GPS epochs", 0.0)
     t = epochs(cfg.start_time, cfg.duration_s, cfg.gps_rate_hz)
     gps = receive(
         reported_epochs(t, truth, cfg.attack, window),
@@ -117,4 +120,5 @@ def simulate(
         position_only=cfg.gps_position_only,
         logged=np.array([cfg.logged(float(ti)) for ti in t]) if cfg.logger_gaps else None,
     )
+    say("GPS epochs", cfg.duration_s)
     return SimulatedDrive(cfg, profile, route, truth, frame, tuple(frames), gps, window)

@@ -111,6 +111,34 @@ def read_candump(path: Path) -> Iterator[FrameRecord | BadLine]:
         yield from _checked_clock(_numbered_lines(handle))
 
 
+# How far into each end of a log ``candump_span`` looks for a stamped line.
+SPAN_PEEK_BYTES = 4096
+
+
+def candump_span(path: str | Path) -> tuple[float, float] | None:
+    """The stamps of the first and last frames of an uncompressed candump -L log, read from its
+    two ends only; None for a compressed log (no end to seek to), another format, or ends without
+    a frame. A progress estimate: the clock checks of ``read_candump`` are not applied."""
+    path = Path(path)
+    if path.suffix not in (".log", ".candump", ".txt"):
+        return None
+    try:
+        with path.open("rb") as handle:
+            head = handle.read(SPAN_PEEK_BYTES)
+            handle.seek(max(0, handle.seek(0, 2) - SPAN_PEEK_BYTES))
+            tail = handle.read()
+    except OSError:
+        return None
+
+    def stamps(chunk: bytes) -> list[float]:
+        lines = chunk.decode("ascii", errors="replace").splitlines()
+        records = (_parse_candump(line.strip(), 0) for line in lines)
+        return [r.time for r in records if isinstance(r, FrameRecord) and math.isfinite(r.time)]
+
+    first, last = stamps(head), stamps(tail)
+    return (first[0], last[-1]) if first and last and last[-1] >= first[0] else None
+
+
 def _numbered_lines(lines: Iterable[str]) -> Iterator[_Numbered]:
     line_no = 0
     try:
