@@ -3,18 +3,20 @@
 ``canspoofd --iface ... --gps PTY --alert-socket SOCK --positions`` runs as a child process. This
 script plays a simulated urban drive into it at its recorded pace:
 
-* CAN: the drive's speed and steering frames plus filler frames of IDs the profile does not
-  decode, ``--frames-per-s`` in all (4,000/s: a 500 kbit/s bus full of 8-byte standard frames,
-  about 125 bits each with stuffing). ``--bus udp_multicast`` (the host) sends them on
-  python-can's ``udp_multicast`` interface, which crosses processes (the ``virtual`` one is
-  in-process only); its receive filters run in the daemon's own python-can, so every filler
-  frame costs the daemon a read and a msgpack decode, which a kernel filter would spare it
-  (``--send passing`` sends only what a kernel filter would pass). ``--bus vcan`` (inside
-  ``tests/vcan/run``) sends raw frames on SocketCAN ``vcan0``, where the daemon's filters are
-  the kernel's.
+* CAN: the drive's frames (about 250/s, 150 of them speed and steering) plus filler frames of
+  IDs the profile does not decode, ``--frames-per-s`` in all (4,000/s: a 500 kbit/s bus full of
+  8-byte standard frames, about 125 bits each with stuffing). The filler comes from a process
+  of its own (cangen on vcan0), so a sender starved on a loaded machine thins the bus instead
+  of delaying the drive's CAN behind its GPS; the drive's lag is printed.
+  ``--bus udp_multicast`` (the host) sends them on python-can's ``udp_multicast`` interface,
+  which crosses processes (the ``virtual`` one is in-process only). Its receive filters run in
+  the daemon's own python-can, so every filler frame costs the daemon a read and a msgpack
+  decode that a kernel filter would spare it (``--send passing`` sends only what a kernel
+  filter would pass). ``--bus vcan`` (inside ``tests/vcan/run``) sends raw frames on SocketCAN
+  ``vcan0``, where the daemon's filters are the kernel's.
 * GPS: the drive's RMC + GGA epochs (5 Hz), one write per epoch, into a pty the daemon opens as
-  its receiver; every ``JUMP_CYCLE_S`` the fixes jump ``JUMP_M`` north for ``JUMP_FOR_S``, so
-  the alarm is raised and cleared again and again.
+  its receiver; every ``JUMP_CYCLE_S`` the fixes jump ``JUMP_M`` north for ``JUMP_FOR_S``
+  (``--no-jumps``: a clean drive, every fix timed while the GPS is trusted).
 
 Measured, after ``--warmup-s``, over ``--duration-s``:
 
@@ -38,7 +40,6 @@ import argparse
 import bisect
 import json
 import os
-import random
 import select
 import signal
 import socket
@@ -136,21 +137,6 @@ def drive_frames(log: Path) -> tuple[float, list[Frame]]:
     return start, frames
 
 
-def with_filler(
-    frames: list[Frame], decoded: set[int], rate_per_s: float, seed: int
-) -> list[Frame]:
-    """The drive's frames and evenly spaced filler of undecoded IDs, ``rate_per_s`` in all."""
-    end_s = frames[-1].offset_s
-    filler_rate = rate_per_s - len(frames) / end_s
-    if filler_rate <= 0:
-        return frames
-    ids = [i for i in range(0x300, 0x7FF) if i not in decoded][:40]
-    rng = random.Random(seed)
-    count = int(end_s * filler_rate)
-    filler = [Frame(k / filler_rate, ids[k % len(ids)], rng.randbytes(8)) for k in range(count)]
-    return sorted(frames + filler, key=lambda f: f.offset_s)
-
-
 def _shift_north(line: str, metres: float) -> str:
     """An RMC or GGA sentence with its latitude moved north, checksum redone."""
     import pynmea2
@@ -242,6 +228,47 @@ def bus_frames(bus: str) -> int:
     return int(path.read_text()) if bus == "vcan" and path.exists() else 0
 
 
+def sent_between(samples: list[tuple[float, ...]], start: float, end: float) -> int:
+    """Frames the filler sent between two monotonic times, from its once-a-second counts."""
+
+    def at(t: float) -> float:
+        before = [n for when, n in samples if when <= t]
+        return before[-1] if before else 0.0
+
+    return int(at(end) - at(start))
+
+
+def filler_process(rate_per_s: float) -> int:
+    """Send undecoded frames on the udp_multicast bus at ``rate_per_s`` until SIGTERM, printing
+    "monotonic_time frames_sent" once a second and at the end."""
+    import can
+
+    bus = can.Bus(channel=MULTICAST_GROUP, interface="udp_multicast")
+    messages = [
+        can.Message(arbitration_id=0x300 + k, data=bytes([k] * 8), is_extended_id=False)
+        for k in range(40)
+    ]
+    stopping: list[bool] = []
+    signal.signal(signal.SIGTERM, lambda *_: stopping.append(True))
+    start = next_report = time.monotonic()
+    sent = 0
+    while not stopping:
+        now = time.monotonic()
+        due = int((now - start) * rate_per_s)
+        while sent < due and not stopping:
+            message = messages[sent % len(messages)]
+            message.timestamp = time.time()
+            bus.send(message)
+            sent += 1
+        if now >= next_report:
+            print(f"{now} {sent}", flush=True)
+            next_report += 1.0
+        time.sleep(FILLER_GAP_MS / 1000.0)
+    print(f"{time.monotonic()} {sent}", flush=True)
+    bus.shutdown()
+    return 0
+
+
 def cpu_ticks(pid: int) -> int:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return int(fields[11]) + int(fields[12])  # utime, stime (fields 14 and 15)
@@ -274,6 +301,7 @@ class Result:
     loop_s: float
     loadavg: str
     alerts: list[str]
+    can_lag_s: float
 
 
 def drive_s(args: argparse.Namespace) -> float:
@@ -285,11 +313,11 @@ def run(args: argparse.Namespace) -> Result:
     start, frames = drive_frames(prefix.with_suffix(".log"))
     decoded = decoded_ids()
     filler_per_s = 0.0
-    if args.send == "bus" and args.bus == "vcan":
-        # In the VM python cannot send 4,000 frames/s; can-utils' cangen sends the filler.
+    if args.send == "bus":
+        # The filler comes from a process of its own (cangen on vcan0), so that a sender falling
+        # behind on a loaded machine thins the bus rather than delaying the drive's CAN behind
+        # its GPS (which the detector would rightly flag).
         filler_per_s = args.frames_per_s - len(frames) / frames[-1].offset_s
-    elif args.send == "bus":
-        frames = with_filler(frames, decoded, args.frames_per_s, args.seed)
     else:
         frames = [f for f in frames if f.can_id in decoded]
     epochs = drive_epochs(prefix.with_suffix(".nmea"), start, jumps=args.jumps)
@@ -340,12 +368,19 @@ def run(args: argparse.Namespace) -> Result:
         pending = b""
         writes: list[float] = []  # monotonic time of each epoch's write, in order
         i_can = i_gps = 0
+        lag_s = 0.0  # how far the drive's CAN fell behind its schedule
+        filler_sent: list[tuple[float, ...]] = []  # udp filler: (monotonic time, frames sent)
         filler: subprocess.Popen[bytes] | None = None
-        if filler_per_s > 0:
+        if filler_per_s > 0 and args.bus == "vcan":
             # Bursts every 10 ms: a TCG guest cannot sleep a quarter of a millisecond per frame.
             burst = max(1, round(filler_per_s * FILLER_GAP_MS / 1000.0))
             cangen = ["cangen", VCAN, "-g", f"{FILLER_GAP_MS:g}", "-c", str(burst), "-p", "10"]
             filler = subprocess.Popen([*cangen, "-I", FILLER_ID, "-L", "8", "-D", "i"])
+        elif filler_per_s > 0:
+            filler = subprocess.Popen(
+                [sys.executable, __file__, "--filler-process", f"{filler_per_s:g}"],
+                stdout=subprocess.PIPE,
+            )
         cpu_start = cpu_end = 0
         bus_start = bus_end = 0
         wall_start = wall_end = 0.0
@@ -358,6 +393,7 @@ def run(args: argparse.Namespace) -> Result:
                 batch_end = min(i_can + MAX_BATCH, len(frames))
                 while i_can < batch_end and frames[i_can].offset_s <= due:
                     sender.send(frames[i_can])
+                    lag_s = max(lag_s, now - base - frames[i_can].offset_s)
                     i_can += 1
                 # A sender behind its schedule carries on at once, but lets the GPS have its turn.
                 behind = i_can == batch_end < len(frames)
@@ -385,7 +421,9 @@ def run(args: argparse.Namespace) -> Result:
         peak_kb = rss_kb(proc.pid)
         if filler is not None:
             filler.terminate()
-            filler.wait()
+            filler_out = filler.communicate()[0]
+            if args.bus == "udp_multicast":
+                filler_sent = [tuple(map(float, line.split())) for line in filler_out.splitlines()]
         proc.send_signal(signal.SIGTERM)
         client.setblocking(True)
         client.settimeout(30)
@@ -429,8 +467,13 @@ def run(args: argparse.Namespace) -> Result:
     interval = wall_end - wall_start
     return Result(
         bus=args.bus,
-        frames_per_s=(bus_end - bus_start if args.bus == "vcan" else i_can - i_can_start)
+        frames_per_s=(
+            bus_end - bus_start
+            if args.bus == "vcan"
+            else i_can - i_can_start + sent_between(filler_sent, wall_start, wall_end)
+        )
         / interval,
+        can_lag_s=lag_s,
         sent_frames=i_can,
         daemon_frames=int(summary["counts"].get("frames", -1)),
         cpu_percent=100.0 * (cpu_end - cpu_start) / CLK_TCK / interval,
@@ -464,7 +507,9 @@ def report(result: Result, args: argparse.Namespace) -> str:
         f"bus: {result.bus} ({BUS_NOTES[result.bus]}), "
         f"sent {args.send}, positions {'on' if args.positions else 'off'}",
         f"frames sent: {result.frames_per_s:.0f}/s over the {args.duration_s:g} s measured "
-        f"({result.sent_frames} in all; the daemon decoded {result.daemon_frames})",
+        f"({result.sent_frames} of the drive's in all; the daemon decoded "
+        f"{result.daemon_frames}); the drive's CAN fell behind its schedule by at most "
+        f"{result.can_lag_s * 1e3:.0f} ms",
         f"daemon CPU: {result.cpu_percent:.2f} % of one core (goal <= {GOAL_CPU_PERCENT:g} %)",
         f"fix latency (write to position event): {stats(result.fix_latency_ms)} "
         f"(goal p99 <= {GOAL_P99_MS:g} ms); epochs {result.epochs}, "
@@ -514,7 +559,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--cprofile", type=Path, help="run the daemon under cProfile, its stats to this file"
     )
+    parser.add_argument("--filler-process", type=float, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.filler_process:
+        return filler_process(args.filler_process)
     if args.prepare:
         simulated_drive(drive_s(args), args.seed)
         return 0
