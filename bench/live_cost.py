@@ -456,7 +456,7 @@ def run(args: argparse.Namespace) -> Result:
         if not (wall_start <= stamp <= wall_end):
             continue
         k = bisect.bisect_right(writes, stamp) - 1
-        if k < 0:
+        if k < writes_start:  # an epoch written before the measured interval
             continue
         if event["event"] == "position" and event.get("source") == "gps" and k not in matched:
             matched.add(k)
