@@ -22,6 +22,7 @@ import pytest
 
 from canspoofd.cli import main
 from canspoofd.commands.batch import NOT_ALL_RAN, ProgressBar
+from canspoofd.commands.progress import MIN_INTERVAL_S
 from canspoofd.offline.batch import DriveRow, discover, read_manifest
 from conftest import PROFILES
 
@@ -219,21 +220,21 @@ class _Tty(io.StringIO):
         return True
 
 
-def test_the_progress_bar_shows_drives_rate_and_time_left_only_on_a_tty():
+def test_the_progress_bar_shows_drives_and_rate_only_on_a_tty():
     tty = _Tty()
-    bar = ProgressBar(2, 2000, tty, enabled=True)
-    bar.done(DriveRow("a", "ok", frames=10_000), 1000)
-    assert "1/2 drives" in tty.getvalue()
-    assert "frames/s" in tty.getvalue()
-    assert "ETA 0:" in tty.getvalue()
-    bar.done(DriveRow("b", "failed"), 1000)
+    bar = ProgressBar(2, 2000, tty, quiet=False)
+    time.sleep(2 * MIN_INTERVAL_S)  # the bar draws no more often than that
+    bar.done(DriveRow("a", "failed"), 1000)
+    time.sleep(2 * MIN_INTERVAL_S)
+    bar.done(DriveRow("b", "ok", frames=10_000), 1000)
     bar.close()
-    assert tty.getvalue().rstrip().endswith("done")
+    assert "1/2 drives, 1 not ok" in tty.getvalue()
     assert "2/2 drives, 1 not ok" in tty.getvalue()
-    for stream, enabled in ((io.StringIO(), True), (_Tty(), False)):
-        quiet = ProgressBar(1, 10, stream, enabled=enabled)
-        quiet.done(DriveRow("a", "ok", frames=1), 10)
-        quiet.close()
+    assert " frames/s" in tty.getvalue()
+    for stream, quiet in ((io.StringIO(), False), (_Tty(), True)):
+        silent = ProgressBar(1, 10, stream, quiet=quiet)
+        silent.done(DriveRow("a", "ok", frames=1), 10)
+        silent.close()
         assert stream.getvalue() == ""
 
 

@@ -14,6 +14,7 @@ from typing import TextIO
 
 from canspoofd.commands import replay as replay_command
 from canspoofd.commands.common import add_core_options
+from canspoofd.commands.progress import Progress
 from canspoofd.errors import CanspoofdError
 from canspoofd.offline.batch import (
     DaskRunner,
@@ -138,9 +139,7 @@ def run(args: argparse.Namespace) -> int:
     runner: Runner = (
         DaskRunner(args.scheduler) if args.scheduler is not None else LocalPool(args.jobs)
     )
-    bar = ProgressBar(
-        len(specs), sum(t.input_bytes for t in tasks), sys.stderr, enabled=not args.quiet
-    )
+    bar = ProgressBar(len(specs), sum(t.input_bytes for t in tasks), sys.stderr, quiet=args.quiet)
     for row in rows:
         if row is not None:
             bar.done(row, 0)
@@ -244,57 +243,35 @@ def _replay_parser() -> argparse.ArgumentParser:
 
 
 class ProgressBar:
-    """Drives done of all, frames per second so far and the time left, on one line of a TTY.
+    """The batch's bar (``commands.progress``): the input read of all, so that its time left is
+    the bytes still to read at the rate read so far; after it, drives done of all and the frames
+    per second so far."""
 
-    The time left is the bytes of input still to read at the rate read so far.
-    """
+    FORMAT = "{desc} {bar:24}{postfix} · ETA {remaining}"
 
-    WIDTH = 24
-
-    def __init__(self, total: int, total_bytes: int, stream: TextIO, *, enabled: bool) -> None:
+    def __init__(self, total: int, total_bytes: int, stream: TextIO, *, quiet: bool) -> None:
         self.total = total
-        self.total_bytes = total_bytes
-        self.stream = stream
-        self.enabled = enabled and total > 0 and stream.isatty()
         self.started = time.monotonic()
         self.drives = 0
         self.frames = 0
-        self.bytes = 0
         self.failed = 0
-        self._draw()
+        self.bar = Progress(
+            "batch",
+            total=max(total_bytes, 1),
+            unit="B",
+            stream=stream,
+            quiet=quiet or total == 0,
+            bar_format=self.FORMAT,
+        )
 
     def done(self, row: DriveRow, input_bytes: int) -> None:
         self.drives += 1
         self.frames += row.frames or 0
-        self.bytes += input_bytes
         self.failed += row.status != "ok"
-        self._draw()
+        spent = time.monotonic() - self.started
+        rate = f"{self.frames / spent:,.0f} frames/s" if spent > 0 and self.frames else "— frames/s"
+        bad = f", {self.failed} not ok" if self.failed else ""
+        self.bar.advance(input_bytes, postfix=f"{self.drives}/{self.total} drives{bad} · {rate}")
 
     def close(self) -> None:
-        if self.enabled:
-            self.stream.write("\n")
-            self.stream.flush()
-
-    def _draw(self) -> None:
-        if not self.enabled:
-            return
-        spent = time.monotonic() - self.started
-        filled = round(self.WIDTH * self.drives / self.total)
-        rate = f"{self.frames / spent:,.0f} frames/s" if spent > 0 and self.frames else "—"
-        left = (
-            f"ETA {_clock(spent / self.bytes * (self.total_bytes - self.bytes))}"
-            if self.bytes and self.drives < self.total
-            else ("done" if self.drives == self.total else "ETA —")
-        )
-        bad = f", {self.failed} not ok" if self.failed else ""
-        self.stream.write(
-            f"\r[{'#' * filled}{'.' * (self.WIDTH - filled)}] {self.drives}/{self.total} drives"
-            f"{bad}  {rate}  {left}  "
-        )
-        self.stream.flush()
-
-
-def _clock(seconds: float) -> str:
-    minutes, secs = divmod(round(seconds), 60)
-    hours, minutes = divmod(minutes, 60)
-    return f"{hours}:{minutes:02d}:{secs:02d}" if hours else f"{minutes}:{secs:02d}"
+        self.bar.close()
