@@ -195,3 +195,23 @@ def test_the_daemon_and_the_cli_never_import_tqdm():
     code = "import sys; import canspoofd.cli, canspoofd.live.daemon; print('tqdm' in sys.modules)"
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert done.stdout.strip() == "False"
+
+
+def test_the_replay_bar_total_is_the_span_of_an_uncompressed_candump_log(tmp_path):
+    import gzip
+
+    from canspoofd.sources.logs import candump_span
+
+    log = tmp_path / "a.log"
+    log.write_text(
+        "garbage before the first frame\n(100.5) can0 123#00\n"
+        + "(101.0) can0 123#01\n" * 2000
+        + "(160.25) can0 123#02\nnot a frame at the end\n"
+    )
+    assert candump_span(log) == (100.5, 160.25)
+    packed = tmp_path / "a.log.gz"
+    packed.write_bytes(gzip.compress(log.read_bytes()))
+    assert candump_span(packed) is None  # no end to seek to: a bar without total
+    (tmp_path / "b.log").write_text("no frames here\n")
+    assert candump_span(tmp_path / "b.log") is None
+    assert candump_span(tmp_path / "missing.log") is None
