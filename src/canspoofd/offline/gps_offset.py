@@ -211,13 +211,15 @@ def estimate_gps_offset_from_logs(
     gap_start, gap_end = np.array(span.gap_start), np.array(span.gap_end)
     chords = _chords(np.frombuffer(fix_t), xy, span.first, span.last, gap_start, gap_end, search_s)
     taus = _taus(search_s)
-    layout = list(_segment_masks(chords, segment_s))
+    # Each segment's chords by index, not by a mask over all of them: a 10 h drive has 300
+    # segments of 36,000 chords.
+    layout = [(lo, hi, np.flatnonzero(mask)) for lo, hi, mask in _segment_masks(chords, segment_s)]
     # Each segment's CAN: its chords' ends, every trial offset away; None: too few chords to test.
     needs = [
-        (float(chords.start[m].min()) - search_s, float(chords.end[m].max()) + search_s)
-        if np.count_nonzero(m) >= MIN_CHORDS
+        (float(chords.start[i].min()) - search_s, float(chords.end[i].max()) + search_s)
+        if len(i) >= MIN_CHORDS
         else None
-        for _, _, m in layout
+        for _, _, i in layout
     ]
     segments: list[SegmentOffset] = []
     window = _OdometerWindow()
@@ -361,8 +363,11 @@ class _Chords:
     end: FloatArray
     gps_speed: FloatArray
 
-    def masked(self, mask: npt.NDArray[np.bool_]) -> tuple[FloatArray, FloatArray, FloatArray]:
-        return self.start[mask], self.end[mask], self.gps_speed[mask]
+    def masked(
+        self, which: npt.NDArray[np.bool_] | npt.NDArray[np.intp]
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The chords a mask, or sorted indices, pick (the same ones, in the same order)."""
+        return self.start[which], self.end[which], self.gps_speed[which]
 
 
 def _segment_masks(
