@@ -132,6 +132,20 @@ def replay_peak(
     return peak_of(argv, prefix.with_suffix(".log"), time_limit_s)
 
 
+def estimate_peak(duration_s: float, time_limit_s: float | None) -> tuple[float, float, int, str]:
+    """``--gps-offset auto``'s estimate alone (``estimate_gps_offset_from_logs``)."""
+    prefix = drive(duration_s)
+    code = (
+        "import sys\n"
+        "from canspoofd.model.profile import load_profile\n"
+        "from canspoofd.offline.gps_offset import estimate_gps_offset_from_logs as estimate\n"
+        "print(estimate(load_profile(sys.argv[1]), sys.argv[2], sys.argv[3]).offset_s)\n"
+    )
+    log, nmea = prefix.with_suffix(".log"), prefix.with_suffix(".nmea")
+    argv = [sys.executable, "-c", code, str(PROFILE), str(log), str(nmea)]
+    return peak_of(argv, log, time_limit_s)
+
+
 def import_breakdown() -> list[tuple[str, float]]:
     """RSS (MB) after each import step, in one fresh interpreter."""
     code = ["import re, pathlib"]
@@ -181,7 +195,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--durations", default="60,600,3600,36000", help="seconds, comma-separated")
     parser.add_argument("--soak-hours", type=float, default=0.35, help="one 20-minute trip")
     parser.add_argument("--no-soak", dest="soak", action="store_false")
-    parser.add_argument("--offset", choices=("both", "none", "auto"), default="both")
+    parser.add_argument(
+        "--offset",
+        choices=("both", "none", "auto", "estimate"),
+        default="both",
+        help="estimate: only --gps-offset auto's estimate, in a child of its own",
+    )
     parser.add_argument(
         "--time-limit-s",
         type=float,
@@ -203,6 +222,17 @@ def main(argv: list[str] | None = None) -> int:
     stopped = 0
     for duration_s in durations:
         frames = count_lines(drive(duration_s).with_suffix(".log"))
+        if args.offset == "estimate":
+            mb, cpu_s, rc, last = estimate_peak(duration_s, args.time_limit_s)
+            stopped += rc == -1
+            peaks.append(mb)
+            status = "ok" if rc == 0 else last[:120]
+            print(
+                f"{label(duration_s):>8} {frames:>10} {'estimate':>10} {mb:7.1f} MB "
+                f"{cpu_s:7.1f} s  {status}",
+                flush=True,
+            )
+            continue
         for auto in {"both": (False, True), "none": (False,), "auto": (True,)}[args.offset]:
             if auto and duration_s < SHORTEST_AUTO_S:
                 continue
