@@ -214,3 +214,30 @@ def test_calibrates_the_real_ford(tmp_path):
     again = load_profile(out)
     for name, value in result.noise.figures.items():
         assert getattr(again.estimator, name) == value
+
+
+# `calibrate --no-noise` on the first 600 s of this IDF drive, its fixes on the CAN clock, with the
+# grid sweep this search replaced (commit 3dff3ae): ratio, offset and speed scale.
+IDF_DRIVE = "20210215_072115"
+GRID_SWEEP = {"steering_ratio": 13.55, "steering_offset_deg": 0.017, "speed_scale": 0.99973}
+
+
+@pytest.mark.slow
+def test_the_golden_section_sweep_gives_the_grid_sweeps_figures_on_a_real_drive():
+    require_shared_data()
+    from canspoofd.offline.gps_offset import estimate_gps_offset
+    from conftest import IDF
+
+    profile = load_profile(IDF / "idf.toml")
+    drive = load_drive(profile, IDF / IDF_DRIVE / "can0.log.gz", IDF / IDF_DRIVE / "gps.nmea")
+    offset = estimate_gps_offset(
+        drive.samples, drive.fixes, max_can_gap_s=profile.reconstruction.max_can_gap_s
+    )
+    drive = drive.with_gps_offset(offset.offset_s)
+    drive = drive.between(-math.inf, drive.fixes[0].time + 600.0)
+    result = calibrate(profile, drive, noise=False)
+    # Within the grid's resolution (0.05, 0.1 deg), in at most 45 replays (the grid took 68).
+    assert result.steering_ratio == pytest.approx(GRID_SWEEP["steering_ratio"], abs=0.05)
+    assert result.steering_offset_deg == pytest.approx(GRID_SWEEP["steering_offset_deg"], abs=0.1)
+    assert result.speed_scale == pytest.approx(GRID_SWEEP["speed_scale"], abs=1e-5)
+    assert len(result.sweep) <= 45

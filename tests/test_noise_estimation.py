@@ -3,6 +3,7 @@ Ford figures are what the estimate gives on its drive (real data; skipped when a
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import replace
 
@@ -10,7 +11,6 @@ import pytest
 
 from canspoofd.learn.noise_estimation import (
     FIGURES,
-    IDENTIFIED_LR,
     SEARCH_CAN_PERIOD_S,
     estimate_noise,
     first_seconds,
@@ -69,9 +69,7 @@ def test_the_search_drive_holds_each_can_signal_and_keeps_every_fix(drive_at):
     assert held.fixes == drive.fixes and len(held.samples) < len(drive.samples)
     for speed in (True, False):
         times = [s.time for s in held.samples if isinstance(s, SpeedSample) is speed]
-        assert (
-            min(b - a for a, b in zip(times, times[1:], strict=False)) >= SEARCH_CAN_PERIOD_S - 1e-9
-        )
+        assert min(b - a for a, b in itertools.pairwise(times)) >= SEARCH_CAN_PERIOD_S - 1e-9
     assert held_at(drive, 0.0) is drive
     cut = first_seconds(drive, 60.0)
     assert cut.fixes[-1].time < drive.fixes[0].time + 60.0 <= drive.fixes[len(cut.fixes)].time
@@ -135,11 +133,14 @@ def test_the_shipped_ford_figures_are_the_estimate_on_its_drive(tmp_path):
     shipped = load_profile(PROFILES / "ford_openxc.toml")
     drive = load_drive(shipped, *encoded_ford(FORD.parent.parent, tmp_path))
     result = estimate_noise(with_default_figures(shipped), drive)
-    for name in FIGURES:
-        assert result.figures[name] == pytest.approx(getattr(shipped.estimator, name), rel=0.01), (
-            name
-        )
     assert set(result.identified) == {"gps_white_sigma_m", "yaw_model_rel", "slip_m2_per_m"}
+    # The shipped figures came from a factor-2^(1/4) ascent: the Newton search lands within two
+    # of its stated sigmas of them, or within that ascent's half step.
+    for name in result.identified:
+        sigma_u = result.sigma_log[name]
+        gap_u = abs(math.log(result.figures[name] / getattr(shipped.estimator, name)))
+        assert gap_u <= max(2.0 * sigma_u, math.log(2.0) / 8.0), (name, gap_u, sigma_u)
+    assert result.figures["gps_bias_sigma_m"] == EstimatorConfig().gps_bias_sigma_m
     # The check: at the estimate the innovations' NIS averages about its 2 degrees of freedom.
     assert 1.5 <= result.at_estimate.mean_nis <= 2.5
     assert result.at_estimate.log_likelihood > result.at_profile.log_likelihood
