@@ -92,7 +92,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         metavar="PORT",
         help="serve the metrics over HTTP, GET /metrics, on --metrics-host (default "
-        f"{DEFAULT_HOST}); under systemd the unit must then allow AF_INET",
+        f"{DEFAULT_HOST}); under systemd, canspoofd bridge serves them (the detector's unit "
+        "has no AF_INET)",
     )
     group.add_argument(
         "--metrics-host",

@@ -210,8 +210,8 @@ class MetricsServer:
         except OSError as exc:
             raise SourceError(
                 f"cannot serve metrics on {self.host}:{self.requested_port}: "
-                f"{exc.strerror or exc}: pass another --metrics-port (under systemd the unit "
-                "must allow AF_INET: see the README's fleet outputs)"
+                f"{exc.strerror or exc}: pass another --metrics-port (under systemd, serve them "
+                "from canspoofd-bridge.service: the detector's unit has no AF_INET)"
             ) from None
         self.port = self._server.sockets[0].getsockname()[1]
         self.log.info("metrics_listening", host=self.host, port=self.port)
