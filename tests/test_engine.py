@@ -156,7 +156,7 @@ def test_bad_input_is_counted_never_fatal(demo_profile):
     assert ("can", "time_backwards") in reasons and ("nmea", "no_fix") in reasons
     assert counts["fixes"] == 100
     assert engine.unaccounted() == dict.fromkeys(
-        ("frames", "samples", "sentences", "fixes", "ubx"), 0
+        ("frames", "samples", "sentences", "fixes", "reports", "ubx"), 0
     )
 
 
@@ -491,7 +491,7 @@ def test_one_fix_dated_a_day_ahead_costs_one_fix_not_the_drive(demo_profile, det
     assert counts["gps_time_implausible"] == 1 and counts.get("gps_time_backwards", 0) == 0
     assert _alarms(events) and 40.0 <= _alarms(events)[0].time - T0 < 43.0
     assert engine.unaccounted() == dict.fromkeys(
-        ("frames", "samples", "sentences", "fixes", "ubx"), 0
+        ("frames", "samples", "sentences", "fixes", "reports", "ubx"), 0
     )
 
 
@@ -561,7 +561,7 @@ def test_forged_can_stamps_that_confirm_each_other_cost_a_quarter_second_not_the
     assert counts["can_clock_steps"] == 1 and counts["can_time_backwards"] == CLOCK_STEP_SAMPLES - 1
     assert _alarms(events) and 40.0 <= _alarms(events)[0].time - T0 < 43.0
     assert engine.unaccounted() == dict.fromkeys(
-        ("frames", "samples", "sentences", "fixes", "ubx"), 0
+        ("frames", "samples", "sentences", "fixes", "reports", "ubx"), 0
     )
 
 

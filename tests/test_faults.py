@@ -137,8 +137,12 @@ class FixturePlayer:
         *,
         on_epoch: OnEpoch = lambda _s: None,
         encode: Callable[[list[str]], bytes] | None = None,
+        gps_taken: Callable[[Daemon], int] | None = None,
     ) -> None:
+        """``gps_taken`` counts what the daemon has taken of the sentences sent (default: the
+        engine's ``nmea_sentences``)."""
         encode = encode or as_received
+        taken = gps_taken or (lambda d: d.engine.counts["nmea_sentences"])
         daemon, clock = self.daemon, self.clock
         start_s = epochs[0].time_s
         for epoch in epochs:
@@ -164,7 +168,7 @@ class FixturePlayer:
             frames, sentences = self.frames_sent, self.sentences_sent
             deadline = time.monotonic() + 5.0
             # Polled every millisecond, not wait_for's 10: there are 750 epochs to a drive.
-            while daemon.can.frames < frames or daemon.engine.counts["nmea_sentences"] < sentences:
+            while daemon.can.frames < frames or taken(daemon) < sentences:
                 assert time.monotonic() < deadline, (
                     f"epoch at {epoch.time_s - start_s:.1f} s not taken"
                 )
@@ -543,6 +547,7 @@ def play_until_detected(
     started: Callable[[Daemon], object] | None = None,
     on_epoch: OnEpoch = lambda _s: None,
     encode: Callable[[list[str]], bytes] | None = None,
+    gps_taken: Callable[[Daemon], int] | None = None,
 ) -> Summary:
     """An attack fixture through the daemon (CAN on a virtual bus, NMEA on the pty) until it is
     detected."""
@@ -554,7 +559,7 @@ def play_until_detected(
         sender = can.Bus(channel=channel, interface="virtual", preserve_timestamps=True)
         try:
             await FixturePlayer(daemon, clock, sender, pty).play(
-                epochs, on_epoch=on_epoch, encode=encode
+                epochs, on_epoch=on_epoch, encode=encode, gps_taken=gps_taken
             )
             await wait_for(lambda: "spoofing_detected" in collector.kinds(), 5, "the jump detected")
         finally:

@@ -317,3 +317,31 @@ def test_daemon_reads_a_fixture_through_gpsd_and_detects_its_jump(tmp_path):
     assert counts["nmea_sentences"] == sentences and counts["bad_inputs"] == 0, counts
     assert counts["gps_lines"] == sentences and counts["gpsd_messages"] >= 3, counts
     assert counts["gps_failures"] == 0
+
+
+@pytest.mark.slow
+def test_daemon_watching_tpv_reads_the_fixture_and_detects_its_jump(tmp_path):
+    """The same drive through gpsd's JSON TPV reports (gpsd://...?watch=tpv): every report is a
+    fix or gpsd's own no-fix, none is bad input, and the jump is caught."""
+    require_gpsd()
+    pty = Pty()
+    epochs = load_epochs("attack_jump", demo_frame_ids(), until_s=62.0)
+    clock = SteppingClock(epochs[0].time_s)
+    with running_gpsd(pty.name) as port:
+        wait_until_gpsd_reads(port, pty)
+        config = fixture_config(tmp_path, clock, gps=f"gpsd://127.0.0.1:{port}?watch=tpv")
+        # An epoch (RMC + GGA) is at least one TPV; gpsd may report it a line or two late.
+        summary = play_until_detected(
+            config,
+            clock,
+            pty,
+            epochs,
+            config.iface,
+            gps_taken=lambda daemon: 2 * (daemon.engine.counts["gpsd_reports"] + 2),
+        )
+    counts = summary.counts
+    assert counts["spoofing_detected"] == 1 and counts["bad_inputs"] == 0, counts
+    assert counts["gpsd_tpv_reports"] == counts["gpsd_reports"] >= len(epochs) - 2, counts
+    assert counts["fixes"] >= len(epochs) // 2 and counts.get("nmea_sentences", 0) == 0, counts
+    assert counts["fixes"] <= len(epochs), counts  # one fix an epoch, however often reported
+    assert counts["gps_failures"] == 0

@@ -11,7 +11,7 @@ import math
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Literal
+from typing import Any, Literal
 
 from canspoofd import __version__
 from canspoofd.core.decode import FrameDecoder, unknown_id_detail
@@ -38,6 +38,7 @@ from canspoofd.core.pipeline import (
     manoeuvre,
 )
 from canspoofd.core.repeats import RepeatFilter
+from canspoofd.core.tpv import fix_from_tpv
 from canspoofd.core.ubx import JAMMING, SPOOFING, decode_ubx
 from canspoofd.errors import FrameRejected, NmeaRejected, UbxRejected
 from canspoofd.model.events import (
@@ -89,7 +90,14 @@ POSITION_PERIOD_S = 1.0
 # Rejections that are not wrong input, merely input of no use (other IDs, no-fix epochs, bus
 # error frames): every other rejection is a bad input.
 NOT_BAD = frozenset(
-    {"can_unknown_id", "can_error_frame", "nmea_no_fix", "nmea_empty", "nmea_no_date"}
+    {
+        "can_unknown_id",
+        "can_error_frame",
+        "nmea_no_fix",
+        "nmea_empty",
+        "nmea_no_date",
+        "gpsd_no_fix",
+    }
 )
 # A fix this far from the latest input has a time no other input vouches for (a receiver dated a
 # day ahead, a spoofer's clock, a bus clock gone elsewhere): the NMEA reader's own bound on an
@@ -250,6 +258,7 @@ class Engine:
         self._receiver_spoofing: tuple[SpoofingFlag, float] | None = None
         self._receiver_jamming: tuple[JammingFlag, float] | None = None
         self._jam_indicator: int | None = None
+        self._last_tpv_utc: float | None = None  # the epoch of gpsd's latest TPV fix
         self._last_position_time = -math.inf
         self._latest_input = -math.inf  # the latest time any accepted input carried
         self._held: CanSample | None = None  # a sample far ahead, until the next one confirms it
@@ -421,6 +430,27 @@ class Engine:
             self._ledger["sentence_consumed"] += 1
             return []
         self._ledger["sentence_fix"] += 1
+        return self.feed_fix(fix)
+
+    def feed_tpv(self, report: dict[str, Any], time: float) -> list[Event]:
+        """One gpsd TPV report (``core/tpv.py``), received at ``time``: a fix, gpsd saying it has
+        none (``gpsd_no_fix``), or a counted rejection (``gpsd_<reason>``)."""
+        self.counts["gpsd_reports"] += 1
+        try:
+            fix = fix_from_tpv(report, time)
+        except NmeaRejected as exc:
+            self._reject_input("report", "gpsd", exc.reason, str(exc))
+            return []
+        if fix is None:
+            self._reject_input("report", "gpsd", "no_fix", f"mode {report.get('mode')}")
+            return []
+        if fix.utc_time == self._last_tpv_utc:
+            # gpsd reports an epoch again as more of its sentences come in: one fix an epoch.
+            self._ledger["report_repeat"] += 1
+            self.counts["gpsd_epoch_repeated"] += 1
+            return []
+        self._last_tpv_utc = fix.utc_time
+        self._ledger["report_fix"] += 1
         return self.feed_fix(fix)
 
     def feed_ubx(self, frame: bytes, time: float) -> list[Event]:
@@ -666,6 +696,12 @@ class Engine:
                 - led["sentence_rejected"]
             ),
             "fixes": led["fix_in"] - self.counts["fixes"] - led["fix_rejected"],
+            "reports": (
+                self.counts["gpsd_reports"]
+                - led["report_fix"]
+                - led["report_repeat"]
+                - led["report_rejected"]
+            ),
             "ubx": (
                 self.counts["ubx_frames"]
                 - led["ubx_status"]

@@ -32,6 +32,7 @@ import can
 from canspoofd import __version__
 from canspoofd.core.decode import FrameDecoder
 from canspoofd.core.engine import DEFAULT_DETECTOR, DetectorName, Engine, Method
+from canspoofd.core.nmea import format_fix
 from canspoofd.core.online_calibration import OnlineCalibrator
 from canspoofd.errors import UbxUnavailable
 from canspoofd.learn.state_file import (
@@ -260,6 +261,33 @@ class Daemon:
                 self._sink_failed("NmeaOut")
         self.publish(events)
 
+    def on_report(self, report: dict[str, Any], received: float) -> None:
+        """A gpsd TPV report (``gpsd://...?watch=tpv``): a fix with no receiver text, so
+        ``--nmea-out`` writes it as NMEA of its own while trusted."""
+        rejections, fixes = self.rejections, self.engine.counts["fixes"]
+        try:
+            events = self.engine.feed_tpv(report, received)
+        except Exception as exc:
+            self._internal_error("gpsd", exc)
+            return
+        self._update_trust()
+        fix = self.engine.last_fix
+        taken = self.rejections == rejections and self.engine.counts["fixes"] > fixes
+        if self.nmea_out is not None and taken and fix is not None:
+            lines = format_fix(
+                fix.utc_time if fix.utc_time is not None else fix.time,
+                fix.lat_deg,
+                fix.lon_deg,
+                speed_mps=fix.speed_mps,
+                course_deg=fix.course_deg,
+            )
+            try:
+                for line in lines:
+                    self.nmea_out.forward(line)
+            except Exception:
+                self._sink_failed("NmeaOut")
+        self.publish(events)
+
     def on_ubx(self, frame: bytes, received: float) -> None:
         try:
             events = self.engine.feed_ubx(frame, received)
@@ -326,7 +354,11 @@ class Daemon:
             )
             self.gps = (
                 open_gpsd_source(
-                    cfg.gps, self.on_line, backoff=cfg.gps_backoff, stamp=self.receive_clock.now
+                    cfg.gps,
+                    self.on_line,
+                    backoff=cfg.gps_backoff,
+                    stamp=self.receive_clock.now,
+                    on_report=self.on_report,
                 )
                 if is_gpsd_url(cfg.gps)
                 else open_gps_source(

@@ -1,4 +1,5 @@
-"""Live GPS input from gpsd: ``--gps gpsd://[HOST[:PORT]][/DEVICE]`` (default localhost:2947).
+"""Live GPS input from gpsd: ``--gps gpsd://[HOST[:PORT]][/DEVICE][?watch=tpv]`` (default
+localhost:2947).
 
 We connect to gpsd's TCP port and send ``?WATCH={"enable":true,"nmea":true}``
 (with ``"device"`` when the URL names one), so gpsd hands over its NMEA: a
@@ -10,6 +11,11 @@ be forwarded unchanged by ``--nmea-out`` while trusted, and the repeat
 detection sees the receiver's own text. gpsd's JSON replies (VERSION,
 DEVICES, WATCH, ERROR) are gpsd's, not the receiver's: they are counted in
 ``gpsd_messages`` and an ERROR is logged, never fed to the engine.
+
+``?watch=tpv`` watches gpsd's JSON TPV reports instead
+(``?WATCH={"enable":true,"json":true}``): each is made a fix by ``core/tpv.py``, held to the
+NMEA parser's ranges, and handed on as a fix (``on_fix``); there is then no receiver text to
+forward, so ``--nmea-out`` writes the fixes as NMEA of its own.
 
 Each line is stamped with its receive time, as the serial source does
 (nmea_source.py). A closed connection (gpsd restarted) or a socket error is
@@ -27,8 +33,8 @@ import socket
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import NoReturn
-from urllib.parse import urlsplit
+from typing import Any, Literal, NoReturn
+from urllib.parse import parse_qs, urlsplit
 
 from canspoofd.errors import SourceError
 from canspoofd.log import get_logger, worth_logging
@@ -40,6 +46,9 @@ from canspoofd.sources.nmea_source import (
     _LineSplitter,
 )
 from canspoofd.sources.supervisor import DEFAULT_BACKOFF, Backoff, Sleep, SourceState, Supervisor
+
+Watch = Literal["nmea", "tpv"]
+ReportHandler = Callable[[dict[str, Any], float], None]  # (a TPV report, receive time)
 
 SCHEME = "gpsd://"
 DEFAULT_HOST = "localhost"
@@ -55,9 +64,11 @@ class GpsdUrl:
     host: str
     port: int
     device: str | None = None
+    watch: Watch = "nmea"
 
     def __str__(self) -> str:
-        return f"{SCHEME}{self.host}:{self.port}{self.device or ''}"
+        query = "?watch=tpv" if self.watch == "tpv" else ""
+        return f"{SCHEME}{self.host}:{self.port}{self.device or ''}{query}"
 
 
 def is_gpsd_url(text: str) -> bool:
@@ -75,18 +86,23 @@ def parse_gpsd_url(text: str) -> GpsdUrl:
         raise SourceError(
             f"--gps {text}: {exc}: write gpsd://HOST:PORT, e.g. gpsd://127.0.0.1:2947"
         ) from None
-    if parts.query or parts.fragment:
-        raise SourceError(f"--gps {text}: a gpsd URL takes no ?query or #fragment")
+    query = parse_qs(parts.query, keep_blank_values=True)
+    watch = query.pop("watch", ["nmea"])
+    if parts.fragment or query or len(watch) != 1 or watch[0] not in ("nmea", "tpv"):
+        raise SourceError(
+            f"--gps {text}: a gpsd URL takes only ?watch=nmea (the default) or ?watch=tpv"
+        )
     return GpsdUrl(
         host=parts.hostname or DEFAULT_HOST,
         port=DEFAULT_PORT if port is None else port,
         device=parts.path or None,
+        watch="tpv" if watch[0] == "tpv" else "nmea",
     )
 
 
-def watch_command(device: str | None) -> bytes:
-    """The WATCH that makes gpsd stream NMEA (gpsd_json(5): ?WATCH)."""
-    request: dict[str, object] = {"enable": True, "nmea": True}
+def watch_command(device: str | None, watch: Watch = "nmea") -> bytes:
+    """The WATCH that makes gpsd stream NMEA, or its JSON reports (gpsd_json(5): ?WATCH)."""
+    request: dict[str, object] = {"enable": True, "nmea" if watch == "nmea" else "json": True}
     if device is not None:
         request["device"] = device
     return b"?WATCH=" + json.dumps(request, separators=(",", ":")).encode() + b"\n"
@@ -103,9 +119,11 @@ class GpsdSource:
         backoff: Backoff = DEFAULT_BACKOFF,
         sleep: Sleep = asyncio.sleep,
         stamp: Stamp | None = None,
+        on_report: ReportHandler | None = None,
     ) -> None:
         self.url = url
         self._on_line = on_line
+        self._on_report = on_report
         self._stamp: Stamp = stamp or ReceiveClock().now
         self._log = get_logger("gps", gpsd=str(url))
         self.supervisor = Supervisor(
@@ -117,6 +135,7 @@ class GpsdSource:
         self.lines = 0
         self.gpsd_messages = 0
         self.gpsd_errors = 0
+        self.tpv_reports = 0
         self.last_line_monotonic: float | None = None
         self._last_stamp = 0.0
 
@@ -150,6 +169,7 @@ class GpsdSource:
             "gps_noise_lines": self.noise_lines,
             "gpsd_messages": self.gpsd_messages,
             "gpsd_errors": self.gpsd_errors,
+            "gpsd_tpv_reports": self.tpv_reports,
         }
 
     def open(self) -> None:
@@ -166,7 +186,7 @@ class GpsdSource:
     def _connect(self) -> None:
         sock = socket.create_connection((self.url.host, self.url.port), CONNECT_TIMEOUT_S)
         try:
-            sock.sendall(watch_command(self.url.device))
+            sock.sendall(watch_command(self.url.device, self.url.watch))
             sock.setblocking(False)
         except OSError:
             sock.close()
@@ -227,7 +247,9 @@ class GpsdSource:
             raw = bytes(self._buffer[: end + 1])
             del self._buffer[: end + 1]
             if raw.lstrip().startswith(b"{"):
-                self._on_json(raw)
+                if self._on_json(raw, received):  # a fix handed on: the next gets a later stamp
+                    self._last_stamp = received
+                    received += 1e-6
                 continue
             for line in self._splitter.feed(raw):
                 self.lines += 1
@@ -243,13 +265,29 @@ class GpsdSource:
             self._splitter.feed(bytes(self._buffer))  # counted as noise, a sentence start kept
             self._buffer.clear()
 
-    def _on_json(self, raw: bytes) -> None:
-        """gpsd's own reply: counted; an ERROR (a bad WATCH, an unknown device) is logged."""
+    def _on_json(self, raw: bytes, received: float) -> bool:
+        """gpsd's own reply: counted; an ERROR (a bad WATCH, an unknown device) is logged; a TPV,
+        when watched, is the receiver's fix, handed on (True)."""
         self.gpsd_messages += 1
         try:
             reply = json.loads(raw)
-        except (ValueError, UnicodeDecodeError):
-            return
+        except (ValueError, UnicodeDecodeError, RecursionError):
+            return False
+        if (
+            self.url.watch == "tpv"
+            and isinstance(reply, dict)
+            and reply.get("class") == "TPV"
+            and self._on_report is not None
+        ):
+            self.tpv_reports += 1
+            self.lines += 1
+            self.last_line_monotonic = time.monotonic()
+            self.supervisor.progressed()
+            try:
+                self._on_report(reply, received)
+            except Exception:
+                self._log.exception("gps_report_handler_failed")
+            return True
         if isinstance(reply, dict) and reply.get("class") == "ERROR":
             self.gpsd_errors += 1
             if worth_logging(self.gpsd_errors):
@@ -258,6 +296,7 @@ class GpsdSource:
                     message=str(reply.get("message", ""))[:200],
                     count=self.gpsd_errors,
                 )
+        return False
 
     def _close_socket(self) -> None:
         sock, self._sock = self._sock, None
@@ -279,7 +318,10 @@ def open_gpsd_source(
     *,
     backoff: Backoff = DEFAULT_BACKOFF,
     stamp: Stamp | None = None,
+    on_report: ReportHandler | None = None,
 ) -> GpsdSource:
-    source = GpsdSource(parse_gpsd_url(url), on_line, backoff=backoff, stamp=stamp)
+    source = GpsdSource(
+        parse_gpsd_url(url), on_line, backoff=backoff, stamp=stamp, on_report=on_report
+    )
     source.open()
     return source
