@@ -299,19 +299,24 @@ def test_gpsd_on_nmea_out_reports_dead_reckoning_while_gps_is_distrusted(tmp_pat
             assert abs(east_m) < 10.0, f"a position off the true track reached gpsd: {report}"
 
 
-@pytest.mark.slow
-def test_daemon_reads_a_fixture_through_gpsd_and_detects_its_jump(tmp_path):
-    """attack_jump's NMEA on a pty that gpsd reads; the daemon's GPS is gpsd://127.0.0.1:PORT and
-    its CAN the fixture's frames: every sentence arrives through gpsd and the jump is caught."""
+def play_through_gpsd(tmp_path, query: str = "", gps_taken=None):
+    """attack_jump's first 62 s: its NMEA on a pty that a real gpsd reads, its CAN the fixture's
+    frames, the daemon's GPS gpsd://127.0.0.1:PORT{query}; until the jump is detected."""
     require_gpsd()
     pty = Pty()
     epochs = load_epochs("attack_jump", demo_frame_ids(), until_s=62.0)
     clock = SteppingClock(epochs[0].time_s)
     with running_gpsd(pty.name) as port:
         wait_until_gpsd_reads(port, pty)
-        config = fixture_config(tmp_path, clock, gps=f"gpsd://127.0.0.1:{port}")
-        summary = play_until_detected(config, clock, pty, epochs, config.iface)
-    counts = summary.counts
+        config = fixture_config(tmp_path, clock, gps=f"gpsd://127.0.0.1:{port}{query}")
+        summary = play_until_detected(config, clock, pty, epochs, config.iface, gps_taken=gps_taken)
+    return epochs, summary.counts
+
+
+@pytest.mark.slow
+def test_daemon_reads_a_fixture_through_gpsd_and_detects_its_jump(tmp_path):
+    """Every sentence arrives through gpsd and the jump is caught."""
+    epochs, counts = play_through_gpsd(tmp_path)
     sentences = sum(len(e.lines) for e in epochs)
     assert counts["spoofing_detected"] == 1
     assert counts["nmea_sentences"] == sentences and counts["bad_inputs"] == 0, counts
@@ -321,25 +326,14 @@ def test_daemon_reads_a_fixture_through_gpsd_and_detects_its_jump(tmp_path):
 
 @pytest.mark.slow
 def test_daemon_watching_tpv_reads_the_fixture_and_detects_its_jump(tmp_path):
-    """The same drive through gpsd's JSON TPV reports (gpsd://...?watch=tpv): every report is a
-    fix or gpsd's own no-fix, none is bad input, and the jump is caught."""
-    require_gpsd()
-    pty = Pty()
-    epochs = load_epochs("attack_jump", demo_frame_ids(), until_s=62.0)
-    clock = SteppingClock(epochs[0].time_s)
-    with running_gpsd(pty.name) as port:
-        wait_until_gpsd_reads(port, pty)
-        config = fixture_config(tmp_path, clock, gps=f"gpsd://127.0.0.1:{port}?watch=tpv")
-        # An epoch (RMC + GGA) is at least one TPV; gpsd may report it a line or two late.
-        summary = play_until_detected(
-            config,
-            clock,
-            pty,
-            epochs,
-            config.iface,
-            gps_taken=lambda daemon: 2 * (daemon.engine.counts["gpsd_reports"] + 2),
-        )
-    counts = summary.counts
+    """The same drive through gpsd's JSON TPV reports (?watch=tpv): every report is a fix or
+    gpsd's own no-fix, none is bad input, and the jump is caught."""
+    # An epoch (RMC + GGA) is at least one TPV; gpsd may report it a line or two late.
+    epochs, counts = play_through_gpsd(
+        tmp_path,
+        "?watch=tpv",
+        gps_taken=lambda daemon: 2 * (daemon.engine.counts["gpsd_reports"] + 2),
+    )
     assert counts["spoofing_detected"] == 1 and counts["bad_inputs"] == 0, counts
     assert counts["gpsd_tpv_reports"] == counts["gpsd_reports"] >= len(epochs) - 2, counts
     assert counts["fixes"] >= len(epochs) // 2 and counts.get("nmea_sentences", 0) == 0, counts
