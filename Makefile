@@ -57,8 +57,11 @@ matrix: $(VENV)/.stamp
 fixtures: $(VENV)/.stamp
 	bash vcan_fixtures/generate.sh
 
+# The quick benchmarks; the long ones (bench/live_cost.py, bench/memory.py, bench/calibrate_speed.py,
+# bench/batch_speedup.py, bench/soak.py) are run by hand, each with the command docs/development.md gives.
 bench: $(VENV)/.stamp
 	$(PY) bench/throughput.py
+	$(PY) bench/replay_speed.py
 
 # Hostile input: a seeded campaign of 1,000,000 inputs (every hostile value the campaign knows, then
 # a jump that must still be caught); progress on stderr, failures with a rerun command, non-zero on any.
