@@ -17,6 +17,7 @@ its children).
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import re
 import subprocess
@@ -165,7 +166,9 @@ def import_breakdown() -> list[tuple[str, float]]:
 
 
 def soak_peak(hours: float) -> tuple[float, str]:
-    """The soak process's peak RSS (MB) and its own RSS line."""
+    """The soak process's own peak RSS (MB, the max of its per-minute samples) and its RSS line.
+
+    Not ru_maxrss: on Linux a child's includes its reaped children's, here the simulator's."""
     proc = subprocess.Popen(
         [sys.executable, str(REPO / "bench" / "soak.py"), "--hours", f"{hours:g}"],
         stdout=subprocess.PIPE,
@@ -178,7 +181,11 @@ def soak_peak(hours: float) -> tuple[float, str]:
     _, status, usage = os.wait4(proc.pid, 0)
     proc.returncode = os.waitstatus_to_exitcode(status)
     line = next((m.group(0) for m in re.finditer(r"RSS: .*", out)), out.strip()[-300:])
-    return usage.ru_maxrss / 1024.0, f"{line} (exit {proc.returncode})"
+    own = re.search(r"max ([\d.]+) MB", line)
+    children = f"ru_maxrss {usage.ru_maxrss / 1024.0:.1f} MB with its children"
+    return (
+        float(own.group(1)) if own else math.nan
+    ), f"{line}; {children} (exit {proc.returncode})"
 
 
 def count_lines(path: Path) -> int:
