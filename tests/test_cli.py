@@ -157,7 +157,7 @@ def test_calibrate_writes_a_profile_that_loads(tmp_path):
     assert (
         "noise figures" in done.stdout
         and "mean NIS" in done.stdout
-        and "replays of the drive" in done.stderr
+        and "replays of the drive" not in done.stderr  # a progress bar only on a terminal
     )
     from canspoofd.model.profile import load_profile
 

@@ -215,3 +215,22 @@ def test_the_replay_bar_total_is_the_span_of_an_uncompressed_candump_log(tmp_pat
     (tmp_path / "b.log").write_text("no frames here\n")
     assert candump_span(tmp_path / "b.log") is None
     assert candump_span(tmp_path / "missing.log") is None
+
+
+@pytest.mark.slow
+def test_calibrate_draws_its_bar_in_noise_replays_only_on_a_terminal(tmp_path):
+    can_log, nmea = _simulated(tmp_path, duration_s=60)
+    args = ["calibrate", "--can", can_log, "--gps", nmea, "--profile", str(PROFILES / "demo.toml")]
+    (tmp_path / "pipe").mkdir()
+    (tmp_path / "tty").mkdir()
+    piped_out, piped_err = _run(
+        [*args, "--noise-only", "--out", "p.toml"], cwd=tmp_path / "pipe", tty=False
+    )
+    tty_out, tty_err = _run(
+        [*args, "--noise-only", "--out", "p.toml"], cwd=tmp_path / "tty", tty=True
+    )
+    _no_bar(piped_err)
+    assert piped_err == ""  # the lines every 10 replays are gone
+    assert "replays of the drive for the noise figures" in tty_err and "replay/s" in tty_err
+    assert tty_out == piped_out and tty_out.rstrip().endswith("wrote p.toml")
+    assert (tmp_path / "tty" / "p.toml").read_text() == (tmp_path / "pipe" / "p.toml").read_text()

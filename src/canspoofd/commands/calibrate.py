@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 from typing import Literal
 
+from canspoofd.commands.progress import Progress
 from canspoofd.commands.replay import parse_gps_offset
 from canspoofd.learn.calibration import PAPER_RATIO_RANGE, CalibrationResult, calibrate
 from canspoofd.learn.noise_estimation import NoiseEstimate, estimate_noise
@@ -20,6 +20,9 @@ from canspoofd.model.profile import (
 )
 from canspoofd.offline.gps_offset import estimate_gps_offset
 from canspoofd.offline.replay import Drive, load_drive
+
+# The bar counts the noise search's replays of the drive (``estimate_noise``'s progress).
+BAR_FORMAT = "{desc}: {n:.0f} replays of the drive for the noise figures [{elapsed}, {rate_fmt}]"
 
 
 def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -73,14 +76,6 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     parser.set_defaults(func=run)
 
 
-def _progress(evaluations: int) -> None:
-    if evaluations % 10 == 0:
-        print(
-            f"canspoofd calibrate: noise figures, {evaluations} replays of the drive so far",
-            file=sys.stderr,
-        )
-
-
 def run(args: argparse.Namespace) -> int:
     profile = load_profile(args.profile)
     drive = load_drive(profile, args.can, args.gps)
@@ -88,18 +83,22 @@ def run(args: argparse.Namespace) -> int:
         drive = drive.with_gps_offset(_offset_s(args.gps_offset, profile, drive))
     out = Path(args.out) if args.out else Path(args.profile).with_suffix(".calibrated.toml")
     noise: NoiseEstimate | None
-    if args.noise_only:
-        noise = estimate_noise(profile, drive, progress=_progress)
-        calibrated = noise.apply(profile)
-    else:
-        result = calibrate(
-            profile,
-            drive,
-            ratio_range=tuple(args.ratio_range),
-            noise=not args.no_noise,
-            progress=_progress,
-        )
-        calibrated, noise = result.apply(profile), result.noise
+    result: CalibrationResult | None = None
+    # The noise figures' replays of the drive, as many as the search takes: a bar without total.
+    with Progress("calibrate", total=None, unit="replay", bar_format=BAR_FORMAT) as bar:
+        if args.noise_only:
+            noise = estimate_noise(profile, drive, progress=bar.to)
+            calibrated = noise.apply(profile)
+        else:
+            result = calibrate(
+                profile,
+                drive,
+                ratio_range=tuple(args.ratio_range),
+                noise=not args.no_noise,
+                progress=bar.to,
+            )
+            calibrated, noise = result.apply(profile), result.noise
+    if result is not None:
         _print_car(result, profile)
         print(_what_was_calibrated(result, profile))
     if noise is not None:
