@@ -92,7 +92,12 @@ def peak_of(
     with tempfile.TemporaryFile("w+") as err:
         proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=err, text=True, cwd=REPO)
         start = time.monotonic()
-        while time_limit_s is not None and proc.poll() is None:
+        while True:
+            # wait4, not poll(): poll() would reap the child and lose its rusage.
+            pid, status, usage = os.wait4(proc.pid, 0 if time_limit_s is None else os.WNOHANG)
+            if pid:
+                break
+            assert time_limit_s is not None
             if time.monotonic() - start > time_limit_s:
                 hwm_kb = next(
                     int(line.split()[1])
@@ -106,7 +111,6 @@ def peak_of(
                 where = "?" if fraction is None else f"{100 * fraction:.0f} %"
                 return hwm_kb / 1024.0, cpu / os.sysconf("SC_CLK_TCK"), -1, f"stopped at {where}"
             time.sleep(1.0)
-        _, status, usage = os.wait4(proc.pid, 0)
         proc.returncode = os.waitstatus_to_exitcode(status)
         err.seek(0)
         text = err.read().strip()
