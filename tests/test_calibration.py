@@ -13,7 +13,7 @@ from canspoofd.learn.calibration import calibrate, golden_minimum, reconstructio
 from canspoofd.model.profile import CALIBRATED_FIGURES, load_profile, render_profile
 from canspoofd.offline.replay import load_drive
 from canspoofd.sim.simulate import SimConfig, simulate, write_drive
-from conftest import FORD, PROFILES, RAV4, require_shared_data
+from conftest import FORD, IDF, PROFILES, RAV4, require_shared_data
 
 TRUE_RATIO, TRUE_OFFSET_DEG = 15.0, 2.0
 # CAN speed = true speed * (1 + error), so the true speed scale is 1 / (1 + error).
@@ -226,7 +226,6 @@ GRID_SWEEP = {"steering_ratio": 13.55, "steering_offset_deg": 0.017, "speed_scal
 def test_the_golden_section_sweep_gives_the_grid_sweeps_figures_on_a_real_drive():
     require_shared_data()
     from canspoofd.offline.gps_offset import estimate_gps_offset
-    from conftest import IDF
 
     profile = load_profile(IDF / "idf.toml")
     drive = load_drive(profile, IDF / IDF_DRIVE / "can0.log.gz", IDF / IDF_DRIVE / "gps.nmea")

@@ -17,7 +17,7 @@ import threading
 import pytest
 
 from canspoofd.commands.progress import Progress, counter, log_stream, staged
-from conftest import PROFILES, REPO
+from conftest import FIXTURES, PROFILES, REPO
 
 # What a tqdm bar draws: a carriage return, and the percentage beside the bar.
 BAR = "%|"
@@ -119,8 +119,6 @@ def test_simulate_draws_its_bar_in_seconds_simulated_only_on_a_terminal(tmp_path
 
 @pytest.mark.slow
 def test_evaluate_draws_its_bar_in_runs_only_on_a_terminal(tmp_path):
-    from conftest import FIXTURES
-
     one = tmp_path / "one"
     one.mkdir()
     for suffix in (".log", ".nmea", ".json"):
