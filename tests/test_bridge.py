@@ -115,13 +115,7 @@ def drive(tmp_path: Path, socket_path: Path, name: str) -> list[bytes]:
             lambda: daemon.alerts is not None and daemon.alerts.clients >= 1, WAIT_S, "the bridge"
         )
         with can.Bus(interface="virtual", channel=iface) as sender:
-            car = StraightDrive(sender, profile, pty.write)
-            driving = asyncio.create_task(car.run())
-            await wait_for(lambda: daemon.engine.counts["fixes"] >= 20, 15, "20 fixes")
-            car.jump_m = 100.0
-            await wait_for(lambda: daemon.engine.counts["alerts"] >= 1, 15, "the alarm")
-            car.stop = True
-            await driving
+            await StraightDrive(sender, profile, pty.write).drive_until_alarm(daemon)
         stop.set()
         summary = await asyncio.wait_for(run, 20)
         assert summary.counts["alert_events_dropped"] == 0

@@ -166,6 +166,18 @@ class StraightDrive:
             tick += 1
             await asyncio.sleep(0.02)
 
+    async def drive_until_alarm(self, daemon, *, fixes: int = 20) -> None:
+        """Drive (in a task of its own) until ``daemon`` took ``fixes`` fixes, jump GPS 100 m
+        east, and stop once its alarm is out."""
+        driving = asyncio.create_task(self.run())
+        try:
+            await wait_for(lambda: daemon.engine.counts["fixes"] >= fixes, 15, f"{fixes} fixes")
+            self.jump_m = 100.0
+            await wait_for(lambda: daemon.engine.counts["alerts"] >= 1, 15, "the alarm")
+        finally:
+            self.stop = True
+            await driving
+
 
 def test_live_drive_detects_jump_and_survives_faults(tmp_path):
     profile = fast_profile()

@@ -42,7 +42,7 @@ from canspoofd.sinks.mqtt import (
     parse_mqtt_url,
 )
 from canspoofd.sources.supervisor import Backoff
-from conftest import FIXTURES, PROFILES, free_port, service_binary, wait_for
+from conftest import FIXTURES, PROFILES, free_port, service_binary
 from test_daemon_live import Pty, StraightDrive, fast_profile
 
 CANSPOOFD = Path(sys.executable).with_name("canspoofd")
@@ -535,13 +535,7 @@ def drive_the_daemon(tmp_path: Path, url: str, *, flush_timeout_s: float = 5.0):
         stop = asyncio.Event()
         run = asyncio.create_task(daemon.serve(stop))
         with can.Bus(interface="virtual", channel=iface) as sender:
-            drive = StraightDrive(sender, profile, pty.write)
-            driving = asyncio.create_task(drive.run())
-            await wait_for(lambda: daemon.engine.counts["fixes"] >= 20, 15, "20 fixes")
-            drive.jump_m = 100.0
-            await wait_for(lambda: daemon.engine.counts["alerts"] >= 1, 15, "the alarm")
-            drive.stop = True
-            await driving
+            await StraightDrive(sender, profile, pty.write).drive_until_alarm(daemon)
         stop.set()
         return await asyncio.wait_for(run, 20)
 
