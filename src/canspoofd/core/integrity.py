@@ -60,7 +60,6 @@ class IntegrityMonitor:
     def __init__(self, hold_s: float = HOLD_S) -> None:
         self.hold_s = hold_s
         self.state: IntegrityStateName = "UNKNOWN"
-        self.changes = 0
         # Since when the conditions seen have all been calmer than the state (-inf: they are not).
         self._calm_since = -math.inf
         self._worst_calm: Condition | None = None
@@ -88,7 +87,6 @@ class IntegrityMonitor:
     def _enter(self, time: float, condition: Condition) -> IntegrityState:
         previous, self.state = self.state, condition.state
         self._calm_since, self._worst_calm = -math.inf, None
-        self.changes += 1
         return IntegrityState(
             time=time,
             state=condition.state,
