@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 
 from canspoofd.core.estimator.ekf import (
+    QZ,
+    RESOLUTION_TAU_S,
     TH,
     B,
     DeadReckoner,
@@ -190,3 +192,91 @@ def test_a_restart_keeps_what_was_learned_but_not_how_well_the_latency_was_known
     assert not kept[lat, :lat].any() and not kept[lat, lat + 1 :].any()
     others = [i for i in range(len(CALIBRATION)) if i != lat]
     assert np.array_equal(kept[np.ix_(others, others)], cov[np.ix_(others, others)])
+
+
+def _only_quantisation(sigma_rad: float) -> tuple[DeadReckoner, float]:
+    """A run whose only uncertainty is the steering reading's quantisation error (sigma_rad), at
+    20 m/s straight ahead; and that error's yaw rate per wheel-radian there."""
+    cfg = replace(
+        CFG,
+        offset_sigma_deg=0.0,
+        gain_sigma=0.0,
+        speed_scale_sigma=0.0,
+        yaw_model_rel=0.0,
+        steering_sigma_deg=0.0,
+        speed_sigma_mps=0.0,
+        slip_m2_per_m=0.0,
+        offset_walk_rad2_per_s=0.0,
+        scale_walk_per_s=0.0,
+        gain_walk_per_s=0.0,
+        gps_latency_sigma_s=0.0,
+    )
+    P = initial_covariance(cfg, 0.0)
+    P[QZ, QZ] = sigma_rad**2
+    run = DeadReckoner(MODEL, cfg, initial_state(0.0, 0.0, 0.0), P, 0.0)
+    run.resolution_sigma_rad = sigma_rad
+    run.set_speed(0.0, 20.0)
+    run.set_steering(0.0, 0.0)
+    h = 1e-6
+    yaw_per_wheel_rad = 20.0 * (MODEL.motion(h)[1] - MODEL.motion(-h)[1]) / (2 * h)
+    return run, yaw_per_wheel_rad
+
+
+@pytest.mark.parametrize("seconds", [1.0, 3.0])
+def test_a_held_quantisation_error_grows_the_heading_as_a_line_not_a_random_walk(seconds):
+    """Within its 10 s correlation time the reading's error is held: the heading's 1-sigma is
+    yaw-per-wheel * sigma * t (to within the decay's few per cent), where a random walk of the
+    same long-run rate gives sqrt(2 tau / t) times as much (4.5x at 1 s)."""
+    sigma = math.radians(3.7) / math.sqrt(12.0)
+    run, a = _only_quantisation(sigma)
+    drive(run, 20.0, 0.0, seconds)
+    run.flush()
+    held = a * sigma * seconds
+    assert math.sqrt(run.P[TH, TH]) == pytest.approx(held, rel=0.1)
+    assert math.sqrt(run.P[TH, TH]) < 0.6 * a * sigma * math.sqrt(2 * RESOLUTION_TAU_S * seconds)
+
+
+def _gauss_markov_integral_variance(rate_sigma: float, tau_s: float, seconds: float) -> float:
+    """Var of the integral over ``seconds`` of an error with sigma ``rate_sigma``, correlated as
+    exp(-dt / tau), started stationary: 2 (sigma tau)^2 (t / tau - 1 + exp(-t / tau))."""
+    return 2.0 * (rate_sigma * tau_s) ** 2 * (seconds / tau_s - 1.0 + math.exp(-seconds / tau_s))
+
+
+@pytest.mark.parametrize("seconds", [0.5, 3.0, 12.0])
+def test_the_heading_variance_is_the_gauss_markov_integral(seconds):
+    sigma = math.radians(3.7) / math.sqrt(12.0)
+    run, a = _only_quantisation(sigma)
+    drive(run, 20.0, 0.0, seconds)
+    run.flush()
+    exact = _gauss_markov_integral_variance(a * sigma, RESOLUTION_TAU_S, seconds)
+    assert run.P[TH, TH] == pytest.approx(exact, rel=0.01)
+
+
+def test_over_many_correlation_times_the_quantisation_error_averages_out():
+    """Gauss-Markov: the heading variance tends to 2 tau (a sigma)^2 t, the random-walk limit."""
+    sigma = math.radians(3.7) / math.sqrt(12.0)
+    run, a = _only_quantisation(sigma)
+    seconds = 30.0 * RESOLUTION_TAU_S
+    drive(run, 20.0, 0.0, seconds, step_s=0.05)
+    run.flush()
+    limit = 2.0 * RESOLUTION_TAU_S * (a * sigma) ** 2 * seconds
+    assert run.P[TH, TH] == pytest.approx(limit, rel=0.05)
+    exact = _gauss_markov_integral_variance(a * sigma, RESOLUTION_TAU_S, seconds)
+    assert run.P[TH, TH] == pytest.approx(exact, rel=0.01)
+
+
+def test_the_quantisation_error_is_considered_never_estimated():
+    """A fix updates the run: QZ's value stays 0 (the motion terms stay keyed by reading), its
+    variance does not shrink, and P stays symmetric."""
+    sigma = math.radians(3.7) / math.sqrt(12.0)
+    run, _ = _only_quantisation(sigma)
+    drive(run, 20.0, 0.0, 2.0)
+    run.flush()
+    before = run.P[QZ, QZ]
+    H = np.zeros((2, run.P.shape[0]))
+    H[0, X] = H[1, Y] = 1.0
+    run.update(np.array([0.0, 3.0]), H, np.eye(2))
+    assert run.s[QZ] == 0.0
+    assert run.P[QZ, QZ] == pytest.approx(before)
+    assert np.allclose(run.P, run.P.T)
+    assert np.all(np.linalg.eigvalsh(run.P) > -1e-12)

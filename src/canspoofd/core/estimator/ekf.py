@@ -1,14 +1,20 @@
 """The estimator: an extended Kalman filter on the CAN-driven kinematic model.
 
-State (9): position x, y [m], heading theta [rad], steering-wheel offset
+State (10): position x, y [m], heading theta [rad], steering-wheel offset
 error b [rad], speed scale k, curvature gain g, the receiver's slowly
-wandering position bias ex, ey [m], and its latency L [s]. Prediction is
-the model driven by CAN, one explicit Euler step per sample, as the paper's
-Method I (or Method II, whose curvature it uses instead):
+wandering position bias ex, ey [m], its latency L [s], and the steering
+reading's quantisation error q [rad]. Prediction is the model driven by CAN,
+one explicit Euler step per sample, as the paper's Method I (or Method II,
+whose curvature it uses instead):
 
-    v = k v_can,  (a, c) = model.motion(delta - b)      a: along factor, c: curvature per metre
+    v = k v_can,  (a, c) = model.motion(delta - b - q)  a: along factor, c: curvature per metre
     x += v a cos(theta) dt,  y += v a sin(theta) dt,  theta += g v c dt
     e  <- e exp(-dt / tau)                              (Gauss-Markov receiver bias)
+    q  <- q exp(-dt / 10 s)                             (a level held, then left)
+
+q is a consider state (Schmidt-Kalman): never estimated, but carried in P,
+so the heading error it leaves grows as the held error it is (q v t), not as
+a random walk, and the fixes that bound the heading also bound its share.
 
 The Jacobian of that map is carried along the nominal trajectory as
 sensitivities of (x, y, theta) to (theta, b, k, g) at the last covariance
@@ -49,8 +55,8 @@ from canspoofd.core.estimator.resolution import ResolutionMeter
 from canspoofd.model.geo import course_to_heading_rad, wrap_pi
 from canspoofd.model.profile import EstimatorConfig
 
-X, Y, TH, B, K, G, EX, EY, LAT = range(9)
-N_STATES = 9
+X, Y, TH, B, K, G, EX, EY, LAT, QZ = range(10)
+N_STATES = 10
 CALIBRATION = [B, K, G, LAT]  # what the filter learns of the car and the receiver
 FLUSH_S = 0.25
 MAX_AHEAD_S = (
@@ -72,8 +78,8 @@ CanInput = tuple[float, int, float, float]
 # while GPS is away).
 BANK_BACKLOG = 1024
 # How long a steering reading's quantisation error persists (its level held through a bend or a
-# straight): the bank's shortest horizon, 10 s. Heading variance from it grows as
-# 2 tau (yaw per wheel-rad * sigma)^2 per second, the random-walk limit of an error held ~tau.
+# straight): the bank's shortest horizon, 10 s. The error is the state QZ, Gauss-Markov with this
+# correlation time and the measured step / sqrt(12) as its sigma.
 RESOLUTION_TAU_S = 10.0
 
 
@@ -229,7 +235,6 @@ class DeadReckoner:
                 q_heading += (
                     (yaw_rel * yaw_rate) ** 2 * yaw_tau_s
                     + (yaw_per_wheel_rad * steer_sigma) ** 2 * max(steer_interval, dt)
-                    + (yaw_per_wheel_rad * resolution_sigma) ** 2 * 2.0 * RESOLUTION_TAU_S
                 ) * dt
                 q_along += (k * speed_sigma) ** 2 * max(speed_interval, dt) * dt
                 q_slip += slip * abs(ds)
@@ -240,6 +245,7 @@ class DeadReckoner:
                     s[X], s[Y], s[TH] = x, y, th
                     self._q_heading, self._q_along, self._q_slip = q_heading, q_along, q_slip
                     self._distance, self._elapsed, self.time = distance, elapsed, now
+                    self.resolution_sigma_rad = resolution_sigma  # QZ's Q in the flush
                     self.flush()
                     sx, sy, st = self._sx, self._sy, self._st
                     q_heading = q_along = q_slip = distance = elapsed = 0.0
@@ -290,6 +296,10 @@ class DeadReckoner:
         F[X, [TH, B, K, G]] = self._sx
         F[Y, [TH, B, K, G]] = self._sy
         F[TH, [TH, B, K, G]] = self._st
+        # The reading's quantisation error enters as the offset does (the wheel is delta - b - q).
+        F[[X, Y, TH], QZ] = self._sx[1], self._sy[1], self._st[1]
+        held = math.exp(-self._elapsed / RESOLUTION_TAU_S)
+        F[QZ, QZ] = held
         decay = math.exp(-self._elapsed / cfg.gps_bias_tau_s)
         F[EX, EX] = F[EY, EY] = decay
         s[EX] *= decay
@@ -315,6 +325,7 @@ class DeadReckoner:
         Q[G, G] = cfg.gain_walk_per_s * self._elapsed
         Q[LAT, LAT] = LATENCY_WALK_S2_PER_S * self._elapsed
         Q[EX, EX] = Q[EY, EY] = cfg.gps_bias_sigma_m**2 * (1.0 - decay * decay)
+        Q[QZ, QZ] = self.resolution_sigma_rad**2 * (1.0 - held * held)
         self.P = F @ self.P @ F.T + Q
         self._reset_sensitivities()
 
@@ -409,7 +420,7 @@ class DeadReckoner:
             H = np.zeros(N_STATES)
             if s[K]:
                 H[K] = v / s[K]
-            H[B] = -s[K] * self.v_raw * self._dalong_db
+            H[B] = H[QZ] = -s[K] * self.v_raw * self._dalong_db
             # The receiver's speed is the car's latency ago: while the car speeds up or brakes,
             # it lags.
             H[LAT] = -self.accel_mps2
@@ -450,9 +461,12 @@ class DeadReckoner:
         return float(self.s[LAT]) + max(self.time - time, 0.0)
 
     def update(self, residual: np.ndarray, H: np.ndarray, R: np.ndarray) -> None:
-        """The Joseph-form Kalman update."""
+        """The Joseph-form Kalman update, with QZ a consider state (Schmidt): its covariance and
+        correlations are carried, its value is never estimated (nominal 0, so the motion terms
+        stay cached by reading). The Joseph form is exact for any gain, this one included."""
         S = H @ self.P @ H.T + R
         Kg = np.linalg.solve(S, H @ self.P).T
+        Kg[QZ, :] = 0.0
         self.s += Kg @ residual
         self.s[TH] = wrap_pi(self.s[TH])
         I_KH = np.eye(N_STATES) - Kg @ H
@@ -719,6 +733,7 @@ class Estimator:
         ahead = state[LAT] * v
         state[X] += ahead * math.cos(heading)
         state[Y] += ahead * math.sin(heading)
+        P[QZ, QZ] = self.resolution.sigma_rad**2
         self.filter = DeadReckoner(self.model, cfg, state, P, m.time)
         self.filter.resolution_sigma_rad = self.resolution.sigma_rad
         self.filter.set_speed(t_speed or m.time, v)
