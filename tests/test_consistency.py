@@ -25,7 +25,15 @@ def fix(
         inn["horizon"] = Innovation(horizon, 2, (), 0.0)
         looks_by["horizon"] = looks
     return Assessment(
-        t, 0.0, 0.0, 0.0, inn, looks_by, position_sigma_m=sigma_m, heading_sigma_rad=heading
+        t,
+        0.0,
+        0.0,
+        0.0,
+        inn,
+        looks_by,
+        position_sigma_m=sigma_m,
+        heading_sigma_rad=heading,
+        position_test_sigma_m=sigma_m,
     )
 
 
@@ -187,3 +195,64 @@ def test_the_window_gate_holds_its_rate_under_correlated_innovations(tau_s):
     white = ConsistencyDetector(p_false=p, correlation_s=0.0).window_gate(hist)
     assert 0.6 * p <= float(np.mean(sums > correlated)) <= 1.6 * p
     assert float(np.mean(sums > white)) > 3.0 * p
+
+
+def _offset(t: float, dx_m: float, dy_m: float, test_sigma_m: float) -> Assessment:
+    """A fix (dx, dy) off the run, against a position test of 1-sigma ``test_sigma_m``."""
+    nis = (dx_m * dx_m + dy_m * dy_m) / test_sigma_m**2
+    inn = {"position": Innovation(nis, 2, (dx_m, dy_m), 0.0)}
+    return Assessment(
+        t,
+        0.0,
+        0.0,
+        0.0,
+        inn,
+        {"position": 1},
+        position_sigma_m=test_sigma_m,
+        heading_sigma_rad=0.01,
+        position_test_sigma_m=test_sigma_m,
+    )
+
+
+@pytest.mark.parametrize(
+    "offset_m, sigma_m, is_step",
+    [
+        (8.0, 1.0, True),
+        (20.0, 1.5, True),
+        (22.0, 1.5, False),
+        (30.0, 0.5, False),
+        (45.0, 1.0, False),
+    ],
+)
+def test_a_step_is_an_offset_surely_under_the_smallest_promised_jump(offset_m, sigma_m, is_step):
+    """offset + sqrt(gate) sigma <= 30 m: 20 m at 1.5 m is one (28.5 m), 22 m is not (30.5 m), and
+    30 m never is, however tight the test."""
+    det = ConsistencyDetector()
+    dx, dy = offset_m * 0.6, offset_m * 0.8
+    assert det.update(_offset(0.0, dx, dy, sigma_m)) is Verdict.SUSPECT
+    assert det.update(_offset(1.0, dx, dy, sigma_m)) is Verdict.DETECTED
+    if is_step:
+        assert det.step == pytest.approx((dx, dy)) and det.step_m == pytest.approx(offset_m)
+    else:
+        assert det.step is None and det.step_m is None
+        # Nor on any later fix of the alarm.
+        for k in range(2, 30):
+            det.update(_offset(float(k), dx, dy, sigma_m))
+            assert det.step is None
+
+
+def test_one_step_per_alarm_and_none_for_a_window_alone():
+    det = ConsistencyDetector()
+    det.update(_offset(0.0, 6.0, 8.0, 1.5))
+    det.update(_offset(1.0, 6.0, 8.0, 1.5))
+    assert det.step_m == pytest.approx(10.0)
+    det.step = None  # the estimator took it
+    # A second offset within the same alarm is not a second step: steps do not walk the run.
+    det.update(_offset(2.0, 12.0, 16.0, 1.5))
+    assert det.step is None and det.step_m == pytest.approx(10.0)
+    # A window over its gate, every fix under its own: a drift, which no step may hide.
+    drift = ConsistencyDetector(window_s=10.0)
+    for k in range(40):
+        drift.update(_offset(float(k), 0.0, 3.0 * 1.5, 1.5))
+    assert drift.latched and drift.test == "position_window"
+    assert drift.step is None

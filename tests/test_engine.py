@@ -740,14 +740,10 @@ def _glitched(demo_profile, *, offset_m: float, until_s: float | None, name: str
 
 
 def test_a_spoofer_who_jumps_and_then_follows_the_true_motion_is_never_re_trusted(demo_profile):
-    from dataclasses import replace
-
     from canspoofd.offline.replay import replay_drive
 
-    # A car whose model is poor (30 % of its yaw rate, 0.2 m^2 of slip per metre): its
-    # reconstruction's covariance grows within seconds, and a gate grown with it passes 35 m.
-    poor = replace(demo_profile.estimator, yaw_model_rel=0.3, slip_m2_per_m=0.2)
-    profile = replace(demo_profile, estimator=poor)
+    # The poor-model car: a gate grown with its covariance passes 35 m within seconds.
+    profile = _poor_model(demo_profile)
     t0, drive = _glitched(profile, offset_m=35.0, until_s=None, name="clean_highway")
     engine = Engine(profile=profile, detector_name="consistency")
     events = replay_drive(engine, drive)
@@ -772,6 +768,88 @@ def test_a_receiver_glitch_clears_once_gps_agrees_with_a_reconstruction_that_vou
     assert reason.consistent_s >= 10.0 and "position" in reason.tests
     assert reason.offset_m is not None and reason.offset_m < 30.0
     assert reason.reconstruction_sigma_m <= reason.vouch_sigma_m
+
+
+def _poor_model(demo_profile):
+    """A car whose model is poor (30 % of its yaw rate, 0.2 m^2 of slip per metre): its
+    reconstruction's covariance grows within seconds of the last trusted fix."""
+    from dataclasses import replace
+
+    poor = replace(demo_profile.estimator, yaw_model_rel=0.3, slip_m2_per_m=0.2)
+    return replace(demo_profile, estimator=poor)
+
+
+def test_a_false_alarm_clears_on_a_car_whose_dead_reckoning_soon_stops_vouching(demo_profile):
+    """A 1 s receiver glitch on the poor-model car: its dead reckoning stops vouching within
+    seconds of the alarm, but the probation run takes each later fix that agrees with it, so it
+    still vouches when the fixes have agreed for ``clear_s``."""
+    from canspoofd.offline.replay import replay_drive
+
+    profile = _poor_model(demo_profile)
+    _, drive = _glitched(profile, offset_m=40.0, until_s=61.0, name="clean_highway")
+    engine = Engine(profile=profile, detector_name="consistency")
+    events = replay_drive(engine, drive)
+    detected = [e for e in events if isinstance(e, SpoofingDetected)]
+    cleared = [e for e in events if isinstance(e, SpoofingCleared)]
+    assert len(detected) == 1 and len(cleared) == 1
+    assert cleared[0].time - detected[0].time <= 60.0
+    reason = cleared[0].reason
+    assert reason.offset_m is not None and reason.offset_m < 30.0
+    assert reason.reconstruction_sigma_m <= reason.vouch_sigma_m
+    # The published reconstruction took no fix meanwhile: it is further off GPS than the run that
+    # judged the fixes.
+    assert cleared[0].distance_m > reason.offset_m
+
+
+@pytest.mark.parametrize("offset_m", [30.0, 60.0])
+def test_on_that_car_a_jump_held_with_the_true_motion_is_still_never_re_trusted(
+    demo_profile, offset_m
+):
+    from canspoofd.offline.replay import replay_drive
+
+    profile = _poor_model(demo_profile)
+    t0, drive = _glitched(profile, offset_m=offset_m, until_s=None, name="clean_highway")
+    engine = Engine(profile=profile, detector_name="consistency")
+    events = replay_drive(engine, drive)
+    detected = [e for e in events if isinstance(e, SpoofingDetected)]
+    assert detected and 60.0 <= detected[0].time - t0 <= 63.0
+    assert not [e for e in events if isinstance(e, SpoofingCleared)]
+    # The probation run learned nothing from the jumped fixes, stopped vouching, and was dropped.
+    assert engine.pipeline.estimator.probation is None
+    assert engine.pipeline.detector.unvouched_fixes > 0
+
+
+def test_a_receiver_step_under_the_promised_jump_is_alarmed_then_re_trusted_with_its_size(
+    demo_profile,
+):
+    """A receiver whose position steps 15 m and holds there (as the IDF car's logger does by
+    5-9 m): the step raises an alarm, and GPS is trusted again once the fixes after it have agreed
+    with the car for ``clear_s``, the step named in the reason."""
+    from canspoofd.offline.replay import replay_drive
+
+    t0, drive = _glitched(demo_profile, offset_m=15.0, until_s=None, name="clean_highway")
+    engine = Engine(profile=demo_profile, detector_name="consistency")
+    events = replay_drive(engine, drive)
+    detected = [e for e in events if isinstance(e, SpoofingDetected)]
+    cleared = [e for e in events if isinstance(e, SpoofingCleared)]
+    assert len(detected) == 1 and 60.0 <= detected[0].time - t0 <= 63.0
+    assert len(cleared) == 1 and cleared[0].time - detected[0].time <= 15.0
+    reason = cleared[0].reason
+    assert reason.step_m == pytest.approx(15.0, abs=3.0)
+    assert reason.offset_m is not None and reason.offset_m < 5.0
+
+
+@pytest.mark.parametrize("offset_m", [30.0, 45.0])
+def test_a_jump_of_the_promised_size_is_never_a_step(demo_profile, offset_m):
+    from canspoofd.offline.replay import replay_drive
+
+    t0, drive = _glitched(demo_profile, offset_m=offset_m, until_s=None, name="clean_highway")
+    engine = Engine(profile=demo_profile, detector_name="consistency")
+    events = replay_drive(engine, drive)
+    detected = [e for e in events if isinstance(e, SpoofingDetected)]
+    assert len(detected) == 1 and 60.0 <= detected[0].time - t0 <= 63.0
+    assert not [e for e in events if isinstance(e, SpoofingCleared)]
+    assert engine.pipeline.detector.step_m is None
 
 
 def test_after_a_cleared_false_alarm_the_next_attack_is_still_caught(demo_profile):

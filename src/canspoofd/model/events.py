@@ -129,8 +129,14 @@ class ClearReason:
     - ``tests``: every test that judged the fixes of the clearing stretch, all under their gates;
     - ``consistent_s``: how long they all passed, the fixes in a row (``fixes``);
     - ``offset_m``: GPS's distance from the reconstruction at the clearing fix;
-    - ``reconstruction_sigma_m``: the reconstruction's own 1-sigma position uncertainty then, the
-      most the car vouches for (a clearing needs it under ``vouch_sigma_m``).
+    - ``reconstruction_sigma_m``: the 1-sigma of the position test then (``consistency``: the
+      reconstruction's uncertainty with the receiver's noise and bias), what the car vouches for
+      (a clearing needs it under ``vouch_sigma_m``);
+    - ``step_m``: how far the receiver's position stepped at the alarm, when it was a step too
+      small to be a jump (``consistency``: surely under 30 m; None when there was none).
+
+    For ``consistency`` the reconstruction is the probation run that judged the fixes since the
+    alarm; the event's own ``distance_m`` is GPS's from the dead reckoning that was published.
     """
 
     tests: tuple[str, ...] = ()
@@ -139,6 +145,7 @@ class ClearReason:
     offset_m: float | None = None
     reconstruction_sigma_m: float | None = None
     vouch_sigma_m: float | None = None
+    step_m: float | None = None
 
 
 @dataclass(frozen=True, slots=True)

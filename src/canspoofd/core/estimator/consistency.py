@@ -25,18 +25,26 @@ real receiver's isolated outlier (the RAV4's u-blox speed has one) is not an
 attack, and a spoofer's effect persists. The first failing fix is
 ``SUSPECT``: it does not update the estimator and is not passed on.
 
-Latch, no snap-back: once an alarm is raised the estimator takes no fix and
-dead-reckons on CAN. GPS is trusted again only after ``clear_s`` seconds in
-which every test passes *and the reconstruction still vouches for the car*:
-its position test could still see an offset of ``VOUCH_M`` (its gate radius,
-sqrt(gate) times the position 1-sigma, is under it) and its heading is known
-to ``VOUCH_HEADING_RAD``. A gate that has grown with the covariance passes
-anything, so time spent with a reconstruction that no longer vouches does
-not count toward clearing: a spoofer who jumps and then follows the true
-motion is never re-trusted by waiting (the EKF2/EKF3 reset after a few
-seconds of rejections is how a slow spoofer takes over). The alert names the
-test furthest over its gate, and its statistic; the clearing names the tests,
-the stretch and the offset (``ClearReason``).
+Latch, no snap-back: once an alarm is raised the estimator's filter takes no
+fix and dead-reckons on CAN (the published reconstruction). Fixes are then
+tested against a probation run, the filter as the alarm found it, which takes
+each fix that passes every test and is surely within ``VOUCH_M`` of the car
+(``learns``), and none other (canspoofd.core.estimator.ekf.Estimator). GPS
+is trusted again only after ``clear_s`` seconds of such fixes *while the run
+still vouches for the car*: its position test could still see an offset of
+``VOUCH_M`` (its gate radius, sqrt(gate) times the 1-sigma of S, is under it)
+and its heading is known to ``VOUCH_HEADING_RAD``. A fix is surely within
+``VOUCH_M`` when its offset plus that radius is. A gate that has grown with
+the covariance passes anything, so time spent with a run that no longer
+vouches does not count toward clearing, and such a run is dropped for good: a
+spoofer who jumps and then follows the true motion fails every test, teaches
+the run nothing, and is never re-trusted by waiting (the EKF2/EKF3 reset
+after a few seconds of rejections is how a slow spoofer takes over). A false
+alarm's later fixes agree with the run and keep it tight, so it clears
+however poor the car's dead reckoning. A receiver's step, an offset surely
+under ``VOUCH_M`` (``_consider_step``), moves the run once per alarm. The
+alert names the test furthest over its gate, and its statistic; the clearing
+names the tests, the stretch, the offset and any step (``ClearReason``).
 """
 
 from __future__ import annotations
@@ -162,11 +170,21 @@ class ConsistencyDetector:
     # Fixes while latched at which the reconstruction no longer vouched for the car.
     unvouched_fixes: int = 0
     hold_until: float = -math.inf  # no clearing before this time (the receiver's own alarm)
+    # The latest fix, while latched, passed every test against a run that vouches: the probation
+    # run may learn from it. ``vouched`` is whether that run vouched at all.
+    learns: bool = False
+    vouched: bool = True
+    # A receiver's step (``_consider_step``) for the estimator to take, once per alarm; its size,
+    # for the clearing's reason.
+    step: tuple[float, float] | None = None
+    step_m: float | None = None
 
     def latch(self, test: str, statistic: float, gate: float) -> None:
         """An alarm raised on other evidence than these tests (the receiver's own flags)."""
         self.latched, self.test, self.statistic, self.gate = True, test, statistic, gate
         self._consistent_since = None
+        self.learns, self.vouched = False, True
+        self.step, self.step_m = None, None
 
     def statistics(self, a: Assessment) -> dict[str, tuple[float, float]]:
         """Each test's statistic and gate for this fix."""
@@ -223,14 +241,29 @@ class ConsistencyDetector:
         if not self.latched:
             if failed:
                 self.latch(name, value, gate)
+                self._consider_step(a, stats)
                 return Verdict.DETECTED
             # Over a gate, not yet confirmed: neither an alarm nor a fix to steer by.
             return Verdict.SUSPECT if over else Verdict.TRUSTED
-        radius_m = math.sqrt(chi2_gate(2, self.p_false)) * a.position_sigma_m
-        vouches = radius_m <= VOUCH_M and a.heading_sigma_rad <= VOUCH_HEADING_RAD
+        # The position test's own radius: the run's covariance with the receiver's noise and bias.
+        radius_m = math.sqrt(chi2_gate(2, self.p_false)) * a.position_test_sigma_m
+        vouches = self.vouched = radius_m <= VOUCH_M and a.heading_sigma_rad <= VOUCH_HEADING_RAD
+        # This fix is surely within VOUCH_M of the car (its offset plus the radius is): only such
+        # a fix may teach the run or count toward clearing. A jump of VOUCH_M whose residual the
+        # run's own error brought under the gate is not, so it cannot pull the run its way.
+        position = a.innovations.get("position")
+        offset_m = (
+            math.hypot(*position.residual)
+            if position is not None and len(position.residual) == 2
+            else 0.0
+        )
+        sure = offset_m + radius_m <= VOUCH_M
+        self.learns = vouches and sure and not failed
+        if failed and vouches:
+            self._consider_step(a, stats)
         if not vouches:
             self.unvouched_fixes += 1
-        if failed or not vouches:
+        if failed or not vouches or not sure:
             self._consistent_since = None
             self._clear_tests.clear()
             self._clear_fixes = 0
@@ -246,8 +279,9 @@ class ConsistencyDetector:
                 consistent_s=a.time - self._consistent_since,
                 fixes=self._clear_fixes,
                 offset_m=math.hypot(*position.residual) if position is not None else None,
-                reconstruction_sigma_m=a.position_sigma_m,
+                reconstruction_sigma_m=a.position_test_sigma_m,
                 vouch_sigma_m=VOUCH_M / math.sqrt(chi2_gate(2, self.p_false)),
+                step_m=self.step_m,
             )
             self.latched = False
             self._history.clear()
@@ -256,6 +290,27 @@ class ConsistencyDetector:
             self._clear_fixes = 0
             return Verdict.CLEARED
         return Verdict.SPOOFED
+
+    def _consider_step(self, a: Assessment, stats: dict[str, tuple[float, float]]) -> None:
+        """A position offset surely under ``VOUCH_M`` is a step of the receiver, taken once per
+        alarm: offset + sqrt(gate) * the position test's 1-sigma <= VOUCH_M, so a jump of
+        VOUCH_M or more never is one. A real receiver's position steps by metres (the IDF
+        logger's by 5-8 m, held); the run that judges the next fixes moves by it, and the windows
+        start again (their sums were of the offset). Only the position test's own failure is a
+        step: a window or a horizon over its gate is a drift, which a step would hide."""
+        position = a.innovations.get("position")
+        if self.step_m is not None or position is None:
+            return
+        value, gate = stats["position"]
+        if value <= gate or len(position.residual) != 2:
+            return
+        dx_m, dy_m = position.residual
+        offset_m = math.hypot(dx_m, dy_m)
+        if offset_m + math.sqrt(gate) * a.position_test_sigma_m > VOUCH_M:
+            return
+        self.step, self.step_m = (dx_m, dy_m), offset_m
+        self._history.clear()
+        self._failing.clear()
 
     def reset_windows(self) -> None:
         """The estimator started again: old innovations belong to another filter."""

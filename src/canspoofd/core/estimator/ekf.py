@@ -539,6 +539,9 @@ class Assessment:
     # axis) and heading, before this fix. What the car can vouch for when GPS is distrusted.
     position_sigma_m: float = 0.0
     heading_sigma_rad: float = 0.0
+    # The position test's own 1-sigma (the major axis of S, the receiver's noise and bias in):
+    # an offset of d fails it for sure only when d is past sqrt(gate) times this.
+    position_test_sigma_m: float = 0.0
 
 
 class Estimator:
@@ -550,6 +553,16 @@ class Estimator:
     so each one predicts the present from an anchor 10-60 s old: a spoofer
     who pulls the filter along slowly inside its per-fix gate still parts
     from them.
+
+    While an alarm is latched, a probation run (``begin_probation``) is what fixes are tested
+    against: a copy of the filter as the alarm found it, which takes the fixes the detector lets
+    it learn from (canspoofd.core.estimator.consistency: every test passed, the fix surely within
+    30 m of the car). It stays as tight as a trusted filter while GPS agrees with it, so a false
+    alarm can be judged for as long as it takes; a fix that fails teaches it nothing, so after a
+    jump it only grows, and the detector drops it once it no longer vouches (``end_probation``).
+    The filter itself takes no fix meanwhile: it is the reconstruction published in GPS's place.
+    A receiver's step moves the probation run and the bank (``step_probation``); a clearing
+    adopts the probation run as the filter (``adopt_probation``).
     """
 
     def __init__(self, model: Motion, cfg: EstimatorConfig) -> None:
@@ -569,6 +582,7 @@ class Estimator:
         )
         self._learned: tuple[np.ndarray, np.ndarray] | None = None
         self.resolution = ResolutionMeter()
+        self.probation: DeadReckoner | None = None
 
     def reset(self) -> None:
         """CAN broke off: the pose is unknown; start again from the next fixes.
@@ -593,6 +607,33 @@ class Estimator:
             None,
         )
         self._backlog = []
+        self.probation = None
+
+    def begin_probation(self) -> None:
+        """An alarm: fixes are tested against a copy of the filter from here on."""
+        if self.filter is not None:
+            self.probation = self.filter.copy()
+        self._pending = None
+
+    def end_probation(self) -> None:
+        """The probation run no longer vouches: fixes are tested against the filter again."""
+        self.probation = None
+        self._pending = None
+
+    def step_probation(self, dx_m: float, dy_m: float) -> None:
+        """The receiver's position stepped by (dx, dy), an offset too small to be a jump the tests
+        promise to see: the probation run and the bank's runs move by it, so the fixes after the
+        step are judged as fixes of that receiver. The filter (the reconstruction) does not."""
+        self._pending = None
+        for run in ([] if self.probation is None else [self.probation]) + self.bank:
+            run.s[X] += dx_m
+            run.s[Y] += dy_m
+
+    def adopt_probation(self) -> None:
+        """The alarm cleared: the probation run, which GPS agreed with, is the filter. Its last
+        assessed fix is still pending and ``accept`` takes it."""
+        if self.probation is not None:
+            self.filter, self.probation = self.probation, None
 
     @property
     def bank(self) -> list[DeadReckoner]:
@@ -604,6 +645,8 @@ class Estimator:
         self._inputs = (time, speed_mps, self._inputs[2], self._inputs[3])
         if self.filter is not None:
             self.filter.set_speed(time, speed_mps)
+        if self.probation is not None:
+            self.probation.set_speed(time, speed_mps)
         if self._bank:
             self._defer((time, SPEED_INPUT, speed_mps, 0.0))
 
@@ -614,6 +657,9 @@ class Estimator:
         if self.filter is not None:
             self.filter.resolution_sigma_rad = sigma
             self.filter.set_steering(time, steering_wheel_rad)
+        if self.probation is not None:
+            self.probation.resolution_sigma_rad = sigma
+            self.probation.set_steering(time, steering_wheel_rad)
         if self._bank:
             self._defer((time, STEERING_INPUT, steering_wheel_rad, sigma))
 
@@ -636,7 +682,7 @@ class Estimator:
             return None
         if not all(math.isfinite(v) for v in (m.time, m.x_m, m.y_m, m.interval_s)):
             raise ValueError(f"non-finite measurement {m}: the engine refuses such fixes")
-        f = self.filter
+        f = self.filter if self.probation is None else self.probation
         r, H, R, S = f.position_innovation(m)
         innovations = {"position": Innovation(nis(r, S), 2, tuple(r), log_det(S))}
         rows, residuals, noise = [H], [r], [R + teaching_noise(self.cfg, m.hdop)]
@@ -672,11 +718,17 @@ class Estimator:
             tuple(bank),
             position_sigma_m=math.sqrt(float(np.linalg.eigvalsh(f.P[:2, :2])[-1])),
             heading_sigma_rad=math.sqrt(float(f.P[TH, TH])),
+            position_test_sigma_m=math.sqrt(float(np.linalg.eigvalsh(S)[-1])),
         )
 
     def accept(self, time: float) -> None:
         """The detector trusted the assessed fix: update, and anchor a new bank run when due."""
         if self.filter is None or self._pending is None:
+            return
+        if self.probation is not None:
+            # Not trusted yet: the probation run learns; the filter and the bank do not.
+            self.probation.update(*self._pending)
+            self._pending = None
             return
         self.filter.update(*self._pending)
         self._pending = None

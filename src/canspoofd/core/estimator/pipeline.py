@@ -175,12 +175,29 @@ class EstimatorPipeline:
         verdict = self.detector.update(assessment)
         if self.on_assessment is not None:
             self.on_assessment(assessment, verdict)
-        if verdict.trusted and vouched:
-            self.estimator.accept(fix.time)
-            self.clock.trust()
-        else:
-            self.estimator.reject()
         predicted = Pose(assessment.x_m, assessment.y_m, assessment.heading_rad)
+        estimator = self.estimator
+        if estimator.probation is not None:
+            # What was tested was the probation run; the reconstruction is the filter's.
+            pose = self.pose_at(assessment.time)
+            predicted = predicted if pose is None else pose
+        match verdict:
+            case Verdict.DETECTED:
+                estimator.begin_probation()
+            case Verdict.CLEARED:
+                estimator.adopt_probation()
+            case Verdict.SPOOFED if not self.detector.vouched:
+                estimator.end_probation()
+        if self.detector.step is not None:
+            estimator.step_probation(*self.detector.step)
+            self.detector.step = None
+        if verdict.trusted and vouched:
+            estimator.accept(fix.time)
+            self.clock.trust()
+        elif verdict is Verdict.SPOOFED and self.detector.learns and vouched:
+            estimator.accept(fix.time)  # the probation run's
+        else:
+            estimator.reject()
         return FixTest(verdict, predicted, vouched)
 
     def pose_at(self, time: float) -> Pose | None:
@@ -248,8 +265,11 @@ class EstimatorPipeline:
         }
 
     def alarm(self, time: float, test: str, statistic: float, gate: float) -> None:
-        """The filter stops taking fixes as the detector latches (``test`` reads it)."""
+        """The filter stops taking fixes as the detector latches (``test`` reads it); a probation
+        run takes them from here, as after the tests' own alarm."""
         self.detector.latch(test, statistic, gate)
+        if self.estimator.probation is None:
+            self.estimator.begin_probation()
 
     def restart(self) -> None:
         """The filter starts again from the next fixes; its windows' innovations were another's."""
