@@ -170,8 +170,8 @@ class ConsistencyDetector:
     # Fixes while latched at which the reconstruction no longer vouched for the car.
     unvouched_fixes: int = 0
     hold_until: float = -math.inf  # no clearing before this time (the receiver's own alarm)
-    # The latest fix, while latched, passed every test against a run that vouches: the probation
-    # run may learn from it. ``vouched`` is whether that run vouched at all.
+    # The latest fix, while latched, passed every test, surely within VOUCH_M, against a run that
+    # vouches: the probation run may learn from it. ``vouched``: whether that run vouched at all.
     learns: bool = False
     vouched: bool = True
     # A receiver's step (``_consider_step``) for the estimator to take, once per alarm; its size,
