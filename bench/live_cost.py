@@ -54,10 +54,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-REPO = Path(__file__).resolve().parents[1]
-PROFILE = REPO / "dbc" / "demo.toml"
-CANSPOOFD = Path(sys.executable).with_name("canspoofd")
-CACHE = Path(os.environ.get("CANSPOOFD_BENCH_CACHE", "/tmp/canspoofd-bench"))
+from _drives import CANSPOOFD, PROFILE, cached_urban_drive  # bench/ is the script's path
+
 MULTICAST_GROUP = "239.74.163.2"  # python-can's default IPv4 group for udp_multicast
 VCAN = "vcan0"
 FILLER_ID = "7E0"  # not one the demo profile decodes
@@ -92,27 +90,7 @@ def cpu_loop_s() -> float:
 
 def simulated_drive(duration_s: float, seed: int) -> Path:
     """PREFIX of a cached ``canspoofd simulate`` urban drive (PREFIX.log, PREFIX.nmea)."""
-    CACHE.mkdir(parents=True, exist_ok=True)
-    prefix = CACHE / f"live_urban_{duration_s:g}s_seed{seed}"
-    if not prefix.with_suffix(".nmea").exists():
-        subprocess.run(
-            [
-                str(CANSPOOFD),
-                "simulate",
-                "--out",
-                str(prefix),
-                "--profile",
-                str(PROFILE),
-                "--scenario",
-                "urban",
-                "--duration",
-                f"{duration_s:g}",
-                "--seed",
-                str(seed),
-            ],
-            check=True,
-        )
-    return prefix
+    return cached_urban_drive(f"live_urban_{duration_s:g}s_seed{seed}", duration_s, seed)
 
 
 @dataclass(frozen=True, slots=True)

@@ -26,10 +26,8 @@ import tempfile
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-PROFILE = REPO / "dbc" / "demo.toml"
-CANSPOOFD = Path(sys.executable).with_name("canspoofd")
-CACHE = Path(os.environ.get("CANSPOOFD_BENCH_CACHE", "/tmp/canspoofd-bench"))
+from _drives import CANSPOOFD, PROFILE, REPO, cached_urban_drive  # bench/ is the script's path
+
 GOAL_MB = 60.0
 SHORTEST_AUTO_S = 600.0  # three segments of gps_offset.SEGMENT_S and its search either side
 
@@ -48,27 +46,7 @@ IMPORT_STEPS = (
 
 
 def drive(duration_s: float) -> Path:
-    CACHE.mkdir(parents=True, exist_ok=True)
-    prefix = CACHE / f"urban_{duration_s:g}"
-    if not prefix.with_suffix(".nmea").exists():
-        subprocess.run(
-            [
-                str(CANSPOOFD),
-                "simulate",
-                "--out",
-                str(prefix),
-                "--profile",
-                str(PROFILE),
-                "--scenario",
-                "urban",
-                "--duration",
-                f"{duration_s:g}",
-                "--seed",
-                "3",
-            ],
-            check=True,
-        )
-    return prefix
+    return cached_urban_drive(f"urban_{duration_s:g}", duration_s, 3)
 
 
 def read_fraction(pid: int, log: Path) -> float | None:
