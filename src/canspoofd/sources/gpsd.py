@@ -30,7 +30,6 @@ import asyncio
 import contextlib
 import json
 import socket
-import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal, NoReturn
@@ -38,13 +37,7 @@ from urllib.parse import parse_qs, urlsplit
 
 from canspoofd.errors import SourceError
 from canspoofd.log import get_logger, worth_logging
-from canspoofd.sources.clock import ReceiveClock
-from canspoofd.sources.nmea_source import (
-    READ_CHUNK,
-    LineHandler,
-    Stamp,
-    _LineSplitter,
-)
+from canspoofd.sources.nmea_source import READ_CHUNK, LineHandler, LineStream, Stamp
 from canspoofd.sources.supervisor import DEFAULT_BACKOFF, Backoff, Sleep, SourceState, Supervisor
 
 Watch = Literal["nmea", "tpv"]
@@ -108,7 +101,7 @@ def watch_command(device: str | None, watch: Watch = "nmea") -> bytes:
     return b"?WATCH=" + json.dumps(request, separators=(",", ":")).encode() + b"\n"
 
 
-class GpsdSource:
+class GpsdSource(LineStream):
     """A supervised gpsd connection: ``open()`` once (may raise), ``run()`` until cancelled."""
 
     def __init__(
@@ -121,52 +114,23 @@ class GpsdSource:
         stamp: Stamp | None = None,
         on_report: ReportHandler | None = None,
     ) -> None:
+        super().__init__(on_line, stamp)
         self.url = url
-        self._on_line = on_line
         self._on_report = on_report
-        self._stamp: Stamp = stamp or ReceiveClock().now
         self._log = get_logger("gps", gpsd=str(url))
         self.supervisor = Supervisor(
             "gps", self, self._log, retry_on=(OSError,), backoff=backoff, sleep=sleep
         )
         self._sock: socket.socket | None = None
         self._buffer = bytearray()
-        self._splitter = _LineSplitter()
-        self.lines = 0
         self.gpsd_messages = 0
         self.gpsd_errors = 0
         self.tpv_reports = 0
-        self.last_line_monotonic: float | None = None
-        self._last_stamp = 0.0
-
-    @property
-    def state(self) -> SourceState:
-        return self.supervisor.state
-
-    @property
-    def failures(self) -> int:
-        return self.supervisor.failures
-
-    @property
-    def reconnects(self) -> int:
-        return self.supervisor.reconnects
-
-    @property
-    def noise_bytes(self) -> int:
-        return self._splitter.noise_bytes
-
-    @property
-    def noise_lines(self) -> int:
-        return self._splitter.noise_lines
 
     def counters(self) -> dict[str, int]:
         """This source's figures for the daemon's status, by name."""
         return {
-            "gps_lines": self.lines,
-            "gps_failures": self.failures,
-            "gps_reconnects": self.reconnects,
-            "gps_noise_bytes": self.noise_bytes,
-            "gps_noise_lines": self.noise_lines,
+            **self.line_counters(),
             "gpsd_messages": self.gpsd_messages,
             "gpsd_errors": self.gpsd_errors,
             "gpsd_tpv_reports": self.tpv_reports,
@@ -238,10 +202,7 @@ class GpsdSource:
         if not data:
             fail(EOFError("gpsd closed the connection"))
             return
-        received = self._stamp()
-        # As the serial source: lines of one read share a stamp, nudged past the last one.
-        if self._last_stamp - 1.0 < received <= self._last_stamp:
-            received = self._last_stamp + 1e-6
+        received = self._read_stamp()
         self._buffer += data
         while (end := self._buffer.find(b"\n")) >= 0:
             raw = bytes(self._buffer[: end + 1])
@@ -252,15 +213,7 @@ class GpsdSource:
                     received += 1e-6
                 continue
             for line in self._splitter.feed(raw):
-                self.lines += 1
-                self.last_line_monotonic = time.monotonic()
-                self.supervisor.progressed()
-                try:
-                    self._on_line(line, received)
-                except Exception:  # a handler bug must not look like gpsd going away
-                    self._log.exception("gps_line_handler_failed")
-                self._last_stamp = received
-                received += 1e-6
+                received = self._deliver(line, received)
         if len(self._buffer) > MAX_JSON_BYTES:
             self._splitter.feed(bytes(self._buffer))  # counted as noise, a sentence start kept
             self._buffer.clear()
@@ -280,9 +233,7 @@ class GpsdSource:
             and self._on_report is not None
         ):
             self.tpv_reports += 1
-            self.lines += 1
-            self.last_line_monotonic = time.monotonic()
-            self.supervisor.progressed()
+            self._counted()
             try:
                 self._on_report(reply, received)
             except Exception:

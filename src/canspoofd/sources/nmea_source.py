@@ -32,7 +32,7 @@ import stat
 import time
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
-from typing import NoReturn
+from typing import TYPE_CHECKING, NoReturn
 
 import serial
 
@@ -41,6 +41,9 @@ from canspoofd.log import get_logger
 from canspoofd.sources.clock import ReceiveClock
 from canspoofd.sources.logs import SentenceRecord, read_nmea_file
 from canspoofd.sources.supervisor import DEFAULT_BACKOFF, Backoff, Sleep, SourceState, Supervisor
+
+if TYPE_CHECKING:
+    from structlog.typing import FilteringBoundLogger
 
 LineHandler = Callable[[str, float], None]  # (line, receive time in UNIX seconds)
 FrameHandler = Callable[[bytes, float], None]  # (a whole UBX frame, receive time)
@@ -208,39 +211,16 @@ def open_error(path: str, exc: BaseException) -> SourceError:
     )
 
 
-class SerialNmeaSource:
-    """A supervised serial port: ``open()`` once (may raise), ``run()`` until cancelled."""
+class LineStream:
+    """What a supervised link that reads NMEA lines (the serial port, gpsd) shares: the splitter,
+    the receive stamps and the line counters. A subclass sets ``supervisor`` and ``_log``."""
 
-    def __init__(
-        self,
-        path: str,
-        baud: int,
-        on_line: LineHandler,
-        *,
-        backoff: Backoff = DEFAULT_BACKOFF,
-        sleep: Sleep = asyncio.sleep,
-        check_period_s: float = 1.0,
-        stamp: Stamp | None = None,
-        on_ubx: FrameHandler | None = None,
-    ) -> None:
-        self.path = path
-        self.baud = baud
+    supervisor: Supervisor
+    _log: FilteringBoundLogger
+
+    def __init__(self, on_line: LineHandler, stamp: Stamp | None) -> None:
         self._on_line = on_line
-        self._on_ubx = on_ubx
         self._stamp: Stamp = stamp or ReceiveClock().now
-        self._check_period_s = check_period_s
-        self._log = get_logger("gps", port=path)
-        self.supervisor = Supervisor(
-            "gps",
-            self,
-            self._log,
-            retry_on=(OSError, serial.SerialException, ValueError),
-            backoff=backoff,
-            sleep=sleep,
-        )
-        self._port: serial.Serial | None = None
-        self._device: tuple[int, int] | None = None  # (st_dev, st_ino) of what we opened
-        self._fd: int | None = None
         self._splitter = _LineSplitter()
         self.lines = 0
         self.last_line_monotonic: float | None = None
@@ -259,29 +239,92 @@ class SerialNmeaSource:
         return self.supervisor.reconnects
 
     @property
-    def ubx_frames(self) -> int:
-        """Whole UBX frames split out of the stream."""
-        return self._splitter.ubx_frames
+    def noise_bytes(self) -> int:
+        """Bytes read that were no sentence (a binary protocol, a wrong baud rate)."""
+        return self._splitter.noise_bytes
 
-    def counters(self) -> dict[str, int]:
-        """This source's figures for the daemon's status, by name."""
+    @property
+    def noise_lines(self) -> int:
+        return self._splitter.noise_lines
+
+    def line_counters(self) -> dict[str, int]:
+        """The figures every line source has, by the daemon's status names."""
         return {
             "gps_lines": self.lines,
             "gps_failures": self.failures,
             "gps_reconnects": self.reconnects,
             "gps_noise_bytes": self.noise_bytes,
             "gps_noise_lines": self.noise_lines,
-            "gps_ubx_frames": self.ubx_frames,
         }
 
-    @property
-    def noise_bytes(self) -> int:
-        """Bytes on the port that were no sentence (a binary protocol, a wrong baud rate)."""
-        return self._splitter.noise_bytes
+    def _read_stamp(self) -> float:
+        """The receive time of what was just read. Lines read in one go share a stamp; a fix must
+        still be later than the one before (the engine drops it otherwise), so it is nudged past
+        the last stamp. Only within a second: the receive clock does not step, so anything more
+        is a bug to see, not hide."""
+        received = self._stamp()
+        if self._last_stamp - 1.0 < received <= self._last_stamp:
+            received = self._last_stamp + 1e-6
+        return received
+
+    def _counted(self) -> None:
+        """One more line (or report) handed on: counted, and the link is alive."""
+        self.lines += 1
+        self.last_line_monotonic = time.monotonic()
+        self.supervisor.progressed()
+
+    def _deliver(self, line: str, received: float) -> float:
+        """Hand one line on at ``received``; the stamp the next line of the read gets."""
+        self._counted()
+        try:
+            self._on_line(line, received)
+        except Exception:  # a handler bug must not look like the link going away
+            self._log.exception("gps_line_handler_failed")
+        self._last_stamp = received
+        return received + 1e-6
+
+
+class SerialNmeaSource(LineStream):
+    """A supervised serial port: ``open()`` once (may raise), ``run()`` until cancelled."""
+
+    def __init__(
+        self,
+        path: str,
+        baud: int,
+        on_line: LineHandler,
+        *,
+        backoff: Backoff = DEFAULT_BACKOFF,
+        sleep: Sleep = asyncio.sleep,
+        check_period_s: float = 1.0,
+        stamp: Stamp | None = None,
+        on_ubx: FrameHandler | None = None,
+    ) -> None:
+        super().__init__(on_line, stamp)
+        self.path = path
+        self.baud = baud
+        self._on_ubx = on_ubx
+        self._check_period_s = check_period_s
+        self._log = get_logger("gps", port=path)
+        self.supervisor = Supervisor(
+            "gps",
+            self,
+            self._log,
+            retry_on=(OSError, serial.SerialException, ValueError),
+            backoff=backoff,
+            sleep=sleep,
+        )
+        self._port: serial.Serial | None = None
+        self._device: tuple[int, int] | None = None  # (st_dev, st_ino) of what we opened
+        self._fd: int | None = None
 
     @property
-    def noise_lines(self) -> int:
-        return self._splitter.noise_lines
+    def ubx_frames(self) -> int:
+        """Whole UBX frames split out of the stream."""
+        return self._splitter.ubx_frames
+
+    def counters(self) -> dict[str, int]:
+        """This source's figures for the daemon's status, by name."""
+        return {**self.line_counters(), "gps_ubx_frames": self.ubx_frames}
 
     def open(self) -> None:
         """The first open: a failure is a one-line SourceError and the daemon does not start."""
@@ -348,22 +391,9 @@ class SerialNmeaSource:
         if not data:
             fail(EOFError("end of file on the serial port"))
             return
-        received = self._stamp()
-        # Lines read in one go share a stamp; a fix must still be later than the one before
-        # (the engine drops it otherwise), so nudge it past the last stamp. Only within a
-        # second: the receive clock does not step, so anything more is a bug to see, not hide.
-        if self._last_stamp - 1.0 < received <= self._last_stamp:
-            received = self._last_stamp + 1e-6
+        received = self._read_stamp()
         for line in self._splitter.feed(data):
-            self.lines += 1
-            self.last_line_monotonic = time.monotonic()
-            self.supervisor.progressed()
-            try:
-                self._on_line(line, received)
-            except Exception:  # a handler bug must not look like an unplug
-                self._log.exception("gps_line_handler_failed")
-            self._last_stamp = received
-            received += 1e-6
+            received = self._deliver(line, received)
         # The frames of this read after its lines: both carry the read's stamp, and the engine
         # orders nothing by a receiver's word.
         for frame in self._splitter.take_frames():
