@@ -247,9 +247,10 @@ def filler_process(rate_per_s: float) -> int:
     return 0
 
 
-def cpu_ticks(pid: int) -> int:
+def cpu_ticks(pid: int) -> tuple[int, int]:
+    """(user, system) clock ticks of the process so far."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return int(fields[11]) + int(fields[12])  # utime, stime (fields 14 and 15)
+    return int(fields[11]), int(fields[12])  # utime, stime (fields 14 and 15)
 
 
 def rss_kb(pid: int) -> int:
@@ -271,6 +272,7 @@ class Result:
     sent_frames: int
     daemon_frames: int
     cpu_percent: float
+    system_cpu_percent: float  # the kernel's share of it
     fix_latency_ms: list[float]
     alert_latency_ms: list[float]
     epochs: int
@@ -359,7 +361,7 @@ def run(args: argparse.Namespace) -> Result:
                 [sys.executable, __file__, "--filler-process", f"{filler_per_s:g}"],
                 stdout=subprocess.PIPE,
             )
-        cpu_start = cpu_end = 0
+        cpu_start = cpu_end = (0, 0)
         bus_start = bus_end = 0
         wall_start = wall_end = 0.0
         base = time.monotonic() + 0.2
@@ -454,7 +456,8 @@ def run(args: argparse.Namespace) -> Result:
         can_lag_s=lag_s,
         sent_frames=i_can,
         daemon_frames=int(summary["counts"].get("frames", -1)),
-        cpu_percent=100.0 * (cpu_end - cpu_start) / CLK_TCK / interval,
+        cpu_percent=100.0 * (sum(cpu_end) - sum(cpu_start)) / CLK_TCK / interval,
+        system_cpu_percent=100.0 * (cpu_end[1] - cpu_start[1]) / CLK_TCK / interval,
         fix_latency_ms=fix_ms,
         alert_latency_ms=alert_ms,
         epochs=measured_epochs,
@@ -488,7 +491,8 @@ def report(result: Result, args: argparse.Namespace) -> str:
         f"({result.sent_frames} of the drive's in all; the daemon decoded "
         f"{result.daemon_frames}); the drive's CAN fell behind its schedule by at most "
         f"{result.can_lag_s * 1e3:.0f} ms",
-        f"daemon CPU: {result.cpu_percent:.2f} % of one core (goal <= {GOAL_CPU_PERCENT:g} %)",
+        f"daemon CPU: {result.cpu_percent:.2f} % of one core (goal <= {GOAL_CPU_PERCENT:g} %), "
+        f"{result.system_cpu_percent:.2f} % of it in the kernel",
         f"fix latency (write to position event): {stats(result.fix_latency_ms)} "
         f"(goal p99 <= {GOAL_P99_MS:g} ms); epochs {result.epochs}, "
         f"without a trusted position {result.unmatched_epochs}",

@@ -172,6 +172,68 @@ def test_fd_bus_reader_survives_enetdown():
     asyncio.run(asyncio.wait_for(main(), 10))
 
 
+def test_a_drained_socket_is_held_and_catch_up_reads_its_queue():
+    bus = FdBus()
+
+    async def main() -> None:
+        got: list[int] = []
+        source = CanSource(
+            lambda: bus, lambda m: got.append(m.arbitration_id), name="fake0", hold_s=30.0
+        )
+        source.open()
+        task = asyncio.create_task(source.run())
+        try:
+            bus.peer.send(b"\x20")  # a quiet socket is watched: the first frame wakes the loop
+            await wait_for(lambda: got == [0x20])
+            bus.peer.send(b"\x21\x22")
+            await asyncio.sleep(0.3)
+            assert got == [0x20]  # held: the frames wait in the socket
+            source.catch_up()  # what the daemon does before a GPS input
+            assert got == [0x20, 0x21, 0x22]
+            # Held again, for HOLD_FRAMES at the rate just seen (2 frames in 0.3 s: ~2.4 s), not
+            # the 30 s at most: a busier bus is read sooner.
+            bus.peer.send(b"\x23")
+            await wait_for(lambda: got[-1] == 0x23, timeout_s=10)
+        finally:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+            await source.close()
+
+    asyncio.run(asyncio.wait_for(main(), 20))
+
+
+class FilteringFdBus(FdBus):
+    """Filters in python-can, not the kernel: recv(0) gives up at the first frame they drop."""
+
+    def _recv_internal(self, timeout):
+        msg, _ = super()._recv_internal(timeout)
+        return msg, False
+
+
+def test_frames_filtered_in_python_can_do_not_end_a_drain():
+    bus = FilteringFdBus(can_filters=[{"can_id": 0x20, "can_mask": 0x7FF}])
+
+    async def main() -> None:
+        got: list[int] = []
+        source = CanSource(
+            lambda: bus, lambda m: got.append(m.arbitration_id), name="fake0", hold_s=30.0
+        )
+        source.open()
+        task = asyncio.create_task(source.run())
+        try:
+            # The first frame passes, so the drain holds the socket after it: the frames behind
+            # the dropped ones would wait the whole 30 s if a drain ended at the first drop.
+            bus.peer.send(b"\x20\x30\x30\x20")
+            await wait_for(lambda: len(got) == 2, timeout_s=5)
+            assert got == [0x20, 0x20]
+        finally:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+            await source.close()
+
+    asyncio.run(asyncio.wait_for(main(), 10))
+
+
 def test_a_handler_error_is_not_a_bus_failure():
     channel = f"test-can-{next(_channels)}"
     calls: list[int] = []

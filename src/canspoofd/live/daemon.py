@@ -230,6 +230,11 @@ class Daemon:
         self._last_can_stamp = stamp
         return stamp
 
+    def _catch_up_can(self) -> None:
+        """The CAN frames queued before this GPS input, first: a fix is tested against them."""
+        if self.can is not None:
+            self.can.catch_up()
+
     def on_frame(self, msg: can.Message) -> None:
         stamp = self.can_stamp(msg.timestamp)
         try:
@@ -247,6 +252,7 @@ class Daemon:
         self.publish(events)
 
     def on_line(self, line: str, received: float) -> None:
+        self._catch_up_can()
         rejections = self.rejections
         try:
             events = self.engine.feed_sentence(line, received)
@@ -264,6 +270,7 @@ class Daemon:
     def on_report(self, report: dict[str, Any], received: float) -> None:
         """A gpsd TPV report (``gpsd://...?watch=tpv``): a fix with no receiver text, so
         ``--nmea-out`` writes it as NMEA of its own while trusted."""
+        self._catch_up_can()
         rejections, fixes = self.rejections, self.engine.counts["fixes"]
         try:
             events = self.engine.feed_tpv(report, received)
@@ -289,6 +296,7 @@ class Daemon:
         self.publish(events)
 
     def on_ubx(self, frame: bytes, received: float) -> None:
+        self._catch_up_can()
         try:
             events = self.engine.feed_ubx(frame, received)
         except UbxUnavailable as exc:

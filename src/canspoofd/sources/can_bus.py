@@ -9,6 +9,14 @@ loop with ``call_soon_threadsafe``. We do this ourselves rather than through
 bare loop callback: an ENETDOWN there goes to the loop's exception handler,
 never to a listener, and nothing would reconnect.
 
+After a drain the descriptor is left unwatched for a moment (READ_HOLD_S) and
+the frames queue in the socket: a car's speed and steering frames would
+otherwise wake the loop 150 times a second, and the wake-up, not the frame, was
+most of the daemon's CPU. The kernel stamped each frame on arrival, so a held
+frame keeps its time, and ``catch_up()`` reads the queue at once: the daemon
+calls it before each GPS input, which is then tested against every frame that
+came before it.
+
 Any exception from ``recv`` (OSError, can.CanOperationError: ENETDOWN when the
 link is set down, ENODEV when it is deleted) marks the bus failed. The
 reconnect supervisor (supervisor.py) then closes it and re-creates it through
@@ -33,6 +41,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import errno
+import select
 import threading
 import time
 from collections import Counter
@@ -63,6 +72,15 @@ IFF_UP = 0x1
 # Frames handed over per readiness callback before yielding to the loop, so a
 # flooded bus cannot starve the GPS reader, the socket clients or the watchdog.
 DRAIN_BATCH = 256
+# How long the descriptor stays unwatched after a drain: at most READ_HOLD_S, and no longer than
+# HOLD_FRAMES take to arrive at the rate the last drain saw. A socket's default receive buffer
+# (212 KB) holds about 200 SocketCAN skbs and 90 UDP datagrams (python-can's udp_multicast), so
+# 16 stay far from either: a car's kernel-filtered speed and steering (150 frames/s) are held the
+# whole 50 ms, a full 500 kbit/s bus that no kernel filter thins (4,000 frames/s) 4 ms. Only the
+# first hold after a quiet bus is the whole 50 ms whatever comes next. bench/live_cost.py: 150
+# frames/s and 5 fixes took 5.8 % of a core read at every frame, 2.8 % held.
+READ_HOLD_S = 0.05
+HOLD_FRAMES = 16
 
 # linux/can/error.h: the error class is in the error frame's ID, the controller's detail in data[1].
 CAN_ERR_CRTL = 0x004
@@ -216,11 +234,13 @@ class CanSource:
         sleep: Sleep = asyncio.sleep,
         thread_poll_s: float = 0.1,
         link_probe: LinkProbe | None = None,
+        hold_s: float = READ_HOLD_S,
     ) -> None:
         self.factory = factory
         self._on_frame = on_frame
         self.name = name
         self._poll_s = thread_poll_s
+        self._hold_s = hold_s
         self._log = get_logger("can", iface=name)
         self.supervisor = Supervisor(
             "can",
@@ -239,6 +259,11 @@ class CanSource:
         self.bus_state_changes: Counter[BusState] = Counter()  # entries into each state
         self.last_frame_monotonic: float | None = None
         self._fd: int | None = None
+        # While the descriptor is held (unwatched after a drain): the timer that drains it again.
+        self._release: asyncio.TimerHandle | None = None
+        self._watching = False
+        self._drained_at = 0.0  # loop time of the last drain: the rate its frames came at
+        self._serving: tuple[can.BusABC, int, Callable[[BaseException], None]] | None = None
         self._thread: threading.Thread | None = None
         self._stop_thread: threading.Event | None = None
 
@@ -288,7 +313,9 @@ class CanSource:
         fd = _fileno(bus)
         if fd is not None:
             self._fd = fd
+            self._serving = (bus, fd, fail)
             loop.add_reader(fd, self._drain, bus, fd, fail)
+            self._watching = True
         else:
             self._stop_thread = stop = threading.Event()
             self._thread = threading.Thread(
@@ -303,10 +330,7 @@ class CanSource:
     async def drop(self) -> None:
         """Stop reading and shut the bus down (a dead interface may fail to: it is gone anyway)."""
         bus, self.bus = self.bus, None
-        if self._fd is not None:
-            with contextlib.suppress(ValueError, OSError):
-                asyncio.get_running_loop().remove_reader(self._fd)
-            self._fd = None
+        self._unwatch()
         if self._thread is not None and self._stop_thread is not None:
             self._stop_thread.set()
             # The thread wakes within thread_poll_s; join it off the loop so frames elsewhere
@@ -327,19 +351,61 @@ class CanSource:
 
     # -- reading --------------------------------------------------------------------------
 
+    def catch_up(self) -> None:
+        """Hand over the frames queued while the descriptor is held, now."""
+        if self._release is not None and self._serving is not None:
+            self._release.cancel()
+            self._drain(*self._serving)
+
     def _drain(self, bus: can.BusABC, fd: int, fail: Callable[[BaseException], None]) -> None:
-        for _ in range(DRAIN_BATCH):
+        """Read what the socket holds (up to DRAIN_BATCH reads), then hold the descriptor:
+        unwatched, with a timer to drain it again (see READ_HOLD_S). An empty socket is watched
+        again at once, and a full batch stays watched (a flood is read as fast as the loop allows).
+
+        ``recv(0)`` returning None does not say the socket is empty: where python-can filters in
+        the process (not the kernel), it gives up at the first frame its filters drop. So the
+        descriptor itself is asked, and the frames it still has are read too.
+        """
+        self._release = None
+        reads = 0  # datagrams taken off the socket, each delivered or dropped by python-can
+        while reads < DRAIN_BATCH:
             try:
                 msg = bus.recv(0)
             except Exception as exc:  # any recv failure means this bus is done: re-create it
                 # The fd stays readable: stop the callbacks.
-                asyncio.get_running_loop().remove_reader(fd)
-                self._fd = None
+                self._unwatch()
                 fail(exc)
                 return
             if msg is None:
-                return
-            self._deliver(msg)
+                if not _readable(fd):
+                    break
+            else:
+                self._deliver(msg)
+            reads += 1
+        if self._fd != fd:
+            return  # a handler dropped the bus meanwhile
+        loop = asyncio.get_running_loop()
+        now = loop.time()
+        since_s, self._drained_at = now - self._drained_at, now
+        if 0 < reads < DRAIN_BATCH and self._hold_s > 0.0:
+            if self._watching:
+                loop.remove_reader(fd)
+                self._watching = False
+            hold_s = min(self._hold_s, HOLD_FRAMES * since_s / reads)
+            self._release = loop.call_later(hold_s, self._drain, bus, fd, fail)
+        elif not self._watching:
+            loop.add_reader(fd, self._drain, bus, fd, fail)
+            self._watching = True
+
+    def _unwatch(self) -> None:
+        """Stop reading the descriptor: neither watched nor held."""
+        if self._release is not None:
+            self._release.cancel()
+            self._release = None
+        if self._fd is not None and self._watching:
+            with contextlib.suppress(ValueError, OSError, RuntimeError):
+                asyncio.get_running_loop().remove_reader(self._fd)
+        self._fd, self._serving, self._watching = None, None, False
 
     def _pump(
         self,
@@ -383,6 +449,13 @@ class CanSource:
         log("can_bus_state", old=self.bus_state.value, new=state.value, cause=cause)
         self.bus_state = state
         self.bus_state_changes[state] += 1
+
+
+def _readable(fd: int) -> bool:
+    try:
+        return bool(select.select([fd], [], [], 0.0)[0])
+    except (OSError, ValueError):
+        return False  # closed under us: the next recv says how
 
 
 def _fileno(bus: can.BusABC) -> int | None:
