@@ -8,6 +8,7 @@ one-at-a-time way it stands for.
 from __future__ import annotations
 
 import heapq
+import itertools
 import math
 
 import numpy as np
@@ -30,7 +31,15 @@ from canspoofd.data import find_fixture
 from canspoofd.errors import FrameRejected
 from canspoofd.model.profile import EstimatorConfig, load_profile
 from canspoofd.offline.replay import _merged, replay
-from canspoofd.sources.logs import BadLine, FrameRecord, SentenceRecord
+from canspoofd.sources.logs import (
+    BadLine,
+    FrameRecord,
+    Keep,
+    SentenceRecord,
+    SetAside,
+    _checked_clock,
+    _numbered_lines,
+)
 from conftest import FIXTURES, PROFILES
 
 CFG = EstimatorConfig()
@@ -169,3 +178,75 @@ def test_the_two_logs_merge_in_heapq_merges_order(frame_times, sentence_times, o
         )
     ]
     assert list(_merged(frames, sentences, offset_s)) == expected
+
+
+# candump lines of every kind the reader judges: frames the profile keeps (0x100) and refuses
+# (0x200, 29-bit 0x100), error frames, remote frames, malformed lines, and stamps that step back,
+# jump (confirmed or not) or are negative.
+_KEPT = {(0x100, False)}
+_line = st.tuples(
+    st.sampled_from(
+        ["100#0011", "200#0011", "00000100#00", "200#R", "20000004#0004000000000000", "200#001"]
+    ),
+    st.sampled_from([0.0, 0.0, 0.0, 0.01, 0.3, 0.6, 2.0, -0.2, -5.0]),
+)
+
+
+@given(st.lists(_line, max_size=40), st.booleans())
+def test_frames_set_aside_are_the_frames_refused_one_by_one(lines, garbage_first):
+    text, time = [], 100.0
+    if garbage_first:
+        text.append("not a frame")
+    for body, step in lines:
+        time = round(time + step, 6)
+        text.append(f"({time:.6f}) can0 {body}")
+
+    def keep(frame_id: int, extended: bool) -> bool:
+        return (frame_id, extended) in _KEPT
+
+    def refused(record: object) -> bool:
+        return (
+            isinstance(record, FrameRecord)
+            and not record.is_error_frame
+            and not keep(record.frame_id, record.is_extended)
+        )
+
+    plain = read_candump_lines(text, None)
+    fast = read_candump_lines(text, keep)
+    # Each refused frame one by one, or inside a SetAside: the same sequence otherwise.
+    expected = ["refused" if refused(r) else r for r in plain]
+    got: list[object] = []
+    for r in fast:
+        if isinstance(r, SetAside):
+            assert r.count > 0
+            first = len(got)
+            got.extend(["refused"] * r.count)
+            assert r.time == plain[first].time  # type: ignore[union-attr]
+        else:
+            got.append("refused" if refused(r) else r)
+    assert got == expected
+    assert not any(
+        isinstance(a, SetAside) and isinstance(b, SetAside) for a, b in itertools.pairwise(fast)
+    )
+
+
+def read_candump_lines(lines: list[str], keep: Keep | None) -> list[object]:
+    """What read_candump makes of these lines, from memory."""
+    return list(_checked_clock(_numbered_lines(lines, keep), keep))
+
+
+def test_unknown_frames_at_once_are_counted_as_one_at_a_time():
+    profile = load_profile(PROFILES / "demo.toml")
+    seen: list[tuple[str, str, str, int]] = []
+    one = Engine(profile=profile, decoder=FrameDecoder(profile))
+    hooked = Engine(
+        profile=profile, decoder=FrameDecoder(profile), on_reject=lambda *a: seen.append(a)
+    )
+    each = Engine(profile=profile, decoder=FrameDecoder(profile))
+    one.feed_unknown_frames(5, "unknown_id: 0x7FF")
+    hooked.feed_unknown_frames(5, "unknown_id: 0x7FF")
+    for _ in range(5):
+        each.feed_frame(0x7FF, b"\x00" * 8, 1.0)
+    assert one.counts == hooked.counts == each.counts
+    assert [count for *_, count in seen] == [1, 2, 3, 4, 5]
+    assert not any(one.unaccounted().values())

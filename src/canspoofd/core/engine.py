@@ -329,6 +329,19 @@ class Engine:
         self._ledger["frame_decoded"] += 1
         return self.feed_sample(sample)
 
+    def feed_unknown_frames(self, count: int, detail: str) -> None:
+        """``count`` data frames at finite times, of IDs the profile does not decode: what
+        ``feed_frame`` makes of each, at once. A log reader sets them aside unparsed (replay)."""
+        self.counts["frames"] += count
+        self._ledger["frame_rejected"] += count
+        key = "can_unknown_id"
+        if self.on_reject is None:
+            self.counts[key] += count
+            self._rejected_keys.add(key)
+            return
+        for _ in range(count):
+            self.reject("can", "unknown_id", detail)
+
     def feed_bad_line(self, source: str, reason: str, detail: str) -> None:
         """A log line its reader could not make an input of: one frame or sentence, rejected.
 

@@ -51,7 +51,7 @@ from canspoofd.model.events import GpsOffset
 from canspoofd.model.geo import LocalFrame
 from canspoofd.model.profile import VehicleProfile
 from canspoofd.model.samples import CanSample, GpsFix, SpeedSample
-from canspoofd.sources.logs import BadLine, read_can_log, read_nmea_file
+from canspoofd.sources.logs import FrameRecord, read_can_log, read_nmea_file
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -252,8 +252,8 @@ def estimate_gps_offset_from_logs(
 def _speed_samples(profile: VehicleProfile, can_log: str | Path) -> Iterator[tuple[float, float]]:
     """The CAN log's speed samples as (time, speed_mps), in file order."""
     decoder = FrameDecoder(profile)
-    for record in read_can_log(can_log):
-        if isinstance(record, BadLine):
+    for record in read_can_log(can_log, keep=decoder.knows):
+        if not isinstance(record, FrameRecord):
             continue
         try:
             sample = decoder.decode(

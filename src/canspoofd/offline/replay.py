@@ -27,6 +27,7 @@ from canspoofd.sources.logs import (
     BadLine,
     FrameRecord,
     SentenceRecord,
+    SetAside,
     read_can_log,
     read_nmea_file,
 )
@@ -53,7 +54,9 @@ def replay(
         # The engine makes its fixes with its parser; this one makes them on the CAN clock.
         engine.parser = ShiftedParser(offset_s)
     sentences = read_nmea_file(nmea_file)
-    frames = read_can_log(can_log)
+    # The frames no decoder takes are counted by the reader, not handed over one by one.
+    decoder = engine.decoder
+    frames = read_can_log(can_log, keep=None if decoder is None else decoder.knows)
     started = False
     for n, (time, record) in enumerate(_merged(frames, sentences, offset_s)):
         # The drive starts at the first input with a time of its own; lines without one (garbage
@@ -71,6 +74,10 @@ def replay(
             )
         elif isinstance(record, SentenceRecord):
             yield from engine.feed_sentence(record.line)
+        elif isinstance(record, SetAside):
+            engine.feed_unknown_frames(
+                record.count, "unknown_id: an ID the profile does not decode"
+            )
         else:
             engine.feed_bad_line(
                 record.source, record.reason, f"line {record.line_no}: {record.text!r}"
@@ -84,8 +91,10 @@ def replay(
 
 
 def _merged(
-    frames: Iterable[FrameRecord | BadLine], sentences: Iterable[SentenceRecord], offset_s: float
-) -> Iterator[tuple[float, FrameRecord | SentenceRecord | BadLine]]:
+    frames: Iterable[FrameRecord | BadLine | SetAside],
+    sentences: Iterable[SentenceRecord],
+    offset_s: float,
+) -> Iterator[tuple[float, FrameRecord | SentenceRecord | BadLine | SetAside]]:
     """Both logs by time, each in its own order: ``heapq.merge`` of the two on (time, stream).
 
     CAN before NMEA at equal times: the fix is then tested against the freshest pose. A line
@@ -149,20 +158,28 @@ class Drive:
 
 def load_drive(profile: VehicleProfile, can_log: str | Path, nmea_file: str | Path) -> Drive:
     """Decode a drive's CAN log and NMEA file into time-ordered samples and fixes."""
+    decoder = FrameDecoder(profile)
     return decode_drive(
-        profile, read_can_log(can_log), (sentence.line for sentence in read_nmea_file(nmea_file))
+        profile,
+        read_can_log(can_log, keep=decoder.knows),
+        (sentence.line for sentence in read_nmea_file(nmea_file)),
+        decoder=decoder,
     )
 
 
 def decode_drive(
-    profile: VehicleProfile, frames: Iterable[FrameRecord | BadLine], sentences: Iterable[str]
+    profile: VehicleProfile,
+    frames: Iterable[FrameRecord | BadLine | SetAside],
+    sentences: Iterable[str],
+    *,
+    decoder: FrameDecoder | None = None,
 ) -> Drive:
     """Decode frame records and NMEA lines (from files, or made in memory) into a Drive.
 
     Samples are sorted by time (stable: equal times keep their order); fixes keep the order of
     the sentences. Every rejection is counted in ``Drive.rejected`` under its counter's name.
     """
-    decoder = FrameDecoder(profile)
+    decoder = decoder or FrameDecoder(profile)
     parser = NmeaParser()
     rejected: Counter[str] = Counter()
     samples: list[CanSample] = []
@@ -170,6 +187,10 @@ def decode_drive(
     for record in frames:
         if isinstance(record, BadLine):
             rejected[f"{record.source}_{record.reason}"] += 1
+            continue
+        if isinstance(record, SetAside):
+            count += record.count
+            rejected["can_unknown_id"] += record.count
             continue
         count += 1
         try:
@@ -207,7 +228,7 @@ def replay_drive(engine: Engine, drive: Drive) -> list[Event]:
     return events
 
 
-def _has_time(record: FrameRecord | SentenceRecord | BadLine) -> bool:
+def _has_time(record: FrameRecord | SentenceRecord | BadLine | SetAside) -> bool:
     if isinstance(record, SentenceRecord):
         return record.timed
     return record.time is not None

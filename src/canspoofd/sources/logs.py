@@ -11,10 +11,10 @@ import gzip
 import math
 import re
 from collections import deque
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TextIO
+from typing import TextIO, cast
 
 import can
 
@@ -66,6 +66,16 @@ class BadLine:
 
 
 @dataclass(frozen=True, slots=True)
+class SetAside:
+    """``count`` consecutive frames the reader's ``keep`` refused: IDs nobody decodes, each past
+    the clock checks as a FrameRecord would be; ``time`` is the first one's stamp. Most of a bus:
+    replay counts them as ``unknown_id`` without a record each."""
+
+    time: float
+    count: int
+
+
+@dataclass(frozen=True, slots=True)
 class SentenceRecord:
     """One NMEA line and the receiver's UTC it is ordered by.
 
@@ -87,7 +97,10 @@ _CANDUMP = re.compile(
 )
 
 # A record before its clock is checked: (line number, text for a BadLine, record).
-_Numbered = tuple[int, str, FrameRecord | BadLine]
+# A data frame the reader's ``keep`` refused, parsed only as far as its checks and its stamp:
+# (stamp, the whole line). Off the clock's common path it is parsed in full after all.
+_Refused = tuple[float, str]
+_Numbered = tuple[int, str, FrameRecord | BadLine | _Refused]
 
 
 def open_text_log(path: Path) -> TextIO:
@@ -97,18 +110,25 @@ def open_text_log(path: Path) -> TextIO:
     return path.open("r", errors="replace")
 
 
-def read_candump(path: Path) -> Iterator[FrameRecord | BadLine]:
+# Whether a reader hands over a data frame of this ID and ID format (29-bit) as a record.
+Keep = Callable[[int, bool], bool]
+
+
+def read_candump(
+    path: Path, keep: Keep | None = None
+) -> Iterator[FrameRecord | BadLine | SetAside]:
     """candump -L lines: ``(time) iface ID#DATA``. CAN FD (``##``) is reported as malformed.
 
     One record per non-empty line, in file order; see ``_checked_clock`` for the stamps. A
-    compressed log cut short (a logger that lost power) ends with one ``truncated`` line.
+    compressed log cut short (a logger that lost power) ends with one ``truncated`` line. With
+    ``keep``, runs of data frames it refuses come as one SetAside each.
     """
     try:
         handle = open_text_log(path)
     except OSError as exc:
         raise SourceError(f"cannot open CAN log {path}: {exc.strerror}") from None
     with handle:
-        yield from _checked_clock(_numbered_lines(handle))
+        yield from _checked_clock(_numbered_lines(handle, keep), keep)
 
 
 # How far into each end of a log ``candump_span`` looks for a stamped line.
@@ -139,19 +159,22 @@ def candump_span(path: str | Path) -> tuple[float, float] | None:
     return (first[0], last[-1]) if first and last and last[-1] >= first[0] else None
 
 
-def _numbered_lines(lines: Iterable[str]) -> Iterator[_Numbered]:
+def _numbered_lines(lines: Iterable[str], keep: Keep | None = None) -> Iterator[_Numbered]:
     line_no = 0
     try:
         for line_no, line in enumerate(lines, 1):
             text = line.strip()
             if text:
-                yield line_no, text[:80], _parse_candump(text, line_no)
+                yield line_no, text[:80], _parse_candump(text, line_no, keep)
     except (OSError, EOFError) as exc:  # gzip: a bad or cut-short stream, found as it is read
         text = f"compressed log ends early: {exc}"[:80]
         yield line_no + 1, text, BadLine(None, "can", line_no + 1, text, "truncated")
 
 
-def _parse_candump(text: str, line_no: int) -> FrameRecord | BadLine:
+def _parse_candump(
+    text: str, line_no: int, keep: Keep | None = None
+) -> FrameRecord | BadLine | _Refused:
+    """One line; a data frame ``keep`` refuses is checked the same but left unparsed."""
     match = _CANDUMP.match(text)
     if match is None:
         return BadLine(None, "can", line_no, text[:80])
@@ -159,13 +182,17 @@ def _parse_candump(text: str, line_no: int) -> FrameRecord | BadLine:
     remote = payload.startswith("R")
     if not remote and len(payload) % 2:
         return BadLine(None, "can", line_no, text[:80])
-    data = b"" if remote else bytes.fromhex(payload)
     can_id = int(id_text, 16)
     eight_digits = len(id_text) == 8
     is_error_frame = eight_digits and bool(can_id & CAN_ERR_FLAG)
     # Bits candump never prints: above 11 bits in a standard ID, the EFF/RTR flags in 8 digits.
-    if len(data) > 8 or can_id > (CAN_ERR_FLAG | CAN_EFF_MASK if eight_digits else CAN_SFF_MASK):
+    if len(payload) > 16 or can_id > (
+        CAN_ERR_FLAG | CAN_EFF_MASK if eight_digits else CAN_SFF_MASK
+    ):
         return BadLine(None, "can", line_no, text[:80])
+    if keep is not None and not is_error_frame and not keep(can_id & CAN_EFF_MASK, eight_digits):
+        return float(stamp), text
+    data = b"" if remote else bytes.fromhex(payload)
     return FrameRecord(
         float(stamp),
         can_id & CAN_EFF_MASK,
@@ -175,7 +202,9 @@ def _parse_candump(text: str, line_no: int) -> FrameRecord | BadLine:
     )
 
 
-def _checked_clock(records: Iterable[_Numbered]) -> Iterator[FrameRecord | BadLine]:
+def _checked_clock(
+    records: Iterable[_Numbered], keep: Keep | None = None
+) -> Iterator[FrameRecord | BadLine | SetAside]:
     """Frames whose stamps one hostile line cannot push off the log's clock; one record per input.
 
     A stamp that is not finite or is negative is ``time_invalid`` (0 is kept: relative logs start
@@ -187,6 +216,9 @@ def _checked_clock(records: Iterable[_Numbered]) -> Iterator[FrameRecord | BadLi
     frame, which nothing contradicts. A stamp before the running time is passed on for the engine
     to drop, and the running time stays: one ``can_time_backwards``. A BadLine takes the running
     time (None before any frame), so that a merge by time places it beside its neighbours.
+
+    A frame on the common path that ``keep`` refuses (a data frame of an ID nobody decodes) is
+    counted instead of handed over, and the count goes out as one SetAside before the next record.
     """
     running: float | None = None
     pending: tuple[int, str, FrameRecord] | None = None  # a jump, waiting for the next frame
@@ -204,7 +236,24 @@ def _checked_clock(records: Iterable[_Numbered]) -> Iterator[FrameRecord | BadLi
         yield from (replace(bad, time=running) for bad in held)
         pending, held = None, []
 
-    for line_no, text, record in records:
+    aside_time, aside = 0.0, 0  # the run of refused frames not yet handed over
+    for line_no, text, parsed in records:
+        if type(parsed) is tuple:
+            time = parsed[0]
+            if (
+                pending is None
+                and running is not None
+                and time >= 0.0
+                and time - running <= MAX_UNCONFIRMED_JUMP_S
+            ):
+                if time > running:
+                    running = time
+                if not aside:
+                    aside_time = time
+                aside += 1
+                continue
+            parsed = _parse_candump(parsed[1], line_no)
+        record = cast(FrameRecord | BadLine, parsed)
         if pending is None and running is not None and type(record) is FrameRecord:
             # The common frame, what the rules below make of it: finite (>= 0, and at most the
             # bound past a finite running time), no jump.
@@ -212,8 +261,21 @@ def _checked_clock(records: Iterable[_Numbered]) -> Iterator[FrameRecord | BadLi
             if time >= 0.0 and time - running <= MAX_UNCONFIRMED_JUMP_S:
                 if time > running:
                     running = time
+                if keep is not None and not (
+                    record.is_error_frame or keep(record.frame_id, record.is_extended)
+                ):
+                    if not aside:
+                        aside_time = time
+                    aside += 1
+                    continue
+                if aside:
+                    yield SetAside(aside_time, aside)
+                    aside = 0
                 yield record
                 continue
+        if aside:
+            yield SetAside(aside_time, aside)
+            aside = 0
         if isinstance(record, FrameRecord) and not (
             math.isfinite(record.time) and record.time >= 0.0
         ):
@@ -233,29 +295,36 @@ def _checked_clock(records: Iterable[_Numbered]) -> Iterator[FrameRecord | BadLi
             continue
         running = max(running, record.time)
         yield record
+    if aside:
+        yield SetAside(aside_time, aside)
     if pending is not None:
         yield from settle(confirmed=running is None)
 
 
-def read_can_log(path: str | Path) -> Iterator[FrameRecord | BadLine]:
-    """Any log python-can reads (.asc, .blf, .trc, ...); candump .log/.candump by our own reader."""
+def read_can_log(
+    path: str | Path, keep: Keep | None = None
+) -> Iterator[FrameRecord | BadLine | SetAside]:
+    """Any log python-can reads (.asc, .blf, .trc, ...); candump .log/.candump by our own reader,
+    which sets aside the frames ``keep`` refuses (``read_candump``)."""
     path = Path(path)
     if not path.exists():
         raise SourceError(f"CAN log {path} does not exist")
     plain = path.with_suffix("") if path.suffix == ".gz" else path
     if plain.suffix in (".log", ".candump", ".txt"):
-        return read_candump(path)
-    return _read_python_can(path)
+        return read_candump(path, keep)
+    return _read_python_can(path, keep)
 
 
-def _read_python_can(path: Path) -> Iterator[FrameRecord | BadLine]:
+def _read_python_can(
+    path: Path, keep: Keep | None = None
+) -> Iterator[FrameRecord | BadLine | SetAside]:
     """A python-can log through the same clock checks; ``line_no`` is the message's number."""
     try:
         reader = can.LogReader(str(path))
     except (ValueError, OSError) as exc:
         raise SourceError(f"cannot read CAN log {path}: {exc}") from None
     with reader:
-        yield from _checked_clock(_numbered_messages(reader))
+        yield from _checked_clock(_numbered_messages(reader), keep)
 
 
 def _numbered_messages(messages: Iterable[can.Message]) -> Iterator[_Numbered]:
