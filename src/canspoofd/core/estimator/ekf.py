@@ -74,8 +74,8 @@ MOTION_CACHE_SIZE = 4096
 # sigma at that time); the kind is one of these.
 NO_INPUT, SPEED_INPUT, STEERING_INPUT = 0, 1, 2
 CanInput = tuple[float, int, float, float]
-# The bank takes CAN inputs when a fix needs it, or at this many (a bound on the memory they hold
-# while GPS is away).
+# The runs (the filter, the probation run, the bank) take CAN inputs when something reads them, or
+# at this many (a bound on the memory they hold while GPS is away).
 BANK_BACKLOG = 1024
 # How long a steering reading's quantisation error persists (its level held through a bend or a
 # straight): the bank's shortest horizon, 10 s. The error is the state QZ, Gauss-Markov with this
@@ -567,9 +567,11 @@ class Estimator:
 
     def __init__(self, model: Motion, cfg: EstimatorConfig) -> None:
         self.model, self.cfg = model, cfg
-        self.filter: DeadReckoner | None = None
+        self._filter: DeadReckoner | None = None
+        self._probation: DeadReckoner | None = None
         self._bank: list[DeadReckoner] = []
-        # CAN inputs the bank has not taken yet: nothing reads it between fixes.
+        # CAN inputs no run has taken yet: nothing reads them between fixes, and a batch costs a
+        # run one loop (DeadReckoner.follow) where each input alone would cost one each.
         self._backlog: list[CanInput] = []
         self._spawned: list[float] = []
         self._first: GpsMeasurement | None = None
@@ -582,7 +584,28 @@ class Estimator:
         )
         self._learned: tuple[np.ndarray, np.ndarray] | None = None
         self.resolution = ResolutionMeter()
-        self.probation: DeadReckoner | None = None
+
+    @property
+    def filter(self) -> DeadReckoner | None:
+        """The EKF, up to the latest CAN input."""
+        self._catch_up()
+        return self._filter
+
+    @filter.setter
+    def filter(self, run: DeadReckoner | None) -> None:
+        self._catch_up()
+        self._filter = run
+
+    @property
+    def probation(self) -> DeadReckoner | None:
+        """The probation run while an alarm is latched, up to the latest CAN input."""
+        self._catch_up()
+        return self._probation
+
+    @probation.setter
+    def probation(self, run: DeadReckoner | None) -> None:
+        self._catch_up()
+        self._probation = run
 
     def reset(self) -> None:
         """CAN broke off: the pose is unknown; start again from the next fixes.
@@ -643,25 +666,14 @@ class Estimator:
 
     def feed_speed(self, time: float, speed_mps: float) -> None:
         self._inputs = (time, speed_mps, self._inputs[2], self._inputs[3])
-        if self.filter is not None:
-            self.filter.set_speed(time, speed_mps)
-        if self.probation is not None:
-            self.probation.set_speed(time, speed_mps)
-        if self._bank:
+        if self._filter is not None:  # the probation run and the bank are the filter's copies
             self._defer((time, SPEED_INPUT, speed_mps, 0.0))
 
     def feed_steering(self, time: float, steering_wheel_rad: float) -> None:
         self._inputs = (self._inputs[0], self._inputs[1], time, steering_wheel_rad)
         self.resolution.feed(steering_wheel_rad)
-        sigma = self.resolution.sigma_rad
-        if self.filter is not None:
-            self.filter.resolution_sigma_rad = sigma
-            self.filter.set_steering(time, steering_wheel_rad)
-        if self.probation is not None:
-            self.probation.resolution_sigma_rad = sigma
-            self.probation.set_steering(time, steering_wheel_rad)
-        if self._bank:
-            self._defer((time, STEERING_INPUT, steering_wheel_rad, sigma))
+        if self._filter is not None:
+            self._defer((time, STEERING_INPUT, steering_wheel_rad, self.resolution.sigma_rad))
 
     def _defer(self, item: CanInput) -> None:
         self._backlog.append(item)
@@ -669,9 +681,14 @@ class Estimator:
             self._catch_up()
 
     def _catch_up(self) -> None:
-        """Every bank run takes the CAN inputs deferred since the last fix, in one loop each."""
+        """Every run takes the CAN inputs deferred since it was last read, in one loop each (the
+        same state as one input at a time, to the bit: test_replay_hot_path)."""
         if self._backlog:
             backlog, self._backlog = self._backlog, []
+            if self._filter is not None:
+                self._filter.follow(backlog)
+            if self._probation is not None:
+                self._probation.follow(backlog)
             for run in self._bank:
                 run.follow(backlog)
 
