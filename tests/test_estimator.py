@@ -20,6 +20,9 @@ from canspoofd.core.estimator.ekf import (
     Y,
     initial_covariance,
     initial_state,
+    log_det,
+    major_sigma,
+    nis,
 )
 from canspoofd.core.kinematics import KinematicModel
 from canspoofd.model.profile import EstimatorConfig
@@ -280,3 +283,20 @@ def test_the_quantisation_error_is_considered_never_estimated():
     assert run.P[QZ, QZ] == pytest.approx(before)
     assert np.allclose(run.P, run.P.T)
     assert np.all(np.linalg.eigvalsh(run.P) > -1e-12)
+
+
+def test_the_closed_forms_of_a_2x2_covariance_match_lapack():
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        A = rng.normal(size=(2, 2)) * rng.uniform(0.01, 100.0)
+        S = A @ A.T + np.eye(2) * rng.uniform(1e-3, 10.0)  # positive definite, any aspect
+        r = rng.normal(size=2) * rng.uniform(0.1, 100.0)
+        assert nis(r, S) == pytest.approx(float(r @ np.linalg.solve(S, r)), rel=1e-9)
+        assert log_det(S) == pytest.approx(float(np.linalg.slogdet(S)[1]), rel=1e-9, abs=1e-9)
+        assert major_sigma(S) == pytest.approx(
+            math.sqrt(float(np.linalg.eigvalsh(S)[-1])), rel=1e-9
+        )
+    # Larger ones take the general path.
+    S3 = np.diag([1.0, 4.0, 9.0])
+    assert nis(np.ones(3), S3) == pytest.approx(1 + 1 / 4 + 1 / 9)
+    assert log_det(S3) == pytest.approx(math.log(36.0))

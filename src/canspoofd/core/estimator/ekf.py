@@ -402,11 +402,12 @@ class DeadReckoner:
             H[0, K], H[1, K] = -lat * v / s[K] * c, -lat * v / s[K] * sn
         # The profile's figure, whatever the receiver reports: an HDOP is the spoofer's to write,
         # and may narrow trust (``teaching_noise``) but never widen a gate.
-        sigma = cfg.gps_white_sigma_m
-        R = np.eye(2) * sigma * sigma
+        var = cfg.gps_white_sigma_m**2
         # A speed held since its last sample: the car may have sped up or braked meanwhile.
         along = 0.5 * cfg.accel_sigma_mps2 * self._speed_age(m.time) ** 2
-        R += along * along * np.outer((c, sn), (c, sn))
+        a2 = along * along
+        cs = a2 * (c * sn)
+        R = np.array([[var + a2 * (c * c), cs], [cs, var + a2 * (sn * sn)]])
         r = np.array([m.x_m, m.y_m]) - h
         return r, H, R, H @ self.P @ H.T + R
 
@@ -483,11 +484,28 @@ def teaching_noise(cfg: EstimatorConfig, hdop: float | None) -> np.ndarray:
 
 
 def nis(residual: np.ndarray, S: np.ndarray) -> float:
+    """r' S^-1 r; a 2x2 S (a position's) in closed form: (r0^2 d - 2 r0 r1 b + r1^2 a) / det,
+    where LAPACK's call costs more than the arithmetic."""
+    if S.shape == (2, 2):
+        a, b, _, d = S.ravel().tolist()
+        r0, r1 = residual.tolist()
+        return float((r0 * r0 * d - 2.0 * r0 * r1 * b + r1 * r1 * a) / (a * d - b * b))
     return float(residual @ np.linalg.solve(S, residual))
 
 
 def log_det(S: np.ndarray) -> float:
+    """log det S (S positive definite); a 2x2 one in closed form."""
+    if S.shape == (2, 2):
+        a, b, _, d = S.ravel().tolist()
+        return math.log(a * d - b * b)
     return float(np.linalg.slogdet(S)[1])
+
+
+def major_sigma(C: np.ndarray) -> float:
+    """The 1-sigma along the major axis of a 2x2 covariance: the square root of its larger
+    eigenvalue, (a + d) / 2 + sqrt(((a - d) / 2)^2 + b^2)."""
+    a, b, _, d = C.ravel().tolist()
+    return math.sqrt((a + d) / 2.0 + math.hypot((a - d) / 2.0, b))
 
 
 def initial_covariance(cfg: EstimatorConfig, heading_sigma_rad: float) -> np.ndarray:
@@ -733,9 +751,9 @@ class Estimator:
             innovations,
             looks_by_test,
             tuple(bank),
-            position_sigma_m=math.sqrt(float(np.linalg.eigvalsh(f.P[:2, :2])[-1])),
+            position_sigma_m=major_sigma(f.P[:2, :2]),
             heading_sigma_rad=math.sqrt(float(f.P[TH, TH])),
-            position_test_sigma_m=math.sqrt(float(np.linalg.eigvalsh(S)[-1])),
+            position_test_sigma_m=major_sigma(S),
         )
 
     def accept(self, time: float) -> None:
