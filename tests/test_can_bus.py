@@ -172,7 +172,8 @@ def test_fd_bus_reader_survives_enetdown():
     asyncio.run(asyncio.wait_for(main(), 10))
 
 
-def test_a_drained_socket_is_held_and_catch_up_reads_its_queue():
+def test_a_drained_socket_is_held_and_catch_up_reads_its_queue(monkeypatch):
+    monkeypatch.setattr(can_bus, "HOLD_MIN_S", 1.0)  # the hold as a busy bus has grown it
     bus = FdBus()
 
     async def main() -> None:
@@ -200,6 +201,29 @@ def test_a_drained_socket_is_held_and_catch_up_reads_its_queue():
             await source.close()
 
     asyncio.run(asyncio.wait_for(main(), 20))
+
+
+def test_a_bus_that_wakes_up_is_held_briefly_until_its_rate_is_seen():
+    bus = FdBus()
+
+    async def main() -> None:
+        got: list[int] = []
+        source = CanSource(
+            lambda: bus, lambda m: got.append(m.arbitration_id), name="fake0", hold_s=30.0
+        )
+        source.open()
+        task = asyncio.create_task(source.run())
+        try:
+            bus.peer.send(b"\x20")
+            await wait_for(lambda: got == [0x20])
+            bus.peer.send(b"\x21\x22")  # held HOLD_MIN_S, twice that at most: not 30 s
+            await wait_for(lambda: len(got) == 3, timeout_s=1)
+        finally:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+            await source.close()
+
+    asyncio.run(asyncio.wait_for(main(), 10))
 
 
 class FilteringFdBus(FdBus):

@@ -72,15 +72,18 @@ IFF_UP = 0x1
 # Frames handed over per readiness callback before yielding to the loop, so a
 # flooded bus cannot starve the GPS reader, the socket clients or the watchdog.
 DRAIN_BATCH = 256
-# How long the descriptor stays unwatched after a drain: at most READ_HOLD_S, and no longer than
-# HOLD_FRAMES take to arrive at the rate the last drain saw. A socket's default receive buffer
-# (212 KB) holds about 200 SocketCAN skbs and 90 UDP datagrams (python-can's udp_multicast), so
-# 16 stay far from either: a car's kernel-filtered speed and steering (150 frames/s) are held the
-# whole 50 ms, a full 500 kbit/s bus that no kernel filter thins (4,000 frames/s) 4 ms. Only the
-# first hold after a quiet bus is the whole 50 ms whatever comes next. bench/live_cost.py: 150
-# frames/s and 5 fixes took 5.8 % of a core read at every frame, 2.8 % held.
+# How long the descriptor stays unwatched after a drain: at most READ_HOLD_S, no longer than
+# HOLD_FRAMES take to arrive at the rate the last drain saw, and at most twice the hold before (from
+# HOLD_MIN_S after QUIET_S without a frame, so a bus that wakes up full is not held long while its
+# rate is unknown). A socket's default receive buffer (212 KB) holds about 200 SocketCAN skbs and 90
+# UDP datagrams (python-can's udp_multicast), so 16 stay far from either: a car's kernel-filtered
+# speed and steering (150 frames/s) are held the whole 50 ms, a full 500 kbit/s bus that no kernel
+# filter thins (4,000 frames/s) 4 ms. bench/live_cost.py: 150 frames/s and 5 fixes took 4.6-5.7 %
+# of a core read at every frame, 2.8-2.9 % held.
 READ_HOLD_S = 0.05
 HOLD_FRAMES = 16
+HOLD_MIN_S = 0.002
+QUIET_S = 1.0
 
 # linux/can/error.h: the error class is in the error frame's ID, the controller's detail in data[1].
 CAN_ERR_CRTL = 0x004
@@ -263,6 +266,8 @@ class CanSource:
         self._release: asyncio.TimerHandle | None = None
         self._watching = False
         self._drained_at = 0.0  # loop time of the last drain: the rate its frames came at
+        self._read_at = 0.0  # loop time of the last drain that read a frame
+        self._hold_now_s = HOLD_MIN_S
         self._serving: tuple[can.BusABC, int, Callable[[BaseException], None]] | None = None
         self._thread: threading.Thread | None = None
         self._stop_thread: threading.Event | None = None
@@ -355,12 +360,20 @@ class CanSource:
         """Hand over the frames queued while the descriptor is held, now."""
         if self._release is not None and self._serving is not None:
             self._release.cancel()
-            self._drain(*self._serving)
+            self._drain(*self._serving, timed=False)
 
-    def _drain(self, bus: can.BusABC, fd: int, fail: Callable[[BaseException], None]) -> None:
+    def _drain(
+        self,
+        bus: can.BusABC,
+        fd: int,
+        fail: Callable[[BaseException], None],
+        *,
+        timed: bool = True,
+    ) -> None:
         """Read what the socket holds (up to DRAIN_BATCH reads), then hold the descriptor:
-        unwatched, with a timer to drain it again (see READ_HOLD_S). An empty socket is watched
-        again at once, and a full batch stays watched (a flood is read as fast as the loop allows).
+        unwatched, with a timer to drain it again (see READ_HOLD_S). A hold that brought nothing
+        watches it again, and a full batch keeps it watched (a flood is read as fast as the loop
+        allows).
 
         ``recv(0)`` returning None does not say the socket is empty: where python-can filters in
         the process (not the kernel), it gives up at the first frame its filters drop. So the
@@ -387,15 +400,24 @@ class CanSource:
         loop = asyncio.get_running_loop()
         now = loop.time()
         since_s, self._drained_at = now - self._drained_at, now
-        if 0 < reads < DRAIN_BATCH and self._hold_s > 0.0:
-            if self._watching:
-                loop.remove_reader(fd)
-                self._watching = False
-            hold_s = min(self._hold_s, HOLD_FRAMES * since_s / reads)
-            self._release = loop.call_later(hold_s, self._drain, bus, fd, fail)
-        elif not self._watching:
-            loop.add_reader(fd, self._drain, bus, fd, fail)
-            self._watching = True
+        if reads:
+            self._read_at = now
+        elif now - self._read_at > QUIET_S:
+            self._hold_now_s = HOLD_MIN_S  # a quiet bus: whatever comes next, start short
+        if reads >= DRAIN_BATCH or self._hold_s <= 0.0 or not (reads or not timed):
+            if not self._watching:
+                loop.add_reader(fd, self._drain, bus, fd, fail)
+                self._watching = True
+            return
+        if self._watching:
+            loop.remove_reader(fd)
+            self._watching = False
+        if reads:
+            # No longer than HOLD_FRAMES take at the rate just seen, and at most twice the last.
+            self._hold_now_s = min(
+                self._hold_s, HOLD_FRAMES * since_s / reads, 2.0 * self._hold_now_s
+            )
+        self._release = loop.call_later(self._hold_now_s, self._drain, bus, fd, fail)
 
     def _unwatch(self) -> None:
         """Stop reading the descriptor: neither watched nor held."""
