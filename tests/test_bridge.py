@@ -24,10 +24,10 @@ from canspoofd.commands.bridge import credential_auth_file
 from canspoofd.live.bridge import Bridge, BridgeConfig, event_kind
 from canspoofd.live.daemon import Daemon, DaemonConfig
 from canspoofd.live.sdnotify import SdNotifier
+from canspoofd.model.backoff import Backoff
 from canspoofd.model.events import Event, IntegrityState, Started
 from canspoofd.sinks.alert_socket import AlertSocketServer
 from canspoofd.sinks.mqtt import MqttConfig, parse_mqtt_url
-from canspoofd.sources.supervisor import Backoff
 from conftest import REPO, free_port, wait_for
 from test_daemon_live import Pty, StraightDrive, fast_profile
 from test_mqtt import CANSPOOFD, QUICK, WAIT_S, Broker, Subscriber

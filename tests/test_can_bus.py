@@ -20,6 +20,7 @@ import pytest
 from structlog.testing import capture_logs
 
 from canspoofd.errors import SourceError
+from canspoofd.model.backoff import Backoff
 from canspoofd.sources import can_bus
 from canspoofd.sources.can_bus import (
     CAN_ERR_BUSOFF,
@@ -32,7 +33,6 @@ from canspoofd.sources.can_bus import (
     missing_interface_hint,
     open_can_source,
 )
-from canspoofd.sources.supervisor import Backoff
 from conftest import PROFILES, wait_for
 
 _channels = itertools.count()

@@ -28,6 +28,7 @@ from canspoofd.core.nmea import format_sentence
 from canspoofd.errors import SourceError
 from canspoofd.live.daemon import Daemon, DaemonConfig
 from canspoofd.live.sdnotify import SdNotifier
+from canspoofd.model.backoff import Backoff
 from canspoofd.sources.gpsd import (
     DEFAULT_PORT,
     GpsdSource,
@@ -37,7 +38,7 @@ from canspoofd.sources.gpsd import (
     parse_gpsd_url,
     watch_command,
 )
-from canspoofd.sources.supervisor import Backoff, SourceState
+from canspoofd.sources.supervisor import SourceState
 from conftest import free_port, service_binary, wait_for
 from test_daemon_live import Pty, StraightDrive, fast_profile
 from test_faults import (

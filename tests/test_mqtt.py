@@ -27,6 +27,7 @@ import pytest
 from canspoofd.errors import CanspoofdError, SourceError
 from canspoofd.live.daemon import Daemon, DaemonConfig
 from canspoofd.live.sdnotify import SdNotifier
+from canspoofd.model.backoff import Backoff
 from canspoofd.model.events import Event, IntegrityState, Started, Summary
 from canspoofd.sinks import mqtt as mqtt_module
 from canspoofd.sinks.mqtt import (
@@ -41,7 +42,6 @@ from canspoofd.sinks.mqtt import (
     load_mqtt_auth,
     parse_mqtt_url,
 )
-from canspoofd.sources.supervisor import Backoff
 from conftest import FIXTURES, PROFILES, free_port, service_binary
 from test_daemon_live import Pty, StraightDrive, fast_profile
 

@@ -10,7 +10,8 @@ import pytest
 from structlog.testing import capture_logs
 
 from canspoofd.log import get_logger
-from canspoofd.sources.supervisor import Backoff, SourceState, Supervisor, errno_of
+from canspoofd.model.backoff import Backoff
+from canspoofd.sources.supervisor import SourceState, Supervisor, errno_of
 
 
 class FlakyLink:

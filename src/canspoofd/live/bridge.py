@@ -36,10 +36,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from canspoofd.log import get_logger, worth_logging
+from canspoofd.model.backoff import DEFAULT_BACKOFF, Backoff
 from canspoofd.model.events import IntegrityState, Started
 from canspoofd.sinks.metrics import DEFAULT_HOST, MetricsServer
 from canspoofd.sinks.mqtt import DEFAULT_FLUSH_TIMEOUT_S, MqttConfig, MqttPublisher
-from canspoofd.sources.supervisor import DEFAULT_BACKOFF, Backoff, SourceState, Supervisor
+from canspoofd.sources.supervisor import SourceState, Supervisor
 
 # The daemon's longest line is a summary or an alarm of a few kB; a line past this is not its.
 LINE_LIMIT_BYTES = 1 << 20

@@ -44,6 +44,7 @@ from canspoofd.learn.state_file import (
 )
 from canspoofd.live.sdnotify import SdNotifier
 from canspoofd.log import RejectLogger, get_logger, worth_logging
+from canspoofd.model.backoff import DEFAULT_BACKOFF, Backoff
 from canspoofd.model.events import Event, Figure, Position, Summary
 from canspoofd.model.profile import VehicleProfile
 from canspoofd.sinks.alert_socket import (
@@ -70,7 +71,6 @@ from canspoofd.sources.can_bus import BusFactory, CanSource, open_can_source
 from canspoofd.sources.clock import Clock, ReceiveClock
 from canspoofd.sources.gpsd import GpsdSource, is_gpsd_url, open_gpsd_source
 from canspoofd.sources.nmea_source import GpsSource, open_gps_source
-from canspoofd.sources.supervisor import DEFAULT_BACKOFF, Backoff
 
 DEFAULT_ALERT_SOCKET = Path("/run/canspoofd/alerts.sock")
 # How long ago the kernel may have stamped a frame we read only now: the loop drains the socket

@@ -39,8 +39,8 @@ from urllib.parse import unquote, urlsplit
 
 from canspoofd.errors import CanspoofdError, SourceError
 from canspoofd.log import get_logger, worth_logging
+from canspoofd.model.backoff import Backoff
 from canspoofd.model.events import Event, IntegrityState
-from canspoofd.sources.supervisor import Backoff
 
 DEFAULT_PORT = 1883
 DEFAULT_TLS_PORT = 8883  # IANA's secure-mqtt

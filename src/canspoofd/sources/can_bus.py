@@ -54,9 +54,8 @@ import can
 
 from canspoofd.errors import SourceError
 from canspoofd.log import get_logger
+from canspoofd.model.backoff import DEFAULT_BACKOFF, Backoff
 from canspoofd.sources.supervisor import (
-    DEFAULT_BACKOFF,
-    Backoff,
     LinkProbe,
     Sleep,
     SourceState,

@@ -37,8 +37,9 @@ from urllib.parse import parse_qs, urlsplit
 
 from canspoofd.errors import SourceError
 from canspoofd.log import get_logger, worth_logging
+from canspoofd.model.backoff import DEFAULT_BACKOFF, Backoff
 from canspoofd.sources.nmea_source import READ_CHUNK, LineHandler, LineStream, Stamp
-from canspoofd.sources.supervisor import DEFAULT_BACKOFF, Backoff, Sleep, SourceState, Supervisor
+from canspoofd.sources.supervisor import Sleep, SourceState, Supervisor
 
 Watch = Literal["nmea", "tpv"]
 ReportHandler = Callable[[dict[str, Any], float], None]  # (a TPV report, receive time)

@@ -38,9 +38,10 @@ import serial
 
 from canspoofd.errors import SourceError
 from canspoofd.log import get_logger
+from canspoofd.model.backoff import DEFAULT_BACKOFF, Backoff
 from canspoofd.sources.clock import ReceiveClock
 from canspoofd.sources.logs import SentenceRecord, read_nmea_file
-from canspoofd.sources.supervisor import DEFAULT_BACKOFF, Backoff, Sleep, SourceState, Supervisor
+from canspoofd.sources.supervisor import Sleep, SourceState, Supervisor
 
 if TYPE_CHECKING:
     from structlog.typing import FilteringBoundLogger

@@ -22,11 +22,12 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import Awaitable, Callable, Mapping
-from dataclasses import dataclass
 from enum import StrEnum
 from typing import Literal, NoReturn, Protocol
 
 from structlog.typing import FilteringBoundLogger
+
+from canspoofd.model.backoff import DEFAULT_BACKOFF, Backoff
 
 Sleep = Callable[[float], Awaitable[None]]
 LinkProbe = Callable[[], bool]  # True when the link looks usable (exists and is up)
@@ -42,22 +43,6 @@ class SourceState(StrEnum):
     UP = "up"
     DOWN = "down"
     FINISHED = "finished"
-
-
-@dataclass(frozen=True, slots=True)
-class Backoff:
-    """Waits between re-open attempts: ``min(initial_s * factor**attempt, max_s)``."""
-
-    initial_s: float = 0.5
-    max_s: float = 10.0
-    factor: float = 2.0
-
-    def delay_s(self, attempt: int) -> float:
-        """The wait before re-open attempt ``attempt`` (0-based)."""
-        return min(self.initial_s * self.factor**attempt, self.max_s)
-
-
-DEFAULT_BACKOFF = Backoff()
 
 
 class Link(Protocol):
