@@ -36,8 +36,9 @@ NOTHING_TESTED = 1
 NOT_REJECTIONS = frozenset(
     {"nmea_sentences", "gps_lost", "can_clock_steps", "can_gaps", "can_outages"}
 )
-# Inputs between two moves of the progress bar: about ten a second at replay speed (60,000
-# frames/s); tqdm draws at most every 0.1 s whatever it is told.
+# Records between two moves of the progress bar (a frame, a sentence, or a run of frames set aside
+# unparsed): five to ten a second at replay speed; tqdm draws at most every 0.1 s whatever it is
+# told.
 PROGRESS_EVERY = 5_000
 
 
