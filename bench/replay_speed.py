@@ -7,7 +7,8 @@ log would have). Without ../shared/data, a simulated 600 s urban drive of the de
 its bus is the simulator's (speed and steering at 50 and 100 Hz, five other IDs, about 60 % of the
 frames speed or steering), which the figures then say.
 
-Each figure is CPU seconds (``time.process_time``), best of 3, in this one process:
+Each figure is CPU seconds (``time.process_time``), best of 3 interleaved runs, in this one
+process:
 
 - baseline: python-can's ``CanutilsLogReader`` and cantools decoding the profile's two messages
   (``Database.decode_message``), no estimation: what a user would write to read the signals;
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import math
 import resource
 import subprocess
 import sys
@@ -102,13 +104,16 @@ def build_simulated_log(out: Path) -> tuple[Path, Path, Path, str]:
     return prefix.with_suffix(".log"), prefix.with_suffix(".nmea"), DEMO_PROFILE, what
 
 
-def best_cpu_s(fn: Callable[[], object]) -> float:
-    times = []
+def best_cpu_s(fns: list[Callable[[], object]]) -> list[float]:
+    """Each one's best CPU seconds of RUNS, the runs interleaved (a, b, c, a, b, c, ...): a load
+    that changes during the bench then moves every figure alike, not one of them."""
+    best = [math.inf] * len(fns)
     for _ in range(RUNS):
-        start = time.process_time()
-        fn()
-        times.append(time.process_time() - start)
-    return min(times)
+        for i, fn in enumerate(fns):
+            start = time.process_time()
+            fn()
+            best[i] = min(best[i], time.process_time() - start)
+    return best
 
 
 def baseline(can_log: Path, profile_path: Path) -> Callable[[], int]:
@@ -179,7 +184,8 @@ def main(argv: list[str]) -> int:
                     canspoofd_replay(can_log, nmea, profile, detector),
                 )
             )
-        results = [(name, best_cpu_s(fn)) for name, fn in rows]
+        names, fns = zip(*rows, strict=True)
+        results = list(zip(names, best_cpu_s(list(fns)), strict=True))
     base_s = results[0][1]
     for name, cpu_s in results:
         print(
