@@ -203,6 +203,10 @@ class Daemon:
         self._save_failing = False
         self._started_monotonic = time.monotonic()
         self._watchdog_fed = True
+        # While a GPS input catches the CAN queue up: its receive stamp, and the frames read then
+        # that were stamped after it.
+        self._cut: float | None = None
+        self._later: list[tuple[can.Message, float]] = []
 
     # -- input callbacks (loop thread) ----------------------------------------------------
 
@@ -230,13 +234,30 @@ class Daemon:
         self._last_can_stamp = stamp
         return stamp
 
-    def _catch_up_can(self) -> None:
-        """The CAN frames queued before this GPS input, first: a fix is tested against them."""
+    def _catch_up_can(self, received: float) -> None:
+        """The CAN frames queued before this GPS input, first: a fix is tested against every frame
+        stamped before it, and against none stamped after it (those wait in ``_later`` until the
+        input is taken: ``_take_later``)."""
         if self.can is not None:
-            self.can.catch_up()
+            self._cut = received
+            try:
+                self.can.catch_up()
+            finally:
+                self._cut = None
+
+    def _take_later(self) -> None:
+        later, self._later = self._later, []
+        for msg, stamp in later:
+            self._take_frame(msg, stamp)
 
     def on_frame(self, msg: can.Message) -> None:
         stamp = self.can_stamp(msg.timestamp)
+        if self._cut is not None and stamp > self._cut:
+            self._later.append((msg, stamp))
+            return
+        self._take_frame(msg, stamp)
+
+    def _take_frame(self, msg: can.Message, stamp: float) -> None:
         try:
             events = self.engine.feed_frame(
                 msg.arbitration_id,
@@ -252,7 +273,13 @@ class Daemon:
         self.publish(events)
 
     def on_line(self, line: str, received: float) -> None:
-        self._catch_up_can()
+        self._catch_up_can(received)
+        try:
+            self._take_line(line, received)
+        finally:
+            self._take_later()
+
+    def _take_line(self, line: str, received: float) -> None:
         rejections = self.rejections
         try:
             events = self.engine.feed_sentence(line, received)
@@ -270,7 +297,13 @@ class Daemon:
     def on_report(self, report: dict[str, Any], received: float) -> None:
         """A gpsd TPV report (``gpsd://...?watch=tpv``): a fix with no receiver text, so
         ``--nmea-out`` writes it as NMEA of its own while trusted."""
-        self._catch_up_can()
+        self._catch_up_can(received)
+        try:
+            self._take_report(report, received)
+        finally:
+            self._take_later()
+
+    def _take_report(self, report: dict[str, Any], received: float) -> None:
         rejections, fixes = self.rejections, self.engine.counts["fixes"]
         try:
             events = self.engine.feed_tpv(report, received)
@@ -296,7 +329,13 @@ class Daemon:
         self.publish(events)
 
     def on_ubx(self, frame: bytes, received: float) -> None:
-        self._catch_up_can()
+        self._catch_up_can(received)
+        try:
+            self._take_ubx(frame, received)
+        finally:
+            self._take_later()
+
+    def _take_ubx(self, frame: bytes, received: float) -> None:
         try:
             events = self.engine.feed_ubx(frame, received)
         except UbxUnavailable as exc:
