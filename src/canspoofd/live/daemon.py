@@ -17,12 +17,13 @@ adds argument parsing, logging set-up and signal handling.
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import math
 import signal
 import time
 from collections import Counter
-from collections.abc import Coroutine, Iterable, Mapping
+from collections.abc import Callable, Coroutine, Iterable, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Protocol
@@ -234,21 +235,22 @@ class Daemon:
         self._last_can_stamp = stamp
         return stamp
 
-    def _catch_up_can(self, received: float) -> None:
-        """The CAN frames queued before this GPS input, first: a fix is tested against every frame
-        stamped before it, and against none stamped after it (those wait in ``_later`` until the
-        input is taken: ``_take_later``)."""
+    def _gps_input(self, received: float, take: Callable[[], None]) -> None:
+        """A GPS input, after the CAN frames queued before it: a fix is tested against every frame
+        stamped before it, and against none stamped after it (those wait in ``_later`` until it
+        has been taken)."""
         if self.can is not None:
             self._cut = received
             try:
                 self.can.catch_up()
             finally:
                 self._cut = None
-
-    def _take_later(self) -> None:
-        later, self._later = self._later, []
-        for msg, stamp in later:
-            self._take_frame(msg, stamp)
+        try:
+            take()
+        finally:
+            later, self._later = self._later, []
+            for msg, stamp in later:
+                self._take_frame(msg, stamp)
 
     def on_frame(self, msg: can.Message) -> None:
         stamp = self.can_stamp(msg.timestamp)
@@ -273,11 +275,7 @@ class Daemon:
         self.publish(events)
 
     def on_line(self, line: str, received: float) -> None:
-        self._catch_up_can(received)
-        try:
-            self._take_line(line, received)
-        finally:
-            self._take_later()
+        self._gps_input(received, functools.partial(self._take_line, line, received))
 
     def _take_line(self, line: str, received: float) -> None:
         rejections = self.rejections
@@ -297,11 +295,7 @@ class Daemon:
     def on_report(self, report: dict[str, Any], received: float) -> None:
         """A gpsd TPV report (``gpsd://...?watch=tpv``): a fix with no receiver text, so
         ``--nmea-out`` writes it as NMEA of its own while trusted."""
-        self._catch_up_can(received)
-        try:
-            self._take_report(report, received)
-        finally:
-            self._take_later()
+        self._gps_input(received, functools.partial(self._take_report, report, received))
 
     def _take_report(self, report: dict[str, Any], received: float) -> None:
         rejections, fixes = self.rejections, self.engine.counts["fixes"]
@@ -329,11 +323,7 @@ class Daemon:
         self.publish(events)
 
     def on_ubx(self, frame: bytes, received: float) -> None:
-        self._catch_up_can(received)
-        try:
-            self._take_ubx(frame, received)
-        finally:
-            self._take_later()
+        self._gps_input(received, functools.partial(self._take_ubx, frame, received))
 
     def _take_ubx(self, frame: bytes, received: float) -> None:
         try:
