@@ -9,13 +9,17 @@ loop with ``call_soon_threadsafe``. We do this ourselves rather than through
 bare loop callback: an ENETDOWN there goes to the loop's exception handler,
 never to a listener, and nothing would reconnect.
 
-After a drain the descriptor is left unwatched for a moment (READ_HOLD_S) and
-the frames queue in the socket: a car's speed and steering frames would
-otherwise wake the loop 150 times a second, and the wake-up, not the frame, was
-most of the daemon's CPU. The kernel stamped each frame on arrival, so a held
-frame keeps its time, and ``catch_up()`` reads the queue at once: the daemon
-calls it before each GPS input, which is then tested against every frame that
-came before it.
+With ``hold_s`` (READ_HOLD_S; off by default, see below) the descriptor is
+left unwatched for a moment after a drain and the frames queue in the socket:
+a car's speed and steering frames would otherwise wake the loop 150 times a
+second, and the wake-up, not the frame, was most of the daemon's CPU. The
+kernel stamped each frame on arrival, so a held frame keeps its time, and
+``catch_up()`` reads the queue at once: the daemon calls it before each GPS
+input, which is then tested against every frame that came before it. It is
+off by default: with it, the vcan tier's fault drive
+(``test_clean_drive_survives_link_and_gps_faults[paper]``) false-alarmed in 2
+of 3 runs at the same moment, 7 s after the GPS port's swap, which is not yet
+understood.
 
 Any exception from ``recv`` (OSError, can.CanOperationError: ENETDOWN when the
 link is set down, ENODEV when it is deleted) marks the bus failed. The
@@ -236,7 +240,7 @@ class CanSource:
         sleep: Sleep = asyncio.sleep,
         thread_poll_s: float = 0.1,
         link_probe: LinkProbe | None = None,
-        hold_s: float = READ_HOLD_S,
+        hold_s: float = 0.0,
     ) -> None:
         self.factory = factory
         self._on_frame = on_frame
