@@ -393,13 +393,14 @@ class CanSource:
                 fail(exc)
                 return
             if msg is None:
-                if not _readable(fd):
+                # Unheld, a descriptor still readable calls this again; no syscall is spent asking.
+                if self._hold_s <= 0.0 or not _readable(fd):
                     break
             else:
                 self._deliver(msg)
             reads += 1
-        if self._fd != fd:
-            return  # a handler dropped the bus meanwhile
+        if self._fd != fd or self._hold_s <= 0.0:
+            return  # a handler dropped the bus meanwhile, or each frame is read at once
         loop = asyncio.get_running_loop()
         now = loop.time()
         since_s, self._drained_at = now - self._drained_at, now
