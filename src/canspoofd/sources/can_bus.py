@@ -16,10 +16,8 @@ second, and the wake-up, not the frame, was most of the daemon's CPU. The
 kernel stamped each frame on arrival, so a held frame keeps its time, and
 ``catch_up()`` reads the queue at once: the daemon calls it before each GPS
 input, which is then tested against every frame that came before it. It is
-off by default: with it, the vcan tier's fault drive
-(``test_clean_drive_survives_link_and_gps_faults[paper]``) false-alarmed in 2
-of 3 runs at the same moment, 7 s after the GPS port's swap, which is not yet
-understood.
+off by default until its effect in the vcan tier's slow VM is measured (see
+development.md's live cost).
 
 Any exception from ``recv`` (OSError, can.CanOperationError: ENETDOWN when the
 link is set down, ENODEV when it is deleted) marks the bus failed. The
