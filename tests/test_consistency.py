@@ -140,6 +140,41 @@ def test_a_reconstruction_that_no_longer_vouches_never_clears(sigma_m, heading):
     assert det.unvouched_fixes == len(verdicts)
 
 
+def test_a_can_outage_ends_an_alarm_whose_run_no_longer_vouches_after_it():
+    """The bus fell silent while latched and the run no longer vouches at the next fix: nobody
+    knows how the car moved, so GPS is trusted as at start-up, and the reason says so."""
+    det = ConsistencyDetector(clear_s=10.0)
+    _latched(det)
+    det.outage_s = 7.0
+    assert det.update(fix(8.0, sigma_m=20.0)) is Verdict.CLEARED and not det.latched
+    reason = det.clear_reason
+    assert reason.cause == "reconstruction_lost" and reason.can_outage_s == 7.0
+    assert reason.tests == () and reason.fixes == 0 and reason.reconstruction_sigma_m == 20.0
+    assert det.outage_s is None
+    # The windows start again: the next fixes are judged as at start-up, and a jump still fails.
+    assert det.update(fix(9.0, position=100.0)) is Verdict.SUSPECT
+    assert det.update(fix(10.0, position=100.0)) is Verdict.DETECTED
+
+
+def test_an_outage_the_run_vouches_through_leaves_the_alarm_and_is_spent():
+    det = ConsistencyDetector(clear_s=10.0)
+    _latched(det)
+    det.outage_s = 3.0
+    assert det.update(fix(4.0, position=100.0, sigma_m=1.0)) is Verdict.SPOOFED
+    assert det.outage_s is None
+    # Growing later, with no outage, is waiting: it never clears.
+    verdicts = [det.update(fix(4.0 + 0.2 * k, sigma_m=20.0)) for k in range(1, 500)]
+    assert Verdict.CLEARED not in verdicts and det.latched
+
+
+def test_an_outage_does_not_end_the_receivers_own_alarm():
+    det = ConsistencyDetector(clear_s=10.0)
+    det.latch("receiver", 3.0, 2.0)
+    det.hold_until = 20.0
+    det.outage_s = 7.0
+    assert det.update(fix(8.0, sigma_m=20.0)) is Verdict.SPOOFED and det.latched
+
+
 def test_a_clearing_says_which_tests_passed_for_how_long_and_how_far_apart():
     det = ConsistencyDetector(clear_s=10.0)
     _latched(det)

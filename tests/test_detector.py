@@ -25,3 +25,24 @@ def test_method_two_alarms_at_once_and_latches_until_cleared():
     assert [det.update(ev(d)) for d in (3.0, 3.0, 40.0, 3.0, 3.0)] == [Verdict.SPOOFED] * 5
     assert det.update(ev(3.0)) is Verdict.CLEARED
     assert not det.latched and Verdict.CLEARED.trusted and not Verdict.SUSPECT.trusted
+
+
+def test_a_can_outage_while_latched_ends_the_alarm_at_the_next_fix():
+    """The track held its last CAN values through the silence: it says nothing of where the car
+    is, so the next fix starts it again, whatever its distance."""
+    det = PaperDetector(threshold_m=15.0, consecutive=1, clear_consecutive=10)
+    assert det.update(ev(40.0)) is Verdict.DETECTED
+    det.outage_s = 7.0
+    assert det.update(ev(300.0)) is Verdict.CLEARED and not det.latched
+    reason = det.clear_reason
+    assert reason.cause == "reconstruction_lost" and reason.can_outage_s == 7.0
+    assert reason.offset_m == 300.0 and reason.tests == ()
+    assert det.outage_s is None and det.update(ev(40.0)) is Verdict.DETECTED
+
+
+def test_an_outage_does_not_end_the_receivers_own_alarm_while_it_stands():
+    det = PaperDetector(threshold_m=15.0, consecutive=1)
+    det.latch("receiver", 3.0, 2.0)
+    det.hold_until = 5.0
+    det.outage_s = 7.0
+    assert det.update(ev(3.0)) is Verdict.SPOOFED and det.latched

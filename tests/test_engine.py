@@ -31,10 +31,18 @@ SPEED_MPS = 10.0
 
 
 def straight_drive(
-    profile, *, seconds=60.0, jump_at=None, jump_m=50.0, gps_gap=None, gps_rate=5.0, hdop=0.9
+    profile,
+    *,
+    seconds=60.0,
+    jump_at=None,
+    jump_m=50.0,
+    second_jump_at=None,
+    gps_gap=None,
+    gps_rate=5.0,
+    hdop=0.9,
 ):
-    """East at 10 m/s: CAN speed 50 Hz, steering 100 Hz, RMC+GGA at gps_rate; optional jump or
-    gap."""
+    """East at 10 m/s: CAN speed 50 Hz, steering 100 Hz, RMC+GGA at gps_rate; optional jump (a
+    second one of the same size from ``second_jump_at``) or gap."""
     db = load_dbc(profile.dbc_path)
     frame = LocalFrame(LAT0, LON0)
     items = []
@@ -49,6 +57,7 @@ def straight_drive(
             continue
         x = SPEED_MPS * (t - T0) + 0.4 * math.sin(k * 1.7)  # a little deterministic receiver noise
         y = 0.4 * math.cos(k * 2.3) + (jump_m if jump_at is not None and t - T0 >= jump_at else 0.0)
+        y += jump_m if second_jump_at is not None and t - T0 >= second_jump_at else 0.0
         lat, lon = frame.to_latlon(x, y)
         for line in format_fix(t, lat, lon, speed_mps=SPEED_MPS, course_deg=90.0, hdop=hdop):
             items.append((t, 1, line))
@@ -178,6 +187,30 @@ def test_can_outage_leaves_fixes_untested_then_re_anchors(demo_profile):
     assert not [e for e in events if isinstance(e, SpoofingDetected)]
     assert counts["can_outages"] == 1
     assert 22 <= counts["fixes_without_can"] <= 23  # from 0.5 s after the last frame, at 5 Hz
+
+
+@pytest.mark.parametrize("detector", ["consistency", "paper"])
+def test_a_can_outage_while_latched_ends_the_alarm_and_the_next_jump_is_caught(
+    demo_profile, detector
+):
+    """GPS jumps 50 m at 20 s and the alarm latches; CAN is silent 30-38 s, after which the
+    reconstruction does not vouch for the car: the alarm ends at the first fix with CAN again,
+    saying why, the estimate starts from GPS, and a second jump at 60 s is an alarm again."""
+    items = [
+        i
+        for i in straight_drive(demo_profile, seconds=90.0, jump_at=20.0, second_jump_at=60.0)
+        if not (i[1] == 0 and 30.0 <= i[0] - T0 < 38.0)
+    ]
+    events = run(make_engine(demo_profile, detector_name=detector, consecutive=1), items)
+    alarms = [e.time - T0 for e in events if isinstance(e, SpoofingDetected)]
+    cleared = [e for e in events if isinstance(e, SpoofingCleared)]
+    assert len(cleared) == 1
+    reason = cleared[0].reason
+    assert reason.cause == "reconstruction_lost"
+    assert reason.can_outage_s == pytest.approx(8.0, abs=0.05)
+    assert 38.0 <= cleared[0].time - T0 <= 39.0
+    assert len(alarms) == 2 and alarms[0] < 21.0 and 60.0 <= alarms[1] <= 63.0
+    assert events[-1].counts["can_outages"] == 1
 
 
 @pytest.mark.parametrize("method", ["kinematic", "regression"])

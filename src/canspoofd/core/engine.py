@@ -398,11 +398,15 @@ class Engine:
         self.counts["speed_samples" if isinstance(sample, SpeedSample) else "steering_samples"] += 1
         self._latest_input = max(self._latest_input, sample.time)
         silent_s = sample.time - self.integrator.time if self.integrator.time is not None else 0.0
-        if silent_s > self.profile.reconstruction.can_timeout_s and not self.detector.latched:
-            # Nobody knows how the car moved meanwhile; while latched, the frozen anchor is all we
-            # have.
+        outage = silent_s > self.profile.reconstruction.can_timeout_s
+        if outage:
             self.counts["can_outages"] += 1
+        if outage and not self.detector.latched:
+            # Nobody knows how the car moved meanwhile.
             self._restart_pose(keep_integrator=True)
+        elif outage:
+            # Nor while latched: the next fix says whether the reconstruction still vouches.
+            self.pipeline.can_outage(silent_s)
         outcome = self.integrator.feed(sample)
         assert outcome is not StepOutcome.BACKWARDS  # refused above, before anything saw it
         if outcome is StepOutcome.GAP:

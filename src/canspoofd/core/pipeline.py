@@ -136,5 +136,11 @@ class Pipeline(Protocol):
         """Latch the alarm on evidence other than the fixes' (the receiver's own flags), as if a
         fix at ``time`` had raised it: from here GPS teaches nothing until the alarm clears."""
 
+    def can_outage(self, silent_s: float) -> None:
+        """CAN was silent ``silent_s`` (over the profile's ``can_timeout_s``) while the alarm was
+        latched: at the next fix, an alarm whose reconstruction no longer vouches for the car
+        ends (``ClearReason.cause`` ``reconstruction_lost``) and the pipeline starts again from
+        fixes."""
+
     def restart(self) -> None:
         """Nobody knows how the car moved meanwhile (CAN broke off): start again from fixes."""

@@ -15,6 +15,9 @@ from canspoofd.model.samples import JammingFlag, SpoofingFlag
 
 # What the car was doing, from CAN (its speed and yaw rate), as an alarm reports it.
 Manoeuvre = Literal["stopped", "straight", "turning left", "turning right"]
+# Why an alarm ended: its fixes agreed with a reconstruction that vouched for the car, or a CAN
+# outage left no reconstruction that could (GPS is then trusted as at start-up).
+ClearCause = Literal["consistent", "reconstruction_lost"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -133,7 +136,12 @@ class ClearReason:
       reconstruction's uncertainty with the receiver's noise and bias), what the car vouches for
       (a clearing needs it under ``vouch_sigma_m``);
     - ``step_m``: how far the receiver's position stepped at the alarm, when it was a step too
-      small to be a jump (``consistency``: surely under 30 m; None when there was none).
+      small to be a jump (``consistency``: surely under 30 m; None when there was none);
+    - ``cause``: ``consistent`` (the above), or ``reconstruction_lost``: CAN fell silent for
+      ``can_outage_s`` while the alarm was latched, and after it the reconstruction no longer
+      vouched for the car (``reconstruction_sigma_m`` over ``vouch_sigma_m``; the paper's track
+      never does): nobody knows how the car moved meanwhile, so the estimate starts again from
+      the fixes, as at start-up, and ``tests`` is empty.
 
     For ``consistency`` the reconstruction is the probation run that judged the fixes since the
     alarm; the event's own ``distance_m`` is GPS's from the dead reckoning that was published.
@@ -146,6 +154,8 @@ class ClearReason:
     reconstruction_sigma_m: float | None = None
     vouch_sigma_m: float | None = None
     step_m: float | None = None
+    cause: ClearCause = "consistent"
+    can_outage_s: float | None = None
 
 
 @dataclass(frozen=True, slots=True)

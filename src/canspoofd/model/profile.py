@@ -64,7 +64,8 @@ class Reconstruction:
     min_align_travel_m: float = 15.0
     gps_timeout_s: float = 3.0
     max_can_gap_s: float = 0.5
-    # CAN silent this long: the pose is unknown, so fixes go untested and the track is re-anchored.
+    # CAN silent this long: the pose is unknown, so fixes go untested and the track is re-anchored
+    # (during an alarm, once the reconstruction no longer vouches: docs/design.md).
     can_timeout_s: float = 2.0
 
 

@@ -45,6 +45,12 @@ however poor the car's dead reckoning. A receiver's step, an offset surely
 under ``VOUCH_M`` (``_consider_step``), moves the run once per alarm. The
 alert names the test furthest over its gate, and its statistic; the clearing
 names the tests, the stretch, the offset and any step (``ClearReason``).
+
+One thing ends an alarm without such a stretch: a CAN outage while latched (``outage_s``, longer
+than the profile's ``can_timeout_s``) after which the run no longer vouches. Nobody knows how the
+car moved while its bus was silent, as at start-up, so GPS is trusted as at start-up, with
+``cause`` ``reconstruction_lost``. The spoofer writes the receiver, not the bus: this is no way
+back for a jump that follows the true motion, which meets no outage.
 """
 
 from __future__ import annotations
@@ -178,6 +184,9 @@ class ConsistencyDetector:
     # for the clearing's reason.
     step: tuple[float, float] | None = None
     step_m: float | None = None
+    # How long CAN fell silent while latched, until the next fix says whether the run still
+    # vouches (``update``).
+    outage_s: float | None = None
 
     def latch(self, test: str, statistic: float, gate: float) -> None:
         """An alarm raised on other evidence than these tests (the receiver's own flags)."""
@@ -263,6 +272,20 @@ class ConsistencyDetector:
             self._consider_step(a, stats)
         if not vouches:
             self.unvouched_fixes += 1
+        outage_s, self.outage_s = self.outage_s, None
+        if not vouches and outage_s is not None and a.time >= self.hold_until:
+            # Nobody knows how the car moved while its bus was silent, and nothing of the car is
+            # left to test GPS against: it is trusted as at start-up, and says why.
+            self.clear_reason = ClearReason(
+                offset_m=offset_m if position is not None else None,
+                reconstruction_sigma_m=a.position_test_sigma_m,
+                vouch_sigma_m=VOUCH_M / math.sqrt(chi2_gate(2, self.p_false)),
+                step_m=self.step_m,
+                cause="reconstruction_lost",
+                can_outage_s=outage_s,
+            )
+            self._release()
+            return Verdict.CLEARED
         if failed or not vouches or not sure:
             self._consistent_since = None
             self._clear_tests.clear()
@@ -283,13 +306,17 @@ class ConsistencyDetector:
                 vouch_sigma_m=VOUCH_M / math.sqrt(chi2_gate(2, self.p_false)),
                 step_m=self.step_m,
             )
-            self.latched = False
-            self._history.clear()
-            self._failing.clear()
-            self._clear_tests.clear()
-            self._clear_fixes = 0
+            self._release()
             return Verdict.CLEARED
         return Verdict.SPOOFED
+
+    def _release(self) -> None:
+        """The alarm ends: the windows start again on the fixes from here."""
+        self.latched = False
+        self._history.clear()
+        self._failing.clear()
+        self._clear_tests.clear()
+        self._clear_fixes = 0
 
     def _consider_step(self, a: Assessment, stats: dict[str, tuple[float, float]]) -> None:
         """A position offset surely under ``VOUCH_M`` is a step of the receiver, taken once per

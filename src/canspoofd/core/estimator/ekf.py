@@ -188,6 +188,7 @@ class DeadReckoner:
         x, y, th, b, k, g = s.tolist()[:6]
         yaw_rel, yaw_tau_s = cfg.yaw_model_rel, cfg.yaw_model_tau_s
         speed_sigma, slip = cfg.speed_sigma_mps, cfg.slip_m2_per_m
+        accel_sigma = cfg.accel_sigma_mps2
         steer_sigma = self._steer_sigma
         now, v_raw, accel, delta = self.time, self.v_raw, self.accel_mps2, self.delta
         speed_interval, steer_interval = self.speed_interval_s, self.steer_interval_s
@@ -255,7 +256,11 @@ class DeadReckoner:
                     # The held speed was wrong by up to the change over the hold: along-track
                     # error.
                     hold = (value - v_raw) * k * speed_interval / 2.0
-                    q_along += hold * hold / 3.0
+                    # ... and by what the two samples cannot show: braking then speeding up again
+                    # at the car's acceleration leaves accel T^2 / 4 (nothing at a bus's 20 ms,
+                    # 32 m after a logger's 8 s gap).
+                    bridge = accel_sigma * speed_interval * speed_interval / 4.0
+                    q_along += hold * hold / 3.0 + bridge * bridge
                     if speed_interval > 0.0:
                         # Smoothed over about ACCEL_TAU_S: a wheel-speed signal's quantisation is
                         # noisy per sample.
@@ -289,7 +294,9 @@ class DeadReckoner:
 
     def flush(self) -> None:
         """Fold the sensitivities and the noise gathered since the last flush into P."""
-        if self._elapsed <= 0.0:
+        if self._elapsed <= 0.0 and not (self._q_along or self._q_heading):
+            # Nothing since: but an input's hold terms come at its instant, perhaps right after
+            # a flush (the end of a long step), and the next fix must see them.
             return
         cfg, s = self.cfg, self.s
         F = np.eye(N_STATES)

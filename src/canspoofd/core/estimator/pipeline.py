@@ -184,6 +184,8 @@ class EstimatorPipeline:
         match verdict:
             case Verdict.DETECTED:
                 estimator.begin_probation()
+            case Verdict.CLEARED if self.detector.clear_reason.cause == "reconstruction_lost":
+                self.restart()
             case Verdict.CLEARED:
                 estimator.adopt_probation()
             case Verdict.SPOOFED if not self.detector.vouched:
@@ -270,6 +272,10 @@ class EstimatorPipeline:
         self.detector.latch(test, statistic, gate)
         if self.estimator.probation is None:
             self.estimator.begin_probation()
+
+    def can_outage(self, silent_s: float) -> None:
+        """CAN fell silent while latched: the next fix says whether the run still vouches."""
+        self.detector.outage_s = silent_s
 
     def restart(self) -> None:
         """The filter starts again from the next fixes; its windows' innovations were another's."""

@@ -39,6 +39,8 @@ class PaperDetector:
     latched: bool = False
     clear_reason: ClearReason = field(default_factory=ClearReason)
     hold_until: float = -math.inf  # no clearing before this time (the receiver's own alarm)
+    # How long CAN fell silent while latched: the re-anchored track is then a guess.
+    outage_s: float | None = None
 
     def latch(self, test: str, statistic: float, gate: float) -> None:
         """An alarm raised on other evidence than this rule's (the receiver's own flags)."""
@@ -58,6 +60,15 @@ class PaperDetector:
                 self.latch("distance", ev.distance_m, self.threshold_m)
                 return Verdict.DETECTED
             return Verdict.SUSPECT if over else Verdict.TRUSTED
+        outage_s, self.outage_s = self.outage_s, None
+        if outage_s is not None and ev.time >= self.hold_until:
+            # The track held its last CAN values through the silence (the profile's
+            # can_timeout_s): it no longer says where the car is, so GPS starts it again.
+            self.latched, self._over, self._under = False, 0, 0
+            self.clear_reason = ClearReason(
+                offset_m=ev.distance_m, cause="reconstruction_lost", can_outage_s=outage_s
+            )
+            return Verdict.CLEARED
         self._under = 0 if over else self._under + 1
         if self._under == 1:
             self._under_since = ev.time

@@ -44,7 +44,10 @@ class PaperPipeline:
         verdict = self.detector.update(Evidence(fix.time, distance))
         if verdict is Verdict.DETECTED:
             self.reconstructor.freeze(fix.time)
-        elif verdict is Verdict.CLEARED:
+        elif verdict is Verdict.CLEARED and self.detector.clear_reason.cause == "consistent":
+            self.reconstructor.thaw()
+        elif verdict is Verdict.CLEARED:  # the track was lost: this fix anchors it again
+            self.reconstructor.reset()
             self.reconstructor.thaw()
         if verdict.trusted:
             self.reconstructor.add_trusted(epoch)
@@ -71,6 +74,10 @@ class PaperPipeline:
     def alarm(self, time: float, test: str, statistic: float, gate: float) -> None:
         self.detector.latch(test, statistic, gate)
         self.reconstructor.freeze(time)
+
+    def can_outage(self, silent_s: float) -> None:
+        """CAN fell silent while latched: the next fix starts the track again."""
+        self.detector.outage_s = silent_s
 
     def restart(self) -> None:
         self.reconstructor.reset()
