@@ -149,7 +149,10 @@ def test_summary_counts_false_alarms_and_detections_in_and_out_of_sample(demo_pr
 # -- slow: two simulated drives of one car ------------------------------------------------------
 
 GLITCH_S = (150.0, 10.0)  # on the second drive, GPS 100 m off for 10 s: a known false alarm
-SIM_SETTINGS = cd.Settings(every_s=60.0, lead_s=60.0, after_s=30.0, max_onsets=1)
+# The glitch's drive commissions too, every fix trusted: its 100 m would be the noise estimate's
+# to explain (as any drive's glitches are: commissioning assumes GPS is good). These tests are of
+# the rotations; the IDF test below commissions with the noise figures.
+SIM_SETTINGS = cd.Settings(every_s=60.0, lead_s=60.0, after_s=30.0, max_onsets=1, noise=False)
 
 
 @pytest.fixture(scope="module")
@@ -265,6 +268,8 @@ def test_idf_commissioned_on_one_drive_and_tested_on_another():
     (report,) = cd.cross_drive([cd.Car(car.name, car.profile, cut)], settings, workers=2)
     for c in report.commissioned:  # within the learner's bounds around the spec's 15.0
         assert 7.5 <= c.steering_ratio <= 30.0 and c.steering_ratio != 15.0
+        # The logger's stamps stray by hundredths of a second, and step by a quarter.
+        assert 0.02 <= c.gps_time_sigma_s <= 0.15
     summary = cd.summarise(report)
     assert {(r["profile"], r["sample"]) for r in summary} == {
         ("spec", "out"),

@@ -10,6 +10,7 @@ from canspoofd.commands.progress import Progress
 from canspoofd.commands.replay import parse_gps_offset
 from canspoofd.learn.calibration import PAPER_RATIO_RANGE, CalibrationResult, calibrate
 from canspoofd.learn.noise_estimation import NoiseEstimate, estimate_noise
+from canspoofd.learn.stamp_noise import StampNoise, measure_stamp_noise, with_stamp_noise
 from canspoofd.model.profile import (
     CALIBRATED_FIGURES,
     CalibratedFigure,
@@ -32,7 +33,8 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         description="Fit the steering ratio (the paper's sweep over 11-20, refined), the "
         "steering offset, the speed scale and the Method II regression from a "
         "drive where GPS is trusted, then the receiver and model noise figures "
-        "the consistency tests rest on (maximum likelihood), and write them "
+        "the consistency tests rest on (the fix stamps' timing noise against the receiver's "
+        "grid, the rest by maximum likelihood), and write them "
         "into a profile, with [vehicle] calibrated saying which figures were measured. A drive "
         "without turns (a motorway) gives the speed scale and the steering offset only; the "
         "profile's steering ratio is kept for the estimator and the online learner to finish.",
@@ -82,6 +84,11 @@ def run(args: argparse.Namespace) -> int:
     if args.gps_offset is not None:
         drive = drive.with_gps_offset(_offset_s(args.gps_offset, profile, drive))
     out = Path(args.out) if args.out else Path(args.profile).with_suffix(".calibrated.toml")
+    # The stamps' timing noise first: the other noise figures are fitted with it in the gates.
+    stamps = None if args.no_noise else measure_stamp_noise([f.time for f in drive.fixes])
+    if stamps is not None:
+        _print_stamps(stamps, profile)
+    profile = with_stamp_noise(profile, stamps)
     noise: NoiseEstimate | None
     result: CalibrationResult | None = None
     # The noise figures' replays of the drive, as many as the search takes: a bar without total.
@@ -181,6 +188,20 @@ def _print_car(result: CalibrationResult, profile: VehicleProfile) -> None:
     if r is not None:
         print(
             f"                       after, Method II: mean {r.mean_m:.2f} m, max {r.max_m:.2f} m"
+        )
+
+
+def _print_stamps(stamps: StampNoise, profile: VehicleProfile) -> None:
+    print(
+        f"fix stamps             {stamps.measured_s:.3f} s rms off the receiver's "
+        f"{1.0 / stamps.period_s:g} Hz grid over {stamps.fixes} fixes (profile had "
+        f"{profile.estimator.gps_time_sigma_s:g})"
+    )
+    if stamps.capped:
+        print(
+            f"  kept at {stamps.sigma_s:g} s: more would hide a 30 m jump at motorway speed. "
+            "Expect false alarms from this logger; one that stamps each fix with the receiver's "
+            "UTC has none of this noise"
         )
 
 

@@ -114,6 +114,8 @@ class Settings:
     moving_mps: float = 5.0
     # At most this many onsets per drive and attack (None: every ``every_s``).
     max_onsets: int | None = None
+    # Commissioning estimates the noise figures too (learn/commission.py); off: the car's only.
+    noise: bool = True
 
 
 @dataclass(frozen=True, slots=True)
@@ -179,6 +181,7 @@ class Commissioned:
     steering_offset_deg: float
     speed_scale: float
     calibrated: tuple[str, ...]
+    gps_time_sigma_s: float = 0.0  # the drive's fix stamps about the receiver's grid
 
 
 @dataclass
@@ -498,7 +501,7 @@ def run_job(job: Job, cars: Sequence[Car], settings: Settings) -> JobResult:
     car = cars[job.car]
     drive = car.drives[job.drive]
     if job.kind == "commission":
-        return commission(car.profile, drive.drive, method=settings.method)
+        return commission(car.profile, drive.drive, method=settings.method, noise=settings.noise)
     assert job.profile is not None and job.use is not None
     if job.kind == "clean":
         return clean_replay(car.name, drive, job.profile, job.use, job.detector, settings.method)
@@ -637,6 +640,7 @@ def cross_drive(
                     round(p.steering_offset_deg, 4),
                     round(p.speed_scale, 5),
                     tuple(sorted(p.calibrated)),
+                    p.estimator.gps_time_sigma_s,
                 )
             )
         for job, result in zip(jobs, results, strict=True):
@@ -805,7 +809,13 @@ def markdown_report(
         + f". Method: {settings.method}.",
         "",
         "Each drive of a car in turn commissions the profile (`learn/commission.py`: the online "
-        "learner on the drive, every fix trusted); that drive is then in sample, the car's other "
+        "learner on the drive, every fix trusted"
+        + (
+            ", then the fix stamps' timing noise and `calibrate`'s noise figures on its first 600 s"
+            if settings.noise
+            else ", then the fix stamps' timing noise; the other noise figures kept"
+        )
+        + "); that drive is then in sample, the car's other "
         "drives out of sample. The spec-sheet profile is tuned on no drive: each drive is out of "
         "sample for it, once. Out-of-sample hours of the commissioned profile are summed over "
         "the rotations: **the same drives reused**, each once per profile commissioned "
@@ -840,15 +850,17 @@ def markdown_report(
             "",
             "### Commissioning",
             "",
-            "| commissioned on | steering ratio | offset | speed scale | calibrated |",
-            "|---|---|---|---|---|",
+            "| commissioned on | steering ratio | offset | speed scale | fix stamps (rms) "
+            "| calibrated |",
+            "|---|---|---|---|---|---|",
             f"| (spec sheet) | {report.spec.steering_ratio:g} | "
             f"{report.spec.steering_offset_deg:g}° | {report.spec.speed_scale:g} | "
+            f"{report.spec.estimator.gps_time_sigma_s:g} s | "
             f"{', '.join(sorted(report.spec.calibrated)) or '—'} |",
         ]
         lines += [
             f"| {c.drive} | {c.steering_ratio:.2f} | {c.steering_offset_deg:.2f}° | "
-            f"{c.speed_scale:.4f} | {', '.join(c.calibrated) or '—'} |"
+            f"{c.speed_scale:.4f} | {c.gps_time_sigma_s:g} s | {', '.join(c.calibrated) or '—'} |"
             for c in report.commissioned
         ]
         lines += ["", *_false_alarm_table(summary), "", *_detection_table(summary), ""]

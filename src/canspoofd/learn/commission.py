@@ -7,6 +7,10 @@ losses still freeze the learner, as live). What it learned, the span
 learner's figures and the estimator's, is applied as the daemon applies its
 state file at the next start (``state_file.start_profile``): the estimator's
 converged figures win, and every figure learned well is marked calibrated.
+The fix stamps' timing noise is measured on the drive as ``calibrate`` does
+(``learn/stamp_noise.py``), and so are, on the car as learned, the receiver's
+and the model's noise figures (``learn/noise_estimation.py``): the daemon does
+not learn those live, and the gates rest on them.
 """
 
 from __future__ import annotations
@@ -15,16 +19,22 @@ from pathlib import Path
 
 from canspoofd.core.engine import Engine, Method
 from canspoofd.core.online_calibration import OnlineCalibrator
+from canspoofd.learn.noise_estimation import estimate_noise
+from canspoofd.learn.stamp_noise import measure_stamp_noise, with_stamp_noise
 from canspoofd.learn.state_file import StateLoad, start_profile
 from canspoofd.model.profile import VehicleProfile
 from canspoofd.offline.replay import Drive, replay_drive
 
 
 def commission(
-    profile: VehicleProfile, drive: Drive, *, method: Method = "kinematic"
+    profile: VehicleProfile, drive: Drive, *, method: Method = "kinematic", noise: bool = True
 ) -> VehicleProfile:
     """``profile`` with what was learned on ``drive``, calibrated for the figures learned well
-    (``state_file.learned_well``) and for those the profile was already calibrated for."""
+    (``state_file.learned_well``) and for those the profile was already calibrated for; with
+    ``noise``, and the noise figures ``calibrate`` estimates, on the car as learned."""
+    # A noise figure of the drive's stamps, measured as calibrate does: the learner then weighs
+    # the fixes as the daemon will.
+    profile = with_stamp_noise(profile, measure_stamp_noise([f.time for f in drive.fixes]))
     learner = OnlineCalibrator(profile)
     engine = Engine(
         profile=profile,
@@ -44,4 +54,7 @@ def commission(
         scale_valid=learner.scale_valid,
         estimator=engine.pipeline.learned(),
     )
-    return start_profile(profile, learned)
+    commissioned = start_profile(profile, learned)
+    return (
+        estimate_noise(commissioned, drive, method).apply(commissioned) if noise else commissioned
+    )

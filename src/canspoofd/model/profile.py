@@ -100,6 +100,10 @@ class EstimatorConfig:
     # A receiver's output is its navigation filter's: errors stay correlated about this long, so
     # fixes closer together carry less than one fix's worth of news each.
     gps_noise_tau_s: float = 1.0
+    # How far a fix's time stamp strays from the receiver's epoch (1-sigma): a receiver's own UTC
+    # is its epoch (0); a logger's receive stamps jitter and step by tenths of a second, which at
+    # the car's speed is metres along the track. ``calibrate`` measures it (learn/stamp_noise.py).
+    gps_time_sigma_s: float = 0.0
     # How long the filter's own innovations stay correlated on real drives, beyond the receiver's
     # (what calibration leaves unexplained: a steering signal's resolution, the model's error in a
     # long bend). The windowed tests' gates hold their rate under it (docs/design.md: correlated

@@ -412,7 +412,9 @@ class DeadReckoner:
         var = cfg.gps_white_sigma_m**2
         # A speed held since its last sample: the car may have sped up or braked meanwhile.
         along = 0.5 * cfg.accel_sigma_mps2 * self._speed_age(m.time) ** 2
-        a2 = along * along
+        # ... and a fix stamped off its epoch is where the car was then, along its velocity (the
+        # car's speed: nothing the receiver says widens this).
+        a2 = along * along + (cfg.gps_time_sigma_s * v) ** 2
         cs = a2 * (c * sn)
         R = np.array([[var + a2 * (c * c), cs], [cs, var + a2 * (sn * sn)]])
         r = np.array([m.x_m, m.y_m]) - h
