@@ -300,3 +300,40 @@ def test_the_closed_forms_of_a_2x2_covariance_match_lapack():
     S3 = np.diag([1.0, 4.0, 9.0])
     assert nis(np.ones(3), S3) == pytest.approx(1 + 1 / 4 + 1 / 9)
     assert log_det(S3) == pytest.approx(math.log(36.0))
+
+
+@pytest.mark.parametrize("heading_deg", [0.0, 30.0, 135.0])
+def test_a_fix_stamped_off_its_epoch_widens_r_along_the_car_only(heading_deg):
+    """R = white I + (sigma_t v)^2 u u^T, u the car's direction of travel and v its CAN speed."""
+    heading = math.radians(heading_deg)
+    plain, timed = (
+        DeadReckoner(MODEL, cfg, initial_state(0.0, 0.0, heading), initial_covariance(cfg, 0.0), 0)
+        for cfg in (CFG, replace(CFG, gps_time_sigma_s=0.1))
+    )
+    for run in (plain, timed):
+        run.set_speed(0.0, 30.0)
+        run.set_steering(0.0, 0.0)
+    m = GpsMeasurement(0.0, 1.0, 1.0, None, None, None, 1.0)
+    u = np.array([math.cos(heading), math.sin(heading)])
+    extra = timed.position_innovation(m)[2] - plain.position_innovation(m)[2]
+    assert extra == pytest.approx((0.1 * 30.0) ** 2 * np.outer(u, u), abs=1e-9)
+
+
+def test_a_held_speed_goes_stale_across_a_gap_at_the_cars_acceleration():
+    """Eight seconds with no speed sample at 10 m/s, the same speed either side: the car may have
+    braked and sped up again, accel T^2 / 4 along the track, which the two samples cannot show."""
+    cfg = replace(CFG, speed_sigma_mps=0.0, slip_m2_per_m=0.0, speed_scale_sigma=0.0)
+    gapped, steady = (
+        DeadReckoner(MODEL, cfg, initial_state(0.0, 0.0, 0.0), initial_covariance(cfg, 0.0), 0.0)
+        for _ in range(2)
+    )
+    for run in (gapped, steady):
+        run.set_speed(0.0, 10.0)
+        run.set_steering(0.0, 0.0)
+    steady_t = drive(steady, 10.0, 0.0, 8.0, step_s=0.02)
+    gapped.set_speed(8.0, 10.0)
+    assert steady_t == pytest.approx(8.0)
+    for run in (gapped, steady):
+        run.flush()  # right after the long step: the hold terms must not wait for the next one
+    bridge = cfg.accel_sigma_mps2 * 8.0**2 / 4.0
+    assert gapped.P[X, X] - steady.P[X, X] == pytest.approx(bridge**2, rel=0.01)
