@@ -10,6 +10,7 @@ import pytest
 from canspoofd.core.estimator.consistency import WINDOWED
 from canspoofd.core.paper.detector import PaperDetector
 from canspoofd.model.events import (
+    ClearReason,
     Disagreement,
     LatLon,
     SpoofingCleared,
@@ -160,3 +161,11 @@ def test_counts_are_singular_and_plural():
     assert "mean 0.50 m, max n/a" in text
     cleared = SpoofingCleared(time=T0, distance_m=2.7)
     assert "spoofing cleared: GPS agrees with the car again (2.7 m" in format_event(cleared)
+    lost = SpoofingCleared(
+        time=T0,
+        distance_m=20.3,
+        reason=ClearReason(cause="reconstruction_lost", can_outage_s=7.06),
+    )
+    text = format_event(lost)
+    assert "alarm ended: CAN was silent 7.1 s" in text and "agrees" not in text
+    assert "trusted as at start-up (20.3 m from the dead reckoning)" in text

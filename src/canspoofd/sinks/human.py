@@ -123,6 +123,12 @@ def format_event(event: Event, *, start_time: float | None = None) -> str:
         return f"{head}started: {event.vehicle}, method {event.method}, detector {event.detector}"
     if isinstance(event, SpoofingDetected):
         return f"{head}SPOOFING DETECTED: {explain(event)}"
+    if isinstance(event, SpoofingCleared) and event.reason.cause == "reconstruction_lost":
+        return (
+            f"{head}alarm ended: CAN was silent {event.reason.can_outage_s or 0.0:.1f} s and the "
+            "car can no longer vouch for where it is: GPS trusted as at start-up "
+            f"({event.distance_m:.1f} m from the dead reckoning)"
+        )
     if isinstance(event, SpoofingCleared):
         return (
             f"{head}spoofing cleared: GPS agrees with the car again "
