@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
+from canspoofd.learn.commission import commission
 from canspoofd.learn.stamp_noise import MAX_TIME_SIGMA_S, measure_stamp_noise, with_stamp_noise
+from canspoofd.offline.replay import load_drive
+from conftest import FIXTURES
 
 
 def grid(seconds, rate_hz, *, offset_s=0.3, rate_error=0.0, missing=(), gap=None):
@@ -82,12 +87,6 @@ def test_too_few_stamps_say_nothing(demo_profile):
 
 def test_commissioning_measures_the_drives_stamps(demo_profile):
     """A logger's jitter on a trusted drive reaches the commissioned profile's gates."""
-    from dataclasses import replace
-
-    from canspoofd.learn.commission import commission
-    from canspoofd.offline.replay import load_drive
-    from conftest import FIXTURES
-
     drive = load_drive(demo_profile, FIXTURES / "clean_urban.log", FIXTURES / "clean_urban.nmea")
     rng = np.random.default_rng(3)
     jittered = replace(
