@@ -44,10 +44,9 @@ class PaperPipeline:
         verdict = self.detector.update(Evidence(fix.time, distance))
         if verdict is Verdict.DETECTED:
             self.reconstructor.freeze(fix.time)
-        elif verdict is Verdict.CLEARED and self.detector.clear_reason.cause == "consistent":
-            self.reconstructor.thaw()
-        elif verdict is Verdict.CLEARED:  # the track was lost: this fix anchors it again
-            self.reconstructor.reset()
+        elif verdict is Verdict.CLEARED:
+            if self.detector.clear_reason.cause == "reconstruction_lost":
+                self.reconstructor.reset()  # the track was lost: this fix anchors it again
             self.reconstructor.thaw()
         if verdict.trusted:
             self.reconstructor.add_trusted(epoch)
