@@ -33,7 +33,6 @@ OLD_FILES = ("learn/calibration.py", "learn/noise_estimation.py")
 def measure(drive_dir: Path, profile_path: Path, seconds: float, noise: bool) -> dict[str, object]:
     """One calibration, in this process: CPU seconds and every figure it gives."""
     from canspoofd.learn.calibration import calibrate
-    from canspoofd.learn.stamp_noise import measure_stamp_noise, with_stamp_noise
     from canspoofd.model.profile import load_profile
     from canspoofd.offline.gps_offset import estimate_gps_offset
     from canspoofd.offline.replay import load_drive
@@ -48,8 +47,6 @@ def measure(drive_dir: Path, profile_path: Path, seconds: float, noise: bool) ->
     if math.isfinite(seconds):
         first = drive.fixes[0].time
         drive = drive.between(-math.inf, first + seconds)
-    if noise:  # as the command does: the stamps' timing noise first, then the other figures
-        profile = with_stamp_noise(profile, measure_stamp_noise([f.time for f in drive.fixes]))
     loaded = time.process_time()
     result = calibrate(profile, drive, noise=noise)
     done = time.process_time()

@@ -10,7 +10,7 @@ from canspoofd.commands.progress import Progress
 from canspoofd.commands.replay import parse_gps_offset
 from canspoofd.learn.calibration import PAPER_RATIO_RANGE, CalibrationResult, calibrate
 from canspoofd.learn.noise_estimation import NoiseEstimate, estimate_noise
-from canspoofd.learn.stamp_noise import StampNoise, measure_stamp_noise, with_stamp_noise
+from canspoofd.learn.stamp_noise import StampNoise
 from canspoofd.model.profile import (
     CALIBRATED_FIGURES,
     CalibratedFigure,
@@ -84,11 +84,6 @@ def run(args: argparse.Namespace) -> int:
     if args.gps_offset is not None:
         drive = drive.with_gps_offset(_offset_s(args.gps_offset, profile, drive))
     out = Path(args.out) if args.out else Path(args.profile).with_suffix(".calibrated.toml")
-    # The stamps' timing noise first: the other noise figures are fitted with it in the gates.
-    stamps = None if args.no_noise else measure_stamp_noise([f.time for f in drive.fixes])
-    if stamps is not None:
-        _print_stamps(stamps, profile)
-    profile = with_stamp_noise(profile, stamps)
     noise: NoiseEstimate | None
     result: CalibrationResult | None = None
     # The noise figures' replays of the drive, as many as the search takes: a bar without total.
@@ -206,6 +201,8 @@ def _print_stamps(stamps: StampNoise, profile: VehicleProfile) -> None:
 
 
 def _print_noise(noise: NoiseEstimate, profile: VehicleProfile) -> None:
+    if noise.stamps is not None:
+        _print_stamps(noise.stamps, profile)
     best, was = noise.at_estimate, noise.at_profile
     held = f", CAN held {noise.can_period_s * 1e3:.0f} ms" if noise.can_period_s > 0.0 else ""
     print(

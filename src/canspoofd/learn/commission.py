@@ -32,8 +32,8 @@ def commission(
     """``profile`` with what was learned on ``drive``, calibrated for the figures learned well
     (``state_file.learned_well``) and for those the profile was already calibrated for; with
     ``noise``, and the noise figures ``calibrate`` estimates, on the car as learned."""
-    # A noise figure of the drive's stamps, measured as calibrate does: the learner then weighs
-    # the fixes as the daemon will.
+    # The drive's stamps, as the noise estimate measures them: the learner then weighs the fixes
+    # as the daemon will (and without the noise estimate the profile still has them).
     profile = with_stamp_noise(profile, measure_stamp_noise([f.time for f in drive.fixes]))
     learner = OnlineCalibrator(profile)
     engine = Engine(

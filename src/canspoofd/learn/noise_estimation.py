@@ -40,6 +40,8 @@ of Q are then those of a 25 Hz bus, which moves log L by 0.2 % and the figures b
 their sigma (docs/development.md, "Calibration speed"). This is how the gates' covariances come
 from data, as the paper fitted r = 12.4 on its drives, rather than from trying figures until a
 test passes. The mean NIS at the estimate checks it: 2 when S describes the innovations.
+The fix stamps' timing noise is measured first, on the whole drive (``learn/stamp_noise.py``), and
+the search runs with it in the gates; ``NoiseEstimate.apply`` writes it too.
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ from canspoofd.core.engine import Engine, Method
 from canspoofd.core.estimator.ekf import Assessment
 from canspoofd.core.pipeline import Verdict
 from canspoofd.errors import CalibrationError
+from canspoofd.learn.stamp_noise import StampNoise, measure_stamp_noise, with_stamp_noise
 from canspoofd.model.profile import EstimatorConfig, VehicleProfile
 from canspoofd.model.samples import CanSample, GpsFix, SpeedSample
 from canspoofd.offline.replay import Drive, replay_drive
@@ -96,9 +99,12 @@ class NoiseEstimate:
     sigma_log: dict[str, float] = field(default_factory=dict)
     searched_s: float = math.nan  # how much of the drive the search replayed
     can_period_s: float = 0.0  # the CAN signals' hold period in that replay (0: as recorded)
+    # The fix stamps' timing noise, measured first: the search ran with it in the gates.
+    stamps: StampNoise | None = None
 
     def apply(self, profile: VehicleProfile) -> VehicleProfile:
-        return replace(profile, estimator=with_figures(profile.estimator, self.figures))
+        fitted = replace(profile, estimator=with_figures(profile.estimator, self.figures))
+        return with_stamp_noise(fitted, self.stamps)
 
 
 def with_figures(cfg: EstimatorConfig, figures: dict[str, float]) -> EstimatorConfig:
@@ -235,6 +241,9 @@ def estimate_noise(
     """The maximum-likelihood figures (the module's docstring), on at most ``span_s`` of the
     drive with its CAN held at ``can_period_s`` (``math.inf`` and 0: the whole drive as
     recorded)."""
+    # The stamps' timing noise first (learn/stamp_noise.py), on the whole drive given.
+    stamps = measure_stamp_noise([f.time for f in drive.fixes])
+    profile = with_stamp_noise(profile, stamps)
     searched = held_at(first_seconds(drive, span_s), can_period_s)
     seen: dict[tuple[float, ...], Likelihood] = {}
 
@@ -313,6 +322,7 @@ def estimate_noise(
         sigma_log={k: probes[k].sigma_u(per_fix) for k in free},
         searched_s=_span(searched),
         can_period_s=can_period_s,
+        stamps=stamps,
     )
 
 
