@@ -7,7 +7,6 @@ log's has its fixes moved onto the CAN clock by a given offset (``offline.gps_of
 
 from __future__ import annotations
 
-import functools
 import heapq
 import math
 from collections import Counter
@@ -216,16 +215,16 @@ def decode_drive(
 
 def replay_drive(engine: Engine, drive: Drive) -> list[Event]:
     """Replay already decoded samples and fixes (same ordering rule as ``replay``)."""
-    # Each input carries the engine method that takes it; a sample sorts before a fix at one time.
-    feeds: Iterable[tuple[float, int, Callable[[], list[Event]]]] = heapq.merge(
-        ((s.time, 0, functools.partial(engine.feed_sample, s)) for s in drive.samples),
-        ((f.time, 1, functools.partial(engine.feed_fix, f)) for f in drive.fixes),
-        key=lambda item: (item[0], item[1]),
-    )
+    # By time; at one time a sample before a fix (heapq.merge takes equals in the order given).
+    feed_sample, feed_fix = engine.feed_sample, engine.feed_fix
     events: list[Event] = []
-    for _, _, feed in feeds:
-        events.extend(feed())
+    for item in heapq.merge(drive.samples, drive.fixes, key=_time):
+        events.extend(feed_fix(item) if isinstance(item, GpsFix) else feed_sample(item))
     return events
+
+
+def _time(item: CanSample | GpsFix) -> float:
+    return item.time
 
 
 def _has_time(record: FrameRecord | SentenceRecord | BadLine | SetAside) -> bool:

@@ -70,6 +70,22 @@ COURSE_MIN_SPEED_MPS = 3.0
 _CURVE_H = 1e-4  # rad: step of the numerical derivative of the curvature
 # A bound on the memory of a run's motion terms (see DeadReckoner._refresh_motion).
 MOTION_CACHE_SIZE = 4096
+# Where DeadReckoner.flush writes F's sensitivities and decays, and Q's terms, in the flat arrays.
+_EYE = np.eye(N_STATES)
+_F_AT = np.ravel_multi_index(
+    (
+        [X] * 4 + [Y] * 4 + [TH] * 4 + [X, Y, TH, QZ, EX, EY],
+        [TH, B, K, G] * 3 + [QZ, QZ, QZ, QZ, EX, EY],
+    ),
+    (N_STATES, N_STATES),
+)
+_Q_AT = np.ravel_multi_index(
+    (
+        [X, Y, X, Y, TH, X, TH, Y, TH, B, K, G, LAT, EX, EY, QZ],
+        [X, Y, Y, X, TH, TH, X, TH, Y, B, K, G, LAT, EX, EY, QZ],
+    ),
+    (N_STATES, N_STATES),
+)
 # What a CAN input to DeadReckoner.follow is: (time, kind, value, the steering's quantisation
 # sigma at that time); the kind is one of these.
 NO_INPUT, SPEED_INPUT, STEERING_INPUT = 0, 1, 2
@@ -194,7 +210,9 @@ class DeadReckoner:
         speed_interval, steer_interval = self.speed_interval_s, self.steer_interval_s
         speed_time, steer_time = self._speed_time, self._steer_time
         along, curv, dcurv, dalong_db = self._along, self._curv, self._dcurv, self._dalong_db
-        sx, sy, st = self._sx, self._sy, self._st
+        sx0, sx1, sx2, sx3 = self._sx
+        sy0, sy1, sy2, sy3 = self._sy
+        st0, st1, st2, st3 = self._st
         q_heading, q_along, q_slip = self._q_heading, self._q_along, self._q_slip
         distance, elapsed = self._distance, self._elapsed
         resolution_sigma = self.resolution_sigma_rad
@@ -209,46 +227,53 @@ class DeadReckoner:
                 dth = g * v * curv * dt
                 c, sn = math.cos(th), math.sin(th)
                 ds_sn, ds_c = ds * sn, ds * c
-                st0, st1, st2, st3 = st
-                sx[0] -= ds_sn * st0
-                sx[1] -= ds_sn * st1
-                sx[2] -= ds_sn * st2
-                sx[3] -= ds_sn * st3
-                sy[0] += ds_c * st0
-                sy[1] += ds_c * st1
-                sy[2] += ds_c * st2
-                sy[3] += ds_c * st3
+                sx0 -= ds_sn * st0
+                sx1 -= ds_sn * st1
+                sx2 -= ds_sn * st2
+                sx3 -= ds_sn * st3
+                sy0 += ds_c * st0
+                sy1 += ds_c * st1
+                sy2 += ds_c * st2
+                sy3 += ds_c * st3
                 if k:
-                    sx[2] += ds_c / k
-                    sy[2] += ds_sn / k
-                    st[2] += dth / k
+                    sx2 += ds_c / k
+                    sy2 += ds_sn / k
+                    st2 += dth / k
                 if g:
-                    st[3] += dth / g
+                    st3 += dth / g
                 yaw_per_wheel_rad = g * v * dcurv
-                st[1] -= yaw_per_wheel_rad * dt
+                st1 -= yaw_per_wheel_rad * dt
                 dds_db = -v * dalong_db * dt
-                sx[1] += dds_db * c
-                sy[1] += dds_db * sn
+                sx1 += dds_db * c
+                sy1 += dds_db * sn
                 x += ds_c
                 y += ds_sn
                 th += dth
                 yaw_rate = dth / dt
+                # max()'s own choice, without its call: the larger, the first of equals.
                 q_heading += (
                     (yaw_rel * yaw_rate) ** 2 * yaw_tau_s
-                    + (yaw_per_wheel_rad * steer_sigma) ** 2 * max(steer_interval, dt)
+                    + (yaw_per_wheel_rad * steer_sigma) ** 2
+                    * (dt if dt > steer_interval else steer_interval)
                 ) * dt
-                q_along += (k * speed_sigma) ** 2 * max(speed_interval, dt) * dt
+                q_along += (
+                    (k * speed_sigma) ** 2 * (dt if dt > speed_interval else speed_interval) * dt
+                )
                 q_slip += slip * abs(ds)
                 distance += abs(ds)
                 elapsed += dt
                 now = time
                 if elapsed >= FLUSH_S:
                     s[X], s[Y], s[TH] = x, y, th
+                    self._sx = [sx0, sx1, sx2, sx3]
+                    self._sy = [sy0, sy1, sy2, sy3]
+                    self._st = [st0, st1, st2, st3]
                     self._q_heading, self._q_along, self._q_slip = q_heading, q_along, q_slip
                     self._distance, self._elapsed, self.time = distance, elapsed, now
                     self.resolution_sigma_rad = resolution_sigma  # QZ's Q in the flush
                     self.flush()
-                    sx, sy, st = self._sx, self._sy, self._st
+                    sx0 = sx1 = sx2 = sx3 = sy0 = sy1 = sy2 = sy3 = st1 = st2 = st3 = 0.0
+                    st0 = 1.0
                     q_heading = q_along = q_slip = distance = elapsed = 0.0
             if kind == SPEED_INPUT:
                 if speed_time is not None:
@@ -282,6 +307,9 @@ class DeadReckoner:
                     q_heading += hold * hold / 3.0
                 steer_time = time
         s[X], s[Y], s[TH] = x, y, th
+        self._sx = [sx0, sx1, sx2, sx3]
+        self._sy = [sy0, sy1, sy2, sy3]
+        self._st = [st0, st1, st2, st3]
         self.time, self.v_raw, self.accel_mps2, self.delta = now, v_raw, accel, delta
         self.speed_interval_s, self.steer_interval_s = speed_interval, steer_interval
         self._speed_time, self._steer_time = speed_time, steer_time
@@ -293,46 +321,54 @@ class DeadReckoner:
     # -- covariance ---------------------------------------------------------------------------
 
     def flush(self) -> None:
-        """Fold the sensitivities and the noise gathered since the last flush into P."""
+        """Fold the sensitivities and the noise gathered since the last flush into P:
+        P <- F P F^T + Q, F the identity but for the sensitivities and the decays."""
         if self._elapsed <= 0.0 and not (self._q_along or self._q_heading):
             # Nothing since: but an input's hold terms come at its instant, perhaps right after
             # a flush (the end of a long step), and the next fix must see them.
             return
-        cfg, s = self.cfg, self.s
-        F = np.eye(N_STATES)
-        F[X, [TH, B, K, G]] = self._sx
-        F[Y, [TH, B, K, G]] = self._sy
-        F[TH, [TH, B, K, G]] = self._st
+        cfg, s, elapsed = self.cfg, self.s, self._elapsed
+        sx, sy, st = self._sx, self._sy, self._st
+        held = math.exp(-elapsed / RESOLUTION_TAU_S)
+        decay = math.exp(-elapsed / cfg.gps_bias_tau_s)
+        F = _EYE.copy()
         # The reading's quantisation error enters as the offset does (the wheel is delta - b - q).
-        F[[X, Y, TH], QZ] = self._sx[1], self._sy[1], self._st[1]
-        held = math.exp(-self._elapsed / RESOLUTION_TAU_S)
-        F[QZ, QZ] = held
-        decay = math.exp(-self._elapsed / cfg.gps_bias_tau_s)
-        F[EX, EX] = F[EY, EY] = decay
+        F.flat[_F_AT] = (*sx, *sy, *st, sx[1], sy[1], st[1], held, decay, decay)
         s[EX] *= decay
         s[EY] *= decay
-        Q = np.zeros((N_STATES, N_STATES))
         c, sn = math.cos(s[TH]), math.sin(s[TH])
         # Along and across the road: speed error along, slip across.
         along, across = self._q_along + self._q_slip, self._q_slip
-        Q[X, X] = along * c * c + across * sn * sn
-        Q[Y, Y] = along * sn * sn + across * c * c
-        Q[X, Y] = Q[Y, X] = (along - across) * c * sn
+        q_heading = self._q_heading
         # Heading noise injected through the interval reaches the position by about half its length.
         half = self._distance / 2.0
-        Q[TH, TH] = self._q_heading
-        Q[X, X] += self._q_heading * (half * sn) ** 2
-        Q[Y, Y] += self._q_heading * (half * c) ** 2
-        Q[X, Y] -= self._q_heading * half * half * c * sn
-        Q[Y, X] = Q[X, Y]
-        Q[X, TH] = Q[TH, X] = -self._q_heading * half * sn
-        Q[Y, TH] = Q[TH, Y] = self._q_heading * half * c
-        Q[B, B] = cfg.offset_walk_rad2_per_s * self._elapsed
-        Q[K, K] = cfg.scale_walk_per_s * self._elapsed
-        Q[G, G] = cfg.gain_walk_per_s * self._elapsed
-        Q[LAT, LAT] = LATENCY_WALK_S2_PER_S * self._elapsed
-        Q[EX, EX] = Q[EY, EY] = cfg.gps_bias_sigma_m**2 * (1.0 - decay * decay)
-        Q[QZ, QZ] = self.resolution_sigma_rad**2 * (1.0 - held * held)
+        qxx = along * c * c + across * sn * sn
+        qyy = along * sn * sn + across * c * c
+        qxy = (along - across) * c * sn
+        qxx += q_heading * (half * sn) ** 2
+        qyy += q_heading * (half * c) ** 2
+        qxy -= q_heading * half * half * c * sn
+        qxt = -q_heading * half * sn
+        qyt = q_heading * half * c
+        Q = np.zeros((N_STATES, N_STATES))
+        Q.flat[_Q_AT] = (
+            qxx,
+            qyy,
+            qxy,
+            qxy,
+            q_heading,
+            qxt,
+            qxt,
+            qyt,
+            qyt,
+            cfg.offset_walk_rad2_per_s * elapsed,
+            cfg.scale_walk_per_s * elapsed,
+            cfg.gain_walk_per_s * elapsed,
+            LATENCY_WALK_S2_PER_S * elapsed,
+            cfg.gps_bias_sigma_m**2 * (1.0 - decay * decay),
+            cfg.gps_bias_sigma_m**2 * (1.0 - decay * decay),
+            self.resolution_sigma_rad**2 * (1.0 - held * held),
+        )
         self.P = F @ self.P @ F.T + Q
         self._reset_sensitivities()
 
