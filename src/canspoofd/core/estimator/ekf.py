@@ -217,6 +217,7 @@ class DeadReckoner:
         distance, elapsed = self._distance, self._elapsed
         resolution_sigma = self.resolution_sigma_rad
         motions = self._motions
+        cos, sin = math.cos, math.sin
         for time, kind, value, sigma in inputs:
             if kind == STEERING_INPUT:
                 resolution_sigma = sigma
@@ -225,7 +226,7 @@ class DeadReckoner:
                 v = k * v_raw
                 ds = v * along * dt
                 dth = g * v * curv * dt
-                c, sn = math.cos(th), math.sin(th)
+                c, sn = cos(th), sin(th)
                 ds_sn, ds_c = ds * sn, ds * c
                 sx0 -= ds_sn * st0
                 sx1 -= ds_sn * st1
@@ -259,8 +260,9 @@ class DeadReckoner:
                 q_along += (
                     (k * speed_sigma) ** 2 * (dt if dt > speed_interval else speed_interval) * dt
                 )
-                q_slip += slip * abs(ds)
-                distance += abs(ds)
+                length = ds if ds >= 0.0 else -ds  # abs() without its call
+                q_slip += slip * length
+                distance += length
                 elapsed += dt
                 now = time
                 if elapsed >= FLUSH_S:
@@ -289,7 +291,8 @@ class DeadReckoner:
                     if speed_interval > 0.0:
                         # Smoothed over about ACCEL_TAU_S: a wheel-speed signal's quantisation is
                         # noisy per sample.
-                        w = min(1.0, speed_interval / ACCEL_TAU_S)
+                        w = speed_interval / ACCEL_TAU_S
+                        w = w if w < 1.0 else 1.0
                         accel += w * ((value - v_raw) / speed_interval - accel)
                 speed_time = time
                 v_raw = value
