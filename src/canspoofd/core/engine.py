@@ -396,8 +396,10 @@ class Engine:
             self._latest_input = sample.time
         self._behind_run = 0
         self.counts["speed_samples" if isinstance(sample, SpeedSample) else "steering_samples"] += 1
-        self._latest_input = max(self._latest_input, sample.time)
-        silent_s = sample.time - self.integrator.time if self.integrator.time is not None else 0.0
+        time, can_time = sample.time, self.integrator.time
+        if time > self._latest_input:  # max() without its call: once per sample
+            self._latest_input = time
+        silent_s = time - can_time if can_time is not None else 0.0
         outage = silent_s > self.profile.reconstruction.can_timeout_s
         if outage:
             self.counts["can_outages"] += 1
@@ -414,7 +416,7 @@ class Engine:
         self.pipeline.feed_sample(sample)
         if self.learner is not None:
             self.learner.feed_sample(sample)
-        return self._on_clock(sample.time)
+        return self._on_clock(time)
 
     def _behind_for_good(self, sample: CanSample) -> bool:
         """Whether this sample ends a run of ``CLOCK_STEP_SAMPLES`` behind the bus's clock, each
