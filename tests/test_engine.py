@@ -15,6 +15,7 @@ from canspoofd.core.nmea import format_fix
 from canspoofd.model.events import (
     GpsLost,
     GpsRestored,
+    IntegrityState,
     Position,
     SpoofingCleared,
     SpoofingDetected,
@@ -209,6 +210,13 @@ def test_a_can_outage_while_latched_ends_the_alarm_and_the_next_jump_is_caught(
     assert reason.cause == "reconstruction_lost"
     assert reason.can_outage_s == pytest.approx(8.0, abs=0.05)
     assert 38.0 <= cleared[0].time - T0 <= 39.0
+    # GPS is trusted as at start-up: not called consistent before a fix is tested again.
+    states = [
+        (e.state, e.reason)
+        for e in events
+        if isinstance(e, IntegrityState) and cleared[0].time <= e.time < T0 + 60.0
+    ]
+    assert states == [("UNKNOWN", "no_fix_tested"), ("OK", "consistent")]
     assert len(alarms) == 2 and alarms[0] < 21.0 and 60.0 <= alarms[1] <= 63.0
     assert events[-1].counts["can_outages"] == 1
 
@@ -952,3 +960,23 @@ def test_a_gps_outage_is_unknown_and_ok_again_after_the_hold(demo_profile):
     ]
     assert states[1][0] == lost.time
     assert restored.time + 1.0 <= states[2][0] <= restored.time + 1.0 + 0.2 + 1e-9
+
+
+@pytest.mark.parametrize("detector", ["consistency", "paper"])
+def test_after_a_can_outage_gps_is_not_called_consistent_before_a_fix_is_tested_again(
+    demo_profile, detector
+):
+    """CAN is silent 30-35 s: the pose starts again, and the integrity state is not OK before the
+    pipeline has tested a fix on the new pose (the paper's track first warms up on a few fixes)."""
+    items = [
+        i
+        for i in straight_drive(demo_profile, seconds=60.0)
+        if not (i[1] == 0 and 30.0 <= i[0] - T0 < 35.0)
+    ]
+    engine = make_engine(demo_profile, detector_name=detector, record_trace=True)
+    events = run(engine, items)
+    retested = min(p.time for p in engine.trace if p.time > T0 + 35.0)
+    after = [e for e in events if isinstance(e, IntegrityState) and e.time > T0 + 30.0]
+    assert (after[0].state, after[0].reason) == ("UNKNOWN", "no_can")
+    ok = [e for e in after if e.state == "OK"]
+    assert ok and ok[0].time >= retested

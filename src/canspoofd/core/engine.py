@@ -261,6 +261,9 @@ class Engine:
         self._last_tpv_utc: float | None = None  # the epoch of gpsd's latest TPV fix
         self._last_position_time = -math.inf
         self._latest_input = -math.inf  # the latest time any accepted input carried
+        # Whether the pipeline has tested a fix since it last started: until it has, no state
+        # says GPS agrees with the car.
+        self._tested_since_start = False
         self._held: CanSample | None = None  # a sample far ahead, until the next one confirms it
         # Samples in a row behind the bus's clock, and the latest of them.
         self._behind_run, self._behind_last = 0, -math.inf
@@ -436,6 +439,7 @@ class Engine:
             self.integrator.reset()
         self._behind_run = 0
         self.pipeline.restart()
+        self._tested_since_start = False
 
     def feed_sentence(self, line: str, time: float | None = None) -> list[Event]:
         """One NMEA line; ``time`` is its receive time live (None: use the receiver's UTC)."""
@@ -644,6 +648,11 @@ class Engine:
         """
         distance = math.hypot(predicted.x_m - gps_x, predicted.y_m - gps_y)
         self.counts["fixes_tested"] += 1
+        # An alarm ended because the reconstruction was lost starts the estimate again from GPS.
+        self._tested_since_start = not (
+            verdict is Verdict.CLEARED
+            and self.pipeline.clear_reason().cause == "reconstruction_lost"
+        )
         if verdict is Verdict.TRUSTED:  # the error of the backup against GPS that passed
             self.errors.add(distance)
         if self.record_trace:
@@ -882,7 +891,7 @@ class Engine:
             return Condition("UNKNOWN", "gps_lost")
         if not fresh_can:
             return Condition("UNKNOWN", "no_can")
-        if not self.counts["fixes_tested"]:
+        if not self._tested_since_start:
             return Condition("UNKNOWN", "no_fix_tested")
         if self.last_fix_suspect:
             return Condition("SUSPECT", self._suspect_reason)

@@ -3,7 +3,8 @@
 The engine observes a condition after every fix and clock step; this monitor turns the stream of
 conditions into states that do not flap:
 
-- ``UNKNOWN``: nothing to judge GPS by (no fix tested yet, GPS lost, or no fresh CAN);
+- ``UNKNOWN``: nothing to judge GPS by (no fix tested since the pose last started, GPS lost, or no
+  fresh CAN);
 - ``OK``: the latest tested fix agreed with the car;
 - ``SUSPECT``: a fix failed a test, or its receiver did not vouch for it, but no alarm is latched;
 - ``MITIGATED``: an alarm is latched and the reconstruction is there to publish in GPS's place;
