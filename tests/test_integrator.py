@@ -97,3 +97,29 @@ def test_pose_at_extrapolates_without_mutating():
     ahead = integ.pose_at(integ.time + 0.2)
     assert ahead.x_m == pytest.approx(integ.pose.x_m + 2.0)
     assert integ.pose.x_m == pytest.approx(10.0)
+
+
+def test_a_clock_only_integrator_keeps_time_and_held_values_but_has_no_pose():
+    """The estimator's pipeline keeps its own runs: the engine's integrator is its CAN clock."""
+    model = KinematicModel(WHEELBASE_M, RATIO)
+    clock = _drive(StreamingIntegrator(model, track_pose=False), 12.0, 0.3, 2.0)
+    full = _drive(StreamingIntegrator(model), 12.0, 0.3, 2.0)
+    assert (clock.time, clock.speed_mps, clock.steering_wheel_rad) == (
+        full.time,
+        full.speed_mps,
+        full.steering_wheel_rad,
+    )
+    assert clock.yaw_rate_rad_per_s == full.yaw_rate_rad_per_s and full.pose != Pose()
+    assert clock.pose == Pose() and clock.odometer_m == 0.0
+    with pytest.raises(RuntimeError, match="CAN clock only"):
+        clock.pose_at(clock.time)
+    assert clock.feed(SpeedSample(clock.time + 1.0, 12.0)) is StepOutcome.GAP
+
+
+@pytest.mark.parametrize(("detector", "tracks"), [("paper", True), ("consistency", False)])
+def test_the_engine_integrates_a_pose_only_for_the_pipeline_that_reads_it(
+    demo_profile, detector, tracks
+):
+    from canspoofd.core.engine import Engine
+
+    assert Engine(profile=demo_profile, detector_name=detector).integrator.track_pose is tracks

@@ -147,7 +147,8 @@ def build_pipeline(
     on_assessment: AssessmentHook | None = None,
 ) -> Pipeline:
     """The pipeline ``detector`` names, on ``method``'s motion model; the paper's reads its dead
-    reckoning from ``integrator``, which the engine feeds.
+    reckoning from ``integrator``, which the engine feeds (for the estimator's, which keeps its
+    own, the integrator is the CAN clock only).
 
     ``threshold_m`` and ``consecutive`` override the paper's rule, ``p_false`` the consistency
     tests' false-alarm rate (0 trusts every fix); ``on_assessment`` sees every fix the estimator
@@ -159,6 +160,8 @@ def build_pipeline(
             spacing_s=profile.estimator.gps_noise_tau_s,
             correlation_s=profile.estimator.innovation_tau_s,
         )
+        # The estimator's runs are its dead reckoning: the integrator is then the CAN clock only.
+        integrator.track_pose = False
         model = build_model(profile, method)
         return EstimatorPipeline(model, profile, consistency, on_assessment)
     if detector != "paper":

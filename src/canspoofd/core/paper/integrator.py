@@ -45,6 +45,9 @@ class StreamingIntegrator:
     speed_mps: float | None = None
     steering_wheel_rad: float | None = None
     odometer_m: float = 0.0
+    # False: the CAN clock and held values only (the estimator's pipeline keeps its own runs), no
+    # pose to read.
+    track_pose: bool = True
 
     def feed(self, sample: CanSample) -> StepOutcome:
         if self.time is not None and sample.time < self.time:
@@ -56,8 +59,9 @@ class StreamingIntegrator:
             and self.steering_wheel_rad is not None
         ):
             dt = sample.time - self.time
-            self.pose = self.model.step(self.pose, self.speed_mps, self.steering_wheel_rad, dt)
-            self.odometer_m += self.speed_mps * dt
+            if self.track_pose:
+                self.pose = self.model.step(self.pose, self.speed_mps, self.steering_wheel_rad, dt)
+                self.odometer_m += self.speed_mps * dt
             outcome = StepOutcome.GAP if dt > self.max_gap_s else StepOutcome.OK
         self.time = sample.time
         if isinstance(sample, SpeedSample):
@@ -84,6 +88,8 @@ class StreamingIntegrator:
 
     def pose_at(self, time: float) -> Pose:
         """The pose carried (or, for a slightly older time, walked back) to ``time``."""
+        if not self.track_pose:
+            raise RuntimeError("this integrator keeps the CAN clock only: it has no pose")
         speed, steering = self.speed_mps, self.steering_wheel_rad
         if self.time is None or speed is None or steering is None:
             return self.pose
