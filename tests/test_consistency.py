@@ -175,6 +175,20 @@ def test_an_outage_does_not_end_the_receivers_own_alarm():
     assert det.update(fix(8.0, sigma_m=20.0)) is Verdict.SPOOFED and det.latched
 
 
+def test_a_pose_restarted_while_latched_ends_the_alarm_at_the_first_test_even_if_it_vouches():
+    """The bus's clock stepped: the filter started again from the fixes in doubt, so a tight,
+    agreeing first test is no evidence; the alarm ends as lost, after the receiver's own hold."""
+    det = ConsistencyDetector(clear_s=10.0)
+    _latched(det)
+    det.hold_until = 5.0
+    det.pose_restarted = True
+    assert det.update(fix(4.0, sigma_m=1.0)) is Verdict.SPOOFED and det.pose_restarted
+    assert det.update(fix(6.0, sigma_m=1.0)) is Verdict.CLEARED and not det.latched
+    reason = det.clear_reason
+    assert reason.cause == "reconstruction_lost" and reason.can_outage_s is None
+    assert not det.pose_restarted
+
+
 def test_a_clearing_says_which_tests_passed_for_how_long_and_how_far_apart():
     det = ConsistencyDetector(clear_s=10.0)
     _latched(det)

@@ -632,6 +632,30 @@ def test_a_bus_clock_stepped_back_during_an_alarm_forwards_no_spoofed_fix(demo_p
     assert forwarded and not [p for p in forwarded if p.source == "gps"]
 
 
+def test_a_bus_clock_step_during_a_consistency_alarm_ends_it_as_lost_not_as_consistent(
+    demo_profile,
+):
+    """GPS jumps 50 m at 40 s and stays; the CAN log's clock steps 0.3 s back at 50 s. The filter
+    starts again from the fixes, which are the ones in doubt: its first test ends the alarm as
+    ``reconstruction_lost`` (GPS trusted as at start-up), never as consistent with the car; a
+    second jump at 80 s is caught."""
+    items = [
+        (t - 0.3 if kind == 0 and t >= T0 + 50.0 else t, kind, payload)
+        for t, kind, payload in straight_drive(
+            demo_profile, seconds=120.0, jump_at=40.0, second_jump_at=80.0
+        )
+    ]
+    events = run(make_engine(demo_profile, detector_name="consistency"), items)
+    assert events[-1].counts["can_clock_steps"] == 1
+    cleared = [e for e in events if isinstance(e, SpoofingCleared)]
+    assert len(cleared) == 1 and 50.0 <= cleared[0].time - T0 <= 52.0
+    reason = cleared[0].reason
+    assert reason.cause == "reconstruction_lost" and reason.can_outage_s is None
+    assert reason.tests == () and reason.fixes == 0
+    alarms = [e.time - T0 for e in _alarms(events)]
+    assert len(alarms) == 2 and alarms[0] < 41.0 and 80.0 <= alarms[1] <= 83.0
+
+
 @pytest.mark.parametrize("detector", ["paper", "consistency"])
 def test_each_detector_name_builds_its_pipeline_behind_one_interface(demo_profile, detector):
     from canspoofd.core.engine import DETECTORS, METHODS, build_pipeline

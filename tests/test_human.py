@@ -169,3 +169,9 @@ def test_counts_are_singular_and_plural():
     text = format_event(lost)
     assert "alarm ended: CAN was silent 7.1 s" in text and "agrees" not in text
     assert "trusted as at start-up (20.3 m from the dead reckoning)" in text
+    stepped = SpoofingCleared(
+        time=T0, distance_m=0.7, reason=ClearReason(cause="reconstruction_lost")
+    )
+    text = format_event(stepped)
+    assert "alarm ended: the CAN log's clock stepped and the pose started again" in text
+    assert "silent" not in text and "agrees" not in text

@@ -140,8 +140,9 @@ class ClearReason:
     - ``cause``: ``consistent`` (the above), or ``reconstruction_lost``: CAN fell silent for
       ``can_outage_s`` while the alarm was latched, and after it the reconstruction no longer
       vouched for the car (``reconstruction_sigma_m`` over ``vouch_sigma_m``; the paper's track
-      never does): nobody knows how the car moved meanwhile, so the estimate starts again from
-      the fixes, as at start-up, and ``tests`` is empty.
+      never does), or (``can_outage_s`` None; ``consistency``) the CAN log's clock stepped and
+      the pose started again: nobody knows how the car moved meanwhile, so the estimate starts
+      again from the fixes, as at start-up, and ``tests`` is empty.
 
     For ``consistency`` the reconstruction is the probation run that judged the fixes since the
     alarm; the event's own ``distance_m`` is GPS's from the dead reckoning that was published.

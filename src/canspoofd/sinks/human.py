@@ -124,10 +124,14 @@ def format_event(event: Event, *, start_time: float | None = None) -> str:
     if isinstance(event, SpoofingDetected):
         return f"{head}SPOOFING DETECTED: {explain(event)}"
     if isinstance(event, SpoofingCleared) and event.reason.cause == "reconstruction_lost":
+        why = (
+            f"CAN was silent {event.reason.can_outage_s:.1f} s"
+            if event.reason.can_outage_s is not None
+            else "the CAN log's clock stepped and the pose started again"
+        )
         return (
-            f"{head}alarm ended: CAN was silent {event.reason.can_outage_s or 0.0:.1f} s and the "
-            "car can no longer vouch for where it is: GPS trusted as at start-up "
-            f"({event.distance_m:.1f} m from the dead reckoning)"
+            f"{head}alarm ended: {why} and the car can no longer vouch for where it is: GPS "
+            f"trusted as at start-up ({event.distance_m:.1f} m from the dead reckoning)"
         )
     if isinstance(event, SpoofingCleared):
         return (

@@ -47,9 +47,10 @@ alert names the test furthest over its gate, and its statistic; the clearing
 names the tests, the stretch, the offset and any step (``ClearReason``).
 
 One thing ends an alarm without such a stretch: a CAN outage while latched (``outage_s``, longer
-than the profile's ``can_timeout_s``) after which the run no longer vouches. Nobody knows how the
-car moved while its bus was silent, as at start-up, so GPS is trusted as at start-up, with
-``cause`` ``reconstruction_lost``. The spoofer writes the receiver, not the bus: this is no way
+than the profile's ``can_timeout_s``) after which the run no longer vouches, or a step of the CAN
+log's clock while latched, after which the pose starts again (``pose_restarted``). Nobody knows
+how the car moved meanwhile, as at start-up, so GPS is trusted as at start-up, with ``cause``
+``reconstruction_lost``. The spoofer writes the receiver, not the bus: this is no way
 back for a jump that follows the true motion, which meets no outage.
 """
 
@@ -187,6 +188,9 @@ class ConsistencyDetector:
     # How long CAN fell silent while latched, until the next fix says whether the run still
     # vouches (``update``).
     outage_s: float | None = None
+    # The pose started again while latched (the CAN log's clock stepped): the run that judged GPS
+    # is gone and the filter starts from the fixes, so its first test ends the alarm (``update``).
+    pose_restarted: bool = False
 
     def latch(self, test: str, statistic: float, gate: float) -> None:
         """An alarm raised on other evidence than these tests (the receiver's own flags)."""
@@ -273,9 +277,12 @@ class ConsistencyDetector:
         if not vouches:
             self.unvouched_fixes += 1
         outage_s, self.outage_s = self.outage_s, None
-        if not vouches and outage_s is not None and a.time >= self.hold_until:
-            # Nobody knows how the car moved while its bus was silent, and nothing of the car is
-            # left to test GPS against: it is trusted as at start-up, and says why.
+        lost = self.pose_restarted or (not vouches and outage_s is not None)
+        if lost and a.time >= self.hold_until:
+            # Nobody knows how the car moved while its bus was silent, or across its clock's
+            # step, and nothing of the car is left to test GPS against: it is trusted as at
+            # start-up, and says why (a filter started from the fixes since the alarm cannot
+            # clear it as consistent: they are the ones in doubt).
             self.clear_reason = ClearReason(
                 offset_m=offset_m if position is not None else None,
                 reconstruction_sigma_m=a.position_test_sigma_m,
@@ -312,7 +319,7 @@ class ConsistencyDetector:
 
     def _release(self) -> None:
         """The alarm ends: the windows start again on the fixes from here."""
-        self.latched = False
+        self.latched = self.pose_restarted = False
         self._history.clear()
         self._failing.clear()
         self._clear_tests.clear()

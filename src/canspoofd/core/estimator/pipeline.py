@@ -278,6 +278,9 @@ class EstimatorPipeline:
         self.detector.outage_s = silent_s
 
     def restart(self) -> None:
-        """The filter starts again from the next fixes; its windows' innovations were another's."""
+        """The filter starts again from the next fixes; its windows' innovations were another's.
+        While latched, its first test ends the alarm: the run that judged GPS is gone."""
         self.estimator.reset()
         self.detector.reset_windows()
+        if self.detector.latched:
+            self.detector.pose_restarted = True
