@@ -279,6 +279,14 @@ def descriptor_limit(soft: int):
         resource.setrlimit(resource.RLIMIT_NOFILE, before)
 
 
+def lowest_free_descriptor() -> int:
+    """The number the next open would take. RLIMIT_NOFILE bounds descriptor numbers, not their
+    count: a limit at the count of open ones still lets an open fill a hole below it."""
+    free = os.dup(0)
+    os.close(free)
+    return free
+
+
 def json_log(stream: io.StringIO) -> list[dict]:
     return [json.loads(line) for line in stream.getvalue().splitlines() if line.startswith("{")]
 
@@ -385,7 +393,7 @@ def test_an_accept_without_descriptors_is_counted_and_retried(tmp_path):
         )
         assert client.stdin is not None and client.stdout is not None
         try:
-            with descriptor_limit(len(os.listdir("/proc/self/fd")) - 1):  # not one to spare
+            with descriptor_limit(lowest_free_descriptor()):  # not one to spare
                 client.stdin.write(b"go\n")
                 await wait_for(lambda: server.accept_failed >= 1, 10, "a failed accept")
             await wait_for(lambda: server.clients == 1, 5, "the retry")
