@@ -274,8 +274,9 @@ class DeadReckoner:
                     self._distance, self._elapsed, self.time = distance, elapsed, now
                     self.resolution_sigma_rad = resolution_sigma  # QZ's Q in the flush
                     self.flush()
-                    sx0 = sx1 = sx2 = sx3 = sy0 = sy1 = sy2 = sy3 = st1 = st2 = st3 = 0.0
-                    st0 = 1.0
+                    sx0, sx1, sx2, sx3 = self._sx
+                    sy0, sy1, sy2, sy3 = self._sy
+                    st0, st1, st2, st3 = self._st
                     q_heading = q_along = q_slip = distance = elapsed = 0.0
             if kind == SPEED_INPUT:
                 if speed_time is not None:
@@ -353,6 +354,7 @@ class DeadReckoner:
         qxy -= q_heading * half * half * c * sn
         qxt = -q_heading * half * sn
         qyt = q_heading * half * c
+        bias = cfg.gps_bias_sigma_m**2 * (1.0 - decay * decay)
         Q = np.zeros((N_STATES, N_STATES))
         Q.flat[_Q_AT] = (
             qxx,
@@ -368,8 +370,8 @@ class DeadReckoner:
             cfg.scale_walk_per_s * elapsed,
             cfg.gain_walk_per_s * elapsed,
             LATENCY_WALK_S2_PER_S * elapsed,
-            cfg.gps_bias_sigma_m**2 * (1.0 - decay * decay),
-            cfg.gps_bias_sigma_m**2 * (1.0 - decay * decay),
+            bias,
+            bias,
             self.resolution_sigma_rad**2 * (1.0 - held * held),
         )
         self.P = F @ self.P @ F.T + Q
