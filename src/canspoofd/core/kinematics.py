@@ -41,8 +41,7 @@ class KinematicModel:
         return math.cos(phi), math.sin(phi) / self.wheelbase_m
 
     def step(self, pose: Pose, speed_mps: float, steering_wheel_rad: float, dt_s: float) -> Pose:
-        # road_wheel_angle_rad without its call: this runs once per CAN sample.
-        phi = (steering_wheel_rad - self.steering_offset_rad) / self.steering_ratio
+        phi = self.road_wheel_angle_rad(steering_wheel_rad)
         along = speed_mps * math.cos(phi) * dt_s
         return Pose(
             pose.x_m + along * math.cos(pose.heading_rad),
