@@ -12,15 +12,16 @@ import pytest
 from canspoofd.learn.noise_estimation import (
     FIGURES,
     SEARCH_CAN_PERIOD_S,
+    TURNING_STEP_S,
     estimate_noise,
-    first_seconds,
     held_at,
     likelihood,
     one_per_correlation_time,
+    turning_stretch,
     with_default_figures,
 )
 from canspoofd.model.profile import EstimatorConfig, load_profile
-from canspoofd.model.samples import SpeedSample
+from canspoofd.model.samples import GpsFix, SpeedSample, SteeringSample
 from canspoofd.offline.replay import Drive, load_drive
 from canspoofd.sim.receiver import GPS_BIAS_SIGMA_M, GPS_WHITE_SIGMA_M
 from canspoofd.sim.simulate import SimConfig, simulate, write_drive
@@ -71,9 +72,32 @@ def test_the_search_drive_holds_each_can_signal_and_keeps_every_fix(drive_at):
         times = [s.time for s in held.samples if isinstance(s, SpeedSample) is speed]
         assert min(b - a for a, b in itertools.pairwise(times)) >= SEARCH_CAN_PERIOD_S - 1e-9
     assert held_at(drive, 0.0) is drive
-    cut = first_seconds(drive, 60.0)
-    assert cut.fixes[-1].time < drive.fixes[0].time + 60.0 <= drive.fixes[len(cut.fixes)].time
-    assert first_seconds(drive, 1e6) is drive
+
+
+def _straight_then_turning(turns_from_s: float, seconds: float) -> Drive:
+    """10 m/s for ``seconds``, the wheel straight until ``turns_from_s`` and then swung from
+    side to side every 20 s; a fix a second."""
+    samples: list[SpeedSample | SteeringSample] = []
+    for i in range(round(seconds * 10)):
+        t = i / 10.0
+        wheel = 0.0 if t < turns_from_s else (0.5 if int(t // 20.0) % 2 else -0.5)
+        samples += [SpeedSample(t, 10.0), SteeringSample(t + 0.05, wheel)]
+    fixes = [GpsFix(float(t), 51.6, 5.4 + t * 1e-5) for t in range(round(seconds))]
+    return Drive(samples, fixes, len(samples), {})
+
+
+def test_the_search_takes_the_stretch_that_turns_most():
+    """Straight for 700 s, then turning: of the 300 s stretches on the 30 s grid, the earliest
+    that lies wholly in the turns; a straight drive gives its first 300 s, a short one all of
+    it."""
+    drive = _straight_then_turning(700.0, 1200.0)
+    cut = turning_stretch(drive, 300.0)
+    start = math.ceil(700.0 / TURNING_STEP_S) * TURNING_STEP_S
+    assert cut.fixes[0].time == start and cut.fixes[-1].time < start + 300.0
+    assert cut.samples[0].time >= start and cut.samples[-1].time < start + 300.0
+    straight = turning_stretch(_straight_then_turning(math.inf, 1200.0), 300.0)
+    assert straight.fixes[0].time == 0.0 and straight.fixes[-1].time < 300.0
+    assert turning_stretch(drive, 1e6) is drive
 
 
 def test_the_white_noise_is_found_within_its_stated_sigma_of_the_truth(profile, drive_at):

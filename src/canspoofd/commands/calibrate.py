@@ -207,8 +207,9 @@ def _print_noise(noise: NoiseEstimate, profile: VehicleProfile) -> None:
     held = f", CAN held {noise.can_period_s * 1e3:.0f} ms" if noise.can_period_s > 0.0 else ""
     print(
         f"noise figures          maximum likelihood over {best.fixes} fixes, "
-        f"{best.innovations} innovations ({noise.evaluations} replays of the first "
-        f"{noise.searched_s:.0f} s{held})"
+        f"{best.innovations} innovations ({noise.evaluations} replays of "
+        f"{noise.searched_s:.0f} s from {noise.searched_from_s:.0f} s in, the stretch that "
+        f"turns most{held})"
     )
     for name, value in noise.figures.items():
         if name in noise.identified:

@@ -33,8 +33,9 @@ is that of the likelihood divided by the innovations per fix:
 
     sigma_u = sqrt(n_per_fix / -L''),   L'' = (L(+h) + L(-h) - 2 L(0)) / h^2
 
-The search replays at most ``SEARCH_SPAN_S`` of the drive (its first fixes; the figures are the
-receiver's and the model's, not the road's, so a longer drive only narrows sigma_u), with the
+The search replays at most ``SEARCH_SPAN_S`` of the drive, the stretch that turns most
+(``turning_stretch``: the figures are the receiver's and the model's, not the road's, so a longer
+drive only narrows sigma_u, but only turns show the model's error in turns), with the
 CAN signals held at ``SEARCH_CAN_PERIOD_S`` between samples: the Euler step and the hold terms
 of Q are then those of a 25 Hz bus, which moves log L by 0.2 % and the figures by well under
 their sigma (docs/development.md, "Calibration speed"). This is how the gates' covariances come
@@ -46,6 +47,7 @@ the search runs with it in the gates; ``NoiseEstimate.apply`` writes it too.
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -78,6 +80,10 @@ MIN_FIXES = 30
 SEARCH_SPAN_S = 600.0
 # 25 Hz: a car's speed and wheel angle change little in 40 ms (the bus sends them at 50-100 Hz).
 SEARCH_CAN_PERIOD_S = 0.04
+# The grid the searched stretch starts on, and the longest steering interval it counts (a logger's
+# gap is not a turn).
+TURNING_STEP_S = 30.0
+TURNING_MAX_DT_S = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -98,6 +104,7 @@ class NoiseEstimate:
     # Standard error of ln(figure) for each identified figure (the module's docstring).
     sigma_log: dict[str, float] = field(default_factory=dict)
     searched_s: float = math.nan  # how much of the drive the search replayed
+    searched_from_s: float = 0.0  # where it began, from the drive's first fix
     can_period_s: float = 0.0  # the CAN signals' hold period in that replay (0: as recorded)
     # The fix stamps' timing noise, measured first: the search ran with it in the gates.
     stamps: StampNoise | None = None
@@ -156,14 +163,44 @@ def held_at(drive: Drive, period_s: float) -> Drive:
     return replace(drive, samples=kept)
 
 
-def first_seconds(drive: Drive, span_s: float) -> Drive:
-    """The drive up to ``span_s`` after its first fix (all of it when shorter)."""
+def turning_stretch(drive: Drive, span_s: float) -> Drive:
+    """The ``span_s`` of the drive that turns the most (all of it when shorter).
+
+    Turning is what shows the model's error in turns (``yaw_model_rel``): a stretch of motorway
+    says nothing of it, and the profile's value would then stand unmeasured. The receiver's
+    figures show on any stretch. Turning is ranked without the model: the sum of |steering-wheel
+    angle| times the distance driven, which is the heading change up to the car's constant ratio
+    and wheelbase. Stretches start at a fix, on a ``TURNING_STEP_S`` grid from the first; of equal
+    ones the earliest (a straight drive gives its first ``span_s``). The ranking reads CAN only,
+    never how GPS agreed with it.
+    """
     if not drive.fixes or not math.isfinite(span_s):
         return drive
-    end = drive.fixes[0].time + span_s
-    if drive.fixes[-1].time < end:
+    first, last = drive.fixes[0].time, drive.fixes[-1].time
+    if last < first + span_s:
         return drive
-    return drive.between(-math.inf, end)
+    # Cumulative |angle| x distance at each steering sample: the speed held, gaps capped.
+    times, turned = [first], [0.0]
+    speed, previous = 0.0, None
+    for sample in drive.samples:
+        if isinstance(sample, SpeedSample):
+            speed = sample.speed_mps
+            continue
+        if previous is not None and sample.time >= first:
+            dt = min(sample.time - previous, TURNING_MAX_DT_S)
+            times.append(sample.time)
+            turned.append(turned[-1] + abs(sample.steering_wheel_rad) * abs(speed) * dt)
+        previous = sample.time
+    best_start, best = first, -1.0
+    start = first
+    while start + span_s <= last:
+        i = bisect.bisect_left(times, start)
+        j = bisect.bisect_left(times, start + span_s)
+        amount = turned[max(j - 1, 0)] - turned[max(i - 1, 0)]
+        if amount > best:
+            best_start, best = start, amount
+        start += TURNING_STEP_S
+    return drive.between(best_start, best_start + span_s)
 
 
 def likelihood(profile: VehicleProfile, drive: Drive, method: Method = "kinematic") -> Likelihood:
@@ -244,7 +281,7 @@ def estimate_noise(
     # The stamps' timing noise first (learn/stamp_noise.py), on the whole drive given.
     stamps = measure_stamp_noise([f.time for f in drive.fixes])
     profile = with_stamp_noise(profile, stamps)
-    searched = held_at(first_seconds(drive, span_s), can_period_s)
+    searched = held_at(turning_stretch(drive, span_s), can_period_s)
     seen: dict[tuple[float, ...], Likelihood] = {}
 
     def at(values: dict[str, float]) -> Likelihood:
@@ -321,6 +358,7 @@ def estimate_noise(
         len(seen),
         sigma_log={k: probes[k].sigma_u(per_fix) for k in free},
         searched_s=_span(searched),
+        searched_from_s=searched.fixes[0].time - drive.fixes[0].time if searched.fixes else 0.0,
         can_period_s=can_period_s,
         stamps=stamps,
     )
