@@ -9,6 +9,7 @@ import pytest
 from canspoofd.core.estimator.ekf import (
     QZ,
     RESOLUTION_TAU_S,
+    REVERSE_TAU_S,
     TH,
     B,
     DeadReckoner,
@@ -337,3 +338,67 @@ def test_a_held_speed_goes_stale_across_a_gap_at_the_cars_acceleration():
         run.flush()  # right after the long step: the hold terms must not wait for the next one
     bridge = cfg.accel_sigma_mps2 * 8.0**2 / 4.0
     assert gapped.P[X, X] - steady.P[X, X] == pytest.approx(bridge**2, rel=0.01)
+
+
+def _reversing_pair(speed_mps: float, wheel_rad: float, seconds: float) -> tuple[np.ndarray, ...]:
+    """P after ``seconds`` at ``speed_mps`` and ``wheel_rad``: the speed unsigned (the default),
+    and signed (``reverse_max_mps`` 0)."""
+    out = []
+    for reverse_max in (CFG.reverse_max_mps, 0.0):
+        cfg = replace(CFG, reverse_max_mps=reverse_max)
+        run = DeadReckoner(
+            MODEL, cfg, initial_state(0.0, 0.0, 0.0), initial_covariance(cfg, 0.0), 0.0
+        )
+        run.set_speed(0.0, speed_mps)
+        run.set_steering(0.0, wheel_rad)
+        drive(run, speed_mps, wheel_rad, seconds)
+        run.flush()
+        out.append(run.P)
+    return tuple(out)
+
+
+def test_below_the_reverse_speed_the_car_may_be_going_the_other_way():
+    """An unsigned wheel speed at 1.5 m/s, straight: reversing would put the car 2 v further back
+    each second, so the along-track variance grows by (2 v)^2 tau per second; across, nothing."""
+    unsigned, signed = _reversing_pair(1.5, 0.0, 2.0)
+    assert unsigned[X, X] - signed[X, X] == pytest.approx(
+        (2.0 * 1.5) ** 2 * REVERSE_TAU_S * 2.0, rel=1e-6
+    )
+    assert unsigned[Y, Y] == pytest.approx(signed[Y, Y], rel=1e-9)
+
+
+def test_reversing_at_full_lock_turns_the_other_way_too():
+    """At full lock the yaw rate would have the other sign: the heading variance grows by
+    (2 yaw rate)^2 tau per second."""
+    wheel_rad = math.radians(450.0)
+    unsigned, signed = _reversing_pair(1.5, wheel_rad, 2.0)
+    yaw_rate = 1.5 * MODEL.motion(wheel_rad)[1]  # radians turned per metre, times v
+    assert unsigned[TH, TH] - signed[TH, TH] == pytest.approx(
+        (2.0 * yaw_rate) ** 2 * REVERSE_TAU_S * 2.0, rel=1e-3
+    )
+
+
+def test_above_the_reverse_speed_nothing_changes():
+    unsigned, signed = _reversing_pair(CFG.reverse_max_mps + 0.5, math.radians(90.0), 5.0)
+    assert np.array_equal(unsigned, signed)
+
+
+def test_a_car_that_has_not_stopped_is_not_reversing():
+    """Slowing from 10 to 1.5 m/s in a queue without a standstill: the car cannot have changed
+    direction, so the crawl adds nothing; after a stop, the same crawl does."""
+    cfg = CFG
+    runs = []
+    for stop_mps in (1.0, 0.0):
+        run = DeadReckoner(
+            MODEL, cfg, initial_state(0.0, 0.0, 0.0), initial_covariance(cfg, 0.0), 0.0
+        )
+        run.set_steering(0.0, 0.0)
+        t = drive(run, 10.0, 0.0, 1.0)
+        t = drive(run, stop_mps, 0.0, 1.0, t0=t)
+        run.flush()
+        before = run.P[X, X]
+        drive(run, 1.5, 0.0, 2.0, t0=t)
+        run.flush()
+        runs.append(run.P[X, X] - before)
+    rolling, stopped = runs
+    assert stopped - rolling == pytest.approx((2.0 * 1.5) ** 2 * REVERSE_TAU_S * 2.0, rel=0.01)

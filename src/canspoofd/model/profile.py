@@ -130,6 +130,11 @@ class EstimatorConfig:
     # How fast a held speed goes stale when CAN is late: a car's acceleration or braking in
     # normal driving.
     accel_sigma_mps2: float = 2.0
+    # A wheel speed has no sign: from a standstill until it passes this speed the car may be
+    # reversing (a parking manoeuvre, walking pace to 10 km/h), and the dead reckoning may be going
+    # the wrong way. On the IDF drives the car reverses at 1-2 m/s. 0 for a bus whose speed is
+    # signed.
+    reverse_max_mps: float = 3.0
     offset_walk_rad2_per_s: float = 3e-8
     scale_walk_per_s: float = 1e-8
     gain_walk_per_s: float = 1e-8

@@ -26,9 +26,10 @@ sensors' noise and the error of holding a 3 Hz signal between samples (a
 change of curvature dc over a hold of T seconds leaves v T dc / 2 of heading
 unexplained), the model's error in turns (``yaw_model_rel`` of the yaw rate)
 and a slip term per metre; a speed held while CAN is late goes stale at a
-car's acceleration. The prior on b, k and g is how wrong a shipped profile
-typically is. P therefore grows with distance and time since the
-last trusted fix, and with calibration uncertainty.
+car's acceleration; and from a standstill until ``reverse_max_mps`` the car may
+be reversing, which an unsigned wheel speed cannot rule out. The prior on b, k
+and g is how wrong a shipped profile typically is. P therefore grows with
+distance and time since the last trusted fix, and with calibration uncertainty.
 
 Updates: GPS position (with the receiver's bias), speed and course. The
 receiver reports where the car was L before the fix is stamped; the
@@ -97,6 +98,13 @@ BANK_BACKLOG = 1024
 # straight): the bank's shortest horizon, 10 s. The error is the state QZ, Gauss-Markov with this
 # correlation time and the measured step / sqrt(12) as its sigma.
 RESOLUTION_TAU_S = 10.0
+# How long going the wrong way persists where the car may be reversing (``reverse_max_mps``): about
+# a fix interval, after which the fix has corrected the position (a parking manoeuvre's leg lasts
+# seconds, and each fix bounds what the one before left).
+REVERSE_TAU_S = 1.0
+# A standstill, where a car may change direction: about 1 km/h, under which wheel-speed sensors
+# read 0.
+STOPPED_MPS = 0.3
 
 
 class Motion(Protocol):
@@ -149,6 +157,9 @@ class DeadReckoner:
         self.steer_interval_s = 0.0
         self._speed_time: float | None = None
         self._steer_time: float | None = None
+        # Whether the car may be reversing (``reverse_max_mps``): from a standstill until it is
+        # past that speed. Unknown at the start, so it may.
+        self.may_reverse = True
         self._steer_sigma = math.radians(cfg.steering_sigma_deg)
         # The steering signal's quantisation 1-sigma (core/estimator/resolution.py), set by the
         # Estimator as it measures it.
@@ -178,6 +189,7 @@ class DeadReckoner:
             self.steer_interval_s,
         )
         other._speed_time, other._steer_time = self._speed_time, self._steer_time
+        other.may_reverse = self.may_reverse
         other.resolution_sigma_rad = self.resolution_sigma_rad
         other._motions = self._motions  # the same model: the same terms
         other._refresh_motion()
@@ -205,6 +217,8 @@ class DeadReckoner:
         yaw_rel, yaw_tau_s = cfg.yaw_model_rel, cfg.yaw_model_tau_s
         speed_sigma, slip = cfg.speed_sigma_mps, cfg.slip_m2_per_m
         accel_sigma = cfg.accel_sigma_mps2
+        reverse_max, may_reverse = cfg.reverse_max_mps, self.may_reverse
+        reverse_rate = 4.0 * REVERSE_TAU_S  # (2 v)^2: the other way is twice as far
         steer_sigma = self._steer_sigma
         now, v_raw, accel, delta = self.time, self.v_raw, self.accel_mps2, self.delta
         speed_interval, steer_interval = self.speed_interval_s, self.steer_interval_s
@@ -251,6 +265,11 @@ class DeadReckoner:
                 y += ds_sn
                 th += dth
                 yaw_rate = dth / dt
+                if may_reverse and 0.0 <= v_raw < reverse_max:
+                    # Reversing, the car would have gone 2 ds the other way and turned 2 dth
+                    # the other way, for as long as the manoeuvre lasts.
+                    q_along += (v * along) ** 2 * reverse_rate * dt
+                    q_heading += yaw_rate * yaw_rate * reverse_rate * dt
                 # max()'s own choice, without its call: the larger, the first of equals.
                 q_heading += (
                     (yaw_rel * yaw_rate) ** 2 * yaw_tau_s
@@ -297,6 +316,11 @@ class DeadReckoner:
                         accel += w * ((value - v_raw) / speed_interval - accel)
                 speed_time = time
                 v_raw = value
+                # A car changes direction only at a standstill, and reverses slowly.
+                if value <= STOPPED_MPS:
+                    may_reverse = True
+                elif value >= reverse_max:
+                    may_reverse = False
             elif kind == STEERING_INPUT:
                 old_c = curv
                 delta = value
@@ -317,6 +341,7 @@ class DeadReckoner:
         self.time, self.v_raw, self.accel_mps2, self.delta = now, v_raw, accel, delta
         self.speed_interval_s, self.steer_interval_s = speed_interval, steer_interval
         self._speed_time, self._steer_time = speed_time, steer_time
+        self.may_reverse = may_reverse
         self._along, self._curv, self._dcurv, self._dalong_db = along, curv, dcurv, dalong_db
         self._q_heading, self._q_along, self._q_slip = q_heading, q_along, q_slip
         self._distance, self._elapsed = distance, elapsed
