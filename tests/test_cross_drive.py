@@ -70,6 +70,36 @@ def test_onsets_wait_for_the_car_to_move_and_skip_logger_gaps(demo_profile):
     assert [round(t - t0) for t in fewer] == [400, 450]
 
 
+def _stalled_drive(slowed: bool, fixes_go_on: bool = False) -> Drive:
+    """10 m/s for 100 s, both logs silent from 50 s for 7 s; before it the recorded fixes slow to
+    1 m/s for 3 s (``slowed``), and with ``fixes_go_on`` the fixes carry on through the gap."""
+    frame = LocalFrame(51.6, 5.4)
+    t0, x = 1.6e9, 0.0
+    fixes, samples = [], []
+    for k in range(100):
+        in_gap = 50 < k < 57
+        x += 1.0 if slowed and 47 < k <= 50 else 10.0
+        if not in_gap or fixes_go_on:
+            fixes.append(GpsFix(t0 + k, *frame.to_latlon(x, 0.0)))
+        if not in_gap:
+            samples += [
+                SpeedSample(t0 + k + j / 10, 10.0)
+                for j in range(10)
+                if k + j / 10 <= 50.0 or k >= 57
+            ]
+    return Drive(samples, fixes, len(samples), {})
+
+
+def test_a_logger_stall_is_both_logs_silent_after_the_fixes_slowed():
+    t0 = 1.6e9
+    assert cd.logger_stalls(_stalled_drive(slowed=True), 1.0) == [t0 + 50.0]
+    # The fixes kept pace with the wheels: a gap, not the logger's GPS disagreeing with the car.
+    assert cd.logger_stalls(_stalled_drive(slowed=False), 1.0) == []
+    # CAN fell silent but the fixes went on: a CAN outage.
+    assert cd.logger_stalls(_stalled_drive(slowed=True, fixes_go_on=True), 1.0) == []
+    assert cd._at_stall(t0 + 50.5, [t0 + 50.0]) and not cd._at_stall(t0 + 45.0, [t0 + 50.0])
+
+
 def _row(cls, **kw):
     common = {"car": "c", "drive": "a", "profile": "commissioned", "commissioned_on": "a"}
     return cls(**{**common, **kw})
@@ -259,6 +289,12 @@ def test_idf_commissioned_on_one_drive_and_tested_on_another():
     if not IDF.is_dir():
         pytest.skip(f"the IDF drives are not at {IDF}")
     car = cd.load_car(IDF)
+    # Each drive has one of its logger's gaps after its fixes slowed to a crawl at motorway speed
+    # (at 1544, 667 and 821 s), and two where they did not.
+    assert [
+        [round(t - d.drive.fixes[0].time) for t in cd.logger_stalls(d.drive, 1.0)]
+        for d in car.drives
+    ] == [[1544], [667], [821]]
     # Two drives, ten minutes each: one rotation each way, one onset per attack.
     cut = tuple(
         cd.CarDrive(d.name, cd.window(d.drive, d.drive.fixes[0].time, d.drive.fixes[0].time + 600))

@@ -45,6 +45,7 @@ from canspoofd.evaluation.matrix import number_or_dash
 from canspoofd.evaluation.scoring import distance_to_track
 from canspoofd.learn.commission import commission
 from canspoofd.model.events import Event, GpsRestored, Position, SpoofingCleared, SpoofingDetected
+from canspoofd.model.geo import geodesic_distance_m
 from canspoofd.model.profile import VehicleProfile, load_profile
 from canspoofd.model.samples import GpsFix, SpeedSample
 from canspoofd.offline.gps_offset import estimate_gps_offset
@@ -77,6 +78,13 @@ DELAY_TARGETS_S: dict[AttackName, float] = {
     "drift": 15.0,
 }
 TARGET_CLEAN_HOURS = 5.0
+# A logger stall (logger_stalls): both logs silent at least this long, the fixes falling silent
+# within STALL_FIX_LAG_S of the CAN, and the recorded fixes over the STALL_LEAD_S before it moving
+# at under STALL_SPEED_SHARE of the wheels' speed.
+STALL_GAP_S = 5.0
+STALL_FIX_LAG_S = 1.5
+STALL_LEAD_S = 3.0
+STALL_SPEED_SHARE = 0.5
 TARGET_TRUSTED_AGAIN_S = 60.0
 TARGET_FALLBACK_M = 15.0
 
@@ -141,6 +149,8 @@ class CleanRow:
     longest_alarm_s: float | None
     # After each false alarm, how long until GPS was trusted again; None: not by the drive's end.
     trusted_again_s: tuple[float | None, ...]
+    # Of the false alarms, those raised at a logger stall (logger_stalls).
+    at_logger_stall: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -276,6 +286,36 @@ def _fixes_dense(fixes: Sequence[GpsFix], start: float, end: float) -> bool:
     return len(inside) >= 2 and max(b - a for a, b in pairwise(inside)) <= MAX_ONSET_FIX_GAP_S
 
 
+def logger_stalls(drive: Drive, speed_scale: float) -> list[float]:
+    """Where the logger stalled: the last CAN sample before both logs fell silent for
+    ``STALL_GAP_S`` or more, where the recorded fixes over the ``STALL_LEAD_S`` before it moved at
+    under ``STALL_SPEED_SHARE`` of the wheels' speed. The recorded GPS then disagrees with the
+    car by itself (the IDF logger's fixes slow to a tenth of the wheels' speed before three of its
+    six gaps), which no detector can tell from a freeze: an alarm there is counted, and counted
+    apart. Read from the logs alone, never from the detector."""
+    times = [f.time for f in drive.fixes]
+    out: list[float] = []
+    for a, b in pairwise(drive.samples):
+        if b.time - a.time < STALL_GAP_S:
+            continue
+        after = bisect.bisect_right(times, a.time + STALL_FIX_LAG_S)
+        if after < len(times) and times[after] < b.time:
+            continue  # the fixes went on: a CAN outage, not the logger's
+        lead = drive.fixes[bisect.bisect_left(times, a.time - STALL_LEAD_S) : after]
+        if len(lead) < 2 or lead[-1].time <= lead[0].time:
+            continue
+        gps_mps = geodesic_distance_m(
+            lead[0].lat_deg, lead[0].lon_deg, lead[-1].lat_deg, lead[-1].lon_deg
+        ) / (lead[-1].time - lead[0].time)
+        if gps_mps < STALL_SPEED_SHARE * _speed_at(drive, a.time, speed_scale):
+            out.append(a.time)
+    return out
+
+
+def _at_stall(raised: float, stalls: Sequence[float]) -> bool:
+    return any(s - STALL_LEAD_S <= raised <= s + STALL_FIX_LAG_S for s in stalls)
+
+
 def onsets(drive: Drive, profile: VehicleProfile, settings: Settings) -> list[float]:
     """One onset in each ``every_s`` stretch from ``lead_s`` in: the first, on a ``ONSET_STEP_S``
     grid, where the car moves and no logger gap is near (10 s before it to 30 s after)."""
@@ -349,6 +389,7 @@ def clean_replay(
     end = drive.drive.fixes[-1].time if drive.drive.fixes else 0.0
     spans = alarms(events, end)
     lengths = [(end if cleared is None else cleared) - raised for raised, cleared in spans]
+    stalls = logger_stalls(drive.drive, profile.speed_scale)
     return CleanRow(
         car,
         drive.name,
@@ -361,6 +402,7 @@ def clean_replay(
         round(sum(lengths), 3),
         round(max(lengths), 3) if lengths else None,
         tuple(None if c is None else round(c - r, 3) for r, c in spans),
+        sum(_at_stall(r, stalls) for r, _ in spans),
     )
 
 
@@ -683,6 +725,7 @@ def summarise(report: CarReport) -> list[dict[str, Any]]:
         clean = mine(report.clean)
         hours = sum(r.hours for r in clean)
         false_alarms = sum(r.false_alarms for r in clean)
+        at_stalls = sum(r.at_logger_stall for r in clean)
         again = [a for r in clean for a in r.trusted_again_s]
         cleared = [a for a in again if a is not None]
         row: dict[str, Any] = {
@@ -692,6 +735,7 @@ def summarise(report: CarReport) -> list[dict[str, Any]]:
             "drives": len(clean),
             "hours": round(hours, 4),
             "false_alarms": false_alarms,
+            "at_logger_stalls": at_stalls,
             "per_hour": round(false_alarms / hours, 3) if hours > 0 else None,
             "alarm_s": round(sum(r.alarm_s for r in clean), 1),
             "longest_alarm_s": max(
@@ -750,11 +794,11 @@ def targets(summary: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
                 }
             )
 
-        hours, fa = row["hours"], row["false_alarms"]
+        hours, fa, stalled = row["hours"], row["false_alarms"], row["at_logger_stalls"]
         add(
             f"0 false alarms in >= {TARGET_CLEAN_HOURS:g} h",
             fa == 0 and hours >= TARGET_CLEAN_HOURS,
-            f"{fa} in {hours:.2f} h",
+            f"{fa} in {hours:.2f} h" + (f" ({stalled} at logger stalls)" if stalled else ""),
         )
         for attack, within in DELAY_TARGETS_S.items():
             cell = row[attack]
@@ -811,7 +855,8 @@ def markdown_report(
         "Each drive of a car in turn commissions the profile (`learn/commission.py`: the online "
         "learner on the drive, every fix trusted"
         + (
-            ", then the fix stamps' timing noise and `calibrate`'s noise figures on its first 600 s"
+            ", then the fix stamps' timing noise and `calibrate`'s noise figures on the 600 s "
+            "of it that turn most"
             if settings.noise
             else ", then the fix stamps' timing noise; the other noise figures kept"
         )
@@ -821,7 +866,12 @@ def markdown_report(
         "the rotations: **the same drives reused**, each once per profile commissioned "
         "elsewhere.",
         "",
-        f"False alarms: the clean replay of each whole drive. Attacks: cut into the recorded "
+        "False alarms: the clean replay of each whole drive; those raised at a logger stall "
+        f"(both logs silent {STALL_GAP_S:g} s or more, the recorded fixes over the "
+        f"{STALL_LEAD_S:g} s before it moving at under {STALL_SPEED_SHARE:g} of the wheels' "
+        "speed: the recorded GPS disagreeing with the car, which no detector can tell from a "
+        "freeze) are counted, and shown apart too. "
+        f"Attacks: cut into the recorded "
         f"fixes at one onset per {settings.every_s:g} s stretch where the car moves "
         f"(CAN >= {settings.moving_mps:g} m/s, no logger gap near), from {settings.lead_s:g} s "
         f"in; each case replays a window, {settings.lead_s:g} s before its onset to "
@@ -888,9 +938,9 @@ def _false_alarm_table(summary: Sequence[dict[str, Any]]) -> list[str]:
     lines = [
         "### False alarms (clean replays): in sample | out of sample",
         "",
-        "| profile | detector | hours | false alarms | per hour | time in alarm | longest "
-        "| trusted again after (median, max; never) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| profile | detector | hours | false alarms | at logger stalls | per hour "
+        "| time in alarm | longest | trusted again after (median, max; never) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
 
     def side(r: dict[str, Any] | None, key: str) -> str:
@@ -919,7 +969,14 @@ def _false_alarm_table(summary: Sequence[dict[str, Any]]) -> list[str]:
     for profile, detector, inn, out in _pair(summary):
         cells = [
             f"{side(inn, k)} \\| {side(out, k)}"
-            for k in ("hours", "false_alarms", "per_hour", "alarm_s", "longest_alarm_s")
+            for k in (
+                "hours",
+                "false_alarms",
+                "at_logger_stalls",
+                "per_hour",
+                "alarm_s",
+                "longest_alarm_s",
+            )
         ]
         lines.append(
             f"| {_profile_name(profile)} | {detector} | "
@@ -1008,16 +1065,16 @@ def _per_drive_table(report: CarReport) -> list[str]:
     lines = [
         "### Per drive (clean replays)",
         "",
-        "| drive | profile | sample | detector | false alarms | time in alarm "
+        "| drive | profile | sample | detector | false alarms | at logger stalls | time in alarm "
         "| trusted again after |",
-        "|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in report.clean:
         profile = "spec sheet" if r.profile == "spec" else f"commissioned on {r.commissioned_on}"
         again = ", ".join("never" if a is None else f"{a:.0f} s" for a in r.trusted_again_s)
         lines.append(
             f"| {r.drive} | {profile} | {r.sample} | {r.detector} | {r.false_alarms} | "
-            f"{r.alarm_s:.0f} s | {again or '—'} |"
+            f"{r.at_logger_stall} | {r.alarm_s:.0f} s | {again or '—'} |"
         )
     return lines
 
