@@ -9,14 +9,17 @@ from dataclasses import replace
 
 import pytest
 
+from canspoofd.learn import noise_estimation
 from canspoofd.learn.noise_estimation import (
     FIGURES,
     SEARCH_CAN_PERIOD_S,
     TURNING_STEP_S,
+    Likelihood,
     estimate_noise,
     held_at,
     likelihood,
     one_per_correlation_time,
+    scan_values,
     turning_stretch,
 )
 from canspoofd.model.profile import EstimatorConfig, load_profile
@@ -97,6 +100,27 @@ def test_the_search_takes_the_stretch_that_turns_most():
     straight = turning_stretch(_straight_then_turning(math.inf, 1200.0), 300.0)
     assert straight.fixes[0].time == 0.0 and straight.fixes[-1].time < 300.0
     assert turning_stretch(drive, 1e6) is drive
+
+
+def test_a_figure_left_in_a_lower_mode_is_found_by_the_scan(profile, monkeypatch):
+    """log L in closed form, falling gently from the floor of the error in turns and peaking at
+    0.3 (as one IDF drive's does): the local search from 0.05 runs down to the floor, leaves the
+    figure unidentified, and the scan of its range starts it again near the peak."""
+    peak_u = math.log(0.3)
+
+    def log_l(drive_profile, _drive, _method="kinematic"):
+        u = math.log(drive_profile.estimator.yaw_model_rel)
+        value = 300.0 * math.exp(-((u - peak_u) ** 2) / 0.18) - 10.0 * u
+        return Likelihood(value, 100, 100, 2.0)
+
+    monkeypatch.setattr(noise_estimation, "likelihood", log_l)
+    drive = _straight_then_turning(0.0, 200.0)
+    result = estimate_noise(profile, drive, figures=("yaw_model_rel",))
+    assert result.identified == ("yaw_model_rel",)
+    assert abs(math.log(result.figures["yaw_model_rel"]) - peak_u) < math.log(2.0) / 4.0
+    # A bound is not scanned to: there a figure is only bounded.
+    lo, hi = FIGURES["yaw_model_rel"]
+    assert scan_values("yaw_model_rel")[0] == lo and scan_values("yaw_model_rel")[-1] == hi
 
 
 def test_the_white_noise_is_found_within_its_stated_sigma_of_the_truth(profile, drive_at):

@@ -28,8 +28,12 @@ whether halved or doubled is held at the profile's value at once, not walked to 
 A figure it does not pin down (a straight highway says nothing of the error in turns; a figure
 at the floor of its range is only bounded) is kept at the profile's value: one where halving or
 doubling it costs less than ``IDENTIFIED_LR`` (chi-square(1) at 95 %, halved) per fix's worth
-of evidence. The standard error of ln(figure)
-is that of the likelihood divided by the innovations per fix:
+of evidence. The search is local, and log L need not be concave (on one IDF drive it falls
+along the error in turns from 0.025 to 0.1 and rises past 0.2): so a figure left unidentified
+that log L still sees is scanned once over its range by factors of ``SCAN_FACTOR``, and the
+search starts again from the best point inside the range that beats the estimate by the bar,
+kept if it identifies the figure there.
+The standard error of ln(figure) is that of the likelihood divided by the innovations per fix:
 
     sigma_u = sqrt(n_per_fix / -L''),   L'' = (L(+h) + L(-h) - 2 L(0)) / h^2
 
@@ -74,6 +78,8 @@ PROBE = math.log(2.0)
 CONVERGED_U = math.log(2.0) / 8.0
 MAX_STEP_U = 2.0 * PROBE
 MAX_PASSES = 8
+# The scan of a figure left unidentified (estimate_noise): two probes' worth per step.
+SCAN_FACTOR = 4.0
 IDENTIFIED_LR = 3.84 / 2.0
 MIN_FIXES = 30
 # Ten minutes of fixes: about 600 innovations' worth of fixes at 1 Hz, 3,000 with the bank.
@@ -318,38 +324,68 @@ def estimate_noise(
             f"estimating the noise needs at least {MIN_FIXES} (a few minutes' drive)"
         )
 
-    free, best = tuple(figures), dict(prior)
-    converged = False
-    for _ in range(MAX_PASSES):
-        here = at(best)
-        per_fix = here.innovations / here.fixes
-        probes = {name: probe(best, name) for name in free}
-        # A figure the drive barely sees here is held at the profile's value from now on.
-        flat = [k for k in free if probes[k].flat(per_fix)]
-        free = tuple(k for k in free if k not in flat)
-        if any(best[k] != prior[k] for k in flat):
-            best = dict(best, **{k: prior[k] for k in flat})
-            continue  # the other figures' probes were taken at a point left
-        steps = {name: probes[name].step_u() for name in free}
-        # A step under half its figure's standard error is one the drive cannot tell from none.
-        trial = None
-        if any(abs(du) > probes[name].resolution_u(per_fix) for name, du in steps.items()):
-            trial = newton_step(best, steps)
-        if trial is not None:
-            best = trial
+    def search(
+        origin: dict[str, float],
+    ) -> tuple[dict[str, float], tuple[str, ...], dict[str, _Probe], float]:
+        """Newton passes from ``origin``: the figures, those identified, their last probes and
+        the innovations per fix there. A figure the drive does not pin down keeps its value in
+        ``origin``."""
+        free, best = tuple(figures), dict(origin)
+        converged = False
+        for _ in range(MAX_PASSES):
+            here = at(best)
+            per_fix = here.innovations / here.fixes
+            probes = {name: probe(best, name) for name in free}
+            # A figure the drive barely sees here is held where the search began from now on.
+            flat = [k for k in free if probes[k].flat(per_fix)]
+            free = tuple(k for k in free if k not in flat)
+            if any(best[k] != origin[k] for k in flat):
+                best = dict(best, **{k: origin[k] for k in flat})
+                continue  # the other figures' probes were taken at a point left
+            steps = {name: probes[name].step_u() for name in free}
+            # A step under half its figure's standard error is one the drive cannot tell from none.
+            trial = None
+            if any(abs(du) > probes[name].resolution_u(per_fix) for name, du in steps.items()):
+                trial = newton_step(best, steps)
+            if trial is not None:
+                best = trial
+                continue
+            kept = tuple(k for k in free if probes[k].evidence(per_fix) >= IDENTIFIED_LR)
+            if kept == free:
+                converged = True
+                break
+            free = kept
+            best = {k: (best[k] if k in free else origin[k]) for k in figures}
+        if not converged:
+            here = at(best)
+            per_fix = here.innovations / here.fixes
+            probes = {name: probe(best, name) for name in free}
+            free = tuple(k for k in free if probes[k].evidence(per_fix) >= IDENTIFIED_LR)
+            best = {k: (best[k] if k in free else origin[k]) for k in figures}
+        return best, free, probes, per_fix
+
+    best, free, probes, per_fix = search(prior)
+    # A figure left unidentified that log L still sees (halving or doubling it moves log L by the
+    # bar) may sit in a lower mode of a log L that is not concave, which a local search cannot
+    # leave (on one IDF drive the error in turns: log L falls from 0.025 to 0.1 and rises past
+    # 0.2). Its range is scanned once by factors of SCAN_FACTOR, the others as found, and the
+    # search starts again from the best point inside it that beats the estimate by the bar. That
+    # search is kept only if it identifies the figure: a figure merely moved along a slope (a
+    # receiver's noise that a minute of highway cannot bound from below) stays where the first
+    # search left it, the profile's value.
+    restart, top, scanned = None, at(best).log_likelihood + IDENTIFIED_LR * per_fix, ""
+    for name in figures:
+        if name in free or probe(best, name).flat(per_fix):
             continue
-        kept = tuple(k for k in free if probes[k].evidence(per_fix) >= IDENTIFIED_LR)
-        if kept == free:
-            converged = True
-            break
-        free = kept
-        best = {k: (best[k] if k in free else prior[k]) for k in figures}
-    if not converged:
-        here = at(best)
-        per_fix = here.innovations / here.fixes
-        probes = {name: probe(best, name) for name in free}
-        free = tuple(k for k in free if probes[k].evidence(per_fix) >= IDENTIFIED_LR)
-        best = {k: (best[k] if k in free else prior[k]) for k in figures}
+        # Inside the range only: at a bound a figure is bounded, not identified (_Probe.evidence).
+        for value in scan_values(name)[1:-1]:
+            trial = dict(best, **{name: value})
+            if at(trial).log_likelihood > top:
+                restart, top, scanned = trial, at(trial).log_likelihood, name
+    if restart is not None:
+        found = search(restart)
+        if scanned in found[1] and at(found[0]).log_likelihood > at(best).log_likelihood:
+            best, free, probes, per_fix = found
     return NoiseEstimate(
         {k: _round(v) for k, v in best.items()},
         free,
@@ -362,6 +398,15 @@ def estimate_noise(
         can_period_s=can_period_s,
         stamps=stamps,
     )
+
+
+def scan_values(name: str) -> list[float]:
+    """A figure's range by factors of ``SCAN_FACTOR`` from its floor, and its ceiling."""
+    lo, hi = FIGURES[name]
+    out = [lo]
+    while out[-1] * SCAN_FACTOR < hi:
+        out.append(out[-1] * SCAN_FACTOR)
+    return [*out, hi]
 
 
 def _span(drive: Drive) -> float:
