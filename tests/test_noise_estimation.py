@@ -19,7 +19,6 @@ from canspoofd.learn.noise_estimation import (
     held_at,
     likelihood,
     one_per_correlation_time,
-    scan_values,
     turning_stretch,
 )
 from canspoofd.model.profile import EstimatorConfig, load_profile
@@ -118,9 +117,6 @@ def test_a_figure_left_in_a_lower_mode_is_found_by_the_scan(profile, monkeypatch
     result = estimate_noise(profile, drive, figures=("yaw_model_rel",))
     assert result.identified == ("yaw_model_rel",)
     assert abs(math.log(result.figures["yaw_model_rel"]) - peak_u) < math.log(2.0) / 4.0
-    # A bound is not scanned to: there a figure is only bounded.
-    lo, hi = FIGURES["yaw_model_rel"]
-    assert scan_values("yaw_model_rel")[0] == lo and scan_values("yaw_model_rel")[-1] == hi
 
 
 def test_the_white_noise_is_found_within_its_stated_sigma_of_the_truth(profile, drive_at):

@@ -78,6 +78,8 @@ DELAY_TARGETS_S: dict[AttackName, float] = {
     "drift": 15.0,
 }
 TARGET_CLEAN_HOURS = 5.0
+TARGET_TRUSTED_AGAIN_S = 60.0
+TARGET_FALLBACK_M = 15.0
 # A logger stall (logger_stalls): both logs silent at least this long, the fixes falling silent
 # within STALL_FIX_LAG_S of the CAN, and the recorded fixes over the STALL_LEAD_S before it moving
 # at under STALL_SPEED_SHARE of the wheels' speed.
@@ -85,8 +87,6 @@ STALL_GAP_S = 5.0
 STALL_FIX_LAG_S = 1.5
 STALL_LEAD_S = 3.0
 STALL_SPEED_SHARE = 0.5
-TARGET_TRUSTED_AGAIN_S = 60.0
-TARGET_FALLBACK_M = 15.0
 
 
 @dataclass(frozen=True, slots=True)
