@@ -119,6 +119,34 @@ def test_a_figure_left_in_a_lower_mode_is_found_by_the_scan(profile, monkeypatch
     assert abs(math.log(result.figures["yaw_model_rel"]) - peak_u) < math.log(2.0) / 4.0
 
 
+def test_a_scan_whose_figure_runs_to_its_bound_costs_no_whole_search(profile, monkeypatch):
+    """log L in closed form: the white noise peaks at 0.8 m, and the error in turns falls from
+    0.05 to its floor but climbs steeply past 0.2 to its ceiling. The scan finds 0.32 better,
+    the search along that figure alone runs to the ceiling, where it is bounded, not identified:
+    the restart is dropped without a replay that moves the white noise."""
+    replayed: list[tuple[float, float]] = []
+
+    def log_l(drive_profile, _drive, _method="kinematic"):
+        white, yaw = (
+            drive_profile.estimator.gps_white_sigma_m,
+            drive_profile.estimator.yaw_model_rel,
+        )
+        replayed.append((white, yaw))
+        u = math.log(yaw)
+        value = -50.0 * math.log(white / 0.8) ** 2 - 10.0 * u + 400.0 * max(0.0, u - math.log(0.2))
+        return Likelihood(value, 100, 100, 2.0)
+
+    monkeypatch.setattr(noise_estimation, "likelihood", log_l)
+    drive = _straight_then_turning(0.0, 200.0)
+    result = estimate_noise(profile, drive, figures=("gps_white_sigma_m", "yaw_model_rel"))
+    assert result.identified == ("gps_white_sigma_m",)
+    assert result.figures["yaw_model_rel"] == profile.estimator.yaw_model_rel
+    white = result.figures["gps_white_sigma_m"]
+    assert abs(math.log(white / 0.8)) < 0.05
+    restarted = [w for w, yaw in replayed if yaw > 0.2]
+    assert restarted and all(w == pytest.approx(white, rel=1e-3) for w in restarted)
+
+
 def test_the_white_noise_is_found_within_its_stated_sigma_of_the_truth(profile, drive_at):
     """Three times the simulator's receiver (white 1.2 m, bias 3.6 m), the bias given: the
     Newton search lands within 3 of its stated sigmas of the true white noise, on the drive

@@ -31,8 +31,9 @@ doubling it costs less than ``IDENTIFIED_LR`` (chi-square(1) at 95 %, halved) pe
 of evidence. The search is local, and log L need not be concave (on one IDF drive it falls
 along the error in turns from 0.025 to 0.1 and rises past 0.2): so a figure left unidentified
 that log L still sees is scanned once over its range by factors of ``SCAN_FACTOR``, and the
-search starts again from the best point inside the range that beats the estimate by the bar,
-kept if it identifies the figure there.
+search starts again from the best point inside the range that beats the estimate by the bar:
+along that figure alone first (the others held), over all of them only where that identifies it,
+and kept if the whole search identifies the figure too.
 The standard error of ln(figure) is that of the likelihood divided by the innovations per fix:
 
     sigma_u = sqrt(n_per_fix / -L''),   L'' = (L(+h) + L(-h) - 2 L(0)) / h^2
@@ -325,12 +326,12 @@ def estimate_noise(
         )
 
     def search(
-        origin: dict[str, float],
+        origin: dict[str, float], searching: tuple[str, ...] = figures
     ) -> tuple[dict[str, float], tuple[str, ...], dict[str, _Probe], float]:
-        """Newton passes from ``origin``: the figures, those identified, their last probes and
-        the innovations per fix there. A figure the drive does not pin down keeps its value in
-        ``origin``."""
-        free, best = tuple(figures), dict(origin)
+        """Newton passes from ``origin`` over the figures ``searching`` (the others held): the
+        figures, those identified, their last probes and the innovations per fix there. A figure
+        the drive does not pin down keeps its value in ``origin``."""
+        free, best = tuple(searching), dict(origin)
         converged = False
         for _ in range(MAX_PASSES):
             here = at(best)
@@ -383,9 +384,13 @@ def estimate_noise(
             if at(trial).log_likelihood > top:
                 restart, top, scanned = trial, at(trial).log_likelihood, name
     if restart is not None:
-        found = search(restart)
-        if scanned in found[1] and at(found[0]).log_likelihood > at(best).log_likelihood:
-            best, free, probes, per_fix = found
+        # The scanned figure alone first, the others held: where it is not identified even so,
+        # the restart is dropped for a few replays rather than a whole search's 40.
+        alone = search(restart, (scanned,))
+        if scanned in alone[1]:
+            found = search(alone[0])
+            if scanned in found[1] and at(found[0]).log_likelihood > at(best).log_likelihood:
+                best, free, probes, per_fix = found
     return NoiseEstimate(
         {k: _round(v) for k, v in best.items()},
         free,
