@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 
 from canspoofd.core.estimator.ekf import (
+    BANK_MAX_HEADING_SIGMA_RAD,
+    BANK_MIN_AGE_S,
     QZ,
     RESOLUTION_TAU_S,
     REVERSE_TAU_S,
@@ -402,3 +404,38 @@ def test_a_car_that_has_not_stopped_is_not_reversing():
         runs.append(run.P[X, X] - before)
     rolling, stopped = runs
     assert stopped - rolling == pytest.approx((2.0 * 1.5) ** 2 * REVERSE_TAU_S * 2.0, rel=0.01)
+
+
+@pytest.mark.parametrize("keep", [False, True])
+def test_a_run_past_the_heading_cap_is_dropped_for_good_unless_kept(keep):
+    """A bank run whose heading sigma passes BANK_MAX_HEADING_SIGMA_RAD at a fix is not tested;
+    in detection it is dropped there, and does not come back when its heading variance falls,
+    while the spawning clock goes on; the noise estimate's bank keeps it."""
+    est = Estimator(MODEL, CFG, keep_untested_runs=keep)
+    straight_fixes(est, offset_rad=0.0, seconds=35.0)
+    t = est.filter.time + 0.2
+    assessed = [
+        run for run, born in zip(est.bank, est._spawned, strict=True) if t - born >= BANK_MIN_AGE_S
+    ]
+    assert len(assessed) >= 2
+    oldest = assessed[0]
+    oldest.P[TH, TH] = (1.5 * BANK_MAX_HEADING_SIGMA_RAD) ** 2
+    a = est.assess(GpsMeasurement(t, 15.0 * t, 0.0, 15.0, 90.0, 1.0, 0.2))
+    # The run is assessed at this fix either way (its innovation is in the assessment), but not
+    # tested: the horizon test is the other runs'.
+    assert a is not None and len(a.bank) == len(assessed)
+    assert a.looks["horizon"] == len(assessed) - 1
+    assert (oldest in est.bank) is keep
+    est.accept(t)
+    oldest.P[TH, TH] = 0.0  # were it still in the bank, it would be tested again
+    spawned = list(est._spawned)
+    for i in range(1, 1201):  # 12 s more of the same road, a fix every 0.2 s
+        now = round(t + i * 0.01, 6)
+        est.feed_speed(now, 15.0)
+        est.feed_steering(now, 0.0)
+        if i % 20 == 0:
+            fix = GpsMeasurement(now, 15.0 * now, 0.0, 15.0, 90.0, 1.0, 0.2)
+            if est.assess(fix) is not None:
+                est.accept(now)
+    assert (oldest in est.bank) is keep
+    assert est._spawned[-1] > spawned[-1]

@@ -122,6 +122,37 @@ def test_the_deferred_bank_gives_the_events_of_a_bank_stepped_on_every_sample(na
     assert any('"spoofing_detected"' in line for line in deferred) == (name == "attack_drift")
 
 
+@pytest.mark.parametrize(
+    "name", [pytest.param("attack_turn", marks=pytest.mark.slow), "clean_highway"]
+)
+def test_runs_past_the_heading_cap_are_dropped_and_fewer_step(name):
+    """A run whose heading is past BANK_MAX_HEADING_SIGMA_RAD is dropped, and fewer runs step.
+    On these drives none would have come back under it, so the events are those of a bank that
+    keeps every run to the end of its age (the noise estimate's)."""
+    fixture = find_fixture(name, FIXTURES)
+    profile = load_profile(fixture.profile_path)
+
+    def run(keep: bool) -> tuple[list[str], int]:
+        runs = 0
+
+        def count(_a: object, _v: object) -> None:
+            nonlocal runs
+            runs += len(engine.pipeline.estimator._bank)  # type: ignore[attr-defined]
+
+        engine = Engine(
+            profile=profile,
+            decoder=FrameDecoder(profile),
+            detector_name="consistency",
+            on_assessment=count,
+            keep_untested_runs=keep,
+        )
+        return [e.to_json() for e in replay(engine, fixture.can_log, fixture.nmea)], runs
+
+    (kept, kept_runs), (dropped, dropped_runs) = run(True), run(False)
+    assert dropped == kept
+    assert dropped_runs < kept_runs
+
+
 def test_the_bank_holds_a_bounded_backlog_while_no_fix_comes():
     fixture = find_fixture("clean_urban", FIXTURES)
     profile = load_profile(fixture.profile_path)

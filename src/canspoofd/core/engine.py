@@ -145,6 +145,7 @@ def build_pipeline(
     consecutive: int | None = None,
     p_false: float | None = None,
     on_assessment: AssessmentHook | None = None,
+    keep_untested_runs: bool = False,
 ) -> Pipeline:
     """The pipeline ``detector`` names, on ``method``'s motion model; the paper's reads its dead
     reckoning from ``integrator``, which the engine feeds (for the estimator's, which keeps its
@@ -152,7 +153,7 @@ def build_pipeline(
 
     ``threshold_m`` and ``consecutive`` override the paper's rule, ``p_false`` the consistency
     tests' false-alarm rate (0 trusts every fix); ``on_assessment`` sees every fix the estimator
-    tested.
+    tested, and with ``keep_untested_runs`` every run of its bank in it (the noise estimate's).
     """
     if detector == "consistency":
         consistency = ConsistencyDetector(
@@ -163,7 +164,9 @@ def build_pipeline(
         # The estimator's runs are its dead reckoning: the integrator is then the CAN clock only.
         integrator.track_pose = False
         model = build_model(profile, method)
-        return EstimatorPipeline(model, profile, consistency, on_assessment)
+        return EstimatorPipeline(
+            model, profile, consistency, on_assessment, keep_untested_runs=keep_untested_runs
+        )
     if detector != "paper":
         raise ValueError(f"unknown detector {detector!r}: choose one of {', '.join(DETECTORS)}")
     cfg = profile.paper
@@ -224,6 +227,9 @@ class Engine:
     p_false: float | None = None  # the consistency tests' false-alarm rate; 0 trusts every fix
     on_reject: RejectHook | None = None
     on_assessment: AssessmentHook | None = None
+    # The estimator's bank keeps the runs it no longer tests (their heading past 5 degrees): the
+    # noise estimate scores every run; detection drops them (core/estimator/ekf.py).
+    keep_untested_runs: bool = False
     # Online calibration while GPS is trusted: what it learns drives the dead reckoning at once,
     # and persists (the daemon's state file) for the next start.
     learner: OnlineCalibrator | None = None
@@ -247,6 +253,7 @@ class Engine:
             consecutive=self.consecutive,
             p_false=self.p_false,
             on_assessment=self._assessed,
+            keep_untested_runs=self.keep_untested_runs,
         )
         self.parser = NmeaParser()
         self.frame: LocalFrame | None = None

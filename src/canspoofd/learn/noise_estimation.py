@@ -229,6 +229,7 @@ def likelihood(profile: VehicleProfile, drive: Drive, method: Method = "kinemati
             detector_name="consistency",
             p_false=0.0,
             on_assessment=collect,
+            keep_untested_runs=True,
         ),
         one_per_correlation_time(drive, profile.estimator.gps_noise_tau_s),
     )

@@ -609,7 +609,9 @@ BANK_SPAWN_S = 10.0
 BANK_MAX_AGE_S = 60.0
 BANK_MIN_AGE_S = 10.0
 # Past this heading uncertainty a run's error is an arc, not the line its covariance describes:
-# its chi-square no longer means anything, so it is not tested.
+# its chi-square no longer means anything, so it is not tested. Nor is it again, but for the noise
+# estimate, which scores every run: its heading variance may fall back (a turn and the turn back
+# cancel the gain's share), but its position's went through the arc; so it is dropped.
 BANK_MAX_HEADING_SIGMA_RAD = math.radians(5.0)
 # How far apart, and how close in time, two fixes must be for their bearing to say the heading.
 INIT_CHORD_M = 10.0
@@ -658,8 +660,13 @@ class Estimator:
     adopts the probation run as the filter (``adopt_probation``).
     """
 
-    def __init__(self, model: Motion, cfg: EstimatorConfig) -> None:
+    def __init__(
+        self, model: Motion, cfg: EstimatorConfig, *, keep_untested_runs: bool = False
+    ) -> None:
         self.model, self.cfg = model, cfg
+        # Keep the bank's runs past BANK_MAX_HEADING_SIGMA_RAD to the end of their age, and put
+        # them in the assessment: the noise estimate scores them (learn/noise_estimation.py).
+        self.keep_untested_runs = keep_untested_runs
         self._filter: DeadReckoner | None = None
         self._probation: DeadReckoner | None = None
         self._bank: list[DeadReckoner] = []
@@ -667,6 +674,8 @@ class Estimator:
         # run one loop (DeadReckoner.follow) where each input alone would cost one each.
         self._backlog: list[CanInput] = []
         self._spawned: list[float] = []
+        # When the latest run was spawned, dropped or not: the bank's spawning clock.
+        self._last_spawn: float | None = None
         self._first: GpsMeasurement | None = None
         self._pending: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._inputs: tuple[float | None, float | None, float | None, float | None] = (
@@ -722,6 +731,7 @@ class Estimator:
             None,
             None,
         )
+        self._last_spawn = None
         self._backlog = []
         self.probation = None
 
@@ -804,13 +814,18 @@ class Estimator:
             noise.append(np.array([[var]]))
         bank: list[Innovation] = []
         tested: list[Innovation] = []
-        for run, born in zip(self.bank, self._spawned, strict=True):
+        untestable: list[int] = []
+        for i, (run, born) in enumerate(zip(self.bank, self._spawned, strict=True)):
             if m.time - born < BANK_MIN_AGE_S:
                 continue
             rr, _, _, ss = run.position_innovation(m)
             bank.append(Innovation(nis(rr, ss), 2, tuple(rr), log_det(ss)))
             if run.P[TH, TH] <= BANK_MAX_HEADING_SIGMA_RAD**2:
                 tested.append(bank[-1])
+            elif not self.keep_untested_runs:
+                untestable.append(i)
+        for i in reversed(untestable):
+            del self._bank[i], self._spawned[i]
         looks_by_test = dict.fromkeys(innovations, 1)
         if tested:
             innovations["horizon"] = max(tested, key=lambda inn: inn.nis)
@@ -849,9 +864,10 @@ class Estimator:
         ]
         self._bank = [run for run, _ in keep]
         self._spawned = [born for _, born in keep]
-        if not self._spawned or time - self._spawned[-1] >= BANK_SPAWN_S:
+        if self._last_spawn is None or time - self._last_spawn >= BANK_SPAWN_S:
             self._bank.append(self.filter.copy())
             self._spawned.append(time)
+            self._last_spawn = time
 
     def reject(self) -> None:
         self._pending = None

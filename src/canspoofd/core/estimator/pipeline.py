@@ -136,8 +136,10 @@ class EstimatorPipeline:
         profile: VehicleProfile,
         detector: ConsistencyDetector,
         on_assessment: AssessmentHook | None = None,
+        *,
+        keep_untested_runs: bool = False,
     ) -> None:
-        self.estimator = Estimator(model, profile.priors)
+        self.estimator = Estimator(model, profile.priors, keep_untested_runs=keep_untested_runs)
         self.detector = detector
         self.clock = ReceiverClockTest()
         self.speed_scale = profile.speed_scale
