@@ -17,6 +17,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 import canspoofd.core.estimator.ekf as ekf
+import canspoofd.sources.logs as logs
 from canspoofd.core.decode import FrameDecoder
 from canspoofd.core.engine import Engine
 from canspoofd.core.estimator.ekf import (
@@ -38,6 +39,7 @@ from canspoofd.sources.logs import (
     SentenceRecord,
     SetAside,
     _checked_clock,
+    _Clock,
     _numbered_lines,
 )
 from conftest import FIXTURES, PROFILES
@@ -261,9 +263,27 @@ def test_frames_set_aside_are_the_frames_refused_one_by_one(lines, garbage_first
     )
 
 
+def test_a_log_of_more_ids_than_the_reader_remembers_is_read_the_same(monkeypatch):
+    """The line reader remembers whether an ID is refused for REFUSED_IDS_KEPT IDs, and forgets
+    them all past it (a hostile log may carry every 29-bit ID): the records are the same."""
+    text = [f"({100.0 + i * 0.001:.6f}) can0 {0x200 + i % 7:03X}#0011" for i in range(50)]
+    text.insert(20, "(100.020500) can0 100#0011")  # one the profile keeps, between them
+
+    def keep(frame_id: int, extended: bool) -> bool:
+        return (frame_id, extended) in _KEPT
+
+    remembered = read_candump_lines(text, keep)
+    monkeypatch.setattr(logs, "REFUSED_IDS_KEPT", 3)
+    forgetting = read_candump_lines(text, keep)
+    assert forgetting == remembered
+    assert sum(r.count for r in forgetting if isinstance(r, SetAside)) >= 45
+
+
 def read_candump_lines(lines: list[str], keep: Keep | None) -> list[object]:
-    """What read_candump makes of these lines, from memory."""
-    return list(_checked_clock(_numbered_lines(lines, keep), keep))
+    """What read_candump makes of these lines, from memory: the line reader counts the refused
+    frames on the clock's common path into the clock's books, as read_candump has it."""
+    clock = _Clock()
+    return list(_checked_clock(_numbered_lines(lines, keep, clock), keep, clock))
 
 
 def test_unknown_frames_at_once_are_counted_as_one_at_a_time():

@@ -96,11 +96,32 @@ _CANDUMP = re.compile(
     r"(?:\s+[RT])?$"
 )
 
+# The lines _numbered_lines may count without a record: _CANDUMP's, their stamps at or after 0.
+# It remembers for this many ID texts whether their data frames are refused (a bus has a hundred).
+REFUSED_IDS_KEPT = 4096
+_CANDUMP_COMMON = re.compile(
+    r"^\((\d+(?:\.\d+)?)\)\s+\S+\s+([0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})#(R\d?|[0-9A-Fa-f]*)"
+    r"(?:\s+[RT])?$"
+)
+
 # A record before its clock is checked: (line number, text for a BadLine, record).
 # A data frame the reader's ``keep`` refused, parsed only as far as its checks and its stamp:
 # (stamp, the whole line). Off the clock's common path it is parsed in full after all.
 _Refused = tuple[float, str]
 _Numbered = tuple[int, str, FrameRecord | BadLine | _Refused]
+
+
+class _Clock:
+    """The running time ``_checked_clock`` keeps, and its run of refused frames not yet handed
+    over: shared with ``_numbered_lines``, which counts a refused frame on the common path itself
+    rather than hand it over, as ``_checked_clock`` would have counted it."""
+
+    __slots__ = ("aside", "aside_time", "pending", "running")
+
+    def __init__(self) -> None:
+        self.running: float | None = None
+        self.pending: tuple[int, str, FrameRecord] | None = None  # a jump, waiting for the next
+        self.aside, self.aside_time = 0, 0.0
 
 
 def open_text_log(path: Path) -> TextIO:
@@ -128,7 +149,8 @@ def read_candump(
     except OSError as exc:
         raise SourceError(f"cannot open CAN log {path}: {exc.strerror}") from None
     with handle:
-        yield from _checked_clock(_numbered_lines(handle, keep), keep)
+        clock = _Clock()
+        yield from _checked_clock(_numbered_lines(handle, keep, clock), keep, clock)
 
 
 # How far into each end of a log ``candump_span`` looks for a stamped line.
@@ -159,16 +181,71 @@ def candump_span(path: str | Path) -> tuple[float, float] | None:
     return (first[0], last[-1]) if first and last and last[-1] >= first[0] else None
 
 
-def _numbered_lines(lines: Iterable[str], keep: Keep | None = None) -> Iterator[_Numbered]:
+def _numbered_lines(
+    lines: Iterable[str], keep: Keep | None = None, clock: _Clock | None = None
+) -> Iterator[_Numbered]:
+    """Each non-empty line parsed. With ``clock`` (``_checked_clock``'s), a data frame ``keep``
+    refuses whose stamp is on the clock's common path is counted into it instead: the same checks
+    as ``_parse_candump``'s and the clock's, without a record or a generator step (most of a
+    bus)."""
     line_no = 0
+    common = _CANDUMP_COMMON.match
+    refused_ids: dict[str, bool] = {}  # an ID's text: whether its data frames are refused
+    fast = keep is not None and clock is not None
+    c = clock if clock is not None else _Clock()
+    kept: Keep = keep if keep is not None else lambda _id, _extended: True
+    # The clock's books in locals between two records: _checked_clock reads and writes them only
+    # while this generator waits at its yield.
+    running, aside, aside_time = c.running, c.aside, c.aside_time
     try:
         for line_no, line in enumerate(lines, 1):
             text = line.strip()
-            if text:
-                yield line_no, text[:80], _parse_candump(text, line_no, keep)
+            if not text:
+                continue
+            if fast and running is not None and c.pending is None:
+                found = common(text)
+                if found is not None:
+                    stamp, id_text, payload = found.groups()
+                    refused = refused_ids.get(id_text)
+                    if refused is None:
+                        if len(refused_ids) >= REFUSED_IDS_KEPT:  # a hostile log's every ID
+                            refused_ids.clear()
+                        refused = refused_ids[id_text] = _refused_id(id_text, kept)
+                    # _parse_candump's payload checks: an even number of hex digits, at most 16,
+                    # or a remote request.
+                    if (
+                        refused
+                        and len(payload) <= 16
+                        and (not len(payload) % 2 or payload[:1] == "R")
+                    ):
+                        time = float(stamp)  # digits: finite, at or after 0
+                        if time - running <= MAX_UNCONFIRMED_JUMP_S:
+                            if time > running:
+                                running = time
+                            if not aside:
+                                aside_time = time
+                            aside += 1
+                            continue
+            c.running, c.aside, c.aside_time = running, aside, aside_time
+            yield line_no, text[:80], _parse_candump(text, line_no, keep)
+            running, aside, aside_time = c.running, c.aside, c.aside_time
+        c.running, c.aside, c.aside_time = running, aside, aside_time
     except (OSError, EOFError) as exc:  # gzip: a bad or cut-short stream, found as it is read
+        c.running, c.aside, c.aside_time = running, aside, aside_time
         text = f"compressed log ends early: {exc}"[:80]
         yield line_no + 1, text, BadLine(None, "can", line_no + 1, text, "truncated")
+
+
+def _refused_id(id_text: str, keep: Keep) -> bool:
+    """Whether ``_parse_candump`` leaves a data frame of this ID unparsed: in range, not an error
+    frame, and refused by ``keep``."""
+    can_id = int(id_text, 16)
+    eight_digits = len(id_text) == 8
+    if can_id > (CAN_ERR_FLAG | CAN_EFF_MASK if eight_digits else CAN_SFF_MASK):
+        return False
+    if eight_digits and can_id & CAN_ERR_FLAG:
+        return False
+    return not keep(can_id & CAN_EFF_MASK, eight_digits)
 
 
 def _parse_candump(
@@ -203,7 +280,7 @@ def _parse_candump(
 
 
 def _checked_clock(
-    records: Iterable[_Numbered], keep: Keep | None = None
+    records: Iterable[_Numbered], keep: Keep | None = None, clock: _Clock | None = None
 ) -> Iterator[FrameRecord | BadLine | SetAside]:
     """Frames whose stamps one hostile line cannot push off the log's clock; one record per input.
 
@@ -219,86 +296,91 @@ def _checked_clock(
 
     A frame on the common path that ``keep`` refuses (a data frame of an ID nobody decodes) is
     counted instead of handed over, and the count goes out as one SetAside before the next record.
+    ``clock`` holds the running time and that count: ``_numbered_lines`` counts such frames into
+    it itself when given it.
     """
-    running: float | None = None
-    pending: tuple[int, str, FrameRecord] | None = None  # a jump, waiting for the next frame
+    c = _Clock() if clock is None else clock
     held: list[BadLine] = []  # lines after the pending jump, in file order
 
     def settle(confirmed: bool) -> Iterator[FrameRecord | BadLine]:
-        nonlocal running, pending, held
-        assert pending is not None
-        jump_line, jump_text, jump = pending
+        nonlocal held
+        assert c.pending is not None
+        jump_line, jump_text, jump = c.pending
         if confirmed:
-            running = jump.time
+            c.running = jump.time
             yield jump
         else:
-            yield BadLine(running, "can", jump_line, jump_text, "time_jump")
-        yield from (replace(bad, time=running) for bad in held)
-        pending, held = None, []
+            yield BadLine(c.running, "can", jump_line, jump_text, "time_jump")
+        yield from (replace(bad, time=c.running) for bad in held)
+        c.pending, held = None, []
 
-    aside_time, aside = 0.0, 0  # the run of refused frames not yet handed over
+    def set_aside() -> SetAside:
+        out = SetAside(c.aside_time, c.aside)
+        c.aside = 0
+        return out
+
     for line_no, text, parsed in records:
         if type(parsed) is tuple:
             time = parsed[0]
+            running = c.running
             if (
-                pending is None
+                c.pending is None
                 and running is not None
                 and time >= 0.0
                 and time - running <= MAX_UNCONFIRMED_JUMP_S
             ):
                 if time > running:
-                    running = time
-                if not aside:
-                    aside_time = time
-                aside += 1
+                    c.running = time
+                if not c.aside:
+                    c.aside_time = time
+                c.aside += 1
                 continue
             parsed = _parse_candump(parsed[1], line_no)
         record = cast(FrameRecord | BadLine, parsed)
-        if pending is None and running is not None and type(record) is FrameRecord:
+        running = c.running
+        if c.pending is None and running is not None and type(record) is FrameRecord:
             # The common frame, what the rules below make of it: finite (>= 0, and at most the
             # bound past a finite running time), no jump.
             time = record.time
             if time >= 0.0 and time - running <= MAX_UNCONFIRMED_JUMP_S:
                 if time > running:
-                    running = time
+                    c.running = time
                 if keep is not None and not (
                     record.is_error_frame or keep(record.frame_id, record.is_extended)
                 ):
-                    if not aside:
-                        aside_time = time
-                    aside += 1
+                    if not c.aside:
+                        c.aside_time = time
+                    c.aside += 1
                     continue
-                if aside:
-                    yield SetAside(aside_time, aside)
-                    aside = 0
+                if c.aside:
+                    yield set_aside()
                 yield record
                 continue
-        if aside:
-            yield SetAside(aside_time, aside)
-            aside = 0
+        if c.aside:
+            yield set_aside()
         if isinstance(record, FrameRecord) and not (
             math.isfinite(record.time) and record.time >= 0.0
         ):
             record = BadLine(None, "can", line_no, text, "time_invalid")
         if isinstance(record, BadLine):
-            if pending is None:
-                yield replace(record, time=running)
+            if c.pending is None:
+                yield replace(record, time=c.running)
                 continue
             held.append(record)
             if len(held) >= CAN_LOOKAHEAD_LINES:
-                yield from settle(confirmed=running is None)
+                yield from settle(confirmed=c.running is None)
             continue
-        if pending is not None:
-            yield from settle(confirmed=record.time > pending[2].time - MAX_UNCONFIRMED_JUMP_S)
-        if running is None or record.time - running > MAX_UNCONFIRMED_JUMP_S:
-            pending = (line_no, text, record)
+        if c.pending is not None:
+            yield from settle(confirmed=record.time > c.pending[2].time - MAX_UNCONFIRMED_JUMP_S)
+        if c.running is None or record.time - c.running > MAX_UNCONFIRMED_JUMP_S:
+            c.pending = (line_no, text, record)
             continue
-        running = max(running, record.time)
+        c.running = max(c.running, record.time)
         yield record
-    if aside:
-        yield SetAside(aside_time, aside)
-    if pending is not None:
-        yield from settle(confirmed=running is None)
+    if c.aside:
+        yield set_aside()
+    if c.pending is not None:
+        yield from settle(confirmed=c.running is None)
 
 
 def read_can_log(
