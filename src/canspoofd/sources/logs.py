@@ -267,7 +267,7 @@ def _parse_candump(
         CAN_ERR_FLAG | CAN_EFF_MASK if eight_digits else CAN_SFF_MASK
     ):
         return BadLine(None, "can", line_no, text[:80])
-    if keep is not None and not is_error_frame and not keep(can_id & CAN_EFF_MASK, eight_digits):
+    if keep is not None and _refused_id(id_text, keep):
         return float(stamp), text
     data = b"" if remote else bytes.fromhex(payload)
     return FrameRecord(
