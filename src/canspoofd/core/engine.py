@@ -148,8 +148,7 @@ def build_pipeline(
     keep_untested_runs: bool = False,
 ) -> Pipeline:
     """The pipeline ``detector`` names, on ``method``'s motion model; the paper's reads its dead
-    reckoning from ``integrator``, which the engine feeds (for the estimator's, which keeps its
-    own, the integrator is the CAN clock only).
+    reckoning from ``integrator``, which the engine feeds (``Pipeline.reads_integrator_pose``).
 
     ``threshold_m`` and ``consecutive`` override the paper's rule, ``p_false`` the consistency
     tests' false-alarm rate (0 trusts every fix); ``on_assessment`` sees every fix the estimator
@@ -161,8 +160,6 @@ def build_pipeline(
             spacing_s=profile.estimator.gps_noise_tau_s,
             correlation_s=profile.estimator.innovation_tau_s,
         )
-        # The estimator's runs are its dead reckoning: the integrator is then the CAN clock only.
-        integrator.track_pose = False
         model = build_model(profile, method)
         return EstimatorPipeline(
             model, profile, consistency, on_assessment, keep_untested_runs=keep_untested_runs
@@ -255,6 +252,7 @@ class Engine:
             on_assessment=self._assessed,
             keep_untested_runs=self.keep_untested_runs,
         )
+        self.integrator.track_pose = self.pipeline.reads_integrator_pose
         self.parser = NmeaParser()
         self.frame: LocalFrame | None = None
         self.errors = _ErrorStats()

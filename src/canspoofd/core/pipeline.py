@@ -104,6 +104,10 @@ class FixTest:
 class Pipeline(Protocol):
     """A way of testing GPS against the CAN-driven motion: what the engine calls, and only that."""
 
+    # Whether it reads the engine integrator's pose (the paper's re-anchoring does). One that
+    # keeps its own dead reckoning (the estimator's runs) leaves the integrator the CAN clock only.
+    reads_integrator_pose: bool
+
     @property
     def detector(self) -> Detector: ...
 

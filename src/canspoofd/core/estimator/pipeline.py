@@ -130,6 +130,8 @@ class EstimatorPipeline:
     """Each fix against the filter, the bank and the receive clock; only fixes that pass, and
     that the receiver vouches for, update the filter."""
 
+    reads_integrator_pose = False  # the estimator's runs are its dead reckoning
+
     def __init__(
         self,
         model: Motion,

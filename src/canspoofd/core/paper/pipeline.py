@@ -18,6 +18,8 @@ from canspoofd.model.samples import CanSample, GpsFix
 class PaperPipeline:
     """Each fix against the re-anchored track; only fixes that pass anchor it again."""
 
+    reads_integrator_pose = True  # the re-anchored track is the integrator's
+
     def __init__(
         self,
         integrator: StreamingIntegrator,
