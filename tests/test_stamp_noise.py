@@ -76,6 +76,15 @@ def test_past_the_cap_the_figure_is_the_cap_and_says_so():
     assert noise.measured_s == pytest.approx(0.2, rel=0.1)
 
 
+def test_stamps_rounded_down_to_the_millisecond_are_not_capped():
+    """A simulator's stamps, a few microseconds off their grid, are kept as 0 s: rounded to the
+    millisecond, not cut at the cap (calibrate would warn of false alarms from this logger)."""
+    t = grid(120, 5.0) + np.tile([0.0, 4e-6], 300)
+    noise = measure_stamp_noise(t)
+    assert noise is not None and noise.sigma_s == 0.0 and noise.measured_s > 0.0
+    assert not noise.capped
+
+
 def test_too_few_stamps_say_nothing(demo_profile):
     assert measure_stamp_noise(grid(30, 1.0)) is None
     assert with_stamp_noise(demo_profile, None) is demo_profile

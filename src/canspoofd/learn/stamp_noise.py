@@ -47,7 +47,8 @@ class StampNoise:
 
     @property
     def capped(self) -> bool:
-        return self.measured_s > self.sigma_s
+        # Past the cap, not merely rounded down to the millisecond sigma_s is kept to.
+        return self.measured_s > MAX_TIME_SIGMA_S
 
 
 def measure_stamp_noise(times: Sequence[float]) -> StampNoise | None:
