@@ -167,6 +167,50 @@ def test_calibrate_writes_a_profile_that_loads(tmp_path):
     assert "calibrated = true" in out.read_text() and "(calibrated = true)" in done.stdout
 
 
+def _spec_sheet(tmp_path):
+    """The demo car's profile as its owner would write it: uncalibrated."""
+    spec_sheet = tmp_path / "spec.toml"
+    spec_sheet.write_text(
+        (PROFILES / "demo.toml")
+        .read_text()
+        .replace("calibrated = true", "calibrated = false")
+        .replace('dbc = "canspoofd_demo.dbc"', f'dbc = "{PROFILES / "canspoofd_demo.dbc"}"')
+    )
+    return spec_sheet
+
+
+@pytest.mark.parametrize("noise", [pytest.param(True, marks=pytest.mark.slow), False])
+def test_commission_writes_what_the_daemon_would_start_from(tmp_path, noise):
+    """An urban drive commissions the spec sheet: what was learned well is calibrated, and the
+    noise figures are estimated on that profile, its calibrated priors in."""
+    out = tmp_path / "car.toml"
+    done = canspoofd(
+        "commission",
+        *([] if noise else ["--no-noise"]),
+        "--can",
+        str(FIXTURES / "clean_urban.log"),
+        "--gps",
+        str(FIXTURES / "clean_urban.nmea"),
+        "--profile",
+        str(_spec_sheet(tmp_path)),
+        "--out",
+        str(out),
+    )
+    assert done.returncode == 0, done.stderr
+    assert f"wrote {out}" in done.stdout and "receiver latency" in done.stdout
+    assert ("mean NIS" in done.stdout) is noise
+    from canspoofd.learn.noise_estimation import FIGURES
+    from canspoofd.model.profile import load_profile
+
+    profile = load_profile(out)
+    assert profile.calibrated  # 150 s of town teach the demo car's figures well
+    assert profile.steering_ratio == pytest.approx(12.4, rel=0.05)
+    if noise:
+        said = {line.split()[0]: line for line in done.stdout.splitlines() if line.startswith("  ")}
+        for name in FIGURES:
+            assert f"{getattr(profile.estimator, name):g}" in said[name]
+
+
 def test_calibrate_on_a_straight_highway_says_what_it_calibrated(tmp_path):
     spec_sheet = tmp_path / "spec.toml"
     spec_sheet.write_text(

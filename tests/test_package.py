@@ -19,7 +19,7 @@ from conftest import FIXTURES, REPO
 
 pytestmark = pytest.mark.slow
 
-SUBCOMMANDS = ("replay", "simulate", "calibrate", "evaluate", "demo", "encode-openxc")
+SUBCOMMANDS = ("replay", "simulate", "calibrate", "commission", "evaluate", "demo", "encode-openxc")
 
 
 @pytest.fixture(scope="module")

@@ -4,6 +4,7 @@ from canspoofd.commands import (
     batch,
     bridge,
     calibrate,
+    commission,
     demo,
     encode_openxc,
     evaluate,
@@ -13,6 +14,17 @@ from canspoofd.commands import (
     vehicles,
 )
 
-COMMANDS = (replay, batch, calibrate, demo, evaluate, simulate, encode_openxc, vehicles, bridge)
+COMMANDS = (
+    replay,
+    batch,
+    calibrate,
+    commission,
+    demo,
+    evaluate,
+    simulate,
+    encode_openxc,
+    vehicles,
+    bridge,
+)
 
 __all__ = ["COMMANDS", "live"]

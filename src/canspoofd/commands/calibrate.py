@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
     profile = load_profile(args.profile)
     drive = load_drive(profile, args.can, args.gps)
     if args.gps_offset is not None:
-        drive = drive.with_gps_offset(_offset_s(args.gps_offset, profile, drive))
+        drive = drive.with_gps_offset(resolve_gps_offset(args.gps_offset, profile, drive))
     out = Path(args.out) if args.out else Path(args.profile).with_suffix(".calibrated.toml")
     noise: NoiseEstimate | None
     result: CalibrationResult | None = None
@@ -104,14 +104,16 @@ def run(args: argparse.Namespace) -> int:
         _print_car(result, profile)
         print(_what_was_calibrated(result, profile))
     if noise is not None:
-        _print_noise(noise, profile)
+        print_noise(noise, profile)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(render_profile(calibrated, relative_to=out.parent.resolve()))
     print(f"wrote {out}")
     return 0
 
 
-def _offset_s(choice: float | Literal["auto"], profile: VehicleProfile, drive: Drive) -> float:
+def resolve_gps_offset(
+    choice: float | Literal["auto"], profile: VehicleProfile, drive: Drive
+) -> float:
     if choice != "auto":
         return choice
     estimate = estimate_gps_offset(
@@ -200,7 +202,7 @@ def _print_stamps(stamps: StampNoise, profile: VehicleProfile) -> None:
         )
 
 
-def _print_noise(noise: NoiseEstimate, profile: VehicleProfile) -> None:
+def print_noise(noise: NoiseEstimate, profile: VehicleProfile) -> None:
     if noise.stamps is not None:
         _print_stamps(noise.stamps, profile)
     best, was = noise.at_estimate, noise.at_profile

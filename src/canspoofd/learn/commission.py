@@ -15,11 +15,12 @@ not learn those live, and the gates rest on them.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 from canspoofd.core.engine import Engine, Method
 from canspoofd.core.online_calibration import OnlineCalibrator
-from canspoofd.learn.noise_estimation import estimate_noise
+from canspoofd.learn.noise_estimation import NoiseEstimate, estimate_noise
 from canspoofd.learn.stamp_noise import measure_stamp_noise, with_stamp_noise
 from canspoofd.learn.state_file import StateLoad, start_profile
 from canspoofd.model.profile import VehicleProfile
@@ -27,11 +28,30 @@ from canspoofd.offline.replay import Drive, replay_drive
 
 
 def commission(
-    profile: VehicleProfile, drive: Drive, *, method: Method = "kinematic", noise: bool = True
+    profile: VehicleProfile,
+    drive: Drive,
+    *,
+    method: Method = "kinematic",
+    noise: bool = True,
+    progress: Callable[[int], None] = lambda evaluations: None,
 ) -> VehicleProfile:
     """``profile`` with what was learned on ``drive``, calibrated for the figures learned well
     (``state_file.learned_well``) and for those the profile was already calibrated for; with
-    ``noise``, and the noise figures ``calibrate`` estimates, on the car as learned."""
+    ``noise``, and the noise figures ``calibrate`` estimates, on the car as learned (``progress``
+    counts their replays)."""
+    return commission_estimate(profile, drive, method=method, noise=noise, progress=progress)[0]
+
+
+def commission_estimate(
+    profile: VehicleProfile,
+    drive: Drive,
+    *,
+    method: Method = "kinematic",
+    noise: bool = True,
+    progress: Callable[[int], None] = lambda evaluations: None,
+) -> tuple[VehicleProfile, NoiseEstimate | None]:
+    """``commission``, and the noise estimate it applied (None without ``noise``): what
+    ``canspoofd commission`` prints."""
     # The drive's stamps, as the noise estimate measures them: the learner then weighs the fixes
     # as the daemon will (and without the noise estimate the profile still has them).
     profile = with_stamp_noise(profile, measure_stamp_noise([f.time for f in drive.fixes]))
@@ -55,6 +75,7 @@ def commission(
         estimator=engine.pipeline.learned(),
     )
     commissioned = start_profile(profile, learned)
-    return (
-        estimate_noise(commissioned, drive, method).apply(commissioned) if noise else commissioned
-    )
+    if not noise:
+        return commissioned, None
+    estimate = estimate_noise(commissioned, drive, method, progress=progress)
+    return estimate.apply(commissioned), estimate
