@@ -212,13 +212,7 @@ def test_commission_writes_what_the_daemon_would_start_from(tmp_path, noise):
 
 
 def test_calibrate_on_a_straight_highway_says_what_it_calibrated(tmp_path):
-    spec_sheet = tmp_path / "spec.toml"
-    spec_sheet.write_text(
-        (PROFILES / "demo.toml")
-        .read_text()
-        .replace("calibrated = true", "calibrated = false")
-        .replace('dbc = "canspoofd_demo.dbc"', f'dbc = "{PROFILES / "canspoofd_demo.dbc"}"')
-    )
+    spec_sheet = _spec_sheet(tmp_path)
     out = tmp_path / "highway.toml"
     done = canspoofd(
         "calibrate",

@@ -39,20 +39,7 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         "without turns (a motorway) gives the speed scale and the steering offset only; the "
         "profile's steering ratio is kept for the estimator and the online learner to finish.",
     )
-    parser.add_argument("--can", required=True, help="CAN log of the drive")
-    parser.add_argument("--gps", required=True, help="NMEA file of the same drive")
-    parser.add_argument("--profile", required=True, help="the profile to start from")
-    parser.add_argument(
-        "--out", help="where to write the calibrated profile (default: PROFILE.calibrated.toml)"
-    )
-    parser.add_argument(
-        "--gps-offset",
-        type=parse_gps_offset,
-        default=None,
-        metavar="auto|SECONDS",
-        help="the GPS log's clock less the CAN log's, as for replay: the fixes are moved by minus "
-        "this onto the CAN clock before anything is fitted ('auto': estimated from the drive)",
-    )
+    add_drive_arguments(parser, "calibrated")
     parser.add_argument(
         "--ratio-range",
         nargs=2,
@@ -78,12 +65,46 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     parser.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
+def add_drive_arguments(parser: argparse.ArgumentParser, written: str) -> None:
+    """The trusted drive, the profile to start from and where the ``written`` one goes: what
+    ``calibrate`` and ``commission`` both take."""
+    parser.add_argument("--can", required=True, help="CAN log of the drive")
+    parser.add_argument("--gps", required=True, help="NMEA file of the same drive")
+    parser.add_argument("--profile", required=True, help="the profile to start from")
+    parser.add_argument(
+        "--out",
+        help=f"where to write the {written} profile (default: PROFILE.{written}.toml)",
+    )
+    parser.add_argument(
+        "--gps-offset",
+        type=parse_gps_offset,
+        default=None,
+        metavar="auto|SECONDS",
+        help="the GPS log's clock less the CAN log's, as for replay: the fixes are moved by minus "
+        "this onto the CAN clock before anything is learned ('auto': estimated from the drive)",
+    )
+    parser.set_defaults(written=written)
+
+
+def trusted_drive(args: argparse.Namespace) -> tuple[VehicleProfile, Drive, Path]:
+    """The profile, the drive (its fixes on the CAN clock if asked) and where to write, from
+    ``add_drive_arguments``'s options."""
     profile = load_profile(args.profile)
     drive = load_drive(profile, args.can, args.gps)
     if args.gps_offset is not None:
         drive = drive.with_gps_offset(resolve_gps_offset(args.gps_offset, profile, drive))
-    out = Path(args.out) if args.out else Path(args.profile).with_suffix(".calibrated.toml")
+    out = Path(args.out) if args.out else Path(args.profile).with_suffix(f".{args.written}.toml")
+    return profile, drive, out
+
+
+def write_profile(profile: VehicleProfile, out: Path) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(render_profile(profile, relative_to=out.parent.resolve()))
+    print(f"wrote {out}")
+
+
+def run(args: argparse.Namespace) -> int:
+    profile, drive, out = trusted_drive(args)
     noise: NoiseEstimate | None
     result: CalibrationResult | None = None
     # The noise figures' replays of the drive, as many as the search takes: a bar without total.
@@ -105,9 +126,7 @@ def run(args: argparse.Namespace) -> int:
         print(_what_was_calibrated(result, profile))
     if noise is not None:
         print_noise(noise, profile)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(render_profile(calibrated, relative_to=out.parent.resolve()))
-    print(f"wrote {out}")
+    write_profile(calibrated, out)
     return 0
 
 

@@ -4,14 +4,17 @@ noise figures under the priors the profile then claims."""
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
-from canspoofd.commands.calibrate import BAR_FORMAT, print_noise, resolve_gps_offset
+from canspoofd.commands.calibrate import (
+    BAR_FORMAT,
+    add_drive_arguments,
+    print_noise,
+    trusted_drive,
+    write_profile,
+)
 from canspoofd.commands.progress import Progress
-from canspoofd.commands.replay import parse_gps_offset
 from canspoofd.learn.commission import commission_estimate
-from canspoofd.model.profile import load_profile, render_calibrated, render_profile
-from canspoofd.offline.replay import load_drive
+from canspoofd.model.profile import render_calibrated
 
 
 def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -26,20 +29,7 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         "maximum likelihood under the priors that profile claims. What the cross-drive "
         "evaluation tests out of sample (docs/design.md).",
     )
-    parser.add_argument("--can", required=True, help="CAN log of the drive")
-    parser.add_argument("--gps", required=True, help="NMEA file of the same drive")
-    parser.add_argument("--profile", required=True, help="the profile to start from")
-    parser.add_argument(
-        "--out", help="where to write the profile (default: PROFILE.commissioned.toml)"
-    )
-    parser.add_argument(
-        "--gps-offset",
-        type=parse_gps_offset,
-        default=None,
-        metavar="auto|SECONDS",
-        help="the GPS log's clock less the CAN log's, as for replay: the fixes are moved by minus "
-        "this onto the CAN clock first ('auto': estimated from the drive)",
-    )
+    add_drive_arguments(parser, "commissioned")
     parser.add_argument(
         "--no-noise",
         action="store_true",
@@ -50,11 +40,7 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
 
 
 def run(args: argparse.Namespace) -> int:
-    profile = load_profile(args.profile)
-    drive = load_drive(profile, args.can, args.gps)
-    if args.gps_offset is not None:
-        drive = drive.with_gps_offset(resolve_gps_offset(args.gps_offset, profile, drive))
-    out = Path(args.out) if args.out else Path(args.profile).with_suffix(".commissioned.toml")
+    profile, drive, out = trusted_drive(args)
     with Progress("commission", total=None, unit="replay", bar_format=BAR_FORMAT) as bar:
         commissioned, noise = commission_estimate(
             profile, drive, noise=not args.no_noise, progress=bar.to
@@ -74,7 +60,5 @@ def run(args: argparse.Namespace) -> int:
     print(f"calibrated             {render_calibrated(commissioned.calibrated)}")
     if noise is not None:
         print_noise(noise, profile)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(render_profile(commissioned, relative_to=out.parent.resolve()))
-    print(f"wrote {out}")
+    write_profile(commissioned, out)
     return 0
