@@ -103,8 +103,8 @@ RESOLUTION_TAU_S = 10.0
 # seconds, and each fix bounds what the one before left).
 REVERSE_TAU_S = 1.0
 # A standstill, where a car may change direction: about 1 km/h, under which wheel-speed sensors
-# read 0.
-STOPPED_MPS = 0.3
+# read 0 (stricter than core.pipeline.STOPPED_MPS, which names what a car is doing in an alarm).
+STANDSTILL_MPS = 0.3
 
 
 class Motion(Protocol):
@@ -317,7 +317,7 @@ class DeadReckoner:
                 speed_time = time
                 v_raw = value
                 # A car changes direction only at a standstill, and reverses slowly.
-                if value <= STOPPED_MPS:
+                if value <= STANDSTILL_MPS:
                     may_reverse = True
                 elif value >= reverse_max:
                     may_reverse = False
