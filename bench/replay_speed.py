@@ -12,6 +12,8 @@ process:
 
 - baseline: python-can's ``CanutilsLogReader`` and cantools decoding the profile's two messages
   (``Database.decode_message``), no estimation: what a user would write to read the signals;
+- canspoofd's candump reader alone (``read_candump`` with the profile's decoder refusing the IDs
+  it does not take);
 - ``canspoofd replay --quiet --events /dev/null``, in-process, under ``consistency`` (the default)
   and ``paper``.
 
@@ -142,6 +144,17 @@ def baseline(can_log: Path, profile_path: Path) -> Callable[[], int]:
     return run
 
 
+def candump_reader(can_log: Path, profile_path: Path) -> Callable[[], int]:
+    """canspoofd's candump reader alone, the profile's decoder refusing the IDs it does not take
+    (what ``replay`` reads the log with, before any decoding)."""
+    from canspoofd.core.decode import FrameDecoder
+    from canspoofd.model.profile import load_profile
+    from canspoofd.sources.logs import read_candump
+
+    decoder = FrameDecoder(load_profile(profile_path))
+    return lambda: sum(1 for _ in read_candump(can_log, decoder.knows))
+
+
 def canspoofd_replay(can_log: Path, nmea: Path, profile: Path, detector: str) -> Callable[[], int]:
     from canspoofd.cli import main
 
@@ -175,7 +188,11 @@ def main(argv: list[str]) -> int:
             frames = sum(1 for _ in handle)
         print(f"log: {what}: {frames} frames; CPU seconds, best of {RUNS}")
         rows = [
-            ("baseline: python-can CanutilsLogReader + cantools decode", baseline(can_log, profile))
+            (
+                "baseline: python-can CanutilsLogReader + cantools decode",
+                baseline(can_log, profile),
+            ),
+            ("canspoofd's candump reader alone (no decoding)", candump_reader(can_log, profile)),
         ]
         for detector in ("consistency", "paper"):
             rows.append(
