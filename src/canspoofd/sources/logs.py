@@ -96,13 +96,9 @@ _CANDUMP = re.compile(
     r"(?:\s+[RT])?$"
 )
 
-# The lines _numbered_lines may count without a record: _CANDUMP's, their stamps at or after 0.
-# It remembers for this many ID texts whether their data frames are refused (a bus has a hundred).
+# _numbered_lines remembers for this many ID texts whether their data frames are refused (a bus
+# has a hundred).
 REFUSED_IDS_KEPT = 4096
-_CANDUMP_COMMON = re.compile(
-    r"^\((\d+(?:\.\d+)?)\)\s+\S+\s+([0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})#(R\d?|[0-9A-Fa-f]*)"
-    r"(?:\s+[RT])?$"
-)
 
 # A record before its clock is checked: (line number, text for a BadLine, record).
 # A data frame the reader's ``keep`` refused, parsed only as far as its checks and its stamp:
@@ -189,7 +185,7 @@ def _numbered_lines(
     as ``_parse_candump``'s and the clock's, without a record or a generator step (most of a
     bus)."""
     line_no = 0
-    common = _CANDUMP_COMMON.match
+    match = _CANDUMP.match
     refused_ids: dict[str, bool] = {}  # an ID's text: whether its data frames are refused
     fast = keep is not None and clock is not None
     c = clock if clock is not None else _Clock()
@@ -202,32 +198,31 @@ def _numbered_lines(
             text = line.strip()
             if not text:
                 continue
-            if fast and running is not None and c.pending is None:
-                found = common(text)
-                if found is not None:
-                    stamp, id_text, payload = found.groups()
-                    refused = refused_ids.get(id_text)
-                    if refused is None:
-                        if len(refused_ids) >= REFUSED_IDS_KEPT:  # a hostile log's every ID
-                            refused_ids.clear()
-                        refused = refused_ids[id_text] = _refused_id(id_text, kept)
-                    # _parse_candump's payload checks: an even number of hex digits, at most 16,
-                    # or a remote request.
-                    if (
-                        refused
-                        and len(payload) <= 16
-                        and (not len(payload) % 2 or payload[:1] == "R")
-                    ):
-                        time = float(stamp)  # digits: finite, at or after 0
-                        if time - running <= MAX_UNCONFIRMED_JUMP_S:
-                            if time > running:
-                                running = time
-                            if not aside:
-                                aside_time = time
-                            aside += 1
-                            continue
+            found = match(text)
+            if fast and found is not None and running is not None and c.pending is None:
+                stamp, _, id_text, payload = found.groups()
+                refused = refused_ids.get(id_text)
+                if refused is None:
+                    if len(refused_ids) >= REFUSED_IDS_KEPT:  # a hostile log's every ID
+                        refused_ids.clear()
+                    refused = refused_ids[id_text] = _refused_id(id_text, kept)
+                # What _parse_candump and the clock check would pass: a stamp at or after 0 (digits,
+                # so finite), an even number of hex digits up to 16 or a remote request, no jump.
+                if (
+                    refused
+                    and stamp[0] != "-"
+                    and len(payload) <= 16
+                    and (not len(payload) % 2 or payload[:1] == "R")
+                    and (time := float(stamp)) - running <= MAX_UNCONFIRMED_JUMP_S
+                ):
+                    if time > running:
+                        running = time
+                    if not aside:
+                        aside_time = time
+                    aside += 1
+                    continue
             c.running, c.aside, c.aside_time = running, aside, aside_time
-            yield line_no, text[:80], _parse_candump(text, line_no, keep)
+            yield line_no, text[:80], _parse_candump(text, line_no, keep, found)
             running, aside, aside_time = c.running, c.aside, c.aside_time
         c.running, c.aside, c.aside_time = running, aside, aside_time
     except (OSError, EOFError) as exc:  # gzip: a bad or cut-short stream, found as it is read
@@ -249,10 +244,12 @@ def _refused_id(id_text: str, keep: Keep) -> bool:
 
 
 def _parse_candump(
-    text: str, line_no: int, keep: Keep | None = None
+    text: str, line_no: int, keep: Keep | None = None, match: re.Match[str] | None = None
 ) -> FrameRecord | BadLine | _Refused:
-    """One line; a data frame ``keep`` refuses is checked the same but left unparsed."""
-    match = _CANDUMP.match(text)
+    """One line (``match``: its match of _CANDUMP, taken already by the caller); a data frame
+    ``keep`` refuses is checked the same but left unparsed."""
+    if match is None:
+        match = _CANDUMP.match(text)
     if match is None:
         return BadLine(None, "can", line_no, text[:80])
     stamp, _, id_text, payload = match.groups()
