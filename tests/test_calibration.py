@@ -10,6 +10,13 @@ import pytest
 
 from canspoofd.errors import CalibrationError
 from canspoofd.learn.calibration import calibrate, golden_minimum, reconstruction_error
+from canspoofd.learn.noise_estimation import (
+    SEARCH_CAN_PERIOD_S,
+    SEARCH_SPAN_S,
+    held_at,
+    likelihood,
+    turning_stretch,
+)
 from canspoofd.model.profile import CALIBRATED_FIGURES, load_profile, render_profile
 from canspoofd.offline.replay import load_drive
 from canspoofd.sim.simulate import SimConfig, simulate, write_drive
@@ -132,6 +139,24 @@ def test_recovers_a_known_ratio_and_offset(simulated, calibrated):
 
 
 @pytest.mark.slow
+def test_the_noise_figures_are_estimated_under_the_priors_the_profile_claims(simulated):
+    """From a spec sheet (nothing calibrated): the likelihood the estimate reports is the one of
+    the profile as written, with its calibrated priors, not the spec sheet's wider ones."""
+    demo, drive = simulated
+    spec_sheet = replace(demo, calibrated=frozenset())
+    result = calibrate(spec_sheet, drive)
+    written = result.apply(spec_sheet)
+    assert written.calibrated == frozenset(CALIBRATED_FIGURES)
+    searched = held_at(turning_stretch(drive, SEARCH_SPAN_S), SEARCH_CAN_PERIOD_S)
+    reported = result.noise.at_estimate.log_likelihood if result.noise else math.nan
+    # To the written profile's rounding of the car's figures (a part in 10^6 here) ...
+    assert likelihood(written, searched).log_likelihood == pytest.approx(reported, rel=1e-5)
+    # ... which is far from what the spec sheet's priors give.
+    wide = likelihood(replace(written, calibrated=frozenset()), searched).log_likelihood
+    assert wide != pytest.approx(reported, rel=1e-3)
+
+
+@pytest.mark.slow
 def test_calibrated_profile_is_written_and_loads(simulated, calibrated, tmp_path):
     profile, _ = simulated
     out = tmp_path / "cal.toml"
@@ -240,3 +265,26 @@ def test_the_golden_section_sweep_gives_the_grid_sweeps_figures_on_a_real_drive(
     assert result.steering_offset_deg == pytest.approx(GRID_SWEEP["steering_offset_deg"], abs=0.1)
     assert result.speed_scale == pytest.approx(GRID_SWEEP["speed_scale"], abs=1e-5)
     assert len(result.sweep) <= 45
+
+
+@pytest.mark.slow
+def test_a_ratio_the_sweep_and_least_squares_disagree_on_is_not_claimed():
+    """The whole of that drive, mostly motorway: the sweep's error hardly depends on the ratio
+    there and the coarse steering signal biases the fit, and the two part by far more than the
+    calibrated prior's 5 %. The ratio is written for the paper's methods, not claimed for the
+    estimator, and the output says why."""
+    require_shared_data()
+    from canspoofd.offline.gps_offset import estimate_gps_offset
+
+    profile = load_profile(IDF / "idf.toml")
+    drive = load_drive(profile, IDF / IDF_DRIVE / "can0.log.gz", IDF / IDF_DRIVE / "gps.nmea")
+    offset = estimate_gps_offset(
+        drive.samples, drive.fixes, max_can_gap_s=profile.reconstruction.max_can_gap_s
+    )
+    result = calibrate(profile, drive.with_gps_offset(offset.offset_s), noise=False)
+    assert result.steering_ratio_least_squares is not None
+    parted = abs(math.log(result.steering_ratio / result.steering_ratio_least_squares))
+    assert parted > profile.estimator.gain_sigma
+    assert result.steering_ratio_sigma >= parted
+    assert result.measured == PARTIAL and result.apply(profile).calibrated == PARTIAL
+    assert "least squares" in result.partial_reason and "commission" in result.partial_reason

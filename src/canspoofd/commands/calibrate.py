@@ -161,11 +161,11 @@ def _what_was_calibrated(result: CalibrationResult, profile: VehicleProfile) -> 
     if not missing:
         return f"calibrated             {', '.join(measured)} (calibrated = {written})"
     why = f" ({result.partial_reason})" if result.partial_reason else ""
-    it, them = ("it stays", "it") if len(missing) == 1 else ("they stay", "them")
+    it = "it" if len(missing) == 1 else "them"
     return (
         f"calibrated             {', '.join(measured) or 'nothing'}; not {', '.join(missing)}"
-        f"{why}: {it} the profile's, and the estimator and the online learner finish {them} at "
-        f"the first junctions (calibrated = {written})"
+        f"{why}: the estimator gives {it} a spec sheet's prior, and with the online learner "
+        f"finishes {it} at the first junctions (calibrated = {written})"
     )
 
 
@@ -184,7 +184,8 @@ def _print_car(result: CalibrationResult, profile: VehicleProfile) -> None:
         )
     else:
         print(
-            f"steering ratio         {result.steering_ratio:.2f} (sweep; least squares "
+            f"steering ratio         {result.steering_ratio:.2f} +- "
+            f"{100.0 * result.steering_ratio_sigma:.0f} % (sweep; least squares "
             f"{result.steering_ratio_least_squares:.2f}; profile had "
             f"{profile.steering_ratio:.2f})"
         )

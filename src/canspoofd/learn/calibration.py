@@ -24,7 +24,9 @@ steering offset with the profile's ratio r0 held, by least squares on
 The ratio, and Method II, stay the profile's. A figure is listed in the
 profile's ``calibrated`` only if it was measured at least as precisely as the
 calibrated prior the estimator then gives it (EstimatorConfig.offset_sigma_deg,
-speed_scale_sigma).
+gain_sigma, speed_scale_sigma). The ratio's error is the least-squares fit's
+and the sweep's disagreement with it (``_ratio_sigma``). The noise figures are
+estimated under the priors the written profile claims.
 
 Only spans where the model holds are used: speed over 3 m/s, and a wheel
 angle within two turns of centre.
@@ -109,6 +111,7 @@ class CalibrationResult:
     kept: frozenset[CalibratedFigure] = frozenset()
     straight_s: float = 0.0
     speed_scale_sigma: float = math.nan  # standard error of the median
+    steering_ratio_sigma: float = math.nan  # relative; nan where the ratio was kept
     steering_offset_sigma_deg: float = math.nan  # of the held-ratio fit; nan after the sweep
     partial_reason: str = ""
 
@@ -199,6 +202,15 @@ class Spans:
             self.start, self._t, cumulative
         )
         return span
+
+
+def _standard_errors(features: np.ndarray, rms: float, fix_period_s: float) -> np.ndarray:
+    """The least-squares coefficients' standard errors, rms sqrt(diag((X'X)^-1)), with one
+    span's worth of overlapping spans counted as one (they share their fixes)."""
+    overlap = max(SPAN_S / fix_period_s, 1.0)
+    inverse = np.linalg.inv(features.T @ features)
+    errors: np.ndarray = rms * np.sqrt(overlap * np.diag(inverse))
+    return errors
 
 
 def _robust_lstsq(features: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, float]:
@@ -350,8 +362,7 @@ def _calibrate_straight(
     m0, m1 = spans.moment(0)[ok], spans.moment(1)[ok]
     (c,), rms = _robust_lstsq(m0[:, None], spans.heading_change_rad[ok] - gain * m1)
     offset_rad = -c / gain
-    overlap = max(SPAN_S / spans.fix_period_s, 1.0)
-    statistical = rms * math.sqrt(overlap / float(np.sum(m0**2))) / gain
+    statistical = float(_standard_errors(m0[:, None], rms, spans.fix_period_s)[0]) / gain
     mean_wheel = float(np.sum(m1 * m0) / np.sum(m0**2))
     gain_sigma = profile.priors.gain_sigma
     offset_sigma = math.hypot(statistical, gain_sigma * (mean_wheel - offset_rad))
@@ -368,6 +379,9 @@ def _calibrate_straight(
         if offset_measured
         else profile.steering_offset_deg,
         speed_scale=s,
+        # What the written profile will claim (``CalibrationResult.calibrated``), for the noise
+        # figures' priors: the figures measured, and the profile's others, kept.
+        calibrated=frozenset(measured) | profile.calibrated,
     )
     return CalibrationResult(
         steering_ratio=profile.steering_ratio,
@@ -406,7 +420,8 @@ def _calibrate_fully(
 ) -> CalibrationResult:
     ok = spans.valid
     target = spans.heading_change_rad[ok]
-    (a, b), _ = _robust_lstsq(np.column_stack([spans.moment(1)[ok], spans.moment(0)[ok]]), target)
+    moments = np.column_stack([spans.moment(1)[ok], spans.moment(0)[ok]])
+    (a, b), rms_ls = _robust_lstsq(moments, target)
     if a <= 0:
         flip = "right" if profile.steering.positive == "left" else "left"
         raise CalibrationError(
@@ -449,16 +464,33 @@ def _calibrate_fully(
     )
     best, offset_deg = round(ratio, 3), round(offset_deg, 3)
     offset_rad = math.radians(offset_deg)
+    ratio_sigma = _ratio_sigma(best, ratio_ls, a, moments, rms_ls, spans.fix_period_s)
+    ratio_measured = ratio_sigma <= profile.estimator.gain_sigma
     # Method II's moments are in CAN metres; the scale turns them into true ones.
     features = np.column_stack([scale * spans.moment(k, offset_rad)[ok] for k in range(DEGREE + 1)])
     coeffs, rms = _robust_lstsq(features, target)
     regression = tuple(float(c) for c in coeffs)
+    measured = set(CALIBRATED_FIGURES)
+    if not scale_measured:
+        measured.remove("speed_scale")
+    if not ratio_measured:
+        measured.remove("steering_ratio")
     fitted = replace(
         profile,
         steering_ratio=best,
         steering_offset_deg=offset_deg,
         speed_scale=scale,
         regression_coeffs=regression,
+        # The noise figures are estimated under the priors the written profile will claim.
+        calibrated=frozenset(measured),
+    )
+    why = (
+        ""
+        if ratio_measured
+        else f"the sweep's {best:.2f} and least squares' {ratio_ls:.2f} put its error at "
+        f"{100.0 * ratio_sigma:.0f} %, over the calibrated prior's "
+        f"{100.0 * profile.estimator.gain_sigma:.0f} %: calibrate on a drive with more "
+        "junctions, or let `canspoofd commission` learn it"
     )
     return CalibrationResult(
         steering_ratio=best,
@@ -475,9 +507,26 @@ def _calibrate_fully(
         after_regression=reconstruction_error(fitted, drive, "regression"),
         sweep=tuple(sorted(sweep.items())),
         noise=estimate_noise(fitted, drive, progress=progress) if noise else None,
-        measured=frozenset(CALIBRATED_FIGURES)
-        if scale_measured
-        else frozenset(CALIBRATED_FIGURES) - {"speed_scale"},
+        measured=frozenset(measured),
         straight_s=speed.straight_s,
         speed_scale_sigma=speed.sigma,
+        steering_ratio_sigma=ratio_sigma,
+        partial_reason=why,
     )
+
+
+def _ratio_sigma(
+    swept: float,
+    least_squares: float,
+    slope: float,
+    moments: np.ndarray,
+    rms: float,
+    fix_period_s: float,
+) -> float:
+    """The ratio's relative error: the least-squares fit's, and the disagreement of the two
+    estimates of the one ratio, |ln(swept / least squares)|. They measure the same figure on the
+    same spans, so where they part (a drive mostly of motorway, where the sweep's error hardly
+    depends on the ratio and a coarse steering signal biases the fit) neither is good to more
+    than that."""
+    statistical = float(_standard_errors(moments, rms, fix_period_s)[0]) / slope
+    return math.hypot(statistical, math.log(swept / least_squares))
