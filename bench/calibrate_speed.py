@@ -10,6 +10,8 @@ Run:
         [--no-noise]
 ``--old REV`` also runs learn/calibration.py and learn/noise_estimation.py as they were at REV
 (for instance 3dff3ae, before the fast search); that path took 10 min on 600 s of a drive.
+``--old-file`` names other modules (under src/canspoofd) to take from REV, instead: for instance
+``--old-file offline/replay.py`` for the replay loop every search trial runs.
 """
 
 from __future__ import annotations
@@ -79,12 +81,12 @@ def measure(drive_dir: Path, profile_path: Path, seconds: float, noise: bool) ->
     return out
 
 
-def old_tree(rev: str) -> Path:
+def old_tree(rev: str, files: tuple[str, ...]) -> Path:
     """This checkout's package with the learn/ modules of ``rev``: the old path on today's
     engine."""
     root = Path(tempfile.mkdtemp(prefix="calibrate_old_"))
     shutil.copytree(REPO / "src" / "canspoofd", root / "canspoofd")
-    for name in OLD_FILES:
+    for name in files:
         text = subprocess.run(
             ["git", "show", f"{rev}:src/canspoofd/{name}"],
             cwd=REPO,
@@ -115,6 +117,12 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--profile", type=Path, default=IDF / "idf.toml")
     parser.add_argument("--seconds", type=float, default=math.inf)
     parser.add_argument("--old", metavar="REV", help="also run learn/ as it was at REV")
+    parser.add_argument(
+        "--old-file",
+        action="append",
+        metavar="MODULE",
+        help=f"a module to take from REV (repeatable; default: {' '.join(OLD_FILES)})",
+    )
     parser.add_argument("--no-noise", action="store_true")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -126,7 +134,7 @@ def main(argv: list[str]) -> int:
         return 2
     results = {"new": run(None, args)}
     if args.old:
-        tree = old_tree(args.old)
+        tree = old_tree(args.old, tuple(args.old_file or OLD_FILES))
         try:
             results[f"old ({args.old})"] = run(tree, args)
         finally:

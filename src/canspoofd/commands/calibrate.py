@@ -9,7 +9,7 @@ from typing import Literal
 from canspoofd.commands.progress import Progress
 from canspoofd.commands.replay import parse_gps_offset
 from canspoofd.learn.calibration import PAPER_RATIO_RANGE, CalibrationResult, calibrate
-from canspoofd.learn.noise_estimation import NoiseEstimate, estimate_noise
+from canspoofd.learn.noise_estimation import SEARCH_CAN_PERIOD_S, NoiseEstimate, estimate_noise
 from canspoofd.learn.stamp_noise import StampNoise
 from canspoofd.model.profile import (
     CALIBRATED_FIGURES,
@@ -200,7 +200,10 @@ def _print_car(result: CalibrationResult, profile: VehicleProfile) -> None:
             f"{', '.join(f'{c:.4g}' for c in result.regression_coeffs)}"
             f" (heading rms {result.heading_rms_deg:.2f} deg per span)"
         )
-    print(f"reconstruction error   before: mean {b.mean_m:.2f} m, max {b.max_m:.2f} m")
+    print(
+        f"reconstruction error   before: mean {b.mean_m:.2f} m, max {b.max_m:.2f} m (CAN held at "
+        f"{1.0 / SEARCH_CAN_PERIOD_S:g} Hz, as the sweep replays it)"
+    )
     print(f"                       after, Method I: mean {k.mean_m:.2f} m, max {k.max_m:.2f} m")
     if r is not None:
         print(

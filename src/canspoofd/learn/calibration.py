@@ -383,6 +383,7 @@ def _calibrate_straight(
         # figures' priors: the figures measured, and the profile's others, kept.
         calibrated=frozenset(measured) | profile.calibrated,
     )
+    held = held_at(drive, SEARCH_CAN_PERIOD_S)
     return CalibrationResult(
         steering_ratio=profile.steering_ratio,
         steering_ratio_least_squares=None,
@@ -393,8 +394,9 @@ def _calibrate_straight(
         heading_rms_deg=math.degrees(rms),
         spans=int(np.sum(ok)),
         turning_s=turning_s,
-        before_kinematic=reconstruction_error(profile, drive),
-        after_kinematic=reconstruction_error(fitted, drive),
+        # On the drive held as the full path's sweep holds it, for the same figures.
+        before_kinematic=reconstruction_error(profile, held),
+        after_kinematic=reconstruction_error(fitted, held),
         after_regression=None,
         sweep=(),
         noise=estimate_noise(fitted, drive, progress=progress) if noise else None,
@@ -433,7 +435,7 @@ def _calibrate_fully(
     offset_deg = offset_ls_deg
     scale = speed.value
 
-    sweep: dict[tuple[float, float], float] = {}
+    sweep: dict[tuple[float, float], ErrorFigures] = {}
     searched = held_at(drive, SEARCH_CAN_PERIOD_S)
 
     def error_at(r: float, offset: float) -> float:
@@ -442,8 +444,8 @@ def _calibrate_fully(
             trial = replace(
                 profile, steering_ratio=key[0], steering_offset_deg=key[1], speed_scale=scale
             )
-            sweep[key] = reconstruction_error(trial, searched).mean_m
-        return sweep[key]
+            sweep[key] = reconstruction_error(trial, searched)
+        return sweep[key].mean_m
 
     def at_offset(offset: float) -> Callable[[float], float]:
         return lambda r: error_at(r, offset)
@@ -463,6 +465,7 @@ def _calibrate_fully(
         at_ratio(ratio), offset_deg - 0.5, offset_deg + 0.5, OFFSET_RESOLUTION_DEG
     )
     best, offset_deg = round(ratio, 3), round(offset_deg, 3)
+    error_at(best, offset_deg)  # the last search's pick: already replayed
     offset_rad = math.radians(offset_deg)
     ratio_sigma = _ratio_sigma(best, ratio_ls, a, moments, rms_ls, spans.fix_period_s)
     ratio_measured = ratio_sigma <= profile.estimator.gain_sigma
@@ -502,10 +505,12 @@ def _calibrate_fully(
         heading_rms_deg=math.degrees(rms),
         spans=int(np.sum(ok)),
         turning_s=turning_s,
-        before_kinematic=reconstruction_error(profile, drive),
-        after_kinematic=reconstruction_error(fitted, drive),
-        after_regression=reconstruction_error(fitted, drive, "regression"),
-        sweep=tuple(sorted(sweep.items())),
+        # On the drive as the sweep replays it (its error within millimetres of the drive as
+        # recorded, at a quarter of the cost), the fitted car's Method I error the sweep's own.
+        before_kinematic=reconstruction_error(profile, searched),
+        after_kinematic=sweep[(best, offset_deg)],
+        after_regression=reconstruction_error(fitted, searched, "regression"),
+        sweep=tuple(sorted((key, figures.mean_m) for key, figures in sweep.items())),
         noise=estimate_noise(fitted, drive, progress=progress) if noise else None,
         measured=frozenset(measured),
         straight_s=speed.straight_s,

@@ -7,7 +7,6 @@ log's has its fixes moved onto the CAN clock by a given offset (``offline.gps_of
 
 from __future__ import annotations
 
-import heapq
 import math
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
@@ -215,16 +214,22 @@ def decode_drive(
 
 def replay_drive(engine: Engine, drive: Drive) -> list[Event]:
     """Replay already decoded samples and fixes (same ordering rule as ``replay``)."""
-    # By time; at one time a sample before a fix (heapq.merge takes equals in the order given).
+    # By time; at one time a sample before a fix: heapq.merge(samples, fixes) by time, written
+    # out as _merged is and inline, with no generator or type test per item (the calibration's
+    # searches replay a drive a hundred times).
     feed_sample, feed_fix = engine.feed_sample, engine.feed_fix
     events: list[Event] = []
-    for item in heapq.merge(drive.samples, drive.fixes, key=_time):
-        events.extend(feed_fix(item) if isinstance(item, GpsFix) else feed_sample(item))
+    fixes = iter(drive.fixes)
+    fix = next(fixes, None)
+    for sample in drive.samples:
+        while fix is not None and fix.time < sample.time:
+            events.extend(feed_fix(fix))
+            fix = next(fixes, None)
+        events.extend(feed_sample(sample))
+    while fix is not None:
+        events.extend(feed_fix(fix))
+        fix = next(fixes, None)
     return events
-
-
-def _time(item: CanSample | GpsFix) -> float:
-    return item.time
 
 
 def _has_time(record: FrameRecord | SentenceRecord | BadLine | SetAside) -> bool:
