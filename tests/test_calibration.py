@@ -271,8 +271,8 @@ def test_the_golden_section_sweep_gives_the_grid_sweeps_figures_on_a_real_drive(
 def test_a_ratio_the_sweep_and_least_squares_disagree_on_is_not_claimed():
     """The whole of that drive, mostly motorway: the sweep's error hardly depends on the ratio
     there and the coarse steering signal biases the fit, and the two part by far more than the
-    calibrated prior's 5 %. The ratio is written for the paper's methods, not claimed for the
-    estimator, and the output says why."""
+    calibrated prior's 5 %. The ratio stays the profile's, as on a drive without turns, and the
+    result says why."""
     require_shared_data()
     from canspoofd.offline.gps_offset import estimate_gps_offset
 
@@ -283,8 +283,10 @@ def test_a_ratio_the_sweep_and_least_squares_disagree_on_is_not_claimed():
     )
     result = calibrate(profile, drive.with_gps_offset(offset.offset_s), noise=False)
     assert result.steering_ratio_least_squares is not None
-    parted = abs(math.log(result.steering_ratio / result.steering_ratio_least_squares))
+    assert result.steering_ratio_swept is not None
+    parted = abs(math.log(result.steering_ratio_swept / result.steering_ratio_least_squares))
     assert parted > profile.estimator.gain_sigma
     assert result.steering_ratio_sigma >= parted
+    assert result.steering_ratio == profile.steering_ratio
     assert result.measured == PARTIAL and result.apply(profile).calibrated == PARTIAL
     assert "least squares" in result.partial_reason and "commission" in result.partial_reason

@@ -161,11 +161,11 @@ def _what_was_calibrated(result: CalibrationResult, profile: VehicleProfile) -> 
     if not missing:
         return f"calibrated             {', '.join(measured)} (calibrated = {written})"
     why = f" ({result.partial_reason})" if result.partial_reason else ""
-    it = "it" if len(missing) == 1 else "them"
+    it, them = ("it stays", "it") if len(missing) == 1 else ("they stay", "them")
     return (
         f"calibrated             {', '.join(measured) or 'nothing'}; not {', '.join(missing)}"
-        f"{why}: the estimator gives {it} a spec sheet's prior, and with the online learner "
-        f"finishes {it} at the first junctions (calibrated = {written})"
+        f"{why}: {it} the profile's, and the estimator and the online learner finish {them} at "
+        f"the first junctions (calibrated = {written})"
     )
 
 
@@ -181,6 +181,17 @@ def _print_car(result: CalibrationResult, profile: VehicleProfile) -> None:
             f"steering offset        {result.steering_offset_deg:+.2f} deg (least squares at the "
             f"profile's ratio {result.steering_offset_least_squares_deg:+.2f} "
             f"+- {result.steering_offset_sigma_deg:.2f})"
+        )
+    elif "steering_ratio" not in result.measured:
+        print(
+            f"steering ratio         {result.steering_ratio:.2f} (the profile's, kept: the sweep's "
+            f"{result.steering_ratio_swept:.2f} and least squares' "
+            f"{result.steering_ratio_least_squares:.2f} are "
+            f"{100.0 * result.steering_ratio_sigma:.0f} % apart)"
+        )
+        print(
+            f"steering offset        {result.steering_offset_deg:+.2f} deg (at that ratio; least "
+            f"squares {result.steering_offset_least_squares_deg:+.2f})"
         )
     else:
         print(

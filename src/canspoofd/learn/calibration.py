@@ -111,7 +111,8 @@ class CalibrationResult:
     kept: frozenset[CalibratedFigure] = frozenset()
     straight_s: float = 0.0
     speed_scale_sigma: float = math.nan  # standard error of the median
-    steering_ratio_sigma: float = math.nan  # relative; nan where the ratio was kept
+    steering_ratio_sigma: float = math.nan  # relative; nan where there were no turns
+    steering_ratio_swept: float | None = None  # the sweep's; None where there were no turns
     steering_offset_sigma_deg: float = math.nan  # of the held-ratio fit; nan after the sweep
     partial_reason: str = ""
 
@@ -469,6 +470,13 @@ def _calibrate_fully(
     offset_rad = math.radians(offset_deg)
     ratio_sigma = _ratio_sigma(best, ratio_ls, a, moments, rms_ls, spans.fix_period_s)
     ratio_measured = ratio_sigma <= profile.estimator.gain_sigma
+    swept = best
+    if not ratio_measured:
+        # Not measured: the profile's ratio stays, as on a drive without turns. The offset is the
+        # sweep's: the straights that set it hardly see the ratio (on the IDF drives the two
+        # ratios' offsets are 0.01-0.02 deg apart).
+        best = profile.steering_ratio
+        error_at(best, offset_deg)
     # Method II's moments are in CAN metres; the scale turns them into true ones.
     features = np.column_stack([scale * spans.moment(k, offset_rad)[ok] for k in range(DEGREE + 1)])
     coeffs, rms = _robust_lstsq(features, target)
@@ -478,6 +486,8 @@ def _calibrate_fully(
         measured.remove("speed_scale")
     if not ratio_measured:
         measured.remove("steering_ratio")
+    # A ratio this drive kept stays as calibrated as the profile had it (the scale is written).
+    kept = frozenset(CALIBRATED_FIGURES) - measured - {"speed_scale", "steering_offset_deg"}
     fitted = replace(
         profile,
         steering_ratio=best,
@@ -485,12 +495,12 @@ def _calibrate_fully(
         speed_scale=scale,
         regression_coeffs=regression,
         # The noise figures are estimated under the priors the written profile will claim.
-        calibrated=frozenset(measured),
+        calibrated=frozenset(measured) | (profile.calibrated & kept),
     )
     why = (
         ""
         if ratio_measured
-        else f"the sweep's {best:.2f} and least squares' {ratio_ls:.2f} put its error at "
+        else f"the sweep's {swept:.2f} and least squares' {ratio_ls:.2f} put its error at "
         f"{100.0 * ratio_sigma:.0f} %, over the calibrated prior's "
         f"{100.0 * profile.estimator.gain_sigma:.0f} %: calibrate on a drive with more "
         "junctions, or let `canspoofd commission` learn it"
@@ -498,6 +508,7 @@ def _calibrate_fully(
     return CalibrationResult(
         steering_ratio=best,
         steering_ratio_least_squares=ratio_ls,
+        steering_ratio_swept=swept,
         steering_offset_deg=offset_deg,
         steering_offset_least_squares_deg=offset_ls_deg,
         speed_scale=scale,
@@ -513,6 +524,7 @@ def _calibrate_fully(
         sweep=tuple(sorted((key, figures.mean_m) for key, figures in sweep.items())),
         noise=estimate_noise(fitted, drive, progress=progress) if noise else None,
         measured=frozenset(measured),
+        kept=kept,
         straight_s=speed.straight_s,
         speed_scale_sigma=speed.sigma,
         steering_ratio_sigma=ratio_sigma,
