@@ -186,7 +186,7 @@ SIM_SETTINGS = cd.Settings(every_s=60.0, lead_s=60.0, after_s=30.0, max_onsets=1
 
 
 @pytest.fixture(scope="module")
-def sim_report():
+def sim_car():
     profile = load_profile(data.profile_path())
     drives = []
     for seed in (1, 2):
@@ -206,9 +206,29 @@ def sim_report():
             glitch = jump_fixes(drive.fixes, start, jump_m=100.0, end=start + GLITCH_S[1])
             drive = Drive(drive.samples, glitch, drive.frames, drive.rejected)
         drives.append(cd.CarDrive(f"seed{seed}", drive))
-    car = cd.Car("simulated", profile, tuple(drives))
-    (report,) = cd.cross_drive([car], SIM_SETTINGS, workers=2)
+    return cd.Car("simulated", profile, tuple(drives))
+
+
+@pytest.fixture(scope="module")
+def sim_report(sim_car):
+    (report,) = cd.cross_drive([sim_car], SIM_SETTINGS, workers=2)
     return report
+
+
+@pytest.mark.slow
+def test_a_drive_commissions_by_calibrate_when_asked(sim_car):
+    """`--commission-with calibrate`: the profile `canspoofd calibrate` writes, the car's ratio
+    (4 % over the spec sheet's) measured and claimed, and the report says how it was made."""
+    settings = dataclasses.replace(SIM_SETTINGS, commissioning="calibrate")
+    learned = cd.run_job(cd.Job("commission", 0, 0), [sim_car], SIM_SETTINGS)
+    calibrated = cd.run_job(cd.Job("commission", 0, 0), [sim_car], settings)
+    assert isinstance(calibrated, type(sim_car.profile)) and calibrated != learned
+    truth = sim_car.profile.steering_ratio * 1.04
+    assert calibrated.steering_ratio == pytest.approx(truth, rel=0.03)
+    assert "steering_ratio" in calibrated.calibrated
+    report = cd.CarReport(sim_car.name, sim_car.profile, [])
+    text = cd.markdown_report([report], command="x", settings=settings, left_out=[])
+    assert "`canspoofd calibrate`" in text and "online learner" not in text
 
 
 @pytest.mark.slow

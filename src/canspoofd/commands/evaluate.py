@@ -28,6 +28,7 @@ from canspoofd.evaluation.scoring import (
     fixture_cases,
     markdown_table,
 )
+from canspoofd.learn.commission import COMMISSIONINGS
 from canspoofd.model.profile import load_profile
 
 if TYPE_CHECKING:
@@ -99,6 +100,14 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         default=300.0,
         metavar="S",
         help="cross-drive: one attack onset per S seconds of each drive (default 300)",
+    )
+    cross.add_argument(
+        "--commission-with",
+        choices=COMMISSIONINGS,
+        default="learner",
+        help="cross-drive: how a drive commissions the profile: 'learner', the online learner "
+        "and the noise figures, as `canspoofd commission` (default); 'calibrate', as "
+        "`canspoofd calibrate`",
     )
     parser.set_defaults(func=run, out=None)
 
@@ -319,7 +328,7 @@ def run_cross_drive(args: argparse.Namespace) -> int:
     if args.onset_every <= 0:
         raise CanspoofdError(f"--onset-every must be positive, got {args.onset_every:g}")
     out = args.out or Path("out/cross_drive")
-    settings = cd.Settings(every_s=args.onset_every)
+    settings = cd.Settings(every_s=args.onset_every, commissioning=args.commission_with)
     workers = args.workers or cd.default_workers()
     command = shlex.join(
         [
@@ -329,6 +338,11 @@ def run_cross_drive(args: argparse.Namespace) -> int:
             "--real-data",
             str(args.real_data if args.real_data is not None else real_data),
             *(["--onset-every", f"{args.onset_every:g}"] if args.onset_every != 300.0 else []),
+            *(
+                ["--commission-with", args.commission_with]
+                if args.commission_with != "learner"
+                else []
+            ),
             "--out",
             str(out),
         ]

@@ -1,7 +1,8 @@
 """Cross-drive evaluation: commission on one drive of a car, test on its other drives.
 
 For a car with several drives, each drive in turn commissions the profile
-(``learn/commission.py``); the other drives are out of sample, the
+(``learn/commission.py``, the online learner; or ``canspoofd calibrate``'s
+``learn/calibration.py``, ``Settings.commissioning``); the other drives are out of sample, the
 commissioning drive itself in sample. The spec-sheet profile, tuned on no
 drive, is run on every drive once beside it. Per test drive, profile and
 detector:
@@ -43,7 +44,7 @@ from canspoofd.core.estimator.pipeline import EstimatorPipeline
 from canspoofd.errors import GpsOffsetError
 from canspoofd.evaluation.matrix import number_or_dash
 from canspoofd.evaluation.scoring import distance_to_track
-from canspoofd.learn.commission import commission
+from canspoofd.learn.commission import Commissioning, commission_by
 from canspoofd.model.events import Event, GpsRestored, Position, SpoofingCleared, SpoofingDetected
 from canspoofd.model.geo import geodesic_distance_m
 from canspoofd.model.profile import VehicleProfile, load_profile
@@ -124,6 +125,7 @@ class Settings:
     max_onsets: int | None = None
     # Commissioning estimates the noise figures too (learn/commission.py); off: the car's only.
     noise: bool = True
+    commissioning: Commissioning = "learner"
 
 
 @dataclass(frozen=True, slots=True)
@@ -543,7 +545,13 @@ def run_job(job: Job, cars: Sequence[Car], settings: Settings) -> JobResult:
     car = cars[job.car]
     drive = car.drives[job.drive]
     if job.kind == "commission":
-        return commission(car.profile, drive.drive, method=settings.method, noise=settings.noise)
+        return commission_by(
+            settings.commissioning,
+            car.profile,
+            drive.drive,
+            method=settings.method,
+            noise=settings.noise,
+        )
     assert job.profile is not None and job.use is not None
     if job.kind == "clean":
         return clean_replay(car.name, drive, job.profile, job.use, job.detector, settings.method)
@@ -852,8 +860,14 @@ def markdown_report(
         + (f" in {elapsed_s / 60.0:.0f} min" if elapsed_s is not None else "")
         + f". Method: {settings.method}.",
         "",
-        "Each drive of a car in turn commissions the profile (`learn/commission.py`: the online "
-        "learner on the drive, every fix trusted"
+        "Each drive of a car in turn commissions the profile ("
+        + (
+            "`learn/commission.py`: the online learner on the drive, every fix trusted"
+            if settings.commissioning == "learner"
+            else "`canspoofd calibrate`, `learn/calibration.py`: the paper's sweep and least "
+            "squares, each figure claimed calibrated only if measured as precisely as the "
+            "calibrated prior"
+        )
         + (
             ", then the fix stamps' timing noise and `calibrate`'s noise figures on the 600 s "
             "of it that turn most"

@@ -17,14 +17,35 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
+from typing import Literal, get_args
 
 from canspoofd.core.engine import Engine, Method
 from canspoofd.core.online_calibration import OnlineCalibrator
+from canspoofd.learn.calibration import calibrate
 from canspoofd.learn.noise_estimation import NoiseEstimate, estimate_noise
 from canspoofd.learn.stamp_noise import measure_stamp_noise, with_stamp_noise
 from canspoofd.learn.state_file import StateLoad, start_profile
 from canspoofd.model.profile import VehicleProfile
 from canspoofd.offline.replay import Drive, replay_drive
+
+# How one trusted drive commissions a profile: the online learner (this module, what --state-dir
+# learns live, and the noise figures: ``canspoofd commission``), or ``canspoofd calibrate``.
+Commissioning = Literal["learner", "calibrate"]
+COMMISSIONINGS: tuple[Commissioning, ...] = get_args(Commissioning)
+
+
+def commission_by(
+    how: Commissioning,
+    profile: VehicleProfile,
+    drive: Drive,
+    *,
+    method: Method = "kinematic",
+    noise: bool = True,
+) -> VehicleProfile:
+    """``profile`` commissioned on ``drive`` the way ``how`` names."""
+    if how == "calibrate":
+        return calibrate(profile, drive, noise=noise).apply(profile)
+    return commission(profile, drive, method=method, noise=noise)
 
 
 def commission(
