@@ -261,18 +261,23 @@ def test_the_golden_section_sweep_gives_the_grid_sweeps_figures_on_a_real_drive(
     drive = drive.between(-math.inf, drive.fixes[0].time + 600.0)
     result = calibrate(profile, drive, noise=False)
     # Within the grid's resolution (0.05, 0.1 deg), in at most 45 replays (the grid took 68).
-    assert result.steering_ratio == pytest.approx(GRID_SWEEP["steering_ratio"], abs=0.05)
+    assert result.steering_ratio_swept == pytest.approx(GRID_SWEEP["steering_ratio"], abs=0.05)
     assert result.steering_offset_deg == pytest.approx(GRID_SWEEP["steering_offset_deg"], abs=0.1)
     assert result.speed_scale == pytest.approx(GRID_SWEEP["speed_scale"], abs=1e-5)
-    assert len(result.sweep) <= 45
+    assert len(result.sweep) <= 46  # and the profile's ratio's error, as written
+    # The 64 s of turns of those 600 s give least squares 13.9 +- 7 %: too few to claim the
+    # ratio to the calibrated prior's 5 %, so the profile's stays.
+    assert result.steering_ratio_source == "profile"
+    assert result.steering_ratio == profile.steering_ratio
+    assert "least squares on the turns" in result.partial_reason
+    assert "commission" in result.partial_reason
 
 
 @pytest.mark.slow
-def test_a_ratio_the_sweep_and_least_squares_disagree_on_is_not_claimed():
+def test_a_ratio_the_sweep_misses_on_a_motorway_drive_is_least_squares_on_the_turns():
     """The whole of that drive, mostly motorway: the sweep's error hardly depends on the ratio
-    there and the coarse steering signal biases the fit, and the two part by far more than the
-    calibrated prior's 5 %. The ratio stays the profile's, as on a drive without turns, and the
-    result says why."""
+    there, and it parts from least squares on the turning spans by far more than the calibrated
+    prior's 5 %."""
     require_shared_data()
     from canspoofd.offline.gps_offset import estimate_gps_offset
 
@@ -286,7 +291,9 @@ def test_a_ratio_the_sweep_and_least_squares_disagree_on_is_not_claimed():
     assert result.steering_ratio_swept is not None
     parted = abs(math.log(result.steering_ratio_swept / result.steering_ratio_least_squares))
     assert parted > profile.estimator.gain_sigma
-    assert result.steering_ratio_sigma >= parted
-    assert result.steering_ratio == profile.steering_ratio
-    assert result.measured == PARTIAL and result.apply(profile).calibrated == PARTIAL
-    assert "least squares" in result.partial_reason and "commission" in result.partial_reason
+    # The 170 s of turns measure it to 3-4 %: least squares' is written and claimed, within
+    # 5 % of what the estimator itself learns on this drive (12.31, docs/cross_drive.md).
+    assert result.steering_ratio_source == "least_squares"
+    assert result.steering_ratio_sigma <= profile.estimator.gain_sigma
+    assert result.steering_ratio == pytest.approx(12.31, rel=0.05)
+    assert result.apply(profile).calibrated == frozenset(CALIBRATED_FIGURES)

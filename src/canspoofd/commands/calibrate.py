@@ -30,7 +30,8 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     parser = sub.add_parser(
         "calibrate",
         help="fit the profile's steering, speed and noise figures from a trusted drive",
-        description="Fit the steering ratio (the paper's sweep over 11-20, refined), the "
+        description="Fit the steering ratio (least squares on the drive's turns, checked "
+        "with the paper's sweep over 11-20), the "
         "steering offset, the speed scale and the Method II regression from a "
         "drive where GPS is trusted, then the receiver and model noise figures "
         "the consistency tests rest on (the fix stamps' timing noise against the receiver's "
@@ -182,27 +183,11 @@ def _print_car(result: CalibrationResult, profile: VehicleProfile) -> None:
             f"profile's ratio {result.steering_offset_least_squares_deg:+.2f} "
             f"+- {result.steering_offset_sigma_deg:.2f})"
         )
-    elif "steering_ratio" not in result.measured:
-        print(
-            f"steering ratio         {result.steering_ratio:.2f} (the profile's, kept: the sweep's "
-            f"{result.steering_ratio_swept:.2f} and least squares' "
-            f"{result.steering_ratio_least_squares:.2f} are "
-            f"{100.0 * result.steering_ratio_sigma:.0f} % apart)"
-        )
-        print(
-            f"steering offset        {result.steering_offset_deg:+.2f} deg (at that ratio; least "
-            f"squares {result.steering_offset_least_squares_deg:+.2f})"
-        )
     else:
+        _print_ratio(result, profile)
         print(
-            f"steering ratio         {result.steering_ratio:.2f} +- "
-            f"{100.0 * result.steering_ratio_sigma:.0f} % (sweep; least squares "
-            f"{result.steering_ratio_least_squares:.2f}; profile had "
-            f"{profile.steering_ratio:.2f})"
-        )
-        print(
-            f"steering offset        {result.steering_offset_deg:+.2f} deg (least squares "
-            f"{result.steering_offset_least_squares_deg:+.2f})"
+            f"steering offset        {result.steering_offset_deg:+.2f} deg (sweep; least "
+            f"squares {result.steering_offset_least_squares_deg:+.2f})"
         )
     print(f"speed scale            {result.speed_scale:.4f} +- {result.speed_scale_sigma:.4f}")
     if r is not None:
@@ -220,6 +205,26 @@ def _print_car(result: CalibrationResult, profile: VehicleProfile) -> None:
         print(
             f"                       after, Method II: mean {r.mean_m:.2f} m, max {r.max_m:.2f} m"
         )
+
+
+def _print_ratio(result: CalibrationResult, profile: VehicleProfile) -> None:
+    """Which ratio was written, and the two measurements it was chosen from."""
+    sigma = f"+- {100.0 * result.steering_ratio_sigma:.0f} %"
+    both = (
+        f"sweep {result.steering_ratio_swept:.2f}, least squares on the turns "
+        f"{result.steering_ratio_least_squares:.2f}"
+    )
+    source = {
+        "sweep": f"{sigma} (the sweep; least squares on the turns "
+        f"{result.steering_ratio_least_squares:.2f})",
+        "least_squares": f"{sigma} (least squares on the turns; the sweep's "
+        f"{result.steering_ratio_swept:.2f} disagrees: its error is mostly the straights')",
+        "profile": f"(the profile's, kept: {both})",
+    }[result.steering_ratio_source]
+    print(
+        f"steering ratio         {result.steering_ratio:.2f} {source}; profile had "
+        f"{profile.steering_ratio:.2f}"
+    )
 
 
 def _print_stamps(stamps: StampNoise, profile: VehicleProfile) -> None:

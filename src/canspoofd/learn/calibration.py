@@ -7,10 +7,16 @@
    of noisy GPS is taken and CAN is not smoothed:
        Method I,  small angles:  d(theta) = (M_1 - delta0 M_0) / (r l)
        Method II:               d(theta) = sum_k c_k M_k
-   Least squares (3-sigma outliers dropped twice) gives r, delta0 and c_k.
+   Least squares (3-sigma outliers dropped twice) gives delta0 and c_k over every span, and r
+   over the turning spans alone, delta0 held: on straights the wheel's resolution is noise in
+   the regressor, which biases a fit over them towards a higher ratio (errors in variables).
 3. Like the paper, r is then swept over 11..20 (and around the LS value) to
    minimise the mean reconstruction error of a replay of the drive; the
    offset is swept around its LS value the same way, and both are refined.
+   The sweep's r is written where it agrees with least squares' within the
+   calibrated prior; else least squares' where it alone is that precise (the
+   sweep's error is mostly the straights', which hardly see r); else the
+   profile's stays.
 4. The speed scale is the median of GPS over CAN distance on straight spans.
 5. On the calibrated car, the noise figures the consistency gates rest on are
    estimated by maximum likelihood (canspoofd.learn.noise_estimation).
@@ -37,6 +43,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import Literal
 
 import numpy as np
 
@@ -78,6 +85,8 @@ INV_PHI = (math.sqrt(5.0) - 1.0) / 2.0
 # standard deviation over the median absolute deviation.
 MEDIAN_EFFICIENCY = math.sqrt(math.pi / 2.0)
 MAD_TO_SIGMA = 1.4826
+# Where the written ratio came from (``_calibrate_fully``).
+RatioSource = Literal["sweep", "least_squares", "profile"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -113,6 +122,7 @@ class CalibrationResult:
     speed_scale_sigma: float = math.nan  # standard error of the median
     steering_ratio_sigma: float = math.nan  # relative; nan where there were no turns
     steering_ratio_swept: float | None = None  # the sweep's; None where there were no turns
+    steering_ratio_source: RatioSource = "profile"
     steering_offset_sigma_deg: float = math.nan  # of the held-ratio fit; nan after the sweep
     partial_reason: str = ""
 
@@ -312,7 +322,8 @@ def calibrate(
     moving_s = float(np.sum(ok)) * spans.fix_period_s
     with np.errstate(invalid="ignore", divide="ignore"):
         curvature = np.abs(spans.heading_change_rad) / spans.can_distance_m
-    turning_s = float(np.sum(ok & (curvature > TURN_CURVATURE_PER_M))) * spans.fix_period_s
+    turning = ok & (curvature > TURN_CURVATURE_PER_M)
+    turning_s = float(np.sum(turning)) * spans.fix_period_s
     scale = _speed_scale(spans, ok, profile)
     if not 0.8 < scale.value < 1.25:
         raise CalibrationError(
@@ -323,7 +334,7 @@ def calibrate(
     )
     if moving_s >= MIN_MOVING_S and turning_s >= MIN_TURNING_S:
         return _calibrate_fully(
-            profile, drive, spans, scale, scale_measured, turning_s, ratio_range, noise, progress
+            profile, drive, spans, scale, scale_measured, turning, ratio_range, noise, progress
         )
     if scale.straight_s < MIN_STRAIGHT_S:
         raise _refusal(moving_s, turning_s, scale.straight_s)
@@ -416,22 +427,27 @@ def _calibrate_fully(
     spans: Spans,
     speed: _SpeedScale,
     scale_measured: bool,
-    turning_s: float,
+    turning: np.ndarray,
     ratio_range: tuple[float, float],
     noise: bool,
     progress: Callable[[int], None],
 ) -> CalibrationResult:
     ok = spans.valid
     target = spans.heading_change_rad[ok]
-    moments = np.column_stack([spans.moment(1)[ok], spans.moment(0)[ok]])
-    (a, b), rms_ls = _robust_lstsq(moments, target)
-    if a <= 0:
+    (a, b), _ = _robust_lstsq(np.column_stack([spans.moment(1)[ok], spans.moment(0)[ok]]), target)
+    # The ratio where it is observable: on the turning spans, the offset held at all the spans'.
+    # On straights the wheel hardly leaves centre and its resolution is noise in the regressor,
+    # which biases a fit over every span low in gain (errors in variables; design.md).
+    turned = spans.moment(1, -b / a if a > 0 else 0.0)[turning][:, None]
+    (a_turning,), rms_turning = _robust_lstsq(turned, spans.heading_change_rad[turning])
+    if a <= 0 or a_turning <= 0:
         flip = "right" if profile.steering.positive == "left" else "left"
         raise CalibrationError(
             "the steering sign looks inverted (the car turns against the wheel): set "
             f'positive = "{flip}" under [can.steering] and calibrate again'
         )
-    ratio_ls = 1.0 / (a * profile.wheelbase_m)
+    ratio_ls = 1.0 / (a_turning * profile.wheelbase_m)
+    ls_sigma = float(_standard_errors(turned, rms_turning, spans.fix_period_s)[0]) / a_turning
     offset_ls_deg = math.degrees(-b / a)
     offset_deg = offset_ls_deg
     scale = speed.value
@@ -468,15 +484,21 @@ def _calibrate_fully(
     best, offset_deg = round(ratio, 3), round(offset_deg, 3)
     error_at(best, offset_deg)  # the last search's pick: already replayed
     offset_rad = math.radians(offset_deg)
-    ratio_sigma = _ratio_sigma(best, ratio_ls, a, moments, rms_ls, spans.fix_period_s)
-    ratio_measured = ratio_sigma <= profile.estimator.gain_sigma
     swept = best
-    if not ratio_measured:
-        # Not measured: the profile's ratio stays, as on a drive without turns. The offset is the
-        # sweep's: the straights that set it hardly see the ratio (on the IDF drives the two
-        # ratios' offsets are 0.01-0.02 deg apart).
-        best = profile.steering_ratio
+    prior = profile.estimator.gain_sigma
+    # The sweep's ratio where it agrees with least squares within the calibrated prior; else
+    # least squares' where it alone is that precise (the sweep's error is mostly the straights',
+    # which hardly see the ratio); else the profile's stays, as on a drive without turns.
+    ratio_sigma = math.hypot(ls_sigma, math.log(swept / ratio_ls))
+    ratio_source: RatioSource = "sweep"
+    if ratio_sigma > prior:
+        ratio_source = "least_squares" if ls_sigma <= prior else "profile"
+        ratio_sigma = ls_sigma if ls_sigma <= prior else ratio_sigma
+        best = round(ratio_ls, 3) if ls_sigma <= prior else profile.steering_ratio
+        # The offset stays the sweep's: the straights that set it hardly see the ratio (on the
+        # IDF drives the offsets at 15 and at the sweep's 19.4 are 0.01-0.02 deg apart).
         error_at(best, offset_deg)
+    ratio_measured = ratio_source != "profile"
     # Method II's moments are in CAN metres; the scale turns them into true ones.
     features = np.column_stack([scale * spans.moment(k, offset_rad)[ok] for k in range(DEGREE + 1)])
     coeffs, rms = _robust_lstsq(features, target)
@@ -500,10 +522,9 @@ def _calibrate_fully(
     why = (
         ""
         if ratio_measured
-        else f"the sweep's {swept:.2f} and least squares' {ratio_ls:.2f} put its error at "
-        f"{100.0 * ratio_sigma:.0f} %, over the calibrated prior's "
-        f"{100.0 * profile.estimator.gain_sigma:.0f} %: calibrate on a drive with more "
-        "junctions, or let `canspoofd commission` learn it"
+        else f"least squares on the turns {ratio_ls:.2f} +- {100.0 * ls_sigma:.0f} %, the sweep "
+        f"{swept:.2f}: over the calibrated prior's {100.0 * prior:.0f} %; calibrate on a drive "
+        "with more junctions, or let `canspoofd commission` learn it"
     )
     return CalibrationResult(
         steering_ratio=best,
@@ -515,7 +536,7 @@ def _calibrate_fully(
         regression_coeffs=regression,
         heading_rms_deg=math.degrees(rms),
         spans=int(np.sum(ok)),
-        turning_s=turning_s,
+        turning_s=float(np.sum(turning)) * spans.fix_period_s,
         # On the drive as the sweep replays it (its error within millimetres of the drive as
         # recorded, at a quarter of the cost), the fitted car's Method I error the sweep's own.
         before_kinematic=reconstruction_error(profile, searched),
@@ -528,22 +549,6 @@ def _calibrate_fully(
         straight_s=speed.straight_s,
         speed_scale_sigma=speed.sigma,
         steering_ratio_sigma=ratio_sigma,
+        steering_ratio_source=ratio_source,
         partial_reason=why,
     )
-
-
-def _ratio_sigma(
-    swept: float,
-    least_squares: float,
-    slope: float,
-    moments: np.ndarray,
-    rms: float,
-    fix_period_s: float,
-) -> float:
-    """The ratio's relative error: the least-squares fit's, and the disagreement of the two
-    estimates of the one ratio, |ln(swept / least squares)|. They measure the same figure on the
-    same spans, so where they part (a drive mostly of motorway, where the sweep's error hardly
-    depends on the ratio and a coarse steering signal biases the fit) neither is good to more
-    than that."""
-    statistical = float(_standard_errors(moments, rms, fix_period_s)[0]) / slope
-    return math.hypot(statistical, math.log(swept / least_squares))
