@@ -147,6 +147,35 @@ def test_a_scan_whose_figure_runs_to_its_bound_costs_no_whole_search(profile, mo
     assert restarted and all(w == pytest.approx(white, rel=1e-3) for w in restarted)
 
 
+def test_a_restart_leaves_a_figure_the_first_search_did_not_identify_alone(profile, monkeypatch):
+    """log L in closed form: the error in turns in a lower mode, as above, and the white noise
+    on a gentle slope down to its floor, where it is bounded, not identified. The restart the
+    scan of the error in turns starts searches that figure, not the white noise again: no
+    replay of it moves the white noise off the profile's value."""
+    replayed: list[tuple[float, float]] = []
+    peak_u = math.log(0.3)
+
+    def log_l(drive_profile, _drive, _method="kinematic"):
+        white, yaw = (
+            drive_profile.estimator.gps_white_sigma_m,
+            drive_profile.estimator.yaw_model_rel,
+        )
+        replayed.append((white, yaw))
+        u = math.log(yaw)
+        value = 300.0 * math.exp(-((u - peak_u) ** 2) / 0.18) - 10.0 * u - 20.0 * math.log(white)
+        return Likelihood(value, 100, 100, 2.0)
+
+    monkeypatch.setattr(noise_estimation, "likelihood", log_l)
+    drive = _straight_then_turning(0.0, 200.0)
+    result = estimate_noise(profile, drive, figures=("gps_white_sigma_m", "yaw_model_rel"))
+    assert result.identified == ("yaw_model_rel",)
+    assert abs(math.log(result.figures["yaw_model_rel"]) - peak_u) < math.log(2.0) / 4.0
+    white = profile.estimator.gps_white_sigma_m
+    assert result.figures["gps_white_sigma_m"] == white
+    restarted = [w for w, yaw in replayed if yaw > 0.2]
+    assert restarted and all(w == white for w in restarted)
+
+
 def test_the_white_noise_is_found_within_its_stated_sigma_of_the_truth(profile, drive_at):
     """Three times the simulator's receiver (white 1.2 m, bias 3.6 m), the bias given: the
     Newton search lands within 3 of its stated sigmas of the true white noise, on the drive

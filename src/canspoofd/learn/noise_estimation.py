@@ -32,8 +32,9 @@ of evidence. The search is local, and log L need not be concave (on one IDF driv
 along the error in turns from 0.025 to 0.1 and rises past 0.2): so a figure left unidentified
 that log L still sees is scanned once over its range by factors of ``SCAN_FACTOR``, and the
 search starts again from the best point inside the range that beats the estimate by the bar:
-along that figure alone first (the others held), over all of them only where that identifies it,
-and kept if the whole search identifies the figure too.
+along that figure alone first (the others held), then with the figures the first search
+identified only where that identifies it (one it left unidentified stays the profile's), and
+kept if that search identifies the figure too.
 The standard error of ln(figure) is that of the likelihood divided by the innovations per fix:
 
     sigma_u = sqrt(n_per_fix / -L''),   L'' = (L(+h) + L(-h) - 2 L(0)) / h^2
@@ -389,7 +390,10 @@ def estimate_noise(
         # the restart is dropped for a few replays rather than a whole search's 40.
         alone = search(restart, (scanned,))
         if scanned in alone[1]:
-            found = search(alone[0])
+            # The figures the first search identified, and the scanned one: one it left
+            # unidentified stays the profile's (walking it along its slope again is most of a
+            # restart's replays).
+            found = search(alone[0], (*free, scanned))
             if scanned in found[1] and at(found[0]).log_likelihood > at(best).log_likelihood:
                 best, free, probes, per_fix = found
     return NoiseEstimate(
