@@ -247,8 +247,9 @@ IDF_DRIVE = "20210215_072115"
 GRID_SWEEP = {"steering_ratio": 13.55, "steering_offset_deg": 0.017, "speed_scale": 0.99973}
 
 
-@pytest.mark.slow
-def test_the_golden_section_sweep_gives_the_grid_sweeps_figures_on_a_real_drive():
+def idf_drive(seconds: float = math.inf):
+    """The IDF spec sheet and that drive, its fixes on the CAN clock as `--gps-offset auto` puts
+    them, cut to its first ``seconds``."""
     require_shared_data()
     from canspoofd.offline.gps_offset import estimate_gps_offset
 
@@ -258,7 +259,12 @@ def test_the_golden_section_sweep_gives_the_grid_sweeps_figures_on_a_real_drive(
         drive.samples, drive.fixes, max_can_gap_s=profile.reconstruction.max_can_gap_s
     )
     drive = drive.with_gps_offset(offset.offset_s)
-    drive = drive.between(-math.inf, drive.fixes[0].time + 600.0)
+    return profile, drive.between(-math.inf, drive.fixes[0].time + seconds)
+
+
+@pytest.mark.slow
+def test_the_golden_section_sweep_gives_the_grid_sweeps_figures_on_a_real_drive():
+    profile, drive = idf_drive(600.0)
     result = calibrate(profile, drive, noise=False)
     # Within the grid's resolution (0.05, 0.1 deg), in at most 45 replays (the grid took 68).
     assert result.steering_ratio_swept == pytest.approx(GRID_SWEEP["steering_ratio"], abs=0.05)
@@ -278,15 +284,8 @@ def test_a_ratio_the_sweep_misses_on_a_motorway_drive_is_least_squares_on_the_tu
     """The whole of that drive, mostly motorway: the sweep's error hardly depends on the ratio
     there, and it parts from least squares on the turning spans by far more than the calibrated
     prior's 5 %."""
-    require_shared_data()
-    from canspoofd.offline.gps_offset import estimate_gps_offset
-
-    profile = load_profile(IDF / "idf.toml")
-    drive = load_drive(profile, IDF / IDF_DRIVE / "can0.log.gz", IDF / IDF_DRIVE / "gps.nmea")
-    offset = estimate_gps_offset(
-        drive.samples, drive.fixes, max_can_gap_s=profile.reconstruction.max_can_gap_s
-    )
-    result = calibrate(profile, drive.with_gps_offset(offset.offset_s), noise=False)
+    profile, drive = idf_drive()
+    result = calibrate(profile, drive, noise=False)
     assert result.steering_ratio_least_squares is not None
     assert result.steering_ratio_swept is not None
     parted = abs(math.log(result.steering_ratio_swept / result.steering_ratio_least_squares))
@@ -297,3 +296,13 @@ def test_a_ratio_the_sweep_misses_on_a_motorway_drive_is_least_squares_on_the_tu
     assert result.steering_ratio_sigma <= profile.estimator.gain_sigma
     assert result.steering_ratio == pytest.approx(12.31, rel=0.05)
     assert result.apply(profile).calibrated == frozenset(CALIBRATED_FIGURES)
+
+
+@pytest.mark.slow
+def test_a_kept_ratio_of_more_digits_than_the_sweep_rounds_to_is_kept_as_written():
+    """The profile's ratio stays where the turns are too few (those 600 s): one written to more
+    digits than the sweep's 0.001 is still replayed for the error after, and kept exactly."""
+    profile, drive = idf_drive(600.0)
+    result = calibrate(replace(profile, steering_ratio=15.0004), drive, noise=False)
+    assert result.steering_ratio_source == "profile" and result.steering_ratio == 15.0004
+    assert result.after_kinematic.fixes > 0

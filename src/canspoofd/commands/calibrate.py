@@ -209,17 +209,14 @@ def _print_car(result: CalibrationResult, profile: VehicleProfile) -> None:
 
 def _print_ratio(result: CalibrationResult, profile: VehicleProfile) -> None:
     """Which ratio was written, and the two measurements it was chosen from."""
+    swept, turns = result.steering_ratio_swept, result.steering_ratio_least_squares
     sigma = f"+- {100.0 * result.steering_ratio_sigma:.0f} %"
-    both = (
-        f"sweep {result.steering_ratio_swept:.2f}, least squares on the turns "
-        f"{result.steering_ratio_least_squares:.2f}"
-    )
     source = {
-        "sweep": f"{sigma} (the sweep; least squares on the turns "
-        f"{result.steering_ratio_least_squares:.2f})",
-        "least_squares": f"{sigma} (least squares on the turns; the sweep's "
-        f"{result.steering_ratio_swept:.2f} disagrees: its error is mostly the straights')",
-        "profile": f"(the profile's, kept: {both})",
+        "sweep": f"{sigma} (the sweep; least squares on the turns {turns:.2f})",
+        "least_squares": f"{sigma} (least squares on the turns; the sweep's {swept:.2f} "
+        "disagrees: its error is mostly the straights')",
+        "profile": f"(the profile's, kept: sweep {swept:.2f}, least squares on the turns "
+        f"{turns:.2f})",
     }[result.steering_ratio_source]
     print(
         f"steering ratio         {result.steering_ratio:.2f} {source}; profile had "

@@ -864,9 +864,9 @@ def markdown_report(
         + (
             "`learn/commission.py`: the online learner on the drive, every fix trusted"
             if settings.commissioning == "learner"
-            else "`canspoofd calibrate`, `learn/calibration.py`: the paper's sweep and least "
-            "squares, each figure claimed calibrated only if measured as precisely as the "
-            "calibrated prior"
+            else "`canspoofd calibrate`, `learn/calibration.py`: least squares on the drive's "
+            "turns checked with the paper's sweep, each figure claimed calibrated only if "
+            "measured as precisely as the calibrated prior"
         )
         + (
             ", then the fix stamps' timing noise and `calibrate`'s noise figures on the 600 s "

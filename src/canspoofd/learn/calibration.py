@@ -30,9 +30,9 @@ steering offset with the profile's ratio r0 held, by least squares on
 The ratio, and Method II, stay the profile's. A figure is listed in the
 profile's ``calibrated`` only if it was measured at least as precisely as the
 calibrated prior the estimator then gives it (EstimatorConfig.offset_sigma_deg,
-gain_sigma, speed_scale_sigma). The ratio's error is the least-squares fit's
-and the sweep's disagreement with it (``_ratio_sigma``). The noise figures are
-estimated under the priors the written profile claims.
+gain_sigma, speed_scale_sigma); for the ratio, the turns' least-squares error
+and, where the sweep's ratio is written, its disagreement with it. The noise
+figures are estimated under the priors the written profile claims.
 
 Only spans where the model holds are used: speed over 3 m/s, and a wheel
 angle within two turns of centre.
@@ -314,9 +314,11 @@ def calibrate(
     ratio_range: tuple[float, float] = PAPER_RATIO_RANGE,
     noise: bool = True,
     progress: Callable[[int], None] = lambda evaluations: None,
+    method: Method = "kinematic",
 ) -> CalibrationResult:
     """Fit every figure on a drive with turns; on one without (too short or too straight for
-    the ratio), the speed scale and the offset only (see the module's docstring)."""
+    the ratio), the speed scale and the offset only (see the module's docstring). ``method``:
+    the reconstruction the noise figures are estimated with."""
     spans = Spans(drive)
     ok = spans.valid
     moving_s = float(np.sum(ok)) * spans.fix_period_s
@@ -334,7 +336,16 @@ def calibrate(
     )
     if moving_s >= MIN_MOVING_S and turning_s >= MIN_TURNING_S:
         return _calibrate_fully(
-            profile, drive, spans, scale, scale_measured, turning, ratio_range, noise, progress
+            profile,
+            drive,
+            spans,
+            scale,
+            scale_measured,
+            turning,
+            ratio_range,
+            noise,
+            progress,
+            method=method,
         )
     if scale.straight_s < MIN_STRAIGHT_S:
         raise _refusal(moving_s, turning_s, scale.straight_s)
@@ -348,7 +359,7 @@ def calibrate(
         (False, True): f"drive too straight: {straight}",
     }[(moving_s < MIN_MOVING_S, turning_s < MIN_TURNING_S)]
     return _calibrate_straight(
-        profile, drive, spans, scale, scale_measured, turning_s, why, noise, progress
+        profile, drive, spans, scale, scale_measured, turning_s, why, noise, progress, method=method
     )
 
 
@@ -362,6 +373,8 @@ def _calibrate_straight(
     why: str,
     noise: bool,
     progress: Callable[[int], None],
+    *,
+    method: Method,
 ) -> CalibrationResult:
     """Speed scale and offset, the profile's ratio held.
 
@@ -411,7 +424,7 @@ def _calibrate_straight(
         after_kinematic=reconstruction_error(fitted, held),
         after_regression=None,
         sweep=(),
-        noise=estimate_noise(fitted, drive, progress=progress) if noise else None,
+        noise=estimate_noise(fitted, drive, method, progress=progress) if noise else None,
         measured=frozenset(measured),
         kept=frozenset(CALIBRATED_FIGURES) - measured,
         straight_s=scale.straight_s,
@@ -431,6 +444,8 @@ def _calibrate_fully(
     ratio_range: tuple[float, float],
     noise: bool,
     progress: Callable[[int], None],
+    *,
+    method: Method,
 ) -> CalibrationResult:
     ok = spans.valid
     target = spans.heading_change_rad[ok]
@@ -455,20 +470,20 @@ def _calibrate_fully(
     sweep: dict[tuple[float, float], ErrorFigures] = {}
     searched = held_at(drive, SEARCH_CAN_PERIOD_S)
 
-    def error_at(r: float, offset: float) -> float:
+    def replayed(r: float, offset: float) -> ErrorFigures:
         key = (round(r, 3), round(offset, 3))
         if key not in sweep:
             trial = replace(
                 profile, steering_ratio=key[0], steering_offset_deg=key[1], speed_scale=scale
             )
             sweep[key] = reconstruction_error(trial, searched)
-        return sweep[key].mean_m
+        return sweep[key]
 
     def at_offset(offset: float) -> Callable[[float], float]:
-        return lambda r: error_at(r, offset)
+        return lambda r: replayed(r, offset).mean_m
 
     def at_ratio(r: float) -> Callable[[float], float]:
-        return lambda offset: error_at(r, offset)
+        return lambda offset: replayed(r, offset).mean_m
 
     # The paper's sweep over r, then the offset around the LS value, then both refined: each a
     # golden-section search down to the resolution of the paper's grid (0.05 and 0.1 deg).
@@ -482,22 +497,20 @@ def _calibrate_fully(
         at_ratio(ratio), offset_deg - 0.5, offset_deg + 0.5, OFFSET_RESOLUTION_DEG
     )
     best, offset_deg = round(ratio, 3), round(offset_deg, 3)
-    error_at(best, offset_deg)  # the last search's pick: already replayed
     offset_rad = math.radians(offset_deg)
     swept = best
     prior = profile.estimator.gain_sigma
     # The sweep's ratio where it agrees with least squares within the calibrated prior; else
     # least squares' where it alone is that precise (the sweep's error is mostly the straights',
-    # which hardly see the ratio); else the profile's stays, as on a drive without turns.
+    # which hardly see the ratio); else the profile's stays, as on a drive without turns. The
+    # offset is the sweep's whichever is written: the straights that set it hardly see the ratio
+    # (on the IDF drives the offsets at 15 and at the sweep's 19.4 are 0.01-0.02 deg apart).
     ratio_sigma = math.hypot(ls_sigma, math.log(swept / ratio_ls))
     ratio_source: RatioSource = "sweep"
-    if ratio_sigma > prior:
-        ratio_source = "least_squares" if ls_sigma <= prior else "profile"
-        ratio_sigma = ls_sigma if ls_sigma <= prior else ratio_sigma
-        best = round(ratio_ls, 3) if ls_sigma <= prior else profile.steering_ratio
-        # The offset stays the sweep's: the straights that set it hardly see the ratio (on the
-        # IDF drives the offsets at 15 and at the sweep's 19.4 are 0.01-0.02 deg apart).
-        error_at(best, offset_deg)
+    if ratio_sigma > prior and ls_sigma <= prior:
+        ratio_source, ratio_sigma, best = "least_squares", ls_sigma, round(ratio_ls, 3)
+    elif ratio_sigma > prior:
+        ratio_source, best = "profile", profile.steering_ratio
     ratio_measured = ratio_source != "profile"
     # Method II's moments are in CAN metres; the scale turns them into true ones.
     features = np.column_stack([scale * spans.moment(k, offset_rad)[ok] for k in range(DEGREE + 1)])
@@ -508,8 +521,11 @@ def _calibrate_fully(
         measured.remove("speed_scale")
     if not ratio_measured:
         measured.remove("steering_ratio")
-    # A ratio this drive kept stays as calibrated as the profile had it (the scale is written).
-    kept = frozenset(CALIBRATED_FIGURES) - measured - {"speed_scale", "steering_offset_deg"}
+    # A ratio this drive kept stays as calibrated as the profile had it (the scale and the offset
+    # are written either way).
+    kept: frozenset[CalibratedFigure] = (
+        frozenset() if ratio_measured else frozenset({"steering_ratio"})
+    )
     fitted = replace(
         profile,
         steering_ratio=best,
@@ -540,10 +556,10 @@ def _calibrate_fully(
         # On the drive as the sweep replays it (its error within millimetres of the drive as
         # recorded, at a quarter of the cost), the fitted car's Method I error the sweep's own.
         before_kinematic=reconstruction_error(profile, searched),
-        after_kinematic=sweep[(best, offset_deg)],
+        after_kinematic=replayed(best, offset_deg),
         after_regression=reconstruction_error(fitted, searched, "regression"),
         sweep=tuple(sorted((key, figures.mean_m) for key, figures in sweep.items())),
-        noise=estimate_noise(fitted, drive, progress=progress) if noise else None,
+        noise=estimate_noise(fitted, drive, method, progress=progress) if noise else None,
         measured=frozenset(measured),
         kept=kept,
         straight_s=speed.straight_s,

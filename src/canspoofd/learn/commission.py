@@ -44,7 +44,7 @@ def commission_by(
 ) -> VehicleProfile:
     """``profile`` commissioned on ``drive`` the way ``how`` names."""
     if how == "calibrate":
-        return calibrate(profile, drive, noise=noise).apply(profile)
+        return calibrate(profile, drive, noise=noise, method=method).apply(profile)
     return commission(profile, drive, method=method, noise=noise)
 
 
