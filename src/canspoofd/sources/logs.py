@@ -119,6 +119,13 @@ class _Clock:
         self.pending: tuple[int, str, FrameRecord] | None = None  # a jump, waiting for the next
         self.aside, self.aside_time = 0, 0.0
 
+    def set_aside(self, time: float) -> None:
+        """One more refused frame on the common path, stamped ``time`` (after the running time
+        has moved to it)."""
+        if not self.aside:
+            self.aside_time = time
+        self.aside += 1
+
 
 def open_text_log(path: Path) -> TextIO:
     """A log file as text; gzip'd when its name ends in ``.gz``, as fleet loggers store them."""
@@ -311,7 +318,7 @@ def _checked_clock(
         yield from (replace(bad, time=c.running) for bad in held)
         c.pending, held = None, []
 
-    def set_aside() -> SetAside:
+    def handed_over() -> SetAside:
         out = SetAside(c.aside_time, c.aside)
         c.aside = 0
         return out
@@ -328,9 +335,7 @@ def _checked_clock(
             ):
                 if time > running:
                     c.running = time
-                if not c.aside:
-                    c.aside_time = time
-                c.aside += 1
+                c.set_aside(time)
                 continue
             parsed = _parse_candump(parsed[1], line_no)
         record = cast(FrameRecord | BadLine, parsed)
@@ -345,16 +350,14 @@ def _checked_clock(
                 if keep is not None and not (
                     record.is_error_frame or keep(record.frame_id, record.is_extended)
                 ):
-                    if not c.aside:
-                        c.aside_time = time
-                    c.aside += 1
+                    c.set_aside(time)
                     continue
                 if c.aside:
-                    yield set_aside()
+                    yield handed_over()
                 yield record
                 continue
         if c.aside:
-            yield set_aside()
+            yield handed_over()
         if isinstance(record, FrameRecord) and not (
             math.isfinite(record.time) and record.time >= 0.0
         ):
@@ -375,7 +378,7 @@ def _checked_clock(
         c.running = max(c.running, record.time)
         yield record
     if c.aside:
-        yield set_aside()
+        yield handed_over()
     if c.pending is not None:
         yield from settle(confirmed=c.running is None)
 
