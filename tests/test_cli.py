@@ -167,13 +167,15 @@ def test_calibrate_writes_a_profile_that_loads(tmp_path):
     assert "calibrated = true" in out.read_text() and "(calibrated = true)" in done.stdout
 
 
-def _spec_sheet(tmp_path):
-    """The demo car's profile as its owner would write it: uncalibrated."""
+def _spec_sheet(tmp_path, steering_ratio=12.4):
+    """The demo car's profile as its owner would write it: uncalibrated, and with the ratio a
+    spec sheet gives (the car's is 12.4)."""
     spec_sheet = tmp_path / "spec.toml"
     spec_sheet.write_text(
         (PROFILES / "demo.toml")
         .read_text()
         .replace("calibrated = true", "calibrated = false")
+        .replace("steering_ratio = 12.4", f"steering_ratio = {steering_ratio}")
         .replace('dbc = "canspoofd_demo.dbc"', f'dbc = "{PROFILES / "canspoofd_demo.dbc"}"')
     )
     return spec_sheet
@@ -192,7 +194,7 @@ def test_commission_writes_what_the_daemon_would_start_from(tmp_path, noise):
         "--gps",
         str(FIXTURES / "clean_urban.nmea"),
         "--profile",
-        str(_spec_sheet(tmp_path)),
+        str(_spec_sheet(tmp_path, steering_ratio=14.0)),  # 13 % off, as spec sheets are
         "--out",
         str(out),
     )

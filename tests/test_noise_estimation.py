@@ -119,11 +119,9 @@ def test_a_figure_left_in_a_lower_mode_is_found_by_the_scan(profile, monkeypatch
     assert abs(math.log(result.figures["yaw_model_rel"]) - peak_u) < math.log(2.0) / 4.0
 
 
-def test_a_scan_whose_figure_runs_to_its_bound_costs_no_whole_search(profile, monkeypatch):
-    """log L in closed form: the white noise peaks at 0.8 m, and the error in turns falls from
-    0.05 to its floor but climbs steeply past 0.2 to its ceiling. The scan finds 0.32 better,
-    the search along that figure alone runs to the ceiling, where it is bounded, not identified:
-    the restart is dropped without a replay that moves the white noise."""
+def _white_and_yaw_log_l(monkeypatch, value_of):
+    """The search's log L made ``value_of(white noise, ln error in turns)`` over 100 fixes of
+    one innovation each; the (white, yaw) of every replay, in order, is returned."""
     replayed: list[tuple[float, float]] = []
 
     def log_l(drive_profile, _drive, _method="kinematic"):
@@ -132,11 +130,23 @@ def test_a_scan_whose_figure_runs_to_its_bound_costs_no_whole_search(profile, mo
             drive_profile.estimator.yaw_model_rel,
         )
         replayed.append((white, yaw))
-        u = math.log(yaw)
-        value = -50.0 * math.log(white / 0.8) ** 2 - 10.0 * u + 400.0 * max(0.0, u - math.log(0.2))
-        return Likelihood(value, 100, 100, 2.0)
+        return Likelihood(value_of(white, math.log(yaw)), 100, 100, 2.0)
 
     monkeypatch.setattr(noise_estimation, "likelihood", log_l)
+    return replayed
+
+
+def test_a_scan_whose_figure_runs_to_its_bound_costs_no_whole_search(profile, monkeypatch):
+    """log L in closed form: the white noise peaks at 0.8 m, and the error in turns falls from
+    0.05 to its floor but climbs steeply past 0.2 to its ceiling. The scan finds 0.32 better,
+    the search along that figure alone runs to the ceiling, where it is bounded, not identified:
+    the restart is dropped without a replay that moves the white noise."""
+    replayed = _white_and_yaw_log_l(
+        monkeypatch,
+        lambda white, u: (
+            -50.0 * math.log(white / 0.8) ** 2 - 10.0 * u + 400.0 * max(0.0, u - math.log(0.2))
+        ),
+    )
     drive = _straight_then_turning(0.0, 200.0)
     result = estimate_noise(profile, drive, figures=("gps_white_sigma_m", "yaw_model_rel"))
     assert result.identified == ("gps_white_sigma_m",)
@@ -152,20 +162,13 @@ def test_a_restart_leaves_a_figure_the_first_search_did_not_identify_alone(profi
     on a gentle slope down to its floor, where it is bounded, not identified. The restart the
     scan of the error in turns starts searches that figure, not the white noise again: no
     replay of it moves the white noise off the profile's value."""
-    replayed: list[tuple[float, float]] = []
     peak_u = math.log(0.3)
-
-    def log_l(drive_profile, _drive, _method="kinematic"):
-        white, yaw = (
-            drive_profile.estimator.gps_white_sigma_m,
-            drive_profile.estimator.yaw_model_rel,
-        )
-        replayed.append((white, yaw))
-        u = math.log(yaw)
-        value = 300.0 * math.exp(-((u - peak_u) ** 2) / 0.18) - 10.0 * u - 20.0 * math.log(white)
-        return Likelihood(value, 100, 100, 2.0)
-
-    monkeypatch.setattr(noise_estimation, "likelihood", log_l)
+    replayed = _white_and_yaw_log_l(
+        monkeypatch,
+        lambda white, u: (
+            300.0 * math.exp(-((u - peak_u) ** 2) / 0.18) - 10.0 * u - 20.0 * math.log(white)
+        ),
+    )
     drive = _straight_then_turning(0.0, 200.0)
     result = estimate_noise(profile, drive, figures=("gps_white_sigma_m", "yaw_model_rel"))
     assert result.identified == ("yaw_model_rel",)
